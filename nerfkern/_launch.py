@@ -1,0 +1,85 @@
+"""The one place that turns tensors into Warp arrays, picks device and stream, and launches.
+
+On CUDA a launch is enqueued on torch's current stream for the tensors' device. On the
+CPU, Warp runs a launch on one thread but releases the GIL, so large launches are split
+along the ray dimension into ``torch.get_num_threads()`` chunks run from a thread pool.
+Every ray is computed by exactly one thread with the same code, so results are bitwise
+identical for every thread count.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
+
+import torch
+import warp as wp
+
+import nerfkern.kernels  # noqa: F401  (initialises Warp quietly)
+
+#: Split a CPU launch only when each chunk gets at least this many samples: a chunked
+#: launch costs ~150 us of thread coordination.
+MIN_SAMPLES_PER_CHUNK = 131072
+
+_WP_SCALAR = {torch.float32: wp.float32, torch.float64: wp.float64}
+_pool: ThreadPoolExecutor | None = None
+_pool_lock = threading.Lock()
+
+
+def _get_pool() -> ThreadPoolExecutor:
+    global _pool
+    with _pool_lock:
+        if _pool is None:
+            _pool = ThreadPoolExecutor(max_workers=max(1, os.cpu_count() or 1), thread_name_prefix="nerfkern")
+        return _pool
+
+
+def scalar(value: float, dtype: torch.dtype):
+    """A Python number as the Warp scalar matching a float tensor dtype."""
+    return _WP_SCALAR[dtype](value)
+
+
+def arr(t: torch.Tensor, dtype=None):
+    """A Warp view of a contiguous tensor; never touches ``t.grad``.
+
+    1-D tensors become ``wp.array``, 2-D ``wp.array2d`` (int64 tensors as ``wp.int64``).
+    """
+    if dtype is None and t.dtype == torch.int64:
+        dtype = wp.int64
+    return wp.from_torch(t.detach(), dtype=dtype, requires_grad=False)
+
+
+def empty_layout(device: torch.device) -> torch.Tensor:
+    """Placeholder ``packed_info`` for batched launches (the kernel ignores it)."""
+    return torch.empty((0, 2), dtype=torch.int64, device=device)
+
+
+def launch(kernel, n_rays: int, args: list, device: torch.device, n_samples: int = 0) -> None:
+    """Launch a per-ray kernel whose first parameter is ``ray_offset``.
+
+    ``args`` are the remaining kernel arguments (Warp arrays or scalars), in order.
+    ``n_samples`` is the work size used to decide whether to split a CPU launch.
+    """
+    if n_rays <= 0:
+        return
+    if device.type == "cuda":
+        wp_device = wp.device_from_torch(device)
+        stream = wp.stream_from_torch(torch.cuda.current_stream(device))
+        wp.launch(kernel, dim=n_rays, inputs=[0, *args], device=wp_device, stream=stream)
+        return
+    if device.type != "cpu":
+        raise ValueError(f"nerfkern runs on 'cpu' and 'cuda' tensors, got device {device}")
+    n_chunks = min(torch.get_num_threads(), n_rays, max(1, n_samples // MIN_SAMPLES_PER_CHUNK))
+    if n_chunks <= 1:
+        wp.launch(kernel, dim=n_rays, inputs=[0, *args], device="cpu")
+        return
+    bounds = [n_rays * k // n_chunks for k in range(n_chunks + 1)]
+
+    def run(k: int) -> None:
+        wp.launch(kernel, dim=bounds[k + 1] - bounds[k], inputs=[bounds[k], *args], device="cpu")
+
+    futures = [_get_pool().submit(run, k) for k in range(1, n_chunks)]
+    run(0)
+    for f in futures:
+        f.result()

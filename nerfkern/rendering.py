@@ -1,0 +1,528 @@
+"""Volume rendering: the fused compositing op, the nerfacc 0.5 transmittance/weight/visibility
+family, ``accumulate_along_rays`` and the original NeRF code's quadrature renderer.
+
+Layouts (nerfacc 0.5): batched per-sample tensors ``[n_rays, n_samples]`` (values
+``[n_rays, n_samples, D]``), or packed ``[n_samples]`` (values ``[n_samples, D]``) with
+``packed_info`` int64 ``[n_rays, 2]`` rows of (start, count), or sorted ``ray_indices``
+int64 ``[n_samples]`` plus ``n_rays``. Empty rays and zero rays are allowed.
+
+Numerics (every op): ``tau_i = sigma_i * (t_end_i - t_start_i)`` (0 on an empty interval),
+``alpha_i = 1 - exp(-tau_i)`` computed without cancellation, ``T_i = exp(-sum_{j<i} tau_j)``
+(density) or ``prod_{j<i} (1 - alpha_j)`` (alpha), ``w_i = T_i alpha_i``.
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Tuple
+
+import torch
+from torch import Tensor
+
+from nerfkern import _validate as V
+from nerfkern._launch import arr, launch, scalar
+from nerfkern._outputs import RenderOutput
+from nerfkern.kernels import render as K
+from nerfkern.scan import _scan_fwd
+
+__all__ = [
+    "RenderOutput",
+    "volume_render",
+    "volume_render_quadrature",
+    "render_transmittance_from_density",
+    "render_transmittance_from_alpha",
+    "render_weight_from_density",
+    "render_weight_from_alpha",
+    "render_visibility_from_density",
+    "render_visibility_from_alpha",
+    "accumulate_along_rays",
+]
+
+
+def _n_rays(x: Tensor, packed_info: Tensor, stride: int) -> int:
+    return x.shape[0] // stride if stride > 0 else packed_info.shape[0]
+
+
+# --------------------------------------------------------------------------- fused op
+
+
+@torch.library.custom_op("nerfkern::volume_render_fwd", mutates_args=())
+def _volume_render_fwd(
+    t_starts: Tensor, t_ends: Tensor, sigmas: Tensor, rgbs: Tensor, packed_info: Tensor, stride: int,
+    early_stop_eps: float,
+) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    n_rays = _n_rays(sigmas, packed_info, stride)
+    colors = sigmas.new_empty((n_rays, 3))
+    opacities = sigmas.new_empty((n_rays,))
+    depths = sigmas.new_empty((n_rays,))
+    weights = torch.empty_like(sigmas)
+    n_used = torch.empty((n_rays,), dtype=torch.int32, device=sigmas.device)
+    launch(
+        K.volume_render_fwd_kernel, n_rays,
+        [arr(packed_info), stride, arr(t_starts), arr(t_ends), arr(sigmas), arr(rgbs),
+         scalar(early_stop_eps, sigmas.dtype), arr(colors), arr(opacities), arr(depths), arr(weights), arr(n_used)],
+        sigmas.device, sigmas.shape[0],
+    )
+    return colors, opacities, depths, weights, n_used
+
+
+@_volume_render_fwd.register_fake
+def _(t_starts, t_ends, sigmas, rgbs, packed_info, stride, early_stop_eps):
+    n_rays = _n_rays(sigmas, packed_info, stride)
+    return (sigmas.new_empty((n_rays, 3)), sigmas.new_empty((n_rays,)), sigmas.new_empty((n_rays,)),
+            torch.empty_like(sigmas), sigmas.new_empty((n_rays,), dtype=torch.int32))
+
+
+@torch.library.custom_op("nerfkern::volume_render_bwd", mutates_args=())
+def _volume_render_bwd(
+    t_starts: Tensor, t_ends: Tensor, sigmas: Tensor, rgbs: Tensor, packed_info: Tensor, stride: int,
+    n_used: Tensor, grad_colors: Tensor, grad_opacities: Tensor, grad_depths: Tensor, grad_weights: Tensor,
+    need_t_grad: bool,
+) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+    n_rays = _n_rays(sigmas, packed_info, stride)
+    grad_sigmas = torch.empty_like(sigmas)
+    grad_rgbs = torch.empty_like(rgbs)
+    n_t = sigmas.shape[0] if need_t_grad else 0
+    grad_t_starts = sigmas.new_empty((n_t,))
+    grad_t_ends = sigmas.new_empty((n_t,))
+    launch(
+        K.volume_render_bwd_kernel, n_rays,
+        [arr(packed_info), stride, arr(t_starts), arr(t_ends), arr(sigmas), arr(rgbs), arr(n_used),
+         arr(grad_colors), arr(grad_opacities), arr(grad_depths), arr(grad_weights), int(need_t_grad),
+         arr(grad_sigmas), arr(grad_rgbs), arr(grad_t_starts), arr(grad_t_ends)],
+        sigmas.device, sigmas.shape[0],
+    )
+    return grad_sigmas, grad_rgbs, grad_t_starts, grad_t_ends
+
+
+@_volume_render_bwd.register_fake
+def _(t_starts, t_ends, sigmas, rgbs, packed_info, stride, n_used, grad_colors, grad_opacities, grad_depths,
+      grad_weights, need_t_grad):
+    n_t = sigmas.shape[0] if need_t_grad else 0
+    return torch.empty_like(sigmas), torch.empty_like(rgbs), sigmas.new_empty((n_t,)), sigmas.new_empty((n_t,))
+
+
+def _vr_setup(ctx, inputs, output):
+    t_starts, t_ends, sigmas, rgbs, packed_info, stride, _ = inputs
+    ctx.stride = stride
+    ctx.save_for_backward(t_starts, t_ends, sigmas, rgbs, packed_info, output[4])
+
+
+def _grad_or_zeros(g: Optional[Tensor], like: Tensor) -> Tensor:
+    return torch.zeros_like(like) if g is None else g.contiguous()
+
+
+def _vr_backward(ctx, g_colors, g_opacities, g_depths, g_weights, _g_n_used):
+    t_starts, t_ends, sigmas, rgbs, packed_info, n_used = ctx.saved_tensors
+    n_rays = n_used.shape[0]
+    need_t = bool(ctx.needs_input_grad[0] or ctx.needs_input_grad[1])
+    g_s, g_rgb, g_ts, g_te = _volume_render_bwd(
+        t_starts, t_ends, sigmas, rgbs, packed_info, ctx.stride, n_used,
+        _grad_or_zeros(g_colors, sigmas.new_empty((n_rays, 3))),
+        _grad_or_zeros(g_opacities, sigmas.new_empty((n_rays,))),
+        _grad_or_zeros(g_depths, sigmas.new_empty((n_rays,))),
+        _grad_or_zeros(g_weights, sigmas), need_t,
+    )
+    return (g_ts if need_t else None, g_te if need_t else None, g_s, g_rgb, None, None, None)
+
+
+_volume_render_fwd.register_autograd(_vr_backward, setup_context=_vr_setup)
+
+
+def _check_intervals(t_starts: Tensor, t_ends: Tensor, sigmas: Tensor) -> None:
+    V.check_values(t_ends >= t_starts, "t_ends must be >= t_starts for every sample")
+    V.check_values(sigmas >= 0, "sigmas must be >= 0 (and not NaN) for every sample")
+
+
+def volume_render(
+    t_starts: Tensor,
+    t_ends: Tensor,
+    sigmas: Tensor,
+    rgbs: Tensor,
+    packed_info: Optional[Tensor] = None,
+    ray_indices: Optional[Tensor] = None,
+    n_rays: Optional[int] = None,
+    background: Optional[Tensor] = None,
+    early_stop_eps: float = 0.0,
+) -> RenderOutput:
+    """Fused volume rendering: colour, opacity, expected depth and weights in one kernel.
+
+    Per ray, with ``delta_i = t_end_i - t_start_i``, ``tau_i = sigma_i delta_i``,
+    ``alpha_i = 1 - exp(-tau_i)``, ``T_i = exp(-sum_{j<i} tau_j)``, ``w_i = T_i alpha_i``::
+
+        colors    = sum_i w_i rgb_i + background * (1 - opacities)
+        opacities = sum_i w_i
+        depths    = sum_i w_i (t_start_i + t_end_i) / 2
+
+    Early termination: sample ``i`` contributes only if ``T_i >= early_stop_eps`` (0 keeps
+    every sample); skipped samples get weight 0 and zero gradient, forward and backward alike.
+
+    Args:
+        t_starts, t_ends: interval bounds, ``[n_rays, n_samples]`` or packed ``[n_samples]``,
+            ``t_ends >= t_starts``. Differentiable (through ``tau`` where ``delta > 0`` and
+            through the depth midpoints).
+        sigmas: densities ``>= 0``, same shape. Differentiable.
+        rgbs: colours ``[n_rays, n_samples, 3]`` or packed ``[n_samples, 3]``. Differentiable.
+        packed_info: int64 ``[n_rays, 2]`` (start, count) for packed inputs.
+        ray_indices: sorted int64 ``[n_samples]`` for packed inputs (with ``n_rays``;
+            inferred as ``max + 1`` when None, a device sync).
+        n_rays: number of rays, with ``ray_indices``.
+        background: colour ``[3]`` or ``[n_rays, 3]``. Differentiable.
+        early_stop_eps: transmittance threshold ``>= 0``.
+
+    All float tensors share one dtype (float32 or float64) and one device (cpu or cuda).
+    Gradients reach ``sigmas`` and ``rgbs`` through every output, ``weights`` included. The
+    backward is O(samples) per ray and saves only the inputs plus one int per ray.
+
+    Returns:
+        :class:`RenderOutput` ``(colors [n_rays, 3], opacities [n_rays, 1], depths [n_rays, 1],
+        weights like sigmas)``.
+
+    Example:
+        >>> t = torch.linspace(0.0, 1.0, 5, dtype=torch.float64)
+        >>> out = volume_render(t[None, :-1], t[None, 1:], torch.full((1, 4), 2.0, dtype=torch.float64),
+        ...                     torch.ones(1, 4, 3, dtype=torch.float64))
+        >>> round(out.opacities.item(), 6) == round(1 - torch.exp(torch.tensor(-2.0)).item(), 6)
+        True
+    """
+    dtype, device = V.check_floats(t_starts=t_starts, t_ends=t_ends, sigmas=sigmas, rgbs=rgbs, background=background)
+    layout = V.resolve_layout("sigmas", sigmas, packed_info, ray_indices, n_rays, batched_dims=2)
+    V.check_same_shape("sigmas", sigmas, t_starts=t_starts, t_ends=t_ends)
+    if rgbs.shape != (*sigmas.shape, 3):
+        raise ValueError(f"rgbs must have shape {list(sigmas.shape) + [3]} (sigmas' shape + [3]), got {list(rgbs.shape)}")
+    eps = V.check_real("early_stop_eps", early_stop_eps, low=0.0)
+    if background is not None and background.shape not in ((3,), (layout.n_rays, 3)):
+        raise ValueError(f"background must have shape [3] or [n_rays={layout.n_rays}, 3], got {list(background.shape)}")
+    _check_intervals(t_starts, t_ends, sigmas)
+
+    colors, opacities, depths, weights, _ = _volume_render_fwd(
+        t_starts.contiguous().reshape(-1), t_ends.contiguous().reshape(-1), sigmas.contiguous().reshape(-1),
+        rgbs.contiguous().reshape(-1, 3), layout.packed_info, layout.stride, eps,
+    )
+    opacities = opacities.unsqueeze(-1)
+    if background is not None:
+        colors = colors + background * (1.0 - opacities)
+    return RenderOutput(colors, opacities, depths.unsqueeze(-1), weights.reshape(sigmas.shape))
+
+
+def volume_render_quadrature(
+    rgb: Tensor, sigma: Tensor, t_vals: Tensor, white_background: bool = False
+) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Drop-in for the original NeRF code's renderer (``raw2outputs``), on the fused kernel.
+
+    Intervals are ``delta_i = t_{i+1} - t_i`` with the last one ``1e10``;
+    ``alpha_i = 1 - exp(-sigma_i delta_i)``, ``w_i = T_i alpha_i`` and::
+
+        rgb_map   = sum_i w_i rgb_i  (+ 1 - acc_map with a white background)
+        depth_map = sum_i w_i t_i
+        acc_map   = sum_i w_i
+
+    Unlike the original, ``T_i = exp(-sum_{j<i} sigma_j delta_j)`` exactly, instead of the
+    cumulative product of ``1 - alpha + 1e-10`` (which leaks ``1e-10`` behind opaque samples).
+
+    Args:
+        rgb: ``[n_rays, n_samples, 3]``. Differentiable.
+        sigma: ``[n_rays, n_samples, 1]``, ``>= 0``. Differentiable.
+        t_vals: ``[n_rays, n_samples]`` sample positions, sorted along each ray.
+        white_background: composite onto white.
+
+    Returns:
+        ``(rgb_map [n_rays, 3], depth_map [n_rays], acc_map [n_rays], weights [n_rays, n_samples])``.
+    """
+    V.check_floats(rgb=rgb, sigma=sigma, t_vals=t_vals)
+    V.check_tensor("t_vals", t_vals, dim=2)
+    n_rays, n_samples = t_vals.shape
+    if sigma.shape != (n_rays, n_samples, 1):
+        raise ValueError(f"sigma must have shape [n_rays, n_samples, 1] = {[n_rays, n_samples, 1]}, got {list(sigma.shape)}")
+    if rgb.shape != (n_rays, n_samples, 3):
+        raise ValueError(f"rgb must have shape [n_rays, n_samples, 3] = {[n_rays, n_samples, 3]}, got {list(rgb.shape)}")
+    V.check_values(t_vals[:, 1:] >= t_vals[:, :-1], "t_vals must be sorted (non-decreasing) along each ray")
+    t_ends = torch.cat([t_vals[:, 1:], t_vals[:, -1:] + 1e10], dim=-1)
+    background = t_vals.new_ones(3) if white_background else None
+    colors, opacities, _, weights = volume_render(t_vals, t_ends, sigma[..., 0], rgb, background=background)
+    depth_map = (weights * t_vals).sum(-1)
+    return colors, depth_map, opacities[:, 0], weights
+
+
+# ----------------------------------------------------- nerfacc 0.5 transmittance family
+
+
+def _check_density_inputs(t_starts, t_ends, sigmas, packed_info, ray_indices, n_rays, prefix_trans) -> V.Layout:
+    V.check_floats(t_starts=t_starts, t_ends=t_ends, sigmas=sigmas, prefix_trans=prefix_trans)
+    layout = V.resolve_layout("sigmas", sigmas, packed_info, ray_indices, n_rays)
+    V.check_same_shape("sigmas", sigmas, t_starts=t_starts, t_ends=t_ends, prefix_trans=prefix_trans)
+    _check_intervals(t_starts, t_ends, sigmas)
+    return layout
+
+
+def _check_alpha_inputs(alphas, packed_info, ray_indices, n_rays, prefix_trans) -> V.Layout:
+    V.check_floats(alphas=alphas, prefix_trans=prefix_trans)
+    layout = V.resolve_layout("alphas", alphas, packed_info, ray_indices, n_rays)
+    V.check_same_shape("alphas", alphas, prefix_trans=prefix_trans)
+    V.check_values((alphas >= 0) & (alphas <= 1), "alphas must lie in [0, 1]")
+    return layout
+
+
+def _segment_scan(x: Tensor, layout: V.Layout, prod: bool) -> Tensor:
+    """Exclusive sum/product along rays of an already validated per-sample tensor."""
+    flat = x.contiguous().reshape(-1)
+    return _scan_fwd(flat, layout.packed_info, layout.stride, prod, True).reshape(x.shape)
+
+
+def _density_trans(t_starts, t_ends, sigmas, layout, prefix_trans):
+    delta = t_ends - t_starts
+    tau = torch.where(delta > 0, sigmas, torch.zeros_like(sigmas)) * delta
+    alphas = -torch.expm1(-tau)
+    trans = torch.exp(-_segment_scan(tau, layout, prod=False))
+    if prefix_trans is not None:
+        trans = trans * prefix_trans
+    return trans, alphas
+
+
+def _alpha_trans(alphas, layout, prefix_trans):
+    trans = _segment_scan(1.0 - alphas, layout, prod=True)
+    if prefix_trans is not None:
+        trans = trans * prefix_trans
+    return trans
+
+
+def render_transmittance_from_density(
+    t_starts: Tensor,
+    t_ends: Tensor,
+    sigmas: Tensor,
+    packed_info: Optional[Tensor] = None,
+    ray_indices: Optional[Tensor] = None,
+    n_rays: Optional[int] = None,
+    prefix_trans: Optional[Tensor] = None,
+) -> Tuple[Tensor, Tensor]:
+    """Transmittance and opacity from density: ``T_i = exp(-sum_{j<i} tau_j)``, ``alpha_i = 1 - exp(-tau_i)``.
+
+    Args:
+        t_starts, t_ends, sigmas: batched ``[..., n_samples]`` or packed ``[n_samples]``,
+            ``t_ends >= t_starts``, ``sigmas >= 0``; all differentiable.
+        packed_info, ray_indices, n_rays: packed layout, as in nerfacc.
+        prefix_trans: optional per-sample factor multiplied into ``T`` (same shape). Differentiable.
+
+    Returns:
+        ``(trans, alphas)``, each shaped like ``sigmas``.
+
+    Example:
+        >>> t = torch.arange(8.0)
+        >>> trans, alphas = render_transmittance_from_density(
+        ...     t[:-1], t[1:], torch.tensor([0.4, 0.8, 0.1, 0.8, 0.1, 0.0, 0.9]),
+        ...     ray_indices=torch.tensor([0, 0, 0, 1, 1, 2, 2]))
+        >>> trans.numpy().round(2).tolist(), alphas.numpy().round(2).tolist()
+        ([1.0, 0.67, 0.30, 1.0, 0.45, 1.0, 1.0], [0.33, 0.55, 0.1, 0.55, 0.1, 0.0, 0.59])
+    """
+    layout = _check_density_inputs(t_starts, t_ends, sigmas, packed_info, ray_indices, n_rays, prefix_trans)
+    return _density_trans(t_starts, t_ends, sigmas, layout, prefix_trans)
+
+
+def render_transmittance_from_alpha(
+    alphas: Tensor,
+    packed_info: Optional[Tensor] = None,
+    ray_indices: Optional[Tensor] = None,
+    n_rays: Optional[int] = None,
+    prefix_trans: Optional[Tensor] = None,
+) -> Tensor:
+    """Transmittance from opacity: ``T_i = prod_{j<i} (1 - alpha_j)``.
+
+    The backward never divides by ``1 - alpha`` (nerfacc's does), so it is exact at alpha == 1.
+
+    Args:
+        alphas: ``[..., n_samples]`` or packed ``[n_samples]``, in ``[0, 1]``. Differentiable.
+        packed_info, ray_indices, n_rays, prefix_trans: as :func:`render_transmittance_from_density`.
+
+    Returns:
+        ``trans`` shaped like ``alphas``.
+
+    Example:
+        >>> render_transmittance_from_alpha(torch.tensor([0.4, 0.8, 0.1, 0.8, 0.1, 0.0, 0.9]),
+        ...                                 ray_indices=torch.tensor([0, 0, 0, 1, 1, 2, 2]))
+        tensor([1.0000, 0.6000, 0.1200, 1.0000, 0.2000, 1.0000, 1.0000])
+    """
+    layout = _check_alpha_inputs(alphas, packed_info, ray_indices, n_rays, prefix_trans)
+    return _alpha_trans(alphas, layout, prefix_trans)
+
+
+def render_weight_from_density(
+    t_starts: Tensor,
+    t_ends: Tensor,
+    sigmas: Tensor,
+    packed_info: Optional[Tensor] = None,
+    ray_indices: Optional[Tensor] = None,
+    n_rays: Optional[int] = None,
+    prefix_trans: Optional[Tensor] = None,
+) -> Tuple[Tensor, Tensor, Tensor]:
+    """Weights ``w_i = T_i alpha_i`` from density; see :func:`render_transmittance_from_density`.
+
+    Returns:
+        ``(weights, trans, alphas)``, each shaped like ``sigmas``; differentiable in every input.
+    """
+    layout = _check_density_inputs(t_starts, t_ends, sigmas, packed_info, ray_indices, n_rays, prefix_trans)
+    trans, alphas = _density_trans(t_starts, t_ends, sigmas, layout, prefix_trans)
+    return trans * alphas, trans, alphas
+
+
+def render_weight_from_alpha(
+    alphas: Tensor,
+    packed_info: Optional[Tensor] = None,
+    ray_indices: Optional[Tensor] = None,
+    n_rays: Optional[int] = None,
+    prefix_trans: Optional[Tensor] = None,
+) -> Tuple[Tensor, Tensor]:
+    """Weights ``w_i = T_i alpha_i`` from opacity; see :func:`render_transmittance_from_alpha`.
+
+    Returns:
+        ``(weights, trans)``, each shaped like ``alphas``; differentiable in every input.
+    """
+    layout = _check_alpha_inputs(alphas, packed_info, ray_indices, n_rays, prefix_trans)
+    trans = _alpha_trans(alphas, layout, prefix_trans)
+    return trans * alphas, trans
+
+
+def _visibility(trans: Tensor, alphas: Tensor, early_stop_eps: float, alpha_thre: float) -> Tensor:
+    vis = trans >= early_stop_eps
+    if alpha_thre > 0:
+        vis = vis & (alphas >= alpha_thre)
+    return vis
+
+
+@torch.no_grad()
+def render_visibility_from_alpha(
+    alphas: Tensor,
+    packed_info: Optional[Tensor] = None,
+    ray_indices: Optional[Tensor] = None,
+    n_rays: Optional[int] = None,
+    early_stop_eps: float = 1e-4,
+    alpha_thre: float = 0.0,
+    prefix_trans: Optional[Tensor] = None,
+) -> Tensor:
+    """Boolean mask of visible samples: ``T_i >= early_stop_eps`` and (if ``alpha_thre > 0``)
+    ``alpha_i >= alpha_thre``. Shaped like ``alphas``; not differentiable.
+
+    Example:
+        >>> render_visibility_from_alpha(torch.tensor([0.4, 0.8, 0.1, 0.8, 0.1, 0.0, 0.9]),
+        ...     ray_indices=torch.tensor([0, 0, 0, 1, 1, 2, 2]), early_stop_eps=0.3, alpha_thre=0.2)
+        tensor([ True,  True, False,  True, False, False,  True])
+    """
+    layout = _check_alpha_inputs(alphas, packed_info, ray_indices, n_rays, prefix_trans)
+    eps = V.check_real("early_stop_eps", early_stop_eps, low=0.0)
+    thre = V.check_real("alpha_thre", alpha_thre, low=0.0)
+    return _visibility(_alpha_trans(alphas, layout, prefix_trans), alphas, eps, thre)
+
+
+@torch.no_grad()
+def render_visibility_from_density(
+    t_starts: Tensor,
+    t_ends: Tensor,
+    sigmas: Tensor,
+    packed_info: Optional[Tensor] = None,
+    ray_indices: Optional[Tensor] = None,
+    n_rays: Optional[int] = None,
+    early_stop_eps: float = 1e-4,
+    alpha_thre: float = 0.0,
+    prefix_trans: Optional[Tensor] = None,
+) -> Tensor:
+    """Boolean mask of visible samples from density; rule as :func:`render_visibility_from_alpha`.
+
+    ``early_stop_eps`` here is the same rule :func:`volume_render` uses to stop a ray.
+    """
+    layout = _check_density_inputs(t_starts, t_ends, sigmas, packed_info, ray_indices, n_rays, prefix_trans)
+    eps = V.check_real("early_stop_eps", early_stop_eps, low=0.0)
+    thre = V.check_real("alpha_thre", alpha_thre, low=0.0)
+    trans, alphas = _density_trans(t_starts, t_ends, sigmas, layout, prefix_trans)
+    return _visibility(trans, alphas, eps, thre)
+
+
+# ---------------------------------------------------------------- accumulate_along_rays
+
+
+@torch.library.custom_op("nerfkern::accumulate_fwd", mutates_args=())
+def _accumulate_fwd(weights: Tensor, values: Tensor, packed_info: Tensor, stride: int, has_values: bool) -> Tensor:
+    n_rays = _n_rays(weights, packed_info, stride)
+    out = weights.new_empty((n_rays, values.shape[1]))
+    launch(K.accumulate_along_rays_fwd_kernel, n_rays,
+           [arr(packed_info), stride, arr(weights), arr(values), int(has_values), arr(out)],
+           weights.device, weights.shape[0] * values.shape[1])
+    return out
+
+
+@_accumulate_fwd.register_fake
+def _(weights, values, packed_info, stride, has_values):
+    return weights.new_empty((_n_rays(weights, packed_info, stride), values.shape[1]))
+
+
+@torch.library.custom_op("nerfkern::accumulate_bwd", mutates_args=())
+def _accumulate_bwd(weights: Tensor, values: Tensor, grad_out: Tensor, packed_info: Tensor, stride: int,
+                    has_values: bool) -> Tuple[Tensor, Tensor]:
+    grad_weights = torch.empty_like(weights)
+    grad_values = torch.empty_like(values) if has_values else values.new_empty((0, values.shape[1]))
+    launch(K.accumulate_along_rays_bwd_kernel, grad_out.shape[0],
+           [arr(packed_info), stride, arr(weights), arr(values), int(has_values), arr(grad_out),
+            arr(grad_weights), arr(grad_values)],
+           weights.device, weights.shape[0] * values.shape[1])
+    return grad_weights, grad_values
+
+
+@_accumulate_bwd.register_fake
+def _(weights, values, grad_out, packed_info, stride, has_values):
+    grad_values = torch.empty_like(values) if has_values else values.new_empty((0, values.shape[1]))
+    return torch.empty_like(weights), grad_values
+
+
+def _acc_setup(ctx, inputs, output):
+    weights, values, packed_info, stride, has_values = inputs
+    ctx.stride, ctx.has_values = stride, has_values
+    ctx.save_for_backward(weights, values, packed_info)
+
+
+def _acc_backward(ctx, grad_out):
+    weights, values, packed_info = ctx.saved_tensors
+    g_w, g_v = _accumulate_bwd(weights, values, grad_out.contiguous(), packed_info, ctx.stride, ctx.has_values)
+    return g_w, (g_v if ctx.has_values else None), None, None, None
+
+
+_accumulate_fwd.register_autograd(_acc_backward, setup_context=_acc_setup)
+
+
+def accumulate_along_rays(
+    weights: Tensor,
+    values: Optional[Tensor] = None,
+    ray_indices: Optional[Tensor] = None,
+    n_rays: Optional[int] = None,
+    packed_info: Optional[Tensor] = None,
+) -> Tensor:
+    """Weighted sum of per-sample values along each ray: ``out_r = sum_{i in r} w_i v_i``.
+
+    nerfacc 0.5's signature, plus ``packed_info`` as an alternative to ``ray_indices``
+    (which must be sorted here).
+
+    Args:
+        weights: batched ``[..., n_samples]`` or packed ``[n_samples]``. Differentiable.
+        values: ``[..., n_samples, D]`` or packed ``[n_samples, D]``; None accumulates the
+            weights alone (``D = 1``). Differentiable.
+        ray_indices: sorted int64 ``[n_samples]`` (packed), with ``n_rays``.
+        n_rays: number of rays for ``ray_indices`` (inferred as ``max + 1`` if None, a sync).
+        packed_info: int64 ``[n_rays, 2]`` (packed).
+
+    Returns:
+        ``[..., D]`` (batched) or ``[n_rays, D]`` (packed).
+
+    Example:
+        >>> w = torch.tensor([0.5, 0.25, 1.0])
+        >>> accumulate_along_rays(w, torch.tensor([[2.0], [4.0], [3.0]]), torch.tensor([0, 0, 2]), n_rays=3)
+        tensor([[2.],
+                [0.],
+                [3.]])
+    """
+    V.check_floats(weights=weights, values=values)
+    layout = V.resolve_layout("weights", weights, packed_info, ray_indices, n_rays)
+    if values is not None and (values.dim() != weights.dim() + 1 or values.shape[:-1] != weights.shape):
+        raise ValueError(f"values must have shape {list(weights.shape)} + [D] (weights' shape + [D]), got {list(values.shape)}")
+    w = weights.contiguous().reshape(-1)
+    if values is None:
+        out = _accumulate_fwd(w, w.view(-1, 1), layout.packed_info, layout.stride, False)
+    else:
+        out = _accumulate_fwd(w, values.contiguous().reshape(w.shape[0], values.shape[-1]), layout.packed_info,
+                              layout.stride, True)
+    return out.reshape(*layout.batch_shape, out.shape[-1]) if layout.batched else out
