@@ -37,26 +37,46 @@ def optical_depth(t_start: Any, t_end: Any, sigma: Any):
     return tau
 
 
-@wp.func
-def alpha_from_tau(tau: Any, u: Any):
-    """``alpha = 1 - exp(-tau)`` to a few ulps, given ``u = exp(-tau)``.
+# ``transmit(tau) -> (exp(-tau), 1 - exp(-tau))``, both to about 2 ulps with one transcendental.
+# ``1 - exp(-tau)`` cancels for small tau, so below ln(2)/2 both come from the Taylor series of
+# ``expm1(-tau)`` (truncation below 1/10 ulp: through tau^8 for float32, tau^13 for float64);
+# above it ``1 - exp(-tau)`` loses nothing. One overload per float type.
 
-    ``1 - u`` cancels for small ``tau``; below 0.1 a degree-11 Taylor series of
-    ``-expm1(-tau)`` is used instead (truncation below 1e-17 relative).
-    """
-    one = type(tau)(1.0)
-    a = one - u
-    if tau < type(tau)(0.1):
-        # Horner form of tau - tau^2/2! + tau^3/3! - ... + tau^11/11!
-        p = one - tau * type(tau)(0.09090909090909091)
-        p = one - tau * p * type(tau)(0.1)
-        p = one - tau * p * type(tau)(0.1111111111111111)
-        p = one - tau * p * type(tau)(0.125)
-        p = one - tau * p * type(tau)(0.14285714285714285)
-        p = one - tau * p * type(tau)(0.16666666666666666)
-        p = one - tau * p * type(tau)(0.2)
-        p = one - tau * p * type(tau)(0.25)
-        p = one - tau * p * type(tau)(0.3333333333333333)
-        p = one - tau * p * type(tau)(0.5)
-        a = tau * p
-    return a
+
+@wp.func
+def transmit(tau: wp.float32):
+    if tau < wp.float32(0.34657359):
+        x = -tau
+        p = wp.float32(2.48015873015873e-05) * x + wp.float32(0.0001984126984126984)
+        p = p * x + wp.float32(0.001388888888888889)
+        p = p * x + wp.float32(0.008333333333333333)
+        p = p * x + wp.float32(0.041666666666666664)
+        p = p * x + wp.float32(0.16666666666666666)
+        p = p * x + wp.float32(0.5)
+        p = p * x + wp.float32(1.0)
+        em1 = p * x
+        return wp.float32(1.0) + em1, -em1
+    u = wp.exp(-tau)
+    return u, wp.float32(1.0) - u
+
+
+@wp.func
+def transmit(tau: wp.float64):
+    if tau < wp.float64(0.34657359027997264):
+        x = -tau
+        p = wp.float64(1.6059043836821613e-10) * x + wp.float64(2.08767569878681e-09)
+        p = p * x + wp.float64(2.505210838544172e-08)
+        p = p * x + wp.float64(2.755731922398589e-07)
+        p = p * x + wp.float64(2.7557319223985893e-06)
+        p = p * x + wp.float64(2.48015873015873e-05)
+        p = p * x + wp.float64(0.0001984126984126984)
+        p = p * x + wp.float64(0.001388888888888889)
+        p = p * x + wp.float64(0.008333333333333333)
+        p = p * x + wp.float64(0.041666666666666664)
+        p = p * x + wp.float64(0.16666666666666666)
+        p = p * x + wp.float64(0.5)
+        p = p * x + wp.float64(1.0)
+        em1 = p * x
+        return wp.float64(1.0) + em1, -em1
+    u = wp.exp(-tau)
+    return u, wp.float64(1.0) - u

@@ -17,7 +17,7 @@ from typing import Any
 
 import warp as wp
 
-from .common import FLOAT_TYPES, alpha_from_tau, optical_depth, ray_span
+from .common import FLOAT_TYPES, optical_depth, ray_span, transmit
 
 
 @wp.kernel(enable_backward=False)
@@ -52,9 +52,8 @@ def volume_render_fwd_kernel(
             break
         ts = t_starts[i]
         te = t_ends[i]
-        tau = optical_depth(ts, te, sigmas[i])
-        u = wp.exp(-tau)
-        w = trans * alpha_from_tau(tau, u)
+        u, alpha = transmit(optical_depth(ts, te, sigmas[i]))
+        w = trans * alpha
         weights[i] = w
         acc_r += w * rgbs[i, 0]
         acc_g += w * rgbs[i, 1]
@@ -120,9 +119,8 @@ def volume_render_bwd_kernel(
     for i in range(start, used_end):
         ts = t_starts[i]
         te = t_ends[i]
-        tau = optical_depth(ts, te, sigmas[i])
-        u = wp.exp(-tau)
-        w = trans * alpha_from_tau(tau, u)
+        u, alpha = transmit(optical_depth(ts, te, sigmas[i]))
+        w = trans * alpha
         trans = trans * u
         q = g_r * rgbs[i, 0] + g_g * rgbs[i, 1] + g_b * rgbs[i, 2] + g_o + g_d * (ts + te) * half + grad_weights[i]
         grad_rgbs[i, 0] = q * trans

@@ -26,10 +26,14 @@ _INT32_MAX = 2**31 - 1
 _value_checks = os.environ.get("NERFKERN_CHECK_VALUES", "1").strip().lower() not in ("0", "false", "no", "off")
 
 
-def set_value_checks(enabled: bool) -> None:
-    """Enable or disable the value checks (those that cost a reduction and a device sync)."""
+def set_value_checks(enabled: bool) -> bool:
+    """Enable or disable the value checks (those that cost a reduction and a device sync).
+
+    Returns the previous setting, so a caller can restore it.
+    """
     global _value_checks
-    _value_checks = bool(enabled)
+    previous, _value_checks = _value_checks, bool(enabled)
+    return previous
 
 
 def value_checks_enabled() -> bool:

@@ -185,10 +185,10 @@ def volume_render(
         True
     """
     dtype, device = V.check_floats(t_starts=t_starts, t_ends=t_ends, sigmas=sigmas, rgbs=rgbs, background=background)
-    layout = V.resolve_layout("sigmas", sigmas, packed_info, ray_indices, n_rays, batched_dims=2)
     V.check_same_shape("sigmas", sigmas, t_starts=t_starts, t_ends=t_ends)
     if rgbs.shape != (*sigmas.shape, 3):
         raise ValueError(f"rgbs must have shape {list(sigmas.shape) + [3]} (sigmas' shape + [3]), got {list(rgbs.shape)}")
+    layout = V.resolve_layout("sigmas", sigmas, packed_info, ray_indices, n_rays, batched_dims=2)
     eps = V.check_real("early_stop_eps", early_stop_eps, low=0.0)
     if background is not None and background.shape not in ((3,), (layout.n_rays, 3)):
         raise ValueError(f"background must have shape [3] or [n_rays={layout.n_rays}, 3], got {list(background.shape)}")
@@ -248,16 +248,16 @@ def volume_render_quadrature(
 
 def _check_density_inputs(t_starts, t_ends, sigmas, packed_info, ray_indices, n_rays, prefix_trans) -> V.Layout:
     V.check_floats(t_starts=t_starts, t_ends=t_ends, sigmas=sigmas, prefix_trans=prefix_trans)
-    layout = V.resolve_layout("sigmas", sigmas, packed_info, ray_indices, n_rays)
     V.check_same_shape("sigmas", sigmas, t_starts=t_starts, t_ends=t_ends, prefix_trans=prefix_trans)
+    layout = V.resolve_layout("sigmas", sigmas, packed_info, ray_indices, n_rays)
     _check_intervals(t_starts, t_ends, sigmas)
     return layout
 
 
 def _check_alpha_inputs(alphas, packed_info, ray_indices, n_rays, prefix_trans) -> V.Layout:
     V.check_floats(alphas=alphas, prefix_trans=prefix_trans)
-    layout = V.resolve_layout("alphas", alphas, packed_info, ray_indices, n_rays)
     V.check_same_shape("alphas", alphas, prefix_trans=prefix_trans)
+    layout = V.resolve_layout("alphas", alphas, packed_info, ray_indices, n_rays)
     V.check_values((alphas >= 0) & (alphas <= 1), "alphas must lie in [0, 1]")
     return layout
 
@@ -516,9 +516,9 @@ def accumulate_along_rays(
                 [3.]])
     """
     V.check_floats(weights=weights, values=values)
-    layout = V.resolve_layout("weights", weights, packed_info, ray_indices, n_rays)
     if values is not None and (values.dim() != weights.dim() + 1 or values.shape[:-1] != weights.shape):
         raise ValueError(f"values must have shape {list(weights.shape)} + [D] (weights' shape + [D]), got {list(values.shape)}")
+    layout = V.resolve_layout("weights", weights, packed_info, ray_indices, n_rays)
     w = weights.contiguous().reshape(-1)
     if values is None:
         out = _accumulate_fwd(w, w.view(-1, 1), layout.packed_info, layout.stride, False)

@@ -1,0 +1,328 @@
+"""Loader for the Blender synthetic NeRF dataset format.
+
+A dataset root contains ``transforms_{split}.json`` files (``split`` is usually
+``train``, ``val`` or ``test``) of the form::
+
+    {
+        "camera_angle_x": 0.6911112070083618,          # horizontal FOV, radians
+        "frames": [
+            {"file_path": "./train/r_0",                 # relative to root, no extension
+             "transform_matrix": [[...4 numbers...], ...4 rows...]},   # OpenGL c2w
+            ...
+        ]
+    }
+
+and RGBA PNG images at ``root / (file_path + ".png")``.  The poses are camera-to-world
+matrices in the OpenGL/Blender camera convention of :mod:`nerfkern.nerf.cameras`, so
+``get_rays(ds.height, ds.width, ds.focal, ds.poses[k])`` gives the rays of image ``k``
+(ray ``j * width + i`` <-> ``ds.images[k, j, i]``).  The built-in scene of
+:mod:`nerfkern.nerf.scene` is written in this format.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import numbers
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import List, Optional, Tuple
+
+import numpy as np
+import torch
+from PIL import Image, UnidentifiedImageError
+
+from .cameras import BLENDER_FAR, BLENDER_NEAR, focal_from_fov, get_rays
+
+__all__ = ["BlenderDataset", "load_blender", "resolve_image_path"]
+
+
+@dataclass
+class BlenderDataset:
+    """One split of a Blender-format dataset, fully loaded in memory.
+
+    Attributes:
+        images: ``[N, H, W, 3]`` RGB in ``[0, 1]`` (``dtype`` of :func:`load_blender`),
+            composited on white (``rgb * a + (1 - a)``) or black (``rgb * a``).
+        alphas: ``[N, H, W]`` alpha (coverage) in ``[0, 1]``, 1 for images without alpha.
+        poses: ``[N, 4, 4]`` OpenGL camera-to-world matrices (same dtype as ``images``).
+        height, width: image size in pixels after downscaling.
+        focal: focal length in pixels after downscaling (``0.5 * width / tan(0.5 *
+            camera_angle_x)``); the principal point is the image centre.
+        near, far: z-depth bounds for ray sampling (``near``/``far`` keys of the JSON if
+            present, else 2 and 6, the customary Blender values).
+        file_names: the image file of each frame, relative to the root (as resolved).
+        camera_angle_x: horizontal field of view in radians.
+        split: the split name.
+        root: the dataset root.
+        depths: ``[N, H, W]`` z-depth maps (``inf`` where empty) when loaded with
+            ``load_depth=True`` (``{file_path}_depth.npy`` files, as written by
+            :func:`nerfkern.nerf.scene.make_scene`), else ``None``.
+    """
+
+    images: torch.Tensor
+    alphas: torch.Tensor
+    poses: torch.Tensor
+    height: int
+    width: int
+    focal: float
+    near: float
+    far: float
+    file_names: List[str]
+    camera_angle_x: float
+    split: str
+    root: Path
+    depths: Optional[torch.Tensor] = field(default=None)
+
+    def __len__(self) -> int:
+        return int(self.images.shape[0])
+
+    def rays(self, index: int | None = None, *, normalize: bool = False) -> Tuple[torch.Tensor, torch.Tensor]:
+        """Rays of frame ``index`` (``[H*W, 3]`` each) or of all frames (``[N, H*W, 3]``).
+
+        Thin wrapper around :func:`nerfkern.nerf.cameras.get_rays` with this split's
+        intrinsics; see there for the direction convention (un-normalised by default).
+        """
+        pose = self.poses if index is None else self.poses[index]
+        return get_rays(self.height, self.width, self.focal, pose, normalize=normalize)
+
+
+def resolve_image_path(root: Path, file_path: str) -> Path:
+    """Image file of a frame: ``root / file_path`` plus ``.png`` unless it already ends
+    in ``.png`` (any case).  If the ``.png`` path does not exist but ``root / file_path``
+    itself is an existing file (e.g. a ``.jpg``), that file is used.
+
+    Raises:
+        FileNotFoundError: naming every path tried.
+    """
+    base = Path(root) / file_path
+    candidates = [base] if base.name.lower().endswith(".png") else [base.with_name(base.name + ".png"), base]
+    for cand in candidates:
+        if cand.is_file():
+            return cand
+    tried = " or ".join(str(c) for c in candidates)
+    raise FileNotFoundError(f"image file for file_path={file_path!r} not found: tried {tried}")
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not valid UTF-8 text ({exc})") from exc
+    try:
+        meta = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: invalid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})") from exc
+    if not isinstance(meta, dict):
+        raise ValueError(f"{path}: expected a JSON object at top level, got {type(meta).__name__}")
+    return meta
+
+
+def _read_matrix(value, where: str) -> np.ndarray:
+    try:
+        mat = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{where}: transform_matrix must be a 4x4 array of numbers ({exc})") from exc
+    if mat.shape != (4, 4):
+        raise ValueError(f"{where}: transform_matrix must have shape [4, 4], got {list(mat.shape)}")
+    if not np.all(np.isfinite(mat)):
+        raise ValueError(f"{where}: transform_matrix contains non-finite values")
+    if not np.allclose(mat[3], [0.0, 0.0, 0.0, 1.0], atol=1e-5):
+        raise ValueError(f"{where}: transform_matrix last row must be [0, 0, 0, 1], got {mat[3].tolist()}")
+    return mat
+
+
+def _read_image(path: Path) -> Tuple[np.ndarray, np.ndarray]:
+    """Return (rgb [H,W,3], alpha [H,W]) as float64 in [0, 1]."""
+    try:
+        with Image.open(path) as img:
+            img.load()
+            mode = img.mode
+            if mode in ("I;16", "I;16B", "I;16L", "I"):
+                gray = np.asarray(img, dtype=np.float64) / 65535.0
+                rgb, alpha = np.repeat(gray[..., None], 3, axis=-1), np.ones(gray.shape)
+            elif mode in ("RGBA", "RGB", "L", "LA", "P", "PA", "1", "RGBa", "La"):
+                arr = np.asarray(img.convert("RGBA"), dtype=np.float64) / 255.0
+                rgb, alpha = arr[..., :3], arr[..., 3]
+            else:
+                raise ValueError(f"{path}: unsupported image mode {mode!r}")
+    except (UnidentifiedImageError, OSError) as exc:
+        if isinstance(exc, FileNotFoundError):
+            raise
+        raise ValueError(f"{path}: cannot read image ({exc})") from exc
+    return rgb, alpha
+
+
+def _block_mean(x: np.ndarray, k: int) -> np.ndarray:
+    """Average non-overlapping k x k blocks of the first two axes (exact box filter)."""
+    h, w = x.shape[:2]
+    return x.reshape(h // k, k, w // k, k, *x.shape[2:]).mean(axis=(1, 3))
+
+
+def _block_mean_finite(x: np.ndarray, k: int) -> np.ndarray:
+    """Mean over the finite values of each k x k block; inf where a block has none."""
+    h, w = x.shape
+    blocks = x.reshape(h // k, k, w // k, k)
+    finite = np.isfinite(blocks)
+    count = finite.sum(axis=(1, 3))
+    total = np.where(finite, blocks, 0.0).sum(axis=(1, 3))
+    return np.where(count > 0, total / np.maximum(count, 1), np.inf)
+
+
+def load_blender(
+    root,
+    split: str = "train",
+    downscale: int = 1,
+    white_background: bool = True,
+    dtype: torch.dtype = torch.float32,
+    *,
+    load_depth: bool = False,
+) -> BlenderDataset:
+    """Load one split of a Blender-synthetic-format dataset.
+
+    Args:
+        root: dataset directory (str or path).
+        split: reads ``root / f"transforms_{split}.json"``.
+        downscale: positive integer factor; every image size must be divisible by it.
+            Images are reduced by exact ``downscale x downscale`` box (area) averaging in
+            float, after compositing (which is linear, so this equals averaging the
+            premultiplied colour and the alpha).  ``focal`` is divided by ``downscale``.
+        white_background: composite RGBA onto white (``rgb * a + (1 - a)``, default, as
+            for the Blender scenes) or, if ``False``, onto black (``rgb * a``).
+        dtype: floating torch dtype of ``images``, ``alphas``, ``poses`` and ``depths``.
+        load_depth: also load ``{file_path}_depth.npy`` z-depth maps (block-averaged over
+            finite values when downscaling).
+
+    Returns:
+        A :class:`BlenderDataset`.
+
+    Raises:
+        FileNotFoundError: missing root, JSON file, image or depth file (the message
+            names the path).
+        ValueError: invalid JSON, missing/invalid keys, a ``transform_matrix`` that is not
+            4x4 with last row ``[0, 0, 0, 1]``, unreadable images, images of different
+            sizes, or a ``downscale`` that does not divide the image size (the message
+            names the file and what is wrong).
+        TypeError: arguments of the wrong type.
+    """
+    if not isinstance(root, (str, Path)):
+        raise TypeError(f"root must be a str or pathlib.Path, got {type(root).__name__}")
+    if not isinstance(split, str) or not split:
+        raise TypeError(f"split must be a non-empty str, got {split!r}")
+    if isinstance(downscale, bool) or not isinstance(downscale, numbers.Integral):
+        raise TypeError(f"downscale must be an int, got {type(downscale).__name__}")
+    if downscale < 1:
+        raise ValueError(f"downscale must be >= 1, got {downscale}")
+    downscale = int(downscale)
+    if not isinstance(white_background, bool):
+        raise TypeError(f"white_background must be a bool, got {type(white_background).__name__}")
+    if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+        raise TypeError(f"dtype must be a floating torch.dtype, got {dtype!r}")
+    if not isinstance(load_depth, bool):
+        raise TypeError(f"load_depth must be a bool, got {type(load_depth).__name__}")
+
+    root = Path(root)
+    if not root.exists():
+        raise FileNotFoundError(f"dataset root {root} does not exist")
+    if not root.is_dir():
+        raise FileNotFoundError(f"dataset root {root} is not a directory")
+    json_path = root / f"transforms_{split}.json"
+    if not json_path.is_file():
+        raise FileNotFoundError(f"{json_path} not found (no split {split!r} in {root})")
+    meta = _read_json(json_path)
+
+    if "camera_angle_x" not in meta:
+        raise ValueError(f"{json_path}: missing key 'camera_angle_x'")
+    angle = meta["camera_angle_x"]
+    if isinstance(angle, bool) or not isinstance(angle, numbers.Real) or not (0.0 < angle < math.pi):
+        raise ValueError(f"{json_path}: 'camera_angle_x' must be a number in (0, pi) radians, got {angle!r}")
+    if "frames" not in meta:
+        raise ValueError(f"{json_path}: missing key 'frames'")
+    frames = meta["frames"]
+    if not isinstance(frames, list) or not frames:
+        raise ValueError(f"{json_path}: 'frames' must be a non-empty list")
+    bounds = {}
+    for key, default in (("near", BLENDER_NEAR), ("far", BLENDER_FAR)):
+        v = meta.get(key, default)
+        if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v) or v < 0:
+            raise ValueError(f"{json_path}: {key!r} must be a non-negative number, got {v!r}")
+        bounds[key] = float(v)
+    if not bounds["near"] < bounds["far"]:
+        raise ValueError(f"{json_path}: 'near' ({bounds['near']}) must be smaller than 'far' ({bounds['far']})")
+
+    n = len(frames)
+    images = alphas = depths = None  # allocated once the image size is known
+    poses, names = [], []
+    full_size = None
+    for idx, frame in enumerate(frames):
+        where = f"{json_path}: frames[{idx}]"
+        if not isinstance(frame, dict):
+            raise ValueError(f"{where} must be an object, got {type(frame).__name__}")
+        for key in ("file_path", "transform_matrix"):
+            if key not in frame:
+                raise ValueError(f"{where}: missing key {key!r}")
+        file_path = frame["file_path"]
+        if not isinstance(file_path, str) or not file_path:
+            raise ValueError(f"{where}: 'file_path' must be a non-empty string, got {file_path!r}")
+        poses.append(_read_matrix(frame["transform_matrix"], where))
+        img_path = resolve_image_path(root, file_path)
+        rgb, alpha = _read_image(img_path)
+        size = rgb.shape[:2]
+        if full_size is None:
+            full_size = size
+            if size[0] % downscale or size[1] % downscale:
+                raise ValueError(
+                    f"{img_path}: downscale={downscale} does not divide the image size "
+                    f"{size[1]}x{size[0]} (width x height)"
+                )
+            height, width = size[0] // downscale, size[1] // downscale
+            images = torch.empty((n, height, width, 3), dtype=dtype)
+            alphas = torch.empty((n, height, width), dtype=dtype)
+            if load_depth:
+                depths = torch.empty((n, height, width), dtype=dtype)
+        elif size != full_size:
+            raise ValueError(
+                f"{img_path}: image size {size[1]}x{size[0]} (width x height) differs from "
+                f"{full_size[1]}x{full_size[0]} of {names[0]}"
+            )
+        if white_background:
+            rgb = rgb * alpha[..., None] + (1.0 - alpha[..., None])
+        else:
+            rgb = rgb * alpha[..., None]
+        if downscale > 1:
+            rgb, alpha = _block_mean(rgb, downscale), _block_mean(alpha, downscale)
+        images[idx] = torch.from_numpy(rgb)
+        alphas[idx] = torch.from_numpy(alpha)
+        names.append(img_path.relative_to(root).as_posix())
+        if load_depth:
+            depth_path = (root / file_path)
+            if depth_path.name.lower().endswith(".png"):
+                depth_path = depth_path.with_name(depth_path.name[:-4])
+            depth_path = depth_path.with_name(depth_path.name + "_depth.npy")
+            if not depth_path.is_file():
+                raise FileNotFoundError(f"depth file {depth_path} not found (load_depth=True)")
+            try:
+                depth = np.load(depth_path, allow_pickle=False).astype(np.float64)
+            except ValueError as exc:
+                raise ValueError(f"{depth_path}: cannot read depth map ({exc})") from exc
+            if depth.shape != full_size:
+                raise ValueError(f"{depth_path}: depth shape {list(depth.shape)} != image shape {list(full_size)}")
+            if downscale > 1:
+                depth = _block_mean_finite(depth, downscale)
+            depths[idx] = torch.from_numpy(depth)
+
+    return BlenderDataset(
+        images=images,
+        alphas=alphas,
+        poses=torch.from_numpy(np.stack(poses)).to(dtype),
+        height=height,
+        width=width,
+        focal=focal_from_fov(full_size[1], float(angle)) / downscale,
+        near=bounds["near"],
+        far=bounds["far"],
+        file_names=names,
+        camera_angle_x=float(angle),
+        split=split,
+        root=root,
+        depths=depths,
+    )

@@ -1,0 +1,178 @@
+"""Image quality metrics: PSNR and SSIM (pure torch, numpy or torch inputs).
+
+Both metrics compute in float64 whatever the input dtype and return Python floats;
+they are evaluation metrics, not differentiable losses.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from typing import Tuple
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+__all__ = ["psnr", "mse_to_psnr", "ssim", "gaussian_window"]
+
+
+def _to_float64(x, name: str) -> torch.Tensor:
+    if isinstance(x, torch.Tensor):
+        t = x.detach()
+    elif isinstance(x, np.ndarray):
+        if not (np.issubdtype(x.dtype, np.floating) or np.issubdtype(x.dtype, np.integer)
+                or x.dtype == np.bool_):
+            raise TypeError(f"{name} must be a real numeric array, got dtype {x.dtype}")
+        t = torch.from_numpy(np.ascontiguousarray(x))
+    else:
+        raise TypeError(f"{name} must be a torch.Tensor or numpy.ndarray, got {type(x).__name__}")
+    if t.is_complex():
+        raise TypeError(f"{name} must be real, got {t.dtype}")
+    return t.to("cpu", torch.float64)
+
+
+def _pair(pred, gt) -> Tuple[torch.Tensor, torch.Tensor]:
+    p = _to_float64(pred, "pred")
+    g = _to_float64(gt, "gt")
+    if p.shape != g.shape:
+        raise ValueError(f"pred and gt must have the same shape, got {list(p.shape)} and {list(g.shape)}")
+    if p.numel() == 0:
+        raise ValueError("pred and gt must not be empty")
+    return p, g
+
+
+def _check_range(data_range) -> float:
+    if isinstance(data_range, bool) or not isinstance(data_range, numbers.Real):
+        raise TypeError(f"data_range must be a real number, got {type(data_range).__name__}")
+    value = float(data_range)
+    if not math.isfinite(value) or value <= 0.0:
+        raise ValueError(f"data_range must be positive and finite, got {value}")
+    return value
+
+
+def mse_to_psnr(mse, data_range: float = 1.0) -> float:
+    """``10 * log10(data_range**2 / mse)``; ``inf`` for ``mse == 0``.
+
+    Accepts a Python number or a one-element tensor/array (e.g. a training loss).
+
+    Example:
+        >>> mse_to_psnr(0.01)
+        20.0
+    """
+    r = _check_range(data_range)
+    if isinstance(mse, (torch.Tensor, np.ndarray)):
+        count = mse.size if isinstance(mse, np.ndarray) else mse.numel()
+        if count != 1:
+            raise ValueError(f"mse must hold exactly one value, got shape {list(mse.shape)}")
+        mse = float(mse.reshape(-1)[0].item())
+    if isinstance(mse, bool) or not isinstance(mse, numbers.Real):
+        raise TypeError(f"mse must be a real number, got {type(mse).__name__}")
+    mse = float(mse)
+    if math.isnan(mse) or mse < 0.0:
+        raise ValueError(f"mse must be non-negative, got {mse}")
+    if mse == 0.0:
+        return math.inf
+    return 10.0 * math.log10(r * r / mse)
+
+
+def psnr(pred, gt, data_range: float = 1.0) -> float:
+    """Peak signal-to-noise ratio in dB over all elements.
+
+    ``PSNR = 10 * log10(data_range**2 / mean((pred - gt)**2))`` (``inf`` for identical
+    inputs), computed in float64.
+
+    Args:
+        pred, gt: arrays/tensors of the same shape (any shape, e.g. ``[H, W, 3]`` or a
+            batch ``[N, H, W, 3]``, which gives the PSNR of the pooled MSE, not the mean of
+            per-image PSNRs).
+        data_range: value range of the data (1 for images in ``[0, 1]``).
+
+    Example:
+        >>> import numpy as np
+        >>> round(psnr(np.full((4, 4, 3), 0.5), np.full((4, 4, 3), 0.6)), 6)
+        20.0
+    """
+    p, g = _pair(pred, gt)
+    return mse_to_psnr(float(torch.mean((p - g) ** 2)), data_range)
+
+
+def gaussian_window(win_size: int = 11, sigma: float = 1.5) -> torch.Tensor:
+    """Normalised 1-D Gaussian ``exp(-x^2 / (2 sigma^2))`` on ``x = -r..r``, float64.
+
+    ``r = (win_size - 1) // 2``; identical to the kernel of
+    ``scipy.ndimage.gaussian_filter(sigma=1.5, truncate=3.5)`` used by scikit-image.
+    """
+    if isinstance(win_size, bool) or not isinstance(win_size, numbers.Integral):
+        raise TypeError(f"win_size must be an int, got {type(win_size).__name__}")
+    if win_size < 1 or win_size % 2 == 0:
+        raise ValueError(f"win_size must be a positive odd int, got {win_size}")
+    if isinstance(sigma, bool) or not isinstance(sigma, numbers.Real) or not sigma > 0:
+        raise ValueError(f"sigma must be a positive number, got {sigma!r}")
+    r = (win_size - 1) // 2
+    x = torch.arange(-r, r + 1, dtype=torch.float64)
+    w = torch.exp(-0.5 * (x / float(sigma)) ** 2)
+    return w / w.sum()
+
+
+def ssim(
+    pred,
+    gt,
+    data_range: float = 1.0,
+    win_size: int = 11,
+    sigma: float = 1.5,
+    k1: float = 0.01,
+    k2: float = 0.03,
+) -> float:
+    """Structural similarity (Wang et al. 2004) with a Gaussian window, as scikit-image.
+
+    Matches ``skimage.metrics.structural_similarity(pred, gt, gaussian_weights=True,
+    sigma=1.5, use_sample_covariance=False, data_range=1.0, channel_axis=-1)`` (to ~1e-12
+    in float64).  Per channel, with ``mu``/``sigma`` the Gaussian-weighted local means,
+    variances and covariance (separable ``win_size``-tap window, :func:`gaussian_window`)::
+
+        S = (2 mu_x mu_y + C1) (2 sigma_xy + C2) / ((mu_x^2 + mu_y^2 + C1) (sigma_x^2 + sigma_y^2 + C2))
+        C1 = (k1 * data_range)^2,  C2 = (k2 * data_range)^2
+
+    ``S`` is averaged over the pixels whose window lies fully inside the image (as
+    scikit-image, which crops ``(win_size - 1) // 2`` pixels from each border, so the
+    padding mode never matters), then over channels.
+
+    Args:
+        pred, gt: ``[H, W]`` or ``[H, W, C]`` (channels last) arrays/tensors of the same
+            shape, numpy or torch, any real dtype (computed in float64).  ``H`` and ``W``
+            must be at least ``win_size``.
+        data_range, win_size, sigma, k1, k2: as in the formula.
+
+    Returns:
+        The mean SSIM as a Python float (1.0 for identical images).
+    """
+    r = _check_range(data_range)
+    for name, v in (("k1", k1), ("k2", k2)):
+        if isinstance(v, bool) or not isinstance(v, numbers.Real) or not v >= 0:
+            raise ValueError(f"{name} must be a non-negative number, got {v!r}")
+    window = gaussian_window(win_size, sigma)
+    p, g = _pair(pred, gt)
+    if p.ndim == 2:
+        p, g = p[..., None], g[..., None]
+    elif p.ndim != 3:
+        raise ValueError(f"pred and gt must have shape [H, W] or [H, W, C], got {list(p.shape)}")
+    h, w, c = p.shape
+    if h < win_size or w < win_size:
+        raise ValueError(f"images of size {h}x{w} are smaller than win_size={win_size}")
+
+    # [C, 1, H, W] -> five maps stacked along the batch axis, one valid separable conv.
+    x = p.permute(2, 0, 1).unsqueeze(1)
+    y = g.permute(2, 0, 1).unsqueeze(1)
+    stack = torch.cat([x, y, x * x, y * y, x * y], dim=0)
+    kx = window.view(1, 1, 1, -1)
+    ky = window.view(1, 1, -1, 1)
+    filt = F.conv2d(F.conv2d(stack, kx), ky)  # [5C, 1, H-2r, W-2r]
+    mu_x, mu_y, e_xx, e_yy, e_xy = filt.split(c, dim=0)
+    var_x = e_xx - mu_x * mu_x
+    var_y = e_yy - mu_y * mu_y
+    cov = e_xy - mu_x * mu_y
+    c1 = (float(k1) * r) ** 2
+    c2 = (float(k2) * r) ** 2
+    s_map = ((2 * mu_x * mu_y + c1) * (2 * cov + c2)) / ((mu_x**2 + mu_y**2 + c1) * (var_x + var_y + c2))
+    return float(s_map.mean(dim=(1, 2, 3)).mean())
