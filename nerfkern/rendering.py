@@ -310,8 +310,8 @@ def render_transmittance_from_density(
         >>> trans, alphas = render_transmittance_from_density(
         ...     t[:-1], t[1:], torch.tensor([0.4, 0.8, 0.1, 0.8, 0.1, 0.0, 0.9]),
         ...     ray_indices=torch.tensor([0, 0, 0, 1, 1, 2, 2]))
-        >>> trans.numpy().round(2).tolist(), alphas.numpy().round(2).tolist()
-        ([1.0, 0.67, 0.30, 1.0, 0.45, 1.0, 1.0], [0.33, 0.55, 0.1, 0.55, 0.1, 0.0, 0.59])
+        >>> [round(v, 2) for v in trans.tolist()], [round(v, 2) for v in alphas.tolist()]
+        ([1.0, 0.67, 0.3, 1.0, 0.45, 1.0, 1.0], [0.33, 0.55, 0.1, 0.55, 0.1, 0.0, 0.59])
     """
     layout = _check_density_inputs(t_starts, t_ends, sigmas, packed_info, ray_indices, n_rays, prefix_trans)
     return _density_trans(t_starts, t_ends, sigmas, layout, prefix_trans)
