@@ -40,7 +40,8 @@ def optical_depth(t_start: Any, t_end: Any, sigma: Any):
 # ``transmit(tau) -> (exp(-tau), 1 - exp(-tau))``, both to about 2 ulps with one transcendental.
 # ``1 - exp(-tau)`` cancels for small tau, so below ln(2)/2 both come from the Taylor series of
 # ``expm1(-tau)`` (truncation below 1/10 ulp: through tau^8 for float32, tau^13 for float64);
-# above it ``1 - exp(-tau)`` loses nothing. One overload per float type.
+# above it ``1 - exp(-tau)`` loses nothing. Where ``exp(-tau)`` would be subnormal it is 0
+# (subnormal arithmetic is ~100x slower on CPUs). One overload per float type.
 
 
 @wp.func
@@ -56,8 +57,10 @@ def transmit(tau: wp.float32):
         p = p * x + wp.float32(1.0)
         em1 = p * x
         return wp.float32(1.0) + em1, -em1
-    u = wp.exp(-tau)
-    return u, wp.float32(1.0) - u
+    if tau < wp.float32(87.33654):  # -log(smallest normal float32)
+        u = wp.exp(-tau)
+        return u, wp.float32(1.0) - u
+    return wp.float32(0.0), wp.float32(1.0)
 
 
 @wp.func
@@ -78,5 +81,22 @@ def transmit(tau: wp.float64):
         p = p * x + wp.float64(1.0)
         em1 = p * x
         return wp.float64(1.0) + em1, -em1
-    u = wp.exp(-tau)
-    return u, wp.float64(1.0) - u
+    if tau < wp.float64(708.3964185322641):  # -log(smallest normal float64)
+        u = wp.exp(-tau)
+        return u, wp.float64(1.0) - u
+    return wp.float64(0.0), wp.float64(1.0)
+
+
+@wp.func
+def flush(x: wp.float32):
+    """``x`` with subnormal magnitudes replaced by 0 (keeps long scans off the slow path)."""
+    if wp.abs(x) < wp.float32(1.1754943508222875e-38):
+        return wp.float32(0.0)
+    return x
+
+
+@wp.func
+def flush(x: wp.float64):
+    if wp.abs(x) < wp.float64(2.2250738585072014e-308):
+        return wp.float64(0.0)
+    return x

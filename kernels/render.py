@@ -10,14 +10,16 @@ Notation for one ray with samples ``i = 0..n-1``::
 
 Early termination: sample ``i`` contributes iff ``T_i >= early_stop_eps``; the forward
 kernel records how many samples each ray used, and the backward kernel reuses that count,
-so both apply the same rule by construction.
+so both apply the same rule by construction. A ray also stops once ``T`` is exactly 0
+(transmittance below the smallest normal float is flushed to 0): every later weight and
+gradient is then exactly 0 anyway.
 """
 
 from typing import Any
 
 import warp as wp
 
-from .common import FLOAT_TYPES, optical_depth, ray_span, transmit
+from .common import FLOAT_TYPES, flush, optical_depth, ray_span, transmit
 
 
 @wp.kernel(enable_backward=False)
@@ -48,7 +50,7 @@ def volume_render_fwd_kernel(
     acc_d = zero
     i = start
     while i < end:
-        if trans < early_stop_eps:
+        if trans < early_stop_eps or trans == zero:
             break
         ts = t_starts[i]
         te = t_ends[i]
@@ -60,7 +62,7 @@ def volume_render_fwd_kernel(
         acc_b += w * rgbs[i, 2]
         acc_o += w
         acc_d += w * (ts + te) * sigmas.dtype(0.5)
-        trans = trans * u
+        trans = flush(trans * u)
         i += 1
     n_used[ray] = i - start
     for k in range(i, end):
@@ -121,7 +123,7 @@ def volume_render_bwd_kernel(
         te = t_ends[i]
         u, alpha = transmit(optical_depth(ts, te, sigmas[i]))
         w = trans * alpha
-        trans = trans * u
+        trans = flush(trans * u)
         q = g_r * rgbs[i, 0] + g_g * rgbs[i, 1] + g_b * rgbs[i, 2] + g_o + g_d * (ts + te) * half + grad_weights[i]
         grad_rgbs[i, 0] = q * trans
         grad_rgbs[i, 1] = q * w

@@ -1,0 +1,1 @@
+"""nerfkern's microbenchmark suite: ``python -m bench.run`` (see bench/README.md)."""
