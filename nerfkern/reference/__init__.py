@@ -6,6 +6,7 @@ to verify the kernels, or as a readable specification of what each op computes.
 
 from nerfkern._outputs import RenderOutput
 from nerfkern.reference._segments import pack_info
+from nerfkern.reference.encoding import positional_encoding
 from nerfkern.reference.rendering import (
     accumulate_along_rays,
     render_transmittance_from_alpha,
@@ -17,6 +18,8 @@ from nerfkern.reference.rendering import (
     volume_render,
     volume_render_quadrature,
 )
+from nerfkern.reference.losses import distortion_loss
+from nerfkern.reference.sampling import merge_sorted, sample_pdf, sample_pdf_inverse_cdf, searchsorted
 from nerfkern.reference.scan import exclusive_prod, exclusive_sum, inclusive_prod, inclusive_sum
 
 __all__ = [
@@ -34,4 +37,10 @@ __all__ = [
     "inclusive_prod",
     "exclusive_prod",
     "pack_info",
+    "searchsorted",
+    "sample_pdf",
+    "sample_pdf_inverse_cdf",
+    "merge_sorted",
+    "distortion_loss",
+    "positional_encoding",
 ]

@@ -33,25 +33,32 @@ def packed_info_of(packed_info: Optional[Tensor], ray_indices: Optional[Tensor],
 
 
 class Rows:
-    """Gather/scatter between a packed ``[n_samples, ...]`` buffer and padded per-ray rows."""
+    """Gather/scatter between a packed ``[n_samples, ...]`` buffer and padded per-ray rows.
+
+    Built once per call (one host sync for the widest ray); each direction is then a single
+    gather, so the reference stays fast enough to be a fair benchmark baseline.
+    """
 
     def __init__(self, packed_info: Tensor, n_samples: int):
         starts, counts = packed_info[:, 0], packed_info[:, 1]
-        width = int(counts.max()) if counts.numel() > 0 else 0
+        n_rays = packed_info.shape[0]
+        width = int(counts.max()) if n_rays > 0 else 0
         pos = torch.arange(width, device=packed_info.device)
-        self.mask = pos[None, :] < counts[:, None]
-        self.index = torch.where(self.mask, starts[:, None] + pos[None, :], torch.zeros_like(starts)[:, None])
-        self.n_samples = n_samples
+        mask = pos[None, :] < counts[:, None]
+        # padding slots gather from an extra "fill" element appended at index n_samples
+        self.gather_index = torch.where(mask, starts[:, None] + pos[None, :], torch.full_like(mask, n_samples, dtype=torch.int64))
+        # each sample's slot in the flattened rows; samples outside every ray read an extra zero slot
+        self.scatter_index = torch.full((n_samples,), n_rays * width, dtype=torch.int64, device=packed_info.device)
+        flat_slot = torch.arange(n_rays * width, device=packed_info.device).reshape(n_rays, width)
+        self.scatter_index[self.gather_index[mask]] = flat_slot[mask]
+        self.shape = (n_rays, width)
 
     def to_rows(self, x: Tensor, fill: float = 0.0) -> Tensor:
         """``[n_samples, ...]`` -> ``[n_rays, width, ...]``, padded with ``fill``."""
-        if x.shape[0] == 0:
-            return x.new_full((*self.index.shape, *x.shape[1:]), fill)
-        rows = x[self.index]
-        mask = self.mask.reshape(*self.mask.shape, *([1] * (x.dim() - 1)))
-        return torch.where(mask, rows, torch.full_like(rows, fill))
+        x_ext = torch.cat([x, x.new_full((1, *x.shape[1:]), fill)])
+        return x_ext[self.gather_index]
 
     def from_rows(self, rows: Tensor) -> Tensor:
         """``[n_rays, width, ...]`` -> ``[n_samples, ...]`` (samples outside every ray get 0)."""
-        out = rows.new_zeros((self.n_samples, *rows.shape[2:]))
-        return out.index_put((self.index[self.mask],), rows[self.mask])
+        flat = rows.reshape(self.shape[0] * self.shape[1], *rows.shape[2:])
+        return torch.cat([flat, flat.new_zeros((1, *flat.shape[1:]))])[self.scatter_index]

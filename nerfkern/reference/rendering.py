@@ -139,17 +139,31 @@ def volume_render(
     background: Optional[Tensor] = None,
     early_stop_eps: float = 0.0,
 ) -> RenderOutput:
-    """Twin of :func:`nerfkern.volume_render`, composed from the weight and accumulate twins."""
+    """Twin of :func:`nerfkern.volume_render`: the formulas on ``[n_rays, n_samples]`` rows
+    (packed inputs are padded into rows; padding has zero length, so zero weight)."""
     info = packed_info_of(packed_info, ray_indices, n_rays)
-    weights, trans, _ = render_weight_from_density(t_starts, t_ends, sigmas, info)
-    if early_stop_eps > 0:
-        weights = torch.where(trans >= early_stop_eps, weights, torch.zeros_like(weights))
-    colors = accumulate_along_rays(weights, rgbs, packed_info=info)
-    opacities = accumulate_along_rays(weights, packed_info=info)
-    depths = accumulate_along_rays(weights, ((t_starts + t_ends) * 0.5)[..., None], packed_info=info)
+    if info is None:
+        colors, opacities, depths, weights = _render_rows(t_starts, t_ends, sigmas, rgbs, early_stop_eps)
+    else:
+        rows = Rows(info, sigmas.shape[0])
+        colors, opacities, depths, w = _render_rows(rows.to_rows(t_starts), rows.to_rows(t_ends),
+                                                    rows.to_rows(sigmas), rows.to_rows(rgbs), early_stop_eps)
+        weights = rows.from_rows(w)
     if background is not None:
         colors = colors + background * (1.0 - opacities)
     return RenderOutput(colors, opacities, depths, weights)
+
+
+def _render_rows(t_starts, t_ends, sigmas, rgbs, early_stop_eps):
+    tau = _tau(t_starts, t_ends, sigmas)
+    trans = torch.exp(-torch.cumsum(torch.cat([torch.zeros_like(tau[:, :1]), tau[:, :-1]], dim=-1), dim=-1))
+    weights = trans * -torch.expm1(-tau)
+    if early_stop_eps > 0:
+        weights = torch.where(trans >= early_stop_eps, weights, torch.zeros_like(weights))
+    colors = (weights[..., None] * rgbs).sum(dim=-2)
+    opacities = weights.sum(dim=-1, keepdim=True)
+    depths = (weights * (t_starts + t_ends) * 0.5).sum(dim=-1, keepdim=True)
+    return colors, opacities, depths, weights
 
 
 def volume_render_quadrature(
