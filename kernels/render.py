@@ -88,6 +88,7 @@ def volume_render_bwd_kernel(
     grad_opacities: wp.array(dtype=Any),
     grad_depths: wp.array(dtype=Any),
     grad_weights: wp.array(dtype=Any),
+    has_grad_weights: int,
     need_t_grad: int,
     # outputs
     grad_sigmas: wp.array(dtype=Any),
@@ -97,7 +98,8 @@ def volume_render_bwd_kernel(
 ):
     """Exact O(n) backward: a forward sweep, then a reverse sweep with a running suffix.
 
-    With ``q_i = dL/dw_i`` (all outputs folded in: ``gC.c_i + gO + gD m_i + gw_i``)::
+    With ``q_i = dL/dw_i`` (all outputs folded in: ``gC.c_i + gO + gD m_i + gw_i``; ``gw`` is
+    absent when the weights output is unused, ``has_grad_weights == 0``)::
 
         dL/dtau_i = q_i T_{i+1} - sum_{k>i} q_k w_k,   dL/dsigma_i = delta_i dL/dtau_i
         dL/dc_i   = gC w_i
@@ -124,7 +126,9 @@ def volume_render_bwd_kernel(
         u, alpha = transmit(optical_depth(ts, te, sigmas[i]))
         w = trans * alpha
         trans = flush(trans * u)
-        q = g_r * rgbs[i, 0] + g_g * rgbs[i, 1] + g_b * rgbs[i, 2] + g_o + g_d * (ts + te) * half + grad_weights[i]
+        q = g_r * rgbs[i, 0] + g_g * rgbs[i, 1] + g_b * rgbs[i, 2] + g_o + g_d * (ts + te) * half
+        if has_grad_weights != 0:
+            q += grad_weights[i]
         grad_rgbs[i, 0] = q * trans
         grad_rgbs[i, 1] = q * w
         grad_rgbs[i, 2] = w

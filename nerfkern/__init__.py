@@ -28,6 +28,12 @@ __all__ = [
     "inclusive_prod",
     "exclusive_prod",
     "pack_info",
+    "searchsorted",
+    "sample_pdf",
+    "sample_pdf_inverse_cdf",
+    "merge_sorted",
+    "distortion_loss",
+    "positional_encoding",
 ]
 
 _HOME = {
@@ -45,6 +51,12 @@ _HOME = {
     "inclusive_prod": "scan",
     "exclusive_prod": "scan",
     "pack_info": "scan",
+    "searchsorted": "sampling",
+    "sample_pdf": "sampling",
+    "sample_pdf_inverse_cdf": "sampling",
+    "merge_sorted": "sampling",
+    "distortion_loss": "losses",
+    "positional_encoding": "encoding",
     "RenderOutput": "_outputs",
     "set_value_checks": "_validate",
     "value_checks_enabled": "_validate",

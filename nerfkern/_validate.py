@@ -210,3 +210,33 @@ def resolve_layout(
     from nerfkern.scan import _pack_info
 
     return Layout(n_rays, n_samples, _pack_info(ray_indices.contiguous(), n_rays), 0, False, ())
+
+
+def check_int(name: str, value, *, low: Optional[int] = None) -> int:
+    """Check that ``value`` is a Python int (not a bool), optionally ``>= low``."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise TypeError(f"{name} must be an int, got {type(value).__name__}")
+    if low is not None and value < low:
+        raise ValueError(f"{name} must be >= {low}, got {value}")
+    return value
+
+
+def check_sorted(name: str, x: torch.Tensor, packed_info: Optional[torch.Tensor] = None) -> None:
+    """Value check: ``x`` is sorted (non-decreasing, NaN-free) along each ray.
+
+    Batched ``x [..., n]`` along the last dim, or packed ``x [n_samples]`` within each
+    ``packed_info`` segment (already validated). Costs a reduction and, on CUDA, a sync.
+    """
+    if not value_checks_enabled() or x.numel() == 0:
+        return
+    message = f"{name} must be sorted (non-decreasing, no NaN) along each ray"
+    if packed_info is None:
+        check_values(~torch.isnan(x), message)
+        check_values(x[..., 1:] >= x[..., :-1], message)
+        return
+    check_values(~torch.isnan(x), message)
+    ok = x[1:] >= x[:-1]
+    first = torch.zeros(x.shape[0], dtype=torch.bool, device=x.device)
+    starts = packed_info[:, 0][packed_info[:, 1] > 0]
+    first[starts.clamp(0, x.shape[0] - 1)] = True
+    check_values(ok | first[1:], message)

@@ -78,6 +78,7 @@ def _volume_render_bwd(
     n_used: Tensor, grad_colors: Tensor, grad_opacities: Tensor, grad_depths: Tensor, grad_weights: Tensor,
     need_t_grad: bool,
 ) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``grad_weights`` may be empty (``[0]``): the weights output was unused."""
     n_rays = _n_rays(sigmas, packed_info, stride)
     grad_sigmas = torch.empty_like(sigmas)
     grad_rgbs = torch.empty_like(rgbs)
@@ -87,7 +88,8 @@ def _volume_render_bwd(
     launch(
         K.volume_render_bwd_kernel, n_rays,
         [arr(packed_info), stride, arr(t_starts), arr(t_ends), arr(sigmas), arr(rgbs), arr(n_used),
-         arr(grad_colors), arr(grad_opacities), arr(grad_depths), arr(grad_weights), int(need_t_grad),
+         arr(grad_colors), arr(grad_opacities), arr(grad_depths), arr(grad_weights),
+         int(grad_weights.shape[0] == sigmas.shape[0] and sigmas.shape[0] > 0), int(need_t_grad),
          arr(grad_sigmas), arr(grad_rgbs), arr(grad_t_starts), arr(grad_t_ends)],
         sigmas.device, sigmas.shape[0],
     )
@@ -104,6 +106,7 @@ def _(t_starts, t_ends, sigmas, rgbs, packed_info, stride, n_used, grad_colors, 
 def _vr_setup(ctx, inputs, output):
     t_starts, t_ends, sigmas, rgbs, packed_info, stride, _ = inputs
     ctx.stride = stride
+    ctx.set_materialize_grads(False)  # unused outputs get no zero-filled cotangent
     ctx.save_for_backward(t_starts, t_ends, sigmas, rgbs, packed_info, output[4])
 
 
@@ -120,7 +123,7 @@ def _vr_backward(ctx, g_colors, g_opacities, g_depths, g_weights, _g_n_used):
         _grad_or_zeros(g_colors, sigmas.new_empty((n_rays, 3))),
         _grad_or_zeros(g_opacities, sigmas.new_empty((n_rays,))),
         _grad_or_zeros(g_depths, sigmas.new_empty((n_rays,))),
-        _grad_or_zeros(g_weights, sigmas), need_t,
+        sigmas.new_empty((0,)) if g_weights is None else g_weights.contiguous(), need_t,
     )
     return (g_ts if need_t else None, g_te if need_t else None, g_s, g_rgb, None, None, None)
 

@@ -37,6 +37,7 @@ __all__ = [
     "ragged_batches",
     "ray_counts",
     "EXTREME_SIGMAS",
+    "sorted_rows",
 ]
 
 
@@ -304,5 +305,35 @@ def ragged_batches(max_rays: int = 8, max_samples: int = 12, *, dtype: torch.dty
                 t_starts[s:s + c] = near + torch.cumsum(torch.cat([deltas.new_zeros(1), deltas[s:s + c - 1]]), 0)
         batch = RayBatch(t_starts, t_starts + deltas, sigmas, rgbs, info, ray_indices)
         return batch.to(dtype=dtype)
+
+    return build()
+
+
+def sorted_rows(max_rows: int = 6, max_len: int = 12, *, dtype: torch.dtype = torch.float64, min_rows: int = 0,
+                min_len: int = 0, n_rows: Optional[int] = None, pool=None):
+    """Strategy: a ``[n_rows, n]`` tensor sorted along the last dim (per-ray sorted sequences).
+
+    Entries are drawn either from ``pool`` (default: a few small integers and +-inf, so
+    repeated values, ties across rows and constant rows are common) or from arbitrary finite
+    floats of ``dtype``'s width; each row is then sorted, and some rows are made constant.
+    ``n_rows`` fixes the number of rows (to pair sequences with values drawn for the same
+    rays). Use it for searchsorted / merge / sampler property tests.
+    """
+    st = _st()
+    width = 32 if dtype == torch.float32 else 64
+    pool = [-2.0, -1.0, 0.0, 0.5, 1.0, 3.0, math.inf, -math.inf] if pool is None else list(pool)
+    entry = st.one_of(st.sampled_from(pool), st.floats(-1e6, 1e6, allow_nan=False, width=width))
+
+    @st.composite
+    def build(draw):
+        rows = n_rows if n_rows is not None else draw(st.integers(min_rows, max_rows))
+        n = draw(st.integers(min_len, max_len))
+        data = draw(st.lists(st.lists(entry, min_size=n, max_size=n), min_size=rows, max_size=rows))
+        x = torch.tensor(data, dtype=dtype).reshape(rows, n)
+        x = torch.sort(x, dim=-1).values
+        if rows and n and draw(st.booleans()):
+            r = draw(st.integers(0, rows - 1))
+            x[r] = x[r, 0]
+        return x
 
     return build()

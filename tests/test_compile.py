@@ -27,7 +27,7 @@ def _cases():
     for need_t in (False, True):
         yield f"volume_render_bwd/t={need_t}", _volume_render_bwd, (
             b.t_starts, b.t_ends, b.sigmas, b.rgbs, b.packed_info, 0, n_used, g(n_rays, 3), g(n_rays), g(n_rays),
-            g(n), need_t)
+            g(n) if need_t else g(0), need_t)
     for prod in (False, True):
         for exclusive in (False, True):
             yield f"scan_fwd/{prod}/{exclusive}", _scan_fwd, (rq(b.sigmas), b.packed_info, 0, prod, exclusive)

@@ -170,3 +170,18 @@ def test_weights_gradient_reaches_sigmas():
     (gr,) = torch.autograd.grad((wr * wr).sum() + wr[3], sr)
     assert g.abs().sum() > 0
     assert_close(g, gr)
+
+
+@pytest.mark.parametrize("used", ["colors", "opacities", "depths", "weights"])
+def test_single_used_output_gradients(used):
+    """Unused outputs get no cotangent (not even zeros); each output alone still gives exact gradients."""
+    b = _packed(seed=15)
+    s, rgb = _req(b.sigmas, b.rgbs)
+    out = nk.volume_render(b.t_starts, b.t_ends, s, rgb, packed_info=b.packed_info)
+    cot = torch.randn(getattr(out, used).shape, generator=torch.Generator().manual_seed(16), dtype=torch.float64)
+    got = torch.autograd.grad(getattr(out, used), [s, rgb], cot, allow_unused=True)
+    sr, rgbr = _req(b.sigmas, b.rgbs)
+    rout = ref.volume_render(b.t_starts, b.t_ends, sr, rgbr, packed_info=b.packed_info)
+    want = torch.autograd.grad(getattr(rout, used), [sr, rgbr], cot, allow_unused=True)
+    for g, w in zip(got, want):
+        assert_close(g, torch.zeros_like(g) if w is None else w)

@@ -1,0 +1,125 @@
+"""Regularisation losses along rays, as torch custom ops over Warp kernels.
+
+``distortion_loss`` is Mip-NeRF 360's distortion loss (the remedy for "floaters"), in the
+O(N) prefix-sum form of DVGOv2, with a hand-written O(N) backward.
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Tuple
+
+import torch
+from torch import Tensor
+
+from nerfkern import _validate as V
+from nerfkern._launch import arr, launch
+from nerfkern.kernels import losses as K
+
+__all__ = ["distortion_loss"]
+
+
+def _n_rays(x: Tensor, packed_info: Tensor, stride: int) -> int:
+    return x.shape[0] // stride if stride > 0 else packed_info.shape[0]
+
+
+@torch.library.custom_op("nerfkern::distortion_loss_fwd", mutates_args=())
+def _distortion_fwd(weights: Tensor, t_starts: Tensor, t_ends: Tensor, packed_info: Tensor, stride: int) -> Tensor:
+    n_rays = _n_rays(weights, packed_info, stride)
+    loss = weights.new_empty((n_rays,))
+    launch(K.distortion_loss_fwd_kernel, n_rays,
+           [arr(packed_info), stride, arr(weights), arr(t_starts), arr(t_ends), arr(loss)],
+           weights.device, weights.shape[0])
+    return loss
+
+
+@_distortion_fwd.register_fake
+def _(weights, t_starts, t_ends, packed_info, stride):
+    return weights.new_empty((_n_rays(weights, packed_info, stride),))
+
+
+@torch.library.custom_op("nerfkern::distortion_loss_bwd", mutates_args=())
+def _distortion_bwd(weights: Tensor, t_starts: Tensor, t_ends: Tensor, packed_info: Tensor, stride: int,
+                    grad_loss: Tensor, need_t_grad: bool) -> Tuple[Tensor, Tensor, Tensor]:
+    n_rays = _n_rays(weights, packed_info, stride)
+    # samples outside every ray (possible in a packed buffer) get zero gradient
+    alloc = torch.empty if stride > 0 else torch.zeros
+    grad_w = alloc(weights.shape, dtype=weights.dtype, device=weights.device)
+    n_t = weights.shape[0] if need_t_grad else 0
+    grad_ts = alloc((n_t,), dtype=weights.dtype, device=weights.device)
+    grad_te = alloc((n_t,), dtype=weights.dtype, device=weights.device)
+    launch(K.distortion_loss_bwd_kernel, n_rays,
+           [arr(packed_info), stride, arr(weights), arr(t_starts), arr(t_ends), arr(grad_loss), int(need_t_grad),
+            arr(grad_w), arr(grad_ts), arr(grad_te)],
+           weights.device, weights.shape[0])
+    return grad_w, grad_ts, grad_te
+
+
+@_distortion_bwd.register_fake
+def _(weights, t_starts, t_ends, packed_info, stride, grad_loss, need_t_grad):
+    n_t = weights.shape[0] if need_t_grad else 0
+    return torch.empty_like(weights), weights.new_empty((n_t,)), weights.new_empty((n_t,))
+
+
+def _setup(ctx, inputs, output):
+    weights, t_starts, t_ends, packed_info, stride = inputs
+    ctx.stride = stride
+    ctx.save_for_backward(weights, t_starts, t_ends, packed_info)
+
+
+def _backward(ctx, grad_loss):
+    weights, t_starts, t_ends, packed_info = ctx.saved_tensors
+    need_t = bool(ctx.needs_input_grad[1] or ctx.needs_input_grad[2])
+    g_w, g_ts, g_te = _distortion_bwd(weights, t_starts, t_ends, packed_info, ctx.stride, grad_loss.contiguous(),
+                                      need_t)
+    return g_w, (g_ts if need_t else None), (g_te if need_t else None), None, None
+
+
+_distortion_fwd.register_autograd(_backward, setup_context=_setup)
+
+
+def distortion_loss(weights: Tensor, t_starts: Tensor, t_ends: Tensor, packed_info: Optional[Tensor] = None,
+                    ray_indices: Optional[Tensor] = None, n_rays: Optional[int] = None) -> Tensor:
+    """Mip-NeRF 360's distortion loss of each ray, in O(samples) forward and backward.
+
+    With midpoints ``m_i = (t_start_i + t_end_i) / 2`` and lengths ``delta_i = t_end_i - t_start_i``::
+
+        L = sum_{i,j} w_i w_j |m_i - m_j| + 1/3 sum_i w_i^2 delta_i
+
+    computed, for samples sorted along the ray, as ``2 sum_i w_i (m_i W_<i - M_<i) + 1/3 sum_i
+    w_i^2 delta_i`` with the exclusive prefix sums ``W_<i = sum_{j<i} w_j`` and
+    ``M_<i = sum_{j<i} w_j m_j``; the backward is one forward and one reverse sweep (no
+    ``total - prefix`` cancellation).
+
+    Differentiable in ``weights`` and in ``t_starts``/``t_ends`` (``dL/dm_k = 2 w_k (W_<k -
+    W_>k)``, ``dL/ddelta_k = w_k^2 / 3``; where two midpoints are equal ``|m_i - m_j|`` has a
+    kink and this is a one-sided derivative). The t gradients are computed only when
+    ``t_starts`` or ``t_ends`` requires grad (usually the samples are detached, as in NeRF).
+
+    Args:
+        weights: float32/float64 rendering weights, batched ``[..., n_samples]`` or packed
+            ``[n_samples]``.
+        t_starts, t_ends: interval bounds, same shape, ``t_ends >= t_starts``, sorted along
+            each ray (non-decreasing midpoints; samples from nerfkern's samplers are).
+        packed_info: int64 ``[n_rays, 2]`` (start, count), for packed inputs.
+        ray_indices: sorted int64 ``[n_samples]``, for packed inputs (with ``n_rays``).
+        n_rays: number of rays, with ``ray_indices``.
+
+    Returns:
+        The loss per ray: ``[...]`` (the leading dims; ``[n_rays]`` for ``[n_rays, n_samples]``)
+        or ``[n_rays]`` when packed. Average it yourself (e.g. ``.mean()``).
+
+    Example:
+        >>> t = torch.tensor([[0.0, 1.0, 2.0, 3.0]])
+        >>> distortion_loss(torch.tensor([[0.5, 0.0, 0.5]]), t[:, :-1], t[:, 1:])  # 2 * .25 * 2 + (.25 + .25) / 3
+        tensor([1.1667])
+    """
+    V.check_floats(weights=weights, t_starts=t_starts, t_ends=t_ends)
+    V.check_same_shape("weights", weights, t_starts=t_starts, t_ends=t_ends)
+    layout = V.resolve_layout("weights", weights, packed_info, ray_indices, n_rays)
+    V.check_values(t_ends >= t_starts, "t_ends must be >= t_starts for every sample")
+    if V.value_checks_enabled():
+        V.check_sorted("the midpoints (t_starts + t_ends) / 2", (t_starts + t_ends) * 0.5,
+                       None if layout.batched else layout.packed_info)
+    loss = _distortion_fwd(weights.contiguous().reshape(-1), t_starts.contiguous().reshape(-1),
+                           t_ends.contiguous().reshape(-1), layout.packed_info, layout.stride)
+    return loss.reshape(layout.batch_shape) if layout.batched else loss
