@@ -50,6 +50,12 @@ def arr(t: torch.Tensor, dtype=None):
     return wp.from_torch(t.detach(), dtype=dtype, requires_grad=False)
 
 
+def per_sample_like(t: torch.Tensor, covers_all: bool) -> torch.Tensor:
+    """A per-sample output buffer: uninitialised when every sample belongs to a ray (the
+    kernel writes it all), zero-filled when the layout may have gaps no ray writes."""
+    return torch.empty_like(t) if covers_all else torch.zeros_like(t)
+
+
 def empty_layout(device: torch.device) -> torch.Tensor:
     """Placeholder ``packed_info`` for batched launches (the kernel ignores it)."""
     return torch.empty((0, 2), dtype=torch.int64, device=device)

@@ -113,7 +113,9 @@ class Layout:
     ``packed_info`` is an empty placeholder; ``stride == 0``, ``packed_info`` int64
     ``[n_rays, 2]`` gives (start, count). ``batched`` says what the caller passed (a batched
     input with 0 samples per ray runs as all-empty packed rays); ``batch_shape`` is the
-    leading shape of a batched input (``()`` when packed).
+    leading shape of a batched input (``()`` when packed). ``covers_all`` is True when every
+    sample is known to belong to a ray; otherwise (a packed layout with gaps, or value checks
+    off) per-sample outputs must be zero-initialised, since no ray writes the gaps.
     """
 
     n_rays: int
@@ -122,9 +124,13 @@ class Layout:
     stride: int
     batched: bool
     batch_shape: tuple
+    covers_all: bool = True
 
 
-def check_packed_info(packed_info, n_samples: int, device: torch.device) -> torch.Tensor:
+def check_packed_info(packed_info, n_samples: int, device: torch.device) -> tuple[torch.Tensor, bool]:
+    """Check ``packed_info``; return it contiguous and whether its segments cover every sample
+    (known only when value checks run; they are ordered and disjoint, so coverage means the
+    counts add up to ``n_samples``)."""
     check_tensor("packed_info", packed_info, dtype=torch.int64)
     if packed_info.dim() != 2 or packed_info.shape[1] != 2:
         raise ValueError(f"packed_info must have shape [n_rays, 2], got {_shape(packed_info)}")
@@ -138,7 +144,10 @@ def check_packed_info(packed_info, n_samples: int, device: torch.device) -> torc
         nonempty = counts > 0
         s, e = starts[nonempty], (starts + counts)[nonempty]
         check_values(s[1:] >= e[:-1], "packed_info segments must be in ray order and must not overlap")
-    return packed_info.contiguous()
+        covers_all = int(counts.sum()) == n_samples
+    else:
+        covers_all = n_samples == 0
+    return packed_info.contiguous(), covers_all
 
 
 def check_ray_indices(ray_indices, n_samples: int, n_rays, device: torch.device) -> int:
@@ -204,12 +213,14 @@ def resolve_layout(
         raise ValueError(f"packed {name} must be {1 + value_dims}-D [n_samples{', ...' if value_dims else ''}], got {_shape(x)}")
     n_samples = x.shape[0]
     if packed_info is not None:
-        info = check_packed_info(packed_info, n_samples, device)
-        return Layout(info.shape[0], n_samples, info, 0, False, ())
+        info, covers_all = check_packed_info(packed_info, n_samples, device)
+        return Layout(info.shape[0], n_samples, info, 0, False, (), covers_all)
     n_rays = check_ray_indices(ray_indices, n_samples, n_rays, device)
     from nerfkern.scan import _pack_info
 
-    return Layout(n_rays, n_samples, _pack_info(ray_indices.contiguous(), n_rays), 0, False, ())
+    # sorted indices in [0, n_rays) put every sample in a ray; unchecked ones may not
+    covers_all = value_checks_enabled() or n_samples == 0
+    return Layout(n_rays, n_samples, _pack_info(ray_indices.contiguous(), n_rays), 0, False, (), covers_all)
 
 
 def check_int(name: str, value, *, low: Optional[int] = None) -> int:

@@ -19,7 +19,7 @@ import torch
 from torch import Tensor
 
 from nerfkern import _validate as V
-from nerfkern._launch import arr, launch, scalar
+from nerfkern._launch import arr, launch, per_sample_like, scalar
 from nerfkern._outputs import RenderOutput
 from nerfkern.kernels import render as K
 from nerfkern.scan import _scan_fwd
@@ -48,13 +48,13 @@ def _n_rays(x: Tensor, packed_info: Tensor, stride: int) -> int:
 @torch.library.custom_op("nerfkern::volume_render_fwd", mutates_args=())
 def _volume_render_fwd(
     t_starts: Tensor, t_ends: Tensor, sigmas: Tensor, rgbs: Tensor, packed_info: Tensor, stride: int,
-    early_stop_eps: float,
+    covers_all: bool, early_stop_eps: float,
 ) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     n_rays = _n_rays(sigmas, packed_info, stride)
     colors = sigmas.new_empty((n_rays, 3))
     opacities = sigmas.new_empty((n_rays,))
     depths = sigmas.new_empty((n_rays,))
-    weights = torch.empty_like(sigmas)
+    weights = per_sample_like(sigmas, covers_all)
     n_used = torch.empty((n_rays,), dtype=torch.int32, device=sigmas.device)
     launch(
         K.volume_render_fwd_kernel, n_rays,
@@ -66,7 +66,7 @@ def _volume_render_fwd(
 
 
 @_volume_render_fwd.register_fake
-def _(t_starts, t_ends, sigmas, rgbs, packed_info, stride, early_stop_eps):
+def _(t_starts, t_ends, sigmas, rgbs, packed_info, stride, covers_all, early_stop_eps):
     n_rays = _n_rays(sigmas, packed_info, stride)
     return (sigmas.new_empty((n_rays, 3)), sigmas.new_empty((n_rays,)), sigmas.new_empty((n_rays,)),
             torch.empty_like(sigmas), sigmas.new_empty((n_rays,), dtype=torch.int32))
@@ -75,16 +75,16 @@ def _(t_starts, t_ends, sigmas, rgbs, packed_info, stride, early_stop_eps):
 @torch.library.custom_op("nerfkern::volume_render_bwd", mutates_args=())
 def _volume_render_bwd(
     t_starts: Tensor, t_ends: Tensor, sigmas: Tensor, rgbs: Tensor, packed_info: Tensor, stride: int,
-    n_used: Tensor, grad_colors: Tensor, grad_opacities: Tensor, grad_depths: Tensor, grad_weights: Tensor,
-    need_t_grad: bool,
+    covers_all: bool, n_used: Tensor, grad_colors: Tensor, grad_opacities: Tensor, grad_depths: Tensor,
+    grad_weights: Tensor, need_t_grad: bool,
 ) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
     """``grad_weights`` may be empty (``[0]``): the weights output was unused."""
     n_rays = _n_rays(sigmas, packed_info, stride)
-    grad_sigmas = torch.empty_like(sigmas)
-    grad_rgbs = torch.empty_like(rgbs)
-    n_t = sigmas.shape[0] if need_t_grad else 0
-    grad_t_starts = sigmas.new_empty((n_t,))
-    grad_t_ends = sigmas.new_empty((n_t,))
+    grad_sigmas = per_sample_like(sigmas, covers_all)
+    grad_rgbs = per_sample_like(rgbs, covers_all)
+    t_like = sigmas if need_t_grad else sigmas.new_empty((0,))
+    grad_t_starts = per_sample_like(t_like, covers_all)
+    grad_t_ends = per_sample_like(t_like, covers_all)
     launch(
         K.volume_render_bwd_kernel, n_rays,
         [arr(packed_info), stride, arr(t_starts), arr(t_ends), arr(sigmas), arr(rgbs), arr(n_used),
@@ -97,15 +97,15 @@ def _volume_render_bwd(
 
 
 @_volume_render_bwd.register_fake
-def _(t_starts, t_ends, sigmas, rgbs, packed_info, stride, n_used, grad_colors, grad_opacities, grad_depths,
-      grad_weights, need_t_grad):
+def _(t_starts, t_ends, sigmas, rgbs, packed_info, stride, covers_all, n_used, grad_colors, grad_opacities,
+      grad_depths, grad_weights, need_t_grad):
     n_t = sigmas.shape[0] if need_t_grad else 0
     return torch.empty_like(sigmas), torch.empty_like(rgbs), sigmas.new_empty((n_t,)), sigmas.new_empty((n_t,))
 
 
 def _vr_setup(ctx, inputs, output):
-    t_starts, t_ends, sigmas, rgbs, packed_info, stride, _ = inputs
-    ctx.stride = stride
+    t_starts, t_ends, sigmas, rgbs, packed_info, stride, covers_all, _ = inputs
+    ctx.stride, ctx.covers_all = stride, covers_all
     ctx.set_materialize_grads(False)  # unused outputs get no zero-filled cotangent
     ctx.save_for_backward(t_starts, t_ends, sigmas, rgbs, packed_info, output[4])
 
@@ -119,13 +119,13 @@ def _vr_backward(ctx, g_colors, g_opacities, g_depths, g_weights, _g_n_used):
     n_rays = n_used.shape[0]
     need_t = bool(ctx.needs_input_grad[0] or ctx.needs_input_grad[1])
     g_s, g_rgb, g_ts, g_te = _volume_render_bwd(
-        t_starts, t_ends, sigmas, rgbs, packed_info, ctx.stride, n_used,
+        t_starts, t_ends, sigmas, rgbs, packed_info, ctx.stride, ctx.covers_all, n_used,
         _grad_or_zeros(g_colors, sigmas.new_empty((n_rays, 3))),
         _grad_or_zeros(g_opacities, sigmas.new_empty((n_rays,))),
         _grad_or_zeros(g_depths, sigmas.new_empty((n_rays,))),
         sigmas.new_empty((0,)) if g_weights is None else g_weights.contiguous(), need_t,
     )
-    return (g_ts if need_t else None, g_te if need_t else None, g_s, g_rgb, None, None, None)
+    return (g_ts if need_t else None, g_te if need_t else None, g_s, g_rgb, None, None, None, None)
 
 
 _volume_render_fwd.register_autograd(_vr_backward, setup_context=_vr_setup)
@@ -200,7 +200,7 @@ def volume_render(
 
     colors, opacities, depths, weights, _ = _volume_render_fwd(
         t_starts.contiguous().reshape(-1), t_ends.contiguous().reshape(-1), sigmas.contiguous().reshape(-1),
-        rgbs.contiguous().reshape(-1, 3), layout.packed_info, layout.stride, eps,
+        rgbs.contiguous().reshape(-1, 3), layout.packed_info, layout.stride, layout.covers_all, eps,
     )
     opacities = opacities.unsqueeze(-1)
     if background is not None:
@@ -271,7 +271,7 @@ def _check_alpha_inputs(alphas, packed_info, ray_indices, n_rays, prefix_trans) 
 def _segment_scan(x: Tensor, layout: V.Layout, prod: bool) -> Tensor:
     """Exclusive sum/product along rays of an already validated per-sample tensor."""
     flat = x.contiguous().reshape(-1)
-    return _scan_fwd(flat, layout.packed_info, layout.stride, prod, True).reshape(x.shape)
+    return _scan_fwd(flat, layout.packed_info, layout.stride, prod, True, layout.covers_all).reshape(x.shape)
 
 
 def _density_trans(t_starts, t_ends, sigmas, layout, prefix_trans):
@@ -444,7 +444,8 @@ def render_visibility_from_density(
 
 
 @torch.library.custom_op("nerfkern::accumulate_fwd", mutates_args=())
-def _accumulate_fwd(weights: Tensor, values: Tensor, packed_info: Tensor, stride: int, has_values: bool) -> Tensor:
+def _accumulate_fwd(weights: Tensor, values: Tensor, packed_info: Tensor, stride: int, covers_all: bool,
+                    has_values: bool) -> Tensor:
     n_rays = _n_rays(weights, packed_info, stride)
     out = weights.new_empty((n_rays, values.shape[1]))
     launch(K.accumulate_along_rays_fwd_kernel, n_rays,
@@ -454,15 +455,15 @@ def _accumulate_fwd(weights: Tensor, values: Tensor, packed_info: Tensor, stride
 
 
 @_accumulate_fwd.register_fake
-def _(weights, values, packed_info, stride, has_values):
+def _(weights, values, packed_info, stride, covers_all, has_values):
     return weights.new_empty((_n_rays(weights, packed_info, stride), values.shape[1]))
 
 
 @torch.library.custom_op("nerfkern::accumulate_bwd", mutates_args=())
 def _accumulate_bwd(weights: Tensor, values: Tensor, grad_out: Tensor, packed_info: Tensor, stride: int,
-                    has_values: bool) -> Tuple[Tensor, Tensor]:
-    grad_weights = torch.empty_like(weights)
-    grad_values = torch.empty_like(values) if has_values else values.new_empty((0, values.shape[1]))
+                    covers_all: bool, has_values: bool) -> Tuple[Tensor, Tensor]:
+    grad_weights = per_sample_like(weights, covers_all)
+    grad_values = per_sample_like(values if has_values else values.new_empty((0, values.shape[1])), covers_all)
     launch(K.accumulate_along_rays_bwd_kernel, grad_out.shape[0],
            [arr(packed_info), stride, arr(weights), arr(values), int(has_values), arr(grad_out),
             arr(grad_weights), arr(grad_values)],
@@ -471,21 +472,22 @@ def _accumulate_bwd(weights: Tensor, values: Tensor, grad_out: Tensor, packed_in
 
 
 @_accumulate_bwd.register_fake
-def _(weights, values, grad_out, packed_info, stride, has_values):
+def _(weights, values, grad_out, packed_info, stride, covers_all, has_values):
     grad_values = torch.empty_like(values) if has_values else values.new_empty((0, values.shape[1]))
     return torch.empty_like(weights), grad_values
 
 
 def _acc_setup(ctx, inputs, output):
-    weights, values, packed_info, stride, has_values = inputs
-    ctx.stride, ctx.has_values = stride, has_values
+    weights, values, packed_info, stride, covers_all, has_values = inputs
+    ctx.stride, ctx.covers_all, ctx.has_values = stride, covers_all, has_values
     ctx.save_for_backward(weights, values, packed_info)
 
 
 def _acc_backward(ctx, grad_out):
     weights, values, packed_info = ctx.saved_tensors
-    g_w, g_v = _accumulate_bwd(weights, values, grad_out.contiguous(), packed_info, ctx.stride, ctx.has_values)
-    return g_w, (g_v if ctx.has_values else None), None, None, None
+    g_w, g_v = _accumulate_bwd(weights, values, grad_out.contiguous(), packed_info, ctx.stride, ctx.covers_all,
+                               ctx.has_values)
+    return g_w, (g_v if ctx.has_values else None), None, None, None, None
 
 
 _accumulate_fwd.register_autograd(_acc_backward, setup_context=_acc_setup)
@@ -527,8 +529,8 @@ def accumulate_along_rays(
     layout = V.resolve_layout("weights", weights, packed_info, ray_indices, n_rays)
     w = weights.contiguous().reshape(-1)
     if values is None:
-        out = _accumulate_fwd(w, w.view(-1, 1), layout.packed_info, layout.stride, False)
+        out = _accumulate_fwd(w, w.view(-1, 1), layout.packed_info, layout.stride, layout.covers_all, False)
     else:
         out = _accumulate_fwd(w, values.contiguous().reshape(w.shape[0], values.shape[-1]), layout.packed_info,
-                              layout.stride, True)
+                              layout.stride, layout.covers_all, True)
     return out.reshape(*layout.batch_shape, out.shape[-1]) if layout.batched else out

@@ -14,7 +14,7 @@ import torch
 from torch import Tensor
 
 from nerfkern import _validate as V
-from nerfkern._launch import arr, launch
+from nerfkern._launch import arr, launch, per_sample_like
 from nerfkern.kernels import scan as K
 
 __all__ = ["inclusive_sum", "exclusive_sum", "inclusive_prod", "exclusive_prod", "pack_info"]
@@ -25,8 +25,8 @@ def _n_rays(x: Tensor, packed_info: Tensor, stride: int) -> int:
 
 
 @torch.library.custom_op("nerfkern::scan_fwd", mutates_args=())
-def _scan_fwd(inputs: Tensor, packed_info: Tensor, stride: int, prod: bool, exclusive: bool) -> Tensor:
-    out = torch.empty_like(inputs)
+def _scan_fwd(inputs: Tensor, packed_info: Tensor, stride: int, prod: bool, exclusive: bool, covers_all: bool) -> Tensor:
+    out = per_sample_like(inputs, covers_all)
     launch(K.scan_fwd_kernel, _n_rays(inputs, packed_info, stride),
            [arr(packed_info), stride, arr(inputs), int(prod), int(exclusive), arr(out)],
            inputs.device, inputs.shape[0])
@@ -34,14 +34,14 @@ def _scan_fwd(inputs: Tensor, packed_info: Tensor, stride: int, prod: bool, excl
 
 
 @_scan_fwd.register_fake
-def _(inputs, packed_info, stride, prod, exclusive):
+def _(inputs, packed_info, stride, prod, exclusive, covers_all):
     return torch.empty_like(inputs)
 
 
 @torch.library.custom_op("nerfkern::scan_bwd", mutates_args=())
 def _scan_bwd(inputs: Tensor, outputs: Tensor, grad_outputs: Tensor, packed_info: Tensor, stride: int,
-              prod: bool, exclusive: bool) -> Tensor:
-    grad = torch.empty_like(grad_outputs)
+              prod: bool, exclusive: bool, covers_all: bool) -> Tensor:
+    grad = per_sample_like(grad_outputs, covers_all)
     if not prod:  # sums do not read inputs/outputs: pass the gradient buffer as a stand-in
         inputs = outputs = grad_outputs
     launch(K.scan_bwd_kernel, _n_rays(grad_outputs, packed_info, stride),
@@ -51,13 +51,13 @@ def _scan_bwd(inputs: Tensor, outputs: Tensor, grad_outputs: Tensor, packed_info
 
 
 @_scan_bwd.register_fake
-def _(inputs, outputs, grad_outputs, packed_info, stride, prod, exclusive):
+def _(inputs, outputs, grad_outputs, packed_info, stride, prod, exclusive, covers_all):
     return torch.empty_like(grad_outputs)
 
 
 def _scan_setup(ctx, inputs, output):
-    x, packed_info, stride, prod, exclusive = inputs
-    ctx.stride, ctx.prod, ctx.exclusive = stride, prod, exclusive
+    x, packed_info, stride, prod, exclusive, covers_all = inputs
+    ctx.stride, ctx.prod, ctx.exclusive, ctx.covers_all = stride, prod, exclusive, covers_all
     if prod:
         ctx.save_for_backward(packed_info, x, output)
     else:
@@ -70,8 +70,8 @@ def _scan_backward(ctx, grad):
     else:
         (packed_info,) = ctx.saved_tensors
         x = y = grad.new_empty(0)
-    g = _scan_bwd(x, y, grad.contiguous(), packed_info, ctx.stride, ctx.prod, ctx.exclusive)
-    return g, None, None, None, None
+    g = _scan_bwd(x, y, grad.contiguous(), packed_info, ctx.stride, ctx.prod, ctx.exclusive, ctx.covers_all)
+    return g, None, None, None, None, None
 
 
 _scan_fwd.register_autograd(_scan_backward, setup_context=_scan_setup)
@@ -81,7 +81,7 @@ def _scan(inputs: Tensor, packed_info: Optional[Tensor], indices: Optional[Tenso
     V.check_floats(inputs=inputs)
     layout = V.resolve_layout("inputs", inputs, packed_info, indices)
     flat = inputs.contiguous().reshape(-1)
-    out = _scan_fwd(flat, layout.packed_info, layout.stride, prod, exclusive)
+    out = _scan_fwd(flat, layout.packed_info, layout.stride, prod, exclusive, layout.covers_all)
     return out.reshape(inputs.shape)
 
 

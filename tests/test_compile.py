@@ -17,28 +17,28 @@ def _cases():
     n = b.n_samples
     n_rays = b.n_rays
     yield "volume_render_fwd/packed", _volume_render_fwd, (
-        b.t_starts, b.t_ends, rq(b.sigmas), rq(b.rgbs), b.packed_info, 0, 0.0)
+        b.t_starts, b.t_ends, rq(b.sigmas), rq(b.rgbs), b.packed_info, 0, True, 0.0)
     bb = ragged_batch([5] * 3, dtype=torch.float32, seed=1)
     ts, te, s, rgb = bb.batched()
     yield "volume_render_fwd/batched", _volume_render_fwd, (
-        ts.reshape(-1), te.reshape(-1), rq(s.reshape(-1)), rq(rgb.reshape(-1, 3)), empty_layout(cpu), 5, 0.01)
+        ts.reshape(-1), te.reshape(-1), rq(s.reshape(-1)), rq(rgb.reshape(-1, 3)), empty_layout(cpu), 5, True, 0.01)
     n_used = torch.tensor([4, 0, 6, 2], dtype=torch.int32)
     g = lambda *shape: torch.randn(*shape, dtype=torch.float64)  # noqa: E731
     for need_t in (False, True):
         yield f"volume_render_bwd/t={need_t}", _volume_render_bwd, (
-            b.t_starts, b.t_ends, b.sigmas, b.rgbs, b.packed_info, 0, n_used, g(n_rays, 3), g(n_rays), g(n_rays),
+            b.t_starts, b.t_ends, b.sigmas, b.rgbs, b.packed_info, 0, need_t, n_used, g(n_rays, 3), g(n_rays), g(n_rays),
             g(n) if need_t else g(0), need_t)
     for prod in (False, True):
         for exclusive in (False, True):
-            yield f"scan_fwd/{prod}/{exclusive}", _scan_fwd, (rq(b.sigmas), b.packed_info, 0, prod, exclusive)
+            yield f"scan_fwd/{prod}/{exclusive}", _scan_fwd, (rq(b.sigmas), b.packed_info, 0, prod, exclusive, True)
             yield f"scan_bwd/{prod}/{exclusive}", _scan_bwd, (b.sigmas, b.sigmas.cumprod(0), g(n), b.packed_info, 0,
-                                                               prod, exclusive)
+                                                               prod, exclusive, False)
     yield "pack_info", _pack_info, (b.ray_indices, n_rays)
     for has_values in (False, True):
         v = rq(b.rgbs) if has_values else b.sigmas.view(-1, 1)
-        yield f"accumulate_fwd/{has_values}", _accumulate_fwd, (rq(b.sigmas), v, b.packed_info, 0, has_values)
+        yield f"accumulate_fwd/{has_values}", _accumulate_fwd, (rq(b.sigmas), v, b.packed_info, 0, True, has_values)
         yield f"accumulate_bwd/{has_values}", _accumulate_bwd, (b.sigmas, v.detach(), g(n_rays, v.shape[1]),
-                                                               b.packed_info, 0, has_values)
+                                                               b.packed_info, 0, has_values, has_values)
 
 
 CASES = list(_cases())

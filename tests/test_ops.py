@@ -207,3 +207,24 @@ def test_non_contiguous_inputs(dtype):
     assert not (nts.is_contiguous() or nrgb.is_contiguous())
     for x, y in zip(nk.volume_render(nts, nte, ns, nrgb), nk.volume_render(ts, te, s, rgb)):
         assert torch.equal(x, y)
+
+
+def test_packed_info_with_gaps_zero_fills_untouched_samples(dtype):
+    """Samples that belong to no ray get weight 0, scan output 0 and zero gradient."""
+    b = ragged_batch([6, 4, 5], dtype=dtype, seed=10)
+    info = torch.tensor([[0, 4], [6, 3], [12, 3]])  # samples 4, 5, 9, 10, 11 are in no ray
+    s, rgb = b.sigmas.clone().requires_grad_(), b.rgbs.clone().requires_grad_()
+    torch.manual_seed(0)
+    for _ in range(3):  # fresh buffers each time: stale memory must never leak through
+        out = nk.volume_render(b.t_starts, b.t_ends, s, rgb, packed_info=info)
+        assert_matches_reference(out, ref.volume_render, (b.t_starts, b.t_ends, s, rgb), {"packed_info": info})
+        gs, grgb = torch.autograd.grad(out.colors.sum() + out.weights.sum(), [s, rgb])
+        gap = torch.tensor([4, 5, 9, 10, 11])
+        assert bool((out.weights[gap] == 0).all()) and bool((gs[gap] == 0).all()) and bool((grgb[gap] == 0).all())
+        x = b.sigmas.clone().requires_grad_()
+        y = nk.inclusive_prod(x, info)
+        (gx,) = torch.autograd.grad(y.sum(), x)
+        assert bool((y[gap] == 0).all()) and bool((gx[gap] == 0).all())
+        w = b.sigmas.clone().requires_grad_()
+        (gw,) = torch.autograd.grad(nk.accumulate_along_rays(w, packed_info=info).sum(), w)
+        assert bool((gw[gap] == 0).all())
