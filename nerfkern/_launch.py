@@ -23,8 +23,11 @@ import nerfkern.kernels  # noqa: F401  (initialises Warp quietly)
 MIN_SAMPLES_PER_CHUNK = 131072
 
 _WP_SCALAR = {torch.float32: wp.float32, torch.float64: wp.float64}
+_WP_ELEMENT = {torch.float32: wp.float32, torch.float64: wp.float64, torch.int64: wp.int64, torch.int32: wp.int32}
 _pool: ThreadPoolExecutor | None = None
 _pool_lock = threading.Lock()
+_array_types: dict = {}
+_overloads: dict = {}
 
 
 def _get_pool() -> ThreadPoolExecutor:
@@ -40,14 +43,45 @@ def scalar(value: float, dtype: torch.dtype):
     return _WP_SCALAR[dtype](value)
 
 
-def arr(t: torch.Tensor, dtype=None):
-    """A Warp view of a contiguous tensor; never touches ``t.grad``.
+def arr(t: torch.Tensor) -> torch.Tensor:
+    """Mark a contiguous tensor as a kernel array argument (``launch`` converts it).
 
-    1-D tensors become ``wp.array``, 2-D ``wp.array2d`` (int64 tensors as ``wp.int64``).
+    1-D tensors become ``wp.array``, 2-D ``wp.array2d``; the element type follows the dtype.
+    The conversion never touches ``t.grad``.
     """
-    if dtype is None and t.dtype == torch.int64:
-        dtype = wp.int64
-    return wp.from_torch(t.detach(), dtype=dtype, requires_grad=False)
+    return t
+
+
+def _convert(args: list):
+    """Kernel argument values (ctypes views of tensors: ~2 us each instead of ~6 us for a
+    ``wp.array``) and the matching Warp types (to pick the overload without inference)."""
+    values, types = [0], [int]
+    for a in args:
+        if isinstance(a, torch.Tensor):
+            element = _WP_ELEMENT[a.dtype]
+            key = (element, a.dim())
+            t = _array_types.get(key)
+            if t is None:
+                t = _array_types[key] = wp.array(dtype=element, ndim=a.dim())
+            values.append(wp.from_torch(a, dtype=element, requires_grad=False, return_ctype=True))
+            types.append(t)
+        elif isinstance(a, (bool, int)):
+            values.append(int(a))
+            types.append(int)
+        elif type(a) in (wp.float32, wp.float64):
+            values.append(a)
+            types.append(type(a))
+        else:
+            raise TypeError(f"kernel arguments are tensors, ints or scalar(); got {type(a).__name__}")
+    return values, types
+
+
+def _overload(kernel, types: list):
+    key = (kernel, tuple(id(t) if not isinstance(t, type) else t for t in types))
+    k = _overloads.get(key)
+    if k is None:
+        k = _overloads[key] = kernel.get_overload(types) if kernel.is_generic else kernel
+    return k
 
 
 def per_sample_like(t: torch.Tensor, covers_all: bool) -> torch.Tensor:
@@ -64,26 +98,29 @@ def empty_layout(device: torch.device) -> torch.Tensor:
 def launch(kernel, n_rays: int, args: list, device: torch.device, n_samples: int = 0) -> None:
     """Launch a per-ray kernel whose first parameter is ``ray_offset``.
 
-    ``args`` are the remaining kernel arguments (Warp arrays or scalars), in order.
-    ``n_samples`` is the work size used to decide whether to split a CPU launch.
+    ``args`` are the remaining kernel arguments in order: tensors (``arr``), ints, and float
+    scalars made with :func:`scalar`. ``n_samples`` is the work size used to decide whether
+    to split a CPU launch.
     """
     if n_rays <= 0:
         return
+    values, types = _convert(args)
+    k_overload = _overload(kernel, types)
     if device.type == "cuda":
         wp_device = wp.device_from_torch(device)
         stream = wp.stream_from_torch(torch.cuda.current_stream(device))
-        wp.launch(kernel, dim=n_rays, inputs=[0, *args], device=wp_device, stream=stream)
+        wp.launch(k_overload, dim=n_rays, inputs=values, device=wp_device, stream=stream)
         return
     if device.type != "cpu":
         raise ValueError(f"nerfkern runs on 'cpu' and 'cuda' tensors, got device {device}")
     n_chunks = min(torch.get_num_threads(), n_rays, max(1, n_samples // MIN_SAMPLES_PER_CHUNK))
     if n_chunks <= 1:
-        wp.launch(kernel, dim=n_rays, inputs=[0, *args], device="cpu")
+        wp.launch(k_overload, dim=n_rays, inputs=values, device="cpu")
         return
     bounds = [n_rays * k // n_chunks for k in range(n_chunks + 1)]
 
     def run(k: int) -> None:
-        wp.launch(kernel, dim=bounds[k + 1] - bounds[k], inputs=[bounds[k], *args], device="cpu")
+        wp.launch(k_overload, dim=bounds[k + 1] - bounds[k], inputs=[bounds[k], *values[1:]], device="cpu")
 
     futures = [_get_pool().submit(run, k) for k in range(1, n_chunks)]
     run(0)
