@@ -10,8 +10,17 @@ For one ray with samples sorted by midpoint ``m_i = (t_start_i + t_end_i) / 2``,
     dL/dw_k = 2 (m_k W_<k - M_<k) + 2 (M_>k - m_k W_>k) + 2/3 w_k delta_k
     dL/dm_k = 2 w_k (W_<k - W_>k),     dL/ddelta_k = 1/3 w_k^2
 
-The backward kernel runs a forward sweep (prefix part) and a reverse sweep (suffix part),
-each summed exactly, instead of ``total - prefix`` (which cancels).
+The forward kernel also returns the per-ray totals ``W``, ``M`` (O(n_rays) state), so the
+backward is one forward sweep with ``W_>k = W - W_<k - w_k``.
+
+Accuracy: the prefix form subtracts terms of size ~``m W`` (``m_i W_<i - M_<i``), so in the
+input precision its error is ~ulp(m) W: for float32 rays at t ~ 50 with a span of 6 that was
+1e-5 relative, ten times torch's own float32 twin (whose CPU cumsum accumulates in double).
+So every sum and product runs in float64 whatever the input type (the totals are kept in
+float64 too) and only the results are rounded to the input type: float32 results are then
+correctly rounded to within a few ulps. This costs nothing measurable on the CPU (scalar
+float64 runs at float32 speed) and little on a GPU (a few float64 operations per sample in a
+memory-bound kernel).
 """
 
 from typing import Any
@@ -31,25 +40,29 @@ def distortion_loss_fwd_kernel(
     t_ends: wp.array(dtype=Any),
     # outputs
     loss: wp.array(dtype=Any),
+    totals: wp.array2d(dtype=wp.float64),
 ):
+    """Loss per ray and the float64 totals ``(W, M)`` the backward needs. Sums run in float64
+    whatever the input type (see the module docstring)."""
     ray = wp.tid() + ray_offset
     start, end = ray_span(packed_info, stride, ray, weights.shape[0])
-    zero = weights.dtype(0.0)
-    half = weights.dtype(0.5)
+    zero = wp.float64(0.0)
     w_acc = zero  # W_<i
     m_acc = zero  # M_<i
     cross = zero  # sum_i w_i (m_i W_<i - M_<i)
     self_term = zero  # sum_i w_i^2 delta_i
     for i in range(start, end):
-        w = weights[i]
-        ts = t_starts[i]
-        te = t_ends[i]
-        m = (ts + te) * half
+        w = wp.float64(weights[i])
+        ts = wp.float64(t_starts[i])
+        te = wp.float64(t_ends[i])
+        m = (ts + te) * wp.float64(0.5)
         cross += w * (m * w_acc - m_acc)
         self_term += w * w * (te - ts)
         w_acc += w
         m_acc += w * m
-    loss[ray] = weights.dtype(2.0) * cross + self_term * weights.dtype(0.3333333333333333)
+    loss[ray] = weights.dtype(wp.float64(2.0) * cross + self_term * wp.float64(0.3333333333333333))
+    totals[ray, 0] = w_acc
+    totals[ray, 1] = m_acc
 
 
 @wp.kernel(enable_backward=False)
@@ -60,6 +73,7 @@ def distortion_loss_bwd_kernel(
     weights: wp.array(dtype=Any),
     t_starts: wp.array(dtype=Any),
     t_ends: wp.array(dtype=Any),
+    totals: wp.array2d(dtype=wp.float64),
     grad_loss: wp.array(dtype=Any),
     need_t_grad: int,
     # outputs
@@ -67,43 +81,37 @@ def distortion_loss_bwd_kernel(
     grad_t_starts: wp.array(dtype=Any),
     grad_t_ends: wp.array(dtype=Any),
 ):
-    """Forward sweep parks ``m_k W_<k - M_<k`` in ``grad_weights`` (and ``W_<k`` in
-    ``grad_t_starts``); the reverse sweep adds the suffix part and scales by ``dL/dloss``."""
+    """One forward sweep from the forward's totals ``W``, ``M`` (``W_>k = W - W_<k - w_k``)::
+
+        sum_j w_j |m_k - m_j| = 2 (m_k W_<k - M_<k) + M - m_k W
+        dL/dw_k = 2 (2 (m_k W_<k - M_<k) + M - m_k W) + 2/3 w_k delta_k
+        dL/dm_k = 2 w_k (2 W_<k + w_k - W),   dL/ddelta_k = w_k^2 / 3
+    """
     ray = wp.tid() + ray_offset
     start, end = ray_span(packed_info, stride, ray, weights.shape[0])
-    zero = weights.dtype(0.0)
-    half = weights.dtype(0.5)
-    two = weights.dtype(2.0)
-    third = weights.dtype(0.3333333333333333)
-    g = grad_loss[ray]
+    zero = wp.float64(0.0)
+    half = wp.float64(0.5)
+    two = wp.float64(2.0)
+    third = wp.float64(0.3333333333333333)
+    g = wp.float64(grad_loss[ray])
+    w_tot = totals[ray, 0]
+    m_tot = totals[ray, 1]
     w_acc = zero
     m_acc = zero
     for i in range(start, end):
-        w = weights[i]
-        m = (t_starts[i] + t_ends[i]) * half
-        grad_weights[i] = m * w_acc - m_acc
-        if need_t_grad != 0:
-            grad_t_starts[i] = w_acc
-        w_acc += w
-        m_acc += w * m
-    w_acc = zero  # now W_>i
-    m_acc = zero  # now M_>i
-    i = end - 1
-    while i >= start:
-        w = weights[i]
-        ts = t_starts[i]
-        te = t_ends[i]
+        w = wp.float64(weights[i])
+        ts = wp.float64(t_starts[i])
+        te = wp.float64(t_ends[i])
         m = (ts + te) * half
-        delta = te - ts
-        grad_weights[i] = g * (two * (grad_weights[i] + m_acc - m * w_acc) + two * third * w * delta)
+        prefix = m * w_acc - m_acc
+        grad_weights[i] = weights.dtype(g * (two * (two * prefix + m_tot - m * w_tot) + two * third * w * (te - ts)))
         if need_t_grad != 0:
-            g_mid = g * two * w * (grad_t_starts[i] - w_acc)
+            g_mid = g * two * w * (two * w_acc + w - w_tot)
             g_delta = g * third * w * w
-            grad_t_starts[i] = half * g_mid - g_delta
-            grad_t_ends[i] = half * g_mid + g_delta
+            grad_t_starts[i] = weights.dtype(half * g_mid - g_delta)
+            grad_t_ends[i] = weights.dtype(half * g_mid + g_delta)
         w_acc += w
         m_acc += w * m
-        i -= 1
 
 
 for _T in FLOAT_TYPES:

@@ -10,9 +10,12 @@
   together, so a ray costs O(S + n) instead of a binary search per sample.
 * ``merge_sorted_fwd_kernel``: one thread per ray, a branch-free two-pointer merge (ties take
   ``a`` first, as a stable sort of ``cat([a, b])`` does).
+* ``sorted_check_kernel``: the one-pass "sorted along each ray" value check.
 
 Every loop bound comes from the array shapes or a clamped span, so no input values (unsorted,
-NaN, malformed ``packed_info``) can make these kernels read or write out of bounds.
+NaN, malformed ``packed_info``) can make these kernels read or write out of bounds. Indices
+are never negative (Warp wraps a negative index around, so ``min(i + 1, n - 1)`` is used only
+where ``n > 0``).
 """
 
 from typing import Any
@@ -147,9 +150,10 @@ def merge_sorted_fwd_kernel(
 ):
     """Two-pointer merge of row ``ray``: ``merged[index_a[i]] = a[i]``, ``merged[index_b[j]] = b[j]``.
 
-    Branch free: each step writes the taken value and the current slot into *both* index
-    arrays at the current positions; the entry of the side not taken is overwritten when that
-    element is taken later, so only the final (correct) slot survives.
+    Branch free: the next candidate of each side is loaded before the comparison resolves,
+    and each step writes the current slot into *both* index arrays at the current positions;
+    the entry of the side not taken is overwritten when that element is taken later, so only
+    the final (correct) slot survives.
     """
     ray = wp.tid() + ray_offset
     na = a.shape[1]
@@ -157,16 +161,22 @@ def merge_sorted_fwd_kernel(
     i = int(0)
     j = int(0)
     k = int(0)
-    while i < na and j < nb:
-        av = a[ray, i]
-        bv = b[ray, j]
-        take_b = bv < av
-        merged[ray, k] = wp.where(take_b, bv, av)
-        index_a[ray, i] = wp.int64(k)
-        index_b[ray, j] = wp.int64(k)
-        i = wp.where(take_b, i, i + 1)
-        j = wp.where(take_b, j + 1, j)
-        k += 1
+    if na > 0 and nb > 0:
+        av = a[ray, 0]
+        bv = b[ray, 0]
+        while i < na and j < nb:
+            take_b = bv < av
+            next_a = a[ray, wp.min(i + 1, na - 1)]
+            next_b = b[ray, wp.min(j + 1, nb - 1)]
+            v = wp.where(take_b, bv, av)
+            merged[ray, k] = v
+            index_a[ray, i] = wp.int64(k)
+            index_b[ray, j] = wp.int64(k)
+            i = wp.where(take_b, i, i + 1)
+            j = wp.where(take_b, j + 1, j)
+            av = wp.where(take_b, av, next_a)
+            bv = wp.where(take_b, next_b, bv)
+            k += 1
     while i < na:
         merged[ray, k] = a[ray, i]
         index_a[ray, i] = wp.int64(k)
@@ -179,9 +189,42 @@ def merge_sorted_fwd_kernel(
         k += 1
 
 
+@wp.kernel(enable_backward=False)
+def sorted_check_kernel(
+    ray_offset: int,
+    packed_info: wp.array2d(dtype=wp.int64),
+    stride: int,
+    x: wp.array(dtype=Any),
+    y: wp.array(dtype=Any),
+    has_y: int,
+    # outputs
+    bad: wp.array(dtype=wp.int32),
+):
+    """``bad[ray] = 1`` unless ``x`` (``x + y`` with ``has_y``) is non-decreasing and NaN-free
+    along the ray: the one-pass value check behind ``_validate.check_sorted``."""
+    ray = wp.tid() + ray_offset
+    start, end = ray_span(packed_info, stride, ray, x.shape[0])
+    flag = int(0)
+    if end > start:
+        prev = x[start]
+        if has_y != 0:
+            prev = prev + y[start]
+        if not (prev == prev):
+            flag = 1
+        for i in range(start + 1, end):
+            cur = x[i]
+            if has_y != 0:
+                cur = cur + y[i]
+            if not (cur >= prev):
+                flag = 1
+            prev = cur
+    bad[ray] = flag
+
+
 for _T in FLOAT_TYPES:
     _a = wp.array(dtype=_T)
     _a2 = wp.array2d(dtype=_T)
     wp.overload(searchsorted_kernel, {"sorted_sequence": _a, "values": _a})
     wp.overload(sample_pdf_kernel, {"bins": _a2, "weights": _a2, "u": _a2, "padding": _T, "samples": _a2})
     wp.overload(merge_sorted_fwd_kernel, {"a": _a2, "b": _a2, "merged": _a2})
+    wp.overload(sorted_check_kernel, {"x": _a, "y": _a})

@@ -9,7 +9,9 @@ identical for every thread count.
 
 from __future__ import annotations
 
+import ctypes
 import os
+import sys
 import threading
 from concurrent.futures import ThreadPoolExecutor
 
@@ -87,7 +89,7 @@ def _overload(kernel, types: list):
 def per_sample_like(t: torch.Tensor, covers_all: bool) -> torch.Tensor:
     """A per-sample output buffer: uninitialised when every sample belongs to a ray (the
     kernel writes it all), zero-filled when the layout may have gaps no ray writes."""
-    return torch.empty_like(t) if covers_all else torch.zeros_like(t)
+    return empty_output(t.shape, t.dtype, t.device) if covers_all else torch.zeros_like(t)
 
 
 def empty_layout(device: torch.device) -> torch.Tensor:
@@ -126,3 +128,48 @@ def launch(kernel, n_rays: int, args: list, device: torch.device, n_samples: int
     run(0)
     for f in futures:
         f.result()
+
+
+#: CPU outputs at least this large get transparent huge pages (see :func:`empty_output`).
+HUGE_PAGE_MIN_BYTES = 32 << 20
+_HUGE = 1 << 21
+_madvise = None
+
+
+def _get_madvise():
+    global _madvise
+    if _madvise is None:
+        _madvise = False
+        if sys.platform.startswith("linux") and os.environ.get("NERFKERN_HUGEPAGES", "1") != "0":
+            try:
+                libc = ctypes.CDLL(None, use_errno=True)
+                fn = libc.madvise
+                fn.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+                fn.restype = ctypes.c_int
+                _madvise = fn
+            except (OSError, AttributeError):  # pragma: no cover - platform dependent
+                _madvise = False
+    return _madvise
+
+
+def empty_output(shape, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """``torch.empty`` for a kernel output; large CPU buffers are advised to use huge pages.
+
+    A fresh multi-MiB tensor is page-faulted 4 KiB at a time on its first write (measured
+    ~5 GB/s here); ``madvise(MADV_HUGEPAGE)`` on the 2 MiB-aligned interior of the buffer,
+    before anything touches it, cut that by 2-3x (100 MiB first write: 40 -> 22 ms and
+    27 -> 9 ms in two runs; merge_sorted at 65536 x 192: 70 -> 45 ms). Only a
+    hint on this tensor's own pages: a no-op where transparent huge pages are off, on other
+    platforms, or with ``NERFKERN_HUGEPAGES=0``.
+    """
+    t = torch.empty(shape, dtype=dtype, device=device)
+    nbytes = t.numel() * t.element_size()
+    if device.type == "cpu" and nbytes >= HUGE_PAGE_MIN_BYTES:
+        madvise = _get_madvise()
+        if madvise:
+            p = t.data_ptr()
+            start = (p + _HUGE - 1) & ~(_HUGE - 1)
+            end = (p + nbytes) & ~(_HUGE - 1)
+            if end > start:
+                madvise(start, end - start, 14)  # MADV_HUGEPAGE; failure is harmless
+    return t

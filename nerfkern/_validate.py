@@ -232,22 +232,31 @@ def check_int(name: str, value, *, low: Optional[int] = None) -> int:
     return value
 
 
-def check_sorted(name: str, x: torch.Tensor, packed_info: Optional[torch.Tensor] = None) -> None:
-    """Value check: ``x`` is sorted (non-decreasing, NaN-free) along each ray.
+def check_sorted(name: str, x: torch.Tensor, packed_info: Optional[torch.Tensor] = None,
+                 plus: Optional[torch.Tensor] = None) -> None:
+    """Value check: ``x`` (or ``x + plus``) is non-decreasing and NaN-free along each ray.
 
     Batched ``x [..., n]`` along the last dim, or packed ``x [n_samples]`` within each
-    ``packed_info`` segment (already validated). Costs a reduction and, on CUDA, a sync.
+    ``packed_info`` segment (already validated). One Warp pass over the data writes a flag per
+    ray (a fraction of the cost of torch comparisons over shifted views), then one small
+    reduction (on CUDA, a device sync).
     """
     if not value_checks_enabled() or x.numel() == 0:
         return
-    message = f"{name} must be sorted (non-decreasing, no NaN) along each ray"
+    from nerfkern._launch import arr, launch
+    from nerfkern.kernels import sampling as K
+
     if packed_info is None:
-        check_values(~torch.isnan(x), message)
-        check_values(x[..., 1:] >= x[..., :-1], message)
-        return
-    check_values(~torch.isnan(x), message)
-    ok = x[1:] >= x[:-1]
-    first = torch.zeros(x.shape[0], dtype=torch.bool, device=x.device)
-    starts = packed_info[:, 0][packed_info[:, 1] > 0]
-    first[starts.clamp(0, x.shape[0] - 1)] = True
-    check_values(ok | first[1:], message)
+        stride = x.shape[-1]
+        n_rays = x.numel() // stride
+        packed_info = torch.empty((0, 2), dtype=torch.int64, device=x.device)
+    else:
+        stride, n_rays = 0, packed_info.shape[0]
+    flat = x.detach().contiguous().reshape(-1)
+    other = flat if plus is None else plus.detach().contiguous().reshape(-1)
+    bad = torch.empty((n_rays,), dtype=torch.int32, device=x.device)
+    launch(K.sorted_check_kernel, n_rays, [arr(packed_info), stride, arr(flat), arr(other), int(plus is not None),
+                                           arr(bad)], x.device, flat.shape[0])
+    if n_rays > 0 and bool(bad.any()):
+        ray = int(bad.nonzero()[0, 0])
+        raise ValueError(f"{name} must be sorted (non-decreasing, no NaN) along each ray; ray {ray} is not")

@@ -12,7 +12,7 @@ import torch
 from torch import Tensor
 
 from nerfkern import _validate as V
-from nerfkern._launch import arr, launch
+from nerfkern._launch import arr, launch, per_sample_like
 from nerfkern.kernels import losses as K
 
 __all__ = ["distortion_loss"]
@@ -23,55 +23,60 @@ def _n_rays(x: Tensor, packed_info: Tensor, stride: int) -> int:
 
 
 @torch.library.custom_op("nerfkern::distortion_loss_fwd", mutates_args=())
-def _distortion_fwd(weights: Tensor, t_starts: Tensor, t_ends: Tensor, packed_info: Tensor, stride: int) -> Tensor:
+def _distortion_fwd(weights: Tensor, t_starts: Tensor, t_ends: Tensor, packed_info: Tensor, stride: int,
+                    covers_all: bool) -> Tuple[Tensor, Tensor]:
     n_rays = _n_rays(weights, packed_info, stride)
     loss = weights.new_empty((n_rays,))
+    totals = weights.new_empty((n_rays, 2), dtype=torch.float64)
     launch(K.distortion_loss_fwd_kernel, n_rays,
-           [arr(packed_info), stride, arr(weights), arr(t_starts), arr(t_ends), arr(loss)],
+           [arr(packed_info), stride, arr(weights), arr(t_starts), arr(t_ends), arr(loss), arr(totals)],
            weights.device, weights.shape[0])
-    return loss
+    return loss, totals
 
 
 @_distortion_fwd.register_fake
-def _(weights, t_starts, t_ends, packed_info, stride):
-    return weights.new_empty((_n_rays(weights, packed_info, stride),))
+def _(weights, t_starts, t_ends, packed_info, stride, covers_all):
+    n_rays = _n_rays(weights, packed_info, stride)
+    return weights.new_empty((n_rays,)), weights.new_empty((n_rays, 2), dtype=torch.float64)
 
 
 @torch.library.custom_op("nerfkern::distortion_loss_bwd", mutates_args=())
 def _distortion_bwd(weights: Tensor, t_starts: Tensor, t_ends: Tensor, packed_info: Tensor, stride: int,
-                    grad_loss: Tensor, need_t_grad: bool) -> Tuple[Tensor, Tensor, Tensor]:
+                    covers_all: bool, totals: Tensor, grad_loss: Tensor,
+                    need_t_grad: bool) -> Tuple[Tensor, Tensor, Tensor]:
     n_rays = _n_rays(weights, packed_info, stride)
-    # samples outside every ray (possible in a packed buffer) get zero gradient
-    alloc = torch.empty if stride > 0 else torch.zeros
-    grad_w = alloc(weights.shape, dtype=weights.dtype, device=weights.device)
-    n_t = weights.shape[0] if need_t_grad else 0
-    grad_ts = alloc((n_t,), dtype=weights.dtype, device=weights.device)
-    grad_te = alloc((n_t,), dtype=weights.dtype, device=weights.device)
+    # samples outside every ray (gaps in a packed buffer) get zero gradient
+    grad_w = per_sample_like(weights, covers_all)
+    t_like = weights if need_t_grad else weights.new_empty((0,))
+    grad_ts = per_sample_like(t_like, covers_all)
+    grad_te = per_sample_like(t_like, covers_all)
     launch(K.distortion_loss_bwd_kernel, n_rays,
-           [arr(packed_info), stride, arr(weights), arr(t_starts), arr(t_ends), arr(grad_loss), int(need_t_grad),
-            arr(grad_w), arr(grad_ts), arr(grad_te)],
+           [arr(packed_info), stride, arr(weights), arr(t_starts), arr(t_ends), arr(totals), arr(grad_loss),
+            int(need_t_grad), arr(grad_w), arr(grad_ts), arr(grad_te)],
            weights.device, weights.shape[0])
     return grad_w, grad_ts, grad_te
 
 
 @_distortion_bwd.register_fake
-def _(weights, t_starts, t_ends, packed_info, stride, grad_loss, need_t_grad):
+def _(weights, t_starts, t_ends, packed_info, stride, covers_all, totals, grad_loss, need_t_grad):
     n_t = weights.shape[0] if need_t_grad else 0
     return torch.empty_like(weights), weights.new_empty((n_t,)), weights.new_empty((n_t,))
 
 
 def _setup(ctx, inputs, output):
-    weights, t_starts, t_ends, packed_info, stride = inputs
-    ctx.stride = stride
-    ctx.save_for_backward(weights, t_starts, t_ends, packed_info)
+    weights, t_starts, t_ends, packed_info, stride, covers_all = inputs
+    ctx.stride, ctx.covers_all = stride, covers_all
+    ctx.save_for_backward(weights, t_starts, t_ends, packed_info, output[1])
 
 
-def _backward(ctx, grad_loss):
-    weights, t_starts, t_ends, packed_info = ctx.saved_tensors
+def _backward(ctx, grad_loss, _grad_totals):
+    weights, t_starts, t_ends, packed_info, totals = ctx.saved_tensors
     need_t = bool(ctx.needs_input_grad[1] or ctx.needs_input_grad[2])
-    g_w, g_ts, g_te = _distortion_bwd(weights, t_starts, t_ends, packed_info, ctx.stride, grad_loss.contiguous(),
-                                      need_t)
-    return g_w, (g_ts if need_t else None), (g_te if need_t else None), None, None
+    if grad_loss is None:
+        grad_loss = weights.new_zeros((totals.shape[0],))
+    g_w, g_ts, g_te = _distortion_bwd(weights, t_starts, t_ends, packed_info, ctx.stride, ctx.covers_all, totals,
+                                      grad_loss.contiguous(), need_t)
+    return g_w, (g_ts if need_t else None), (g_te if need_t else None), None, None, None
 
 
 _distortion_fwd.register_autograd(_backward, setup_context=_setup)
@@ -87,8 +92,13 @@ def distortion_loss(weights: Tensor, t_starts: Tensor, t_ends: Tensor, packed_in
 
     computed, for samples sorted along the ray, as ``2 sum_i w_i (m_i W_<i - M_<i) + 1/3 sum_i
     w_i^2 delta_i`` with the exclusive prefix sums ``W_<i = sum_{j<i} w_j`` and
-    ``M_<i = sum_{j<i} w_j m_j``; the backward is one forward and one reverse sweep (no
-    ``total - prefix`` cancellation).
+    ``M_<i = sum_{j<i} w_j m_j``. The forward kernel also keeps the per-ray totals ``W``,
+    ``M`` (O(n_rays) state), so the backward is a single sweep per ray. The form subtracts
+    terms of size ~``m W``, so the kernels sum in float64 for float32 inputs too (results are
+    rounded once, to within a few float32 ulps, even far from the origin).
+
+    Value checks (``t_ends >= t_starts``; midpoints sorted along each ray, no NaN: one Warp
+    pass) run before the kernel, as everywhere in nerfkern.
 
     Differentiable in ``weights`` and in ``t_starts``/``t_ends`` (``dL/dm_k = 2 w_k (W_<k -
     W_>k)``, ``dL/ddelta_k = w_k^2 / 3``; where two midpoints are equal ``|m_i - m_j|`` has a
@@ -116,10 +126,10 @@ def distortion_loss(weights: Tensor, t_starts: Tensor, t_ends: Tensor, packed_in
     V.check_floats(weights=weights, t_starts=t_starts, t_ends=t_ends)
     V.check_same_shape("weights", weights, t_starts=t_starts, t_ends=t_ends)
     layout = V.resolve_layout("weights", weights, packed_info, ray_indices, n_rays)
-    V.check_values(t_ends >= t_starts, "t_ends must be >= t_starts for every sample")
     if V.value_checks_enabled():
-        V.check_sorted("the midpoints (t_starts + t_ends) / 2", (t_starts + t_ends) * 0.5,
-                       None if layout.batched else layout.packed_info)
-    loss = _distortion_fwd(weights.contiguous().reshape(-1), t_starts.contiguous().reshape(-1),
-                           t_ends.contiguous().reshape(-1), layout.packed_info, layout.stride)
+        V.check_values(t_ends >= t_starts, "t_ends must be >= t_starts for every sample")
+        V.check_sorted("the midpoints (t_starts + t_ends) / 2", t_starts, None if layout.stride > 0 else layout.packed_info,
+                       plus=t_ends)
+    loss, _ = _distortion_fwd(weights.contiguous().reshape(-1), t_starts.contiguous().reshape(-1),
+                              t_ends.contiguous().reshape(-1), layout.packed_info, layout.stride, layout.covers_all)
     return loss.reshape(layout.batch_shape) if layout.batched else loss

@@ -5,6 +5,11 @@ kernels (one thread per ray).
 Layouts: batched tensors ``[..., n]`` hold one ray per row (leading dims are kept);
 ``searchsorted`` also takes packed ``[n]`` buffers described by ``packed_info`` int64
 ``[n_rays, 2]`` rows of (start, count), as in the rest of nerfkern.
+
+Value checks (on by default, see :func:`nerfkern.set_value_checks`): "sorted along each ray"
+is one Warp pass writing a flag per ray (:func:`nerfkern._validate.check_sorted`), run before
+the op's kernel. With checks off, unsorted or NaN input gives meaningless numbers but never
+an out-of-bounds access.
 """
 
 from __future__ import annotations
@@ -15,7 +20,7 @@ import torch
 from torch import Tensor
 
 from nerfkern import _validate as V
-from nerfkern._launch import arr, launch, scalar
+from nerfkern._launch import arr, empty_output, launch, per_sample_like, scalar
 from nerfkern._strata import draw_u
 from nerfkern.kernels import sampling as K
 
@@ -31,9 +36,9 @@ def _shape(t: Tensor) -> list:
 
 @torch.library.custom_op("nerfkern::searchsorted", mutates_args=())
 def _searchsorted(sorted_sequence: Tensor, packed_info: Tensor, stride: int, values: Tensor,
-                  values_packed_info: Tensor, values_stride: int, n_rays: int, right: bool) -> Tensor:
-    # values outside every packed segment get 0; batched values are all written
-    out = (torch.empty if values_stride > 0 else torch.zeros)(values.shape, dtype=torch.int64, device=values.device)
+                  values_packed_info: Tensor, values_stride: int, covers_all: bool, n_rays: int, right: bool) -> Tensor:
+    # values outside every packed segment (possible only when not covers_all) get 0
+    out = per_sample_like(values.new_empty(values.shape, dtype=torch.int64), covers_all)
     launch(K.searchsorted_kernel, n_rays,
            [arr(packed_info), stride, arr(sorted_sequence), arr(values_packed_info), values_stride, arr(values),
             int(right), arr(out)], values.device, values.shape[0] * 8)
@@ -41,7 +46,7 @@ def _searchsorted(sorted_sequence: Tensor, packed_info: Tensor, stride: int, val
 
 
 @_searchsorted.register_fake
-def _(sorted_sequence, packed_info, stride, values, values_packed_info, values_stride, n_rays, right):
+def _(sorted_sequence, packed_info, stride, values, values_packed_info, values_stride, covers_all, n_rays, right):
     return values.new_empty(values.shape, dtype=torch.int64)
 
 
@@ -111,13 +116,13 @@ def searchsorted(sorted_sequence: Tensor, values: Tensor, side: str = "left", pa
             if values.dim() < 1 or tuple(values.shape[:-1]) != lead:
                 raise ValueError(f"values must have shape {list(lead) + ['K']} (one row per ray of sorted_sequence), "
                                  f"got {_shape(values)}")
-            rows = values.reshape(seq.n_rays, values.shape[-1]) if values.dim() > 0 else values
+            rows = values.reshape(seq.n_rays, values.shape[-1])
         val = V.resolve_layout("values", rows, batched_dims=2)
         flat_values = rows.contiguous().reshape(-1)
-    V.check_sorted("sorted_sequence", sorted_sequence, seq.packed_info if not seq.batched else None)
+    V.check_sorted("sorted_sequence", sorted_sequence, None if seq.batched else seq.packed_info)
     flat_seq = sorted_sequence.detach().contiguous().reshape(-1)
     out = _searchsorted(flat_seq, seq.packed_info, seq.stride, flat_values.detach().reshape(-1), val.packed_info,
-                        val.stride, seq.n_rays, side == "right")
+                        val.stride, val.covers_all, seq.n_rays, side == "right")
     return out.reshape(values.shape)
 
 
@@ -127,7 +132,7 @@ def searchsorted(sorted_sequence: Tensor, values: Tensor, side: str = "left", pa
 @torch.library.custom_op("nerfkern::sample_pdf", mutates_args=())
 def _sample_pdf(bins: Tensor, weights: Tensor, u: Tensor, padding: float) -> Tensor:
     n_rays = weights.shape[0]
-    out = bins.new_empty((n_rays, u.shape[1]))
+    out = empty_output((n_rays, u.shape[1]), bins.dtype, bins.device)
     launch(K.sample_pdf_kernel, n_rays, [arr(bins), arr(weights), arr(u), scalar(padding, bins.dtype), arr(out)],
            bins.device, n_rays * (weights.shape[1] + u.shape[1]))
     return out
@@ -204,10 +209,12 @@ def sample_pdf(bins: Tensor, weights: Tensor, n_samples: int, *, stratified: boo
         if u.dim() > 1 and tuple(u.shape[:-1]) != batch:
             raise ValueError(f"u must have shape {list(batch) + [n_samples]} or [{n_samples}], got {_shape(u)}")
     V.check_sorted("bins", bins)
-    V.check_values(weights >= 0, "weights must be >= 0 (and not NaN)")
+    if V.value_checks_enabled():
+        V.check_values(weights >= 0, "weights must be >= 0 (and not NaN)")
     if u is not None:
         V.check_sorted("u", u)
-        V.check_values((u >= 0) & (u <= 1), "u must lie in [0, 1]")
+        if V.value_checks_enabled():
+            V.check_values((u >= 0) & (u <= 1), "u must lie in [0, 1]")
     else:
         u = draw_u(batch, n_samples, stratified, generator, dtype, device)
     u_rows = u.detach().contiguous().reshape(-1, n_samples)
@@ -232,11 +239,11 @@ def sample_pdf_inverse_cdf(t_coarse: Tensor, weights: Tensor, num_fine_samples: 
     around them and are dropped). Then :func:`sample_pdf` with ``padding`` (the article's
     ``1e-5``) added to every weight.
 
-    Differences from the original code, both deliberate: ``u`` is stratified (one jitter per
-    stratum, sorted) instead of i.i.d. uniform, and ``stratified=False`` uses the centred strata
-    ``(k + 0.5) / n`` instead of ``linspace(0, 1, n)``; and no ``denom < 1e-5 -> 1`` fudge
-    (bins of tiny probability are inverted exactly). Given the same ``u`` it equals the
-    original otherwise (see the tests).
+    Deliberate differences from the original code: ``u`` is stratified (one jitter per
+    stratum, sorted) instead of i.i.d. uniform; ``stratified=False`` uses the centred strata
+    ``(k + 0.5) / n`` instead of ``linspace(0, 1, n)``; and there is no ``denom < 1e-5 -> 1``
+    fudge (bins of tiny probability are inverted exactly). Given the same ``u`` (and bins of
+    probability above 1e-5) it equals the original to rounding (see the tests).
 
     Args:
         t_coarse: float32/float64 ``[..., Nc]``, sorted along the last dim, ``Nc >= 3``.
@@ -269,11 +276,11 @@ def sample_pdf_inverse_cdf(t_coarse: Tensor, weights: Tensor, num_fine_samples: 
 @torch.library.custom_op("nerfkern::merge_sorted_fwd", mutates_args=())
 def _merge_sorted_fwd(a: Tensor, b: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
     n_rays = a.shape[0]
-    merged = a.new_empty((n_rays, a.shape[1] + b.shape[1]))
-    index_a = torch.empty(a.shape, dtype=torch.int64, device=a.device)
-    index_b = torch.empty(b.shape, dtype=torch.int64, device=b.device)
-    launch(K.merge_sorted_fwd_kernel, n_rays, [arr(a), arr(b), arr(merged), arr(index_a), arr(index_b)], a.device,
-           merged.numel())
+    merged = empty_output((n_rays, a.shape[1] + b.shape[1]), a.dtype, a.device)
+    index_a = empty_output(a.shape, torch.int64, a.device)
+    index_b = empty_output(b.shape, torch.int64, a.device)
+    launch(K.merge_sorted_fwd_kernel, n_rays, [arr(a), arr(b), arr(merged), arr(index_a), arr(index_b)],
+           a.device, merged.numel())
     return merged, index_a, index_b
 
 
@@ -306,6 +313,10 @@ def merge_sorted(a: Tensor, b: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
     to place values attached to the coarse samples, e.g. their network outputs, among the
     merged samples without re-evaluating them).
 
+    The sortedness value check is one Warp pass per input before the merge. With value
+    checks off, unsorted input still gives a permutation (``index_a``/``index_b`` place every
+    element exactly once).
+
     Args:
         a: float32/float64 ``[..., Na]``, sorted (non-decreasing, NaN-free) along the last dim.
         b: ``[..., Nb]``, sorted, same leading dims, dtype and device.
@@ -325,12 +336,12 @@ def merge_sorted(a: Tensor, b: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
         raise ValueError(f"a and b must be [..., Na] and [..., Nb], got shapes {_shape(a)} and {_shape(b)}")
     if a.shape[:-1] != b.shape[:-1]:
         raise ValueError(f"b must have the leading dims of a {_shape(a)[:-1]}, got shape {_shape(b)}")
-    V.check_sorted("a", a)
-    V.check_sorted("b", b)
     batch = tuple(a.shape[:-1])
     na, nb = a.shape[-1], b.shape[-1]
     n_rays = 1
     for s in batch:
         n_rays *= s
+    V.check_sorted("a", a)
+    V.check_sorted("b", b)
     merged, index_a, index_b = _merge_sorted_fwd(a.contiguous().reshape(n_rays, na), b.contiguous().reshape(n_rays, nb))
     return merged.reshape(*batch, na + nb), index_a.reshape(*batch, na), index_b.reshape(*batch, nb)
