@@ -10,18 +10,25 @@ frequency blocks, as the NeRF article's listing concatenates them::
     out[inc*D + 2kD + d]     = sin(2^k pi x_d)
     out[inc*D + (2k+1)D + d] = cos(2^k pi x_d)
 
-Numerics. ``y = 2^k x`` is exact (a power-of-two scale), and so is the reduction
-``f = y - round(2y) / 2`` into ``[-1/4, 1/4]`` (see :func:`sin_cos_pi`), so
-``sin(2^k pi x)`` is evaluated without the argument error of ``fl(2^k pi x)``, one ulp of
-``2^k pi |x|`` (1e-4 at ``k = 9``, ``x ~ 1`` in float32).
-Between such exactly reduced anchors (every ``ANCHOR_EVERY`` frequencies) the next octave
-comes from the double-angle recurrence ``sin 2a = 2 sin a cos a``,
-``cos 2a = (cos a - sin a)(cos a + sin a)``: two transcendentals per anchor instead of two
-per frequency. Each doubling at most doubles the error carried in, so at most
-``ANCHOR_EVERY - 1`` doublings separate any output from an exactly reduced anchor.
+Numerics: every kernel computes in float64 and rounds once at the end, whatever the
+array type. ``y = 2^k x`` is exact (a power-of-two scale), and so is the reduction
+``f = y - round(2y) / 2`` into ``[-1/4, 1/4]`` (see :func:`sin_cos_pi`), so there is no
+argument error ``fl(2^k pi x)`` (one ulp of ``2^k pi |x|``: 1e-4 at ``k = 9``, ``x ~ 1`` in
+float32). Between exactly reduced anchors, taken every ``anchor_every`` frequencies, the
+next octave comes from the double-angle recurrence ``sin 2a = 2 sin a cos a``,
+``cos 2a = (cos a - sin a)(cos a + sin a)``; each doubling at most doubles the error
+carried in (float64: ~5e-16 per anchor), so ``m`` doublings cost ``2^m`` times that. The
+wrapper passes ``anchor_every = 16`` for float32 (error <= 2e-11 before the final
+rounding: float32 results are correctly rounded or one ulp off) and 3 for float64
+(error <= 2e-15).
+
+Two kernel pairs on flat arrays: a generic one (any ``D``) and one for ``D == 3`` (points
+and directions, the NeRF case) that interleaves the three independent recurrences and
+stores the output row in order: measured 1.5-2x faster on the CPU.
 
 The backward recomputes the same values with the same code (bitwise identical to the
-forward) and sums ``dL/dx_d = g[x_d] + pi sum_k 2^k (g[sin_k,d] cos_k - g[cos_k,d] sin_k)``.
+forward) and sums, in float64,
+``dL/dx_d = g[x_d] + pi sum_k 2^k (g[sin_k,d] cos_k - g[cos_k,d] sin_k)``.
 """
 
 from typing import Any
@@ -30,44 +37,19 @@ import warp as wp
 
 from .common import FLOAT_TYPES
 
-#: Frequencies between two exactly reduced anchors (1 = evaluate every frequency directly).
-ANCHOR_EVERY = wp.constant(3)
-
-
-# ``sin_cos_pi(y) -> (sin(pi y), cos(pi y))``. Exact reduction: ``n = round(2y)``,
-# ``f = y - n/2`` in ``[-1/4, 1/4]`` (exact: ``f`` is a multiple of the ulp of ``y``), then
-# Taylor polynomials of ``sin(pi f)``, ``cos(pi f)`` (truncation below 1/20 ulp: through
-# f^9 / f^10 for float32, f^17 / f^18 for float64) and the quadrant ``q = n mod 4``
-# (computed exactly in floating point, so no integer overflow for huge ``y``). No libm call.
-
-
-@wp.func
-def sin_cos_pi(y: wp.float32):
-    n = wp.round(y * wp.float32(2.0))
-    f = y - n * wp.float32(0.5)
-    z = f * f
-    s = wp.float32(0.08214588661112819) * z + wp.float32(-0.5992645293207919)
-    s = s * z + wp.float32(2.550164039877345)
-    s = s * z + wp.float32(-5.167712780049969)
-    s = s * z + wp.float32(3.141592653589793)
-    s = s * f
-    c = wp.float32(-0.02580689139001405) * z + wp.float32(0.23533063035889312)
-    c = c * z + wp.float32(-1.3352627688545893)
-    c = c * z + wp.float32(4.058712126416768)
-    c = c * z + wp.float32(-4.934802200544679)
-    c = c * z + wp.float32(1.0)
-    q = n - wp.float32(4.0) * wp.floor(n * wp.float32(0.25))
-    if q == wp.float32(1.0):
-        return c, -s
-    if q == wp.float32(2.0):
-        return -s, -c
-    if q == wp.float32(3.0):
-        return -c, s
-    return s, c
+_PI = wp.constant(wp.float64(3.141592653589793))
 
 
 @wp.func
 def sin_cos_pi(y: wp.float64):
+    """``(sin(pi y), cos(pi y))`` to about one float64 ulp, for any finite ``y``.
+
+    Exact reduction ``n = round(2y)``, ``f = y - n/2`` in ``[-1/4, 1/4]`` (exact: ``f`` is a
+    multiple of the ulp of ``y``); Taylor polynomials of ``sin(pi f)`` through ``f^17`` and
+    ``cos(pi f)`` through ``f^18`` (truncation below 1/20 ulp); the quadrant ``q = n mod 4``
+    computed exactly in floating point (no integer overflow for huge ``y``) and applied
+    with selects, not branches (a random quadrant mispredicts). No libm call.
+    """
     n = wp.round(y * wp.float64(2.0))
     f = y - n * wp.float64(0.5)
     z = f * f
@@ -90,89 +72,223 @@ def sin_cos_pi(y: wp.float64):
     c = c * z + wp.float64(-4.934802200544679)
     c = c * z + wp.float64(1.0)
     q = n - wp.float64(4.0) * wp.floor(n * wp.float64(0.25))
-    if q == wp.float64(1.0):
-        return c, -s
-    if q == wp.float64(2.0):
-        return -s, -c
-    if q == wp.float64(3.0):
-        return -c, s
-    return s, c
+    odd = wp.abs(q - wp.float64(2.0)) == wp.float64(1.0)  # q in {1, 3}
+    sq = wp.where(odd, c, s)
+    cq = wp.where(odd, s, c)
+    sq = wp.where(q >= wp.float64(2.0), -sq, sq)  # q in {2, 3}
+    cq = wp.where(wp.abs(q - wp.float64(1.5)) < wp.float64(1.0), -cq, cq)  # q in {1, 2}
+    return sq, cq
+
+
+@wp.func
+def double_angle(s: wp.float64, c: wp.float64):
+    """``(sin 2a, cos 2a)`` from ``(sin a, cos a)``."""
+    return wp.float64(2.0) * s * c, (c - s) * (c + s)
+
+
+# ------------------------------------------------------------------ generic D, flat arrays
 
 
 @wp.kernel(enable_backward=False)
 def positional_encoding_fwd_kernel(
     ray_offset: int,
-    x: wp.array2d(dtype=Any),
+    x: wp.array(dtype=Any),
+    dim: int,
     num_freqs: int,
     include_input: int,
+    anchor_every: int,
     # outputs
-    out: wp.array2d(dtype=Any),
+    out: wp.array(dtype=Any),
 ):
+    """Point ``p``: ``x[p*dim : (p+1)*dim]`` -> ``out[p*out_dim : (p+1)*out_dim]`` (row-major)."""
     p = wp.tid() + ray_offset
-    dim = x.shape[1]
-    two = x.dtype(2.0)
     base = 0
     if include_input != 0:
         base = dim
+    row = p * (base + 2 * num_freqs * dim)
     for d in range(dim):
-        v = x[p, d]
+        v = x[p * dim + d]
         if include_input != 0:
-            out[p, d] = v
-        scale = x.dtype(1.0)
-        s = x.dtype(0.0)
-        c = x.dtype(1.0)
+            out[row + d] = v
+        a = wp.float64(v)
+        s = wp.float64(0.0)
+        c = wp.float64(1.0)
+        left = int(0)
+        col = row + base + d
         for k in range(num_freqs):
-            if k % ANCHOR_EVERY == 0:
-                s, c = sin_cos_pi(v * scale)
+            if left == 0:
+                s, c = sin_cos_pi(a)
+                left = anchor_every
             else:
-                s_next = two * s * c
-                c = (c - s) * (c + s)
-                s = s_next
-            col = base + 2 * k * dim + d
-            out[p, col] = s
-            out[p, col + dim] = c
-            scale = scale * two
+                s, c = double_angle(s, c)
+            left -= 1
+            out[col] = x.dtype(s)
+            out[col + dim] = x.dtype(c)
+            col += 2 * dim
+            a = a * wp.float64(2.0)
 
 
 @wp.kernel(enable_backward=False)
 def positional_encoding_bwd_kernel(
     ray_offset: int,
-    x: wp.array2d(dtype=Any),
-    grad_out: wp.array2d(dtype=Any),
+    x: wp.array(dtype=Any),
+    grad_out: wp.array(dtype=Any),
+    dim: int,
     num_freqs: int,
     include_input: int,
+    anchor_every: int,
     # outputs
-    grad_x: wp.array2d(dtype=Any),
+    grad_x: wp.array(dtype=Any),
 ):
     p = wp.tid() + ray_offset
-    dim = x.shape[1]
-    two = x.dtype(2.0)
     base = 0
     if include_input != 0:
         base = dim
+    row = p * (base + 2 * num_freqs * dim)
     for d in range(dim):
-        v = x[p, d]
-        scale = x.dtype(1.0)
-        s = x.dtype(0.0)
-        c = x.dtype(1.0)
-        acc = x.dtype(0.0)
+        a = wp.float64(x[p * dim + d])
+        scale = wp.float64(1.0)
+        s = wp.float64(0.0)
+        c = wp.float64(1.0)
+        acc = wp.float64(0.0)
+        left = int(0)
+        col = row + base + d
         for k in range(num_freqs):
-            if k % ANCHOR_EVERY == 0:
-                s, c = sin_cos_pi(v * scale)
+            if left == 0:
+                s, c = sin_cos_pi(a)
+                left = anchor_every
             else:
-                s_next = two * s * c
-                c = (c - s) * (c + s)
-                s = s_next
-            col = base + 2 * k * dim + d
-            acc += scale * (grad_out[p, col] * c - grad_out[p, col + dim] * s)
-            scale = scale * two
-        g = acc * x.dtype(3.141592653589793)
+                s, c = double_angle(s, c)
+            left -= 1
+            acc += scale * (wp.float64(grad_out[col]) * c - wp.float64(grad_out[col + dim]) * s)
+            col += 2 * dim
+            a = a * wp.float64(2.0)
+            scale = scale * wp.float64(2.0)
+        g = acc * _PI
         if include_input != 0:
-            g += grad_out[p, d]
-        grad_x[p, d] = g
+            g += wp.float64(grad_out[row + d])
+        grad_x[p * dim + d] = x.dtype(g)
+
+
+# ------------------------------------------------------------------ D == 3, flat arrays
+
+
+@wp.kernel(enable_backward=False)
+def positional_encoding3_fwd_kernel(
+    ray_offset: int,
+    x: wp.array(dtype=Any),
+    num_freqs: int,
+    include_input: int,
+    anchor_every: int,
+    # outputs
+    out: wp.array(dtype=Any),
+):
+    """The generic kernel for ``dim = 3``, with the three recurrences interleaved."""
+    p = wp.tid() + ray_offset
+    v0 = x[3 * p]
+    v1 = x[3 * p + 1]
+    v2 = x[3 * p + 2]
+    row = 3 * p * (2 * num_freqs + include_input)
+    if include_input != 0:
+        out[row] = v0
+        out[row + 1] = v1
+        out[row + 2] = v2
+        row += 3
+    a0 = wp.float64(v0)
+    a1 = wp.float64(v1)
+    a2 = wp.float64(v2)
+    s0 = wp.float64(0.0)
+    c0 = wp.float64(1.0)
+    s1 = wp.float64(0.0)
+    c1 = wp.float64(1.0)
+    s2 = wp.float64(0.0)
+    c2 = wp.float64(1.0)
+    left = int(0)
+    for k in range(num_freqs):
+        if left == 0:
+            s0, c0 = sin_cos_pi(a0)
+            s1, c1 = sin_cos_pi(a1)
+            s2, c2 = sin_cos_pi(a2)
+            left = anchor_every
+        else:
+            s0, c0 = double_angle(s0, c0)
+            s1, c1 = double_angle(s1, c1)
+            s2, c2 = double_angle(s2, c2)
+        left -= 1
+        col = row + 6 * k
+        out[col] = x.dtype(s0)
+        out[col + 1] = x.dtype(s1)
+        out[col + 2] = x.dtype(s2)
+        out[col + 3] = x.dtype(c0)
+        out[col + 4] = x.dtype(c1)
+        out[col + 5] = x.dtype(c2)
+        a0 = a0 * wp.float64(2.0)
+        a1 = a1 * wp.float64(2.0)
+        a2 = a2 * wp.float64(2.0)
+
+
+@wp.kernel(enable_backward=False)
+def positional_encoding3_bwd_kernel(
+    ray_offset: int,
+    x: wp.array(dtype=Any),
+    grad_out: wp.array(dtype=Any),
+    num_freqs: int,
+    include_input: int,
+    anchor_every: int,
+    # outputs
+    grad_x: wp.array(dtype=Any),
+):
+    p = wp.tid() + ray_offset
+    row = 3 * p * (2 * num_freqs + include_input)
+    g0 = wp.float64(0.0)
+    g1 = wp.float64(0.0)
+    g2 = wp.float64(0.0)
+    if include_input != 0:
+        g0 = wp.float64(grad_out[row])
+        g1 = wp.float64(grad_out[row + 1])
+        g2 = wp.float64(grad_out[row + 2])
+        row += 3
+    a0 = wp.float64(x[3 * p])
+    a1 = wp.float64(x[3 * p + 1])
+    a2 = wp.float64(x[3 * p + 2])
+    s0 = wp.float64(0.0)
+    c0 = wp.float64(1.0)
+    s1 = wp.float64(0.0)
+    c1 = wp.float64(1.0)
+    s2 = wp.float64(0.0)
+    c2 = wp.float64(1.0)
+    acc0 = wp.float64(0.0)
+    acc1 = wp.float64(0.0)
+    acc2 = wp.float64(0.0)
+    scale = wp.float64(1.0)
+    left = int(0)
+    for k in range(num_freqs):
+        if left == 0:
+            s0, c0 = sin_cos_pi(a0)
+            s1, c1 = sin_cos_pi(a1)
+            s2, c2 = sin_cos_pi(a2)
+            left = anchor_every
+        else:
+            s0, c0 = double_angle(s0, c0)
+            s1, c1 = double_angle(s1, c1)
+            s2, c2 = double_angle(s2, c2)
+        left -= 1
+        col = row + 6 * k
+        acc0 += scale * (wp.float64(grad_out[col]) * c0 - wp.float64(grad_out[col + 3]) * s0)
+        acc1 += scale * (wp.float64(grad_out[col + 1]) * c1 - wp.float64(grad_out[col + 4]) * s1)
+        acc2 += scale * (wp.float64(grad_out[col + 2]) * c2 - wp.float64(grad_out[col + 5]) * s2)
+        a0 = a0 * wp.float64(2.0)
+        a1 = a1 * wp.float64(2.0)
+        a2 = a2 * wp.float64(2.0)
+        scale = scale * wp.float64(2.0)
+    grad_x[3 * p] = x.dtype(g0 + _PI * acc0)
+    grad_x[3 * p + 1] = x.dtype(g1 + _PI * acc1)
+    grad_x[3 * p + 2] = x.dtype(g2 + _PI * acc2)
 
 
 for _T in FLOAT_TYPES:
-    _a2 = wp.array2d(dtype=_T)
-    wp.overload(positional_encoding_fwd_kernel, {"x": _a2, "out": _a2})
-    wp.overload(positional_encoding_bwd_kernel, {"x": _a2, "grad_out": _a2, "grad_x": _a2})
+    _a = wp.array(dtype=_T)
+    wp.overload(positional_encoding_fwd_kernel, {"x": _a, "out": _a})
+    wp.overload(positional_encoding_bwd_kernel, {"x": _a, "grad_out": _a, "grad_x": _a})
+    wp.overload(positional_encoding3_fwd_kernel, {"x": _a, "out": _a})
+    wp.overload(positional_encoding3_bwd_kernel, {"x": _a, "grad_out": _a, "grad_x": _a})

@@ -12,7 +12,7 @@ import torch
 from torch import Tensor
 
 from nerfkern import _validate as V
-from nerfkern._launch import arr, launch
+from nerfkern._launch import arr, empty_output, launch
 from nerfkern.kernels import encoding as K
 
 __all__ = ["positional_encoding", "encoding_dim"]
@@ -29,12 +29,39 @@ def _work(n_points: int, dim: int, num_freqs: int) -> int:
     return n_points * dim * max(num_freqs, 1)
 
 
+# float32 is computed in float64 and rounded once: one exact anchor per 16 octaves keeps the
+# recurrence error below 2e-11; float64 re-anchors every 3 octaves (error <= 2e-15).
+_ANCHOR_EVERY = {torch.float32: 16, torch.float64: 3}
+
+
+def _launch_fwd(x: Tensor, out: Tensor, num_freqs: int, include_input: bool) -> None:
+    n, dim = x.shape
+    anchor = _ANCHOR_EVERY[x.dtype]
+    flat_x, flat_out = x.reshape(-1), out.reshape(-1)
+    if dim == 3:
+        args = [arr(flat_x), num_freqs, int(include_input), anchor, arr(flat_out)]
+        launch(K.positional_encoding3_fwd_kernel, n, args, x.device, _work(n, dim, num_freqs))
+    else:
+        args = [arr(flat_x), dim, num_freqs, int(include_input), anchor, arr(flat_out)]
+        launch(K.positional_encoding_fwd_kernel, n, args, x.device, _work(n, dim, num_freqs))
+
+
+def _launch_bwd(x: Tensor, grad_out: Tensor, grad_x: Tensor, num_freqs: int, include_input: bool) -> None:
+    n, dim = x.shape
+    anchor = _ANCHOR_EVERY[x.dtype]
+    flat = [arr(x.reshape(-1)), arr(grad_out.reshape(-1))]
+    if dim == 3:
+        args = [*flat, num_freqs, int(include_input), anchor, arr(grad_x.reshape(-1))]
+        launch(K.positional_encoding3_bwd_kernel, n, args, x.device, _work(n, dim, num_freqs))
+    else:
+        args = [*flat, dim, num_freqs, int(include_input), anchor, arr(grad_x.reshape(-1))]
+        launch(K.positional_encoding_bwd_kernel, n, args, x.device, _work(n, dim, num_freqs))
+
+
 @torch.library.custom_op("nerfkern::positional_encoding_fwd", mutates_args=())
 def _positional_encoding_fwd(x: Tensor, num_freqs: int, include_input: bool) -> Tensor:
-    n, dim = x.shape
-    out = x.new_empty((n, encoding_dim(dim, num_freqs, include_input)))
-    launch(K.positional_encoding_fwd_kernel, n, [arr(x), num_freqs, int(include_input), arr(out)],
-           x.device, _work(n, dim, num_freqs))
+    out = empty_output((x.shape[0], encoding_dim(x.shape[1], num_freqs, include_input)), x.dtype, x.device)
+    _launch_fwd(x, out, num_freqs, include_input)
     return out
 
 
@@ -45,10 +72,8 @@ def _(x, num_freqs, include_input):
 
 @torch.library.custom_op("nerfkern::positional_encoding_bwd", mutates_args=())
 def _positional_encoding_bwd(x: Tensor, grad_out: Tensor, num_freqs: int, include_input: bool) -> Tensor:
-    n, dim = x.shape
     grad_x = torch.empty_like(x)
-    launch(K.positional_encoding_bwd_kernel, n, [arr(x), arr(grad_out), num_freqs, int(include_input), arr(grad_x)],
-           x.device, _work(n, dim, num_freqs))
+    _launch_bwd(x, grad_out, grad_x, num_freqs, include_input)
     return grad_x
 
 
@@ -75,9 +100,8 @@ def _check_encoding_args(x, num_freqs, include_input) -> None:
     V.check_floats(x=x)
     if x.dim() < 1 or x.shape[-1] < 1:
         raise ValueError(f"x must have shape [..., D] with D >= 1, got {list(x.shape)}")
-    if isinstance(num_freqs, bool) or not isinstance(num_freqs, int):
-        raise TypeError(f"num_freqs must be an int, got {type(num_freqs).__name__}")
-    if not 0 <= num_freqs <= 60:
+    V.check_int("num_freqs", num_freqs, low=0)
+    if num_freqs > 60:
         raise ValueError(f"num_freqs must lie in [0, 60] (2^k x must stay finite), got {num_freqs}")
     if not isinstance(include_input, bool):
         raise TypeError(f"include_input must be a bool, got {type(include_input).__name__}")
@@ -99,12 +123,12 @@ def positional_encoding(x: Tensor, num_freqs: int, include_input: bool = True) -
     raw ``x`` block only when ``include_input``. ``L = 10`` on 3-D positions gives 63
     values, ``L = 4`` on directions 27.
 
-    The sines and cosines are evaluated after an exact argument reduction
-    (``2^k x mod 2``), so they are accurate for every ``k``: in float32 they agree with the
-    float64 encoding of the same float32 inputs within ``nerfkern.testing``'s float32
-    tolerance (measured worst error 1.0e-6 absolute over ``|x| <= 4``, ``L = 16``), while
-    the naive float32 ``sin(2^k * pi * x)`` errs by up to ``2^k pi |x|`` ulps of 1
-    (about 1e-4 at ``k = 9``, ``x ~ 1``).
+    The sines and cosines are evaluated in float64 after an exact argument reduction
+    (``2^k x mod 2``) and rounded once, so they are accurate for every ``k``: float32
+    results agree with the float64 encoding of the same float32 inputs to one float32
+    rounding (bound 6e-8 absolute; measured 3.0e-8 over ``|x| <= 4``, ``L = 16``), float64
+    results to 2e-15. The naive float32 ``sin(2^k * pi * x)`` errs by about one ulp of
+    ``2^k pi |x|`` (4e-4 at ``k = 9``, ``|x| <= 4``; 0.03 at ``k = 15``).
 
     Args:
         x: ``[..., D]`` float32 or float64, cpu or cuda (any strides). Differentiable.
@@ -121,8 +145,8 @@ def positional_encoding(x: Tensor, num_freqs: int, include_input: bool = True) -
         >>> g = positional_encoding(x, 2)
         >>> g.shape
         torch.Size([1, 10])
-        >>> [round(v, 6) for v in g[0].tolist()]
-        [0.25, -1.0, 0.707107, -0.0, 0.707107, -1.0, 1.0, 0.0, 0.0, 1.0]
+        >>> [round(v, 6) + 0.0 for v in g[0].tolist()]
+        [0.25, -1.0, 0.707107, 0.0, 0.707107, -1.0, 1.0, 0.0, 0.0, 1.0]
     """
     _check_encoding_args(x, num_freqs, include_input)
     lead = x.shape[:-1]

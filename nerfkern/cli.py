@@ -1,0 +1,207 @@
+"""The ``nerfkern`` command: ``train``, ``demo`` and ``bench``.
+
+    nerfkern demo [--backend warp|torch] [...]        built-in scene (made if missing), train, evaluate
+    nerfkern train --data DIR [--preset demo|vanilla|tiny] [--backend warp|torch] [...]
+    nerfkern bench [--quick] [--only NAME] [...]     the benchmark suite (python -m bench.run)
+
+``python -m nerfkern ...`` is the same command. Training prints the run folder first and
+a summary last; the folder holds ``metrics.json``, ``history.json``, ``config.json``,
+``checkpoint.pt``, ``training_curve.png`` and ``test/r_<k>.png`` (ground truth |
+prediction | depth).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+import time
+from pathlib import Path
+from typing import List, Optional
+
+__all__ = ["main", "build_parser", "DEFAULT_DEMO_DATA"]
+
+#: Where ``nerfkern demo`` keeps the built-in scene (override with --data or $NERFKERN_DEMO_DATA).
+DEFAULT_DEMO_DATA = Path(os.environ.get("NERFKERN_DEMO_DATA", Path.home() / ".cache" / "nerfkern" / "demo_scene"))
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+    return value
+
+
+def _nonneg_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value > 0 or value != value or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text}")
+    return value
+
+
+def _nonneg_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value >= 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text}")
+    return value
+
+
+def _add_training_options(p: argparse.ArgumentParser, demo: bool) -> None:
+    from nerfkern.nerf.train import PRESETS
+
+    p.add_argument("--preset", choices=sorted(PRESETS), default="demo",
+                   help="configuration preset (default: demo, sized for a laptop CPU; vanilla: the paper's, for a GPU)")
+    p.add_argument("--backend", choices=["warp", "torch"], default="warp",
+                   help="nerfkern's Warp ops (default) or their pure-torch reference twins, in the same pipeline")
+    p.add_argument("--out", default="runs", help="parent folder of the run folder (default: ./runs)")
+    p.add_argument("--name", help="run folder name (default: <preset>-<backend>-<timestamp>)")
+    p.add_argument("--resume", action="store_true", help="continue the run --name from its checkpoint.pt")
+    g = p.add_argument_group("overrides of the preset")
+    g.add_argument("--steps", type=_positive_int, help="training steps")
+    g.add_argument("--batch-rays", type=_positive_int, help="rays per step")
+    g.add_argument("--lr", type=_positive_float, help="initial learning rate")
+    g.add_argument("--lr-final", type=_positive_float, help="final learning rate (exponential decay)")
+    g.add_argument("--n-coarse", type=_positive_int, help="coarse samples per ray (>= 2)")
+    g.add_argument("--n-fine", type=_nonneg_int, help="fine samples per ray (0: coarse pass only)")
+    g.add_argument("--depth", type=_positive_int, help="MLP trunk depth")
+    g.add_argument("--width", type=_positive_int, help="MLP trunk width")
+    g.add_argument("--distortion-weight", type=_nonneg_float, help="weight of the distortion loss (0: off)")
+    g.add_argument("--opacity-weight", type=_nonneg_float, help="weight of the opacity penalty (0: off)")
+    g.add_argument("--seed", type=_nonneg_int, help="random seed")
+    g.add_argument("--threads", type=_positive_int, help="torch threads (default: the preset's, 2 for demo)")
+    g.add_argument("--max-train-seconds", type=_positive_float,
+                   help="stop training after this many seconds (demo preset: 240, so the demo ends within 5 minutes)")
+    g.add_argument("--no-time-limit", action="store_true", help="no max-train-seconds cap: always run every step")
+    g.add_argument("--fixed-threads", action="store_true",
+                   help="keep --threads throughout (default for demo: drop to 1 thread while that is faster)")
+    g.add_argument("--eval-views", type=_positive_int, help="evaluate only the first N test views")
+    g.add_argument("--checkpoint-every", type=_nonneg_int, help="save a checkpoint every N steps (0: at the end)")
+    g.add_argument("--downscale", type=_positive_int, help="image downscale factor")
+    g.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="nerfkern", description="NeRF on nerfkern's Warp kernels: train, demo, bench.")
+    sub = parser.add_subparsers(dest="command", metavar="{train,demo,bench}")
+    sub.required = True
+    p_train = sub.add_parser("train", help="train a NeRF on a Blender-format dataset and evaluate it")
+    p_train.add_argument("--data", required=True, help="dataset root (transforms_train.json, transforms_test.json, images)")
+    _add_training_options(p_train, demo=False)
+    p_demo = sub.add_parser("demo", help="make the built-in scene if missing, train, evaluate, render")
+    p_demo.add_argument("--data", default=None,
+                        help=f"where the built-in scene lives (default: {DEFAULT_DEMO_DATA}, or $NERFKERN_DEMO_DATA)")
+    _add_training_options(p_demo, demo=True)
+    p_bench = sub.add_parser("bench", help="run the benchmark suite (python -m bench.run; needs the repository checkout)",
+                             add_help=False)
+    p_bench.add_argument("bench_args", nargs=argparse.REMAINDER, help="arguments for bench.run (try --help)")
+    return parser
+
+
+_OVERRIDES = ["steps", "batch_rays", "lr", "lr_final", "n_coarse", "n_fine", "depth", "width", "distortion_weight",
+              "opacity_weight", "seed", "threads", "max_train_seconds", "eval_views", "checkpoint_every", "downscale"]
+
+
+def _run_training(args, parser: argparse.ArgumentParser, data: Path, scene_s: float = 0.0) -> int:
+    from nerfkern.nerf.train import make_config, train, tune_allocator
+
+    if args.resume and not args.name:
+        parser.error("--resume needs --name (the run folder to continue)")
+    overrides = {k: getattr(args, k) for k in _OVERRIDES}
+    if args.no_time_limit and args.max_train_seconds is not None:
+        parser.error("--no-time-limit and --max-train-seconds exclude each other")
+    try:
+        cfg = make_config(args.preset, backend=args.backend, **overrides)
+    except (TypeError, ValueError) as exc:
+        parser.error(str(exc))
+    if args.no_time_limit:
+        cfg = dataclasses.replace(cfg, max_train_seconds=None)
+    if args.fixed_threads:
+        cfg = dataclasses.replace(cfg, adaptive_threads=False)
+    if not data.is_dir():
+        parser.error(f"--data {data}: not a directory")
+    if not (data / "transforms_train.json").is_file():
+        parser.error(f"--data {data}: no transforms_train.json (expected a Blender-format dataset)")
+    tune_allocator()
+    try:
+        result = train(data, cfg, out_dir=args.out, name=args.name, resume=args.resume, progress=not args.no_progress,
+                       log=lambda s: print(s, flush=True))
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"nerfkern: error: {exc}", file=sys.stderr)
+        return 1
+    m, t = result.metrics, result.metrics["timing"]
+    parts = [f"scene {scene_s:.1f} s"] if scene_s else []
+    parts += [f"load {t['load_s']:.1f} s", f"train {t['train_s']:.1f} s ({t['steps_run']} steps, "
+              f"{t['step_ms_mean']:.0f} ms/step)", f"eval+render {t.get('eval_s', 0.0):.1f} s",
+              f"total {t['total_s'] + scene_s:.1f} s"]
+    print("time: " + ", ".join(parts))
+    print(f"run folder: {result.run_dir}")
+    return 0
+
+
+def _demo(args, parser) -> int:
+    from nerfkern.nerf.scene import ensure_scene
+
+    data = Path(args.data) if args.data else DEFAULT_DEMO_DATA
+    t0 = time.perf_counter()
+    present = (data / "nerfkern_scene.json").is_file()
+    print(f"built-in scene: {data}" + ("" if present else " (generating...)"), flush=True)
+    try:
+        ensure_scene(data)
+    except (OSError, ValueError) as exc:
+        parser.error(f"cannot create the built-in scene in {data}: {exc}")
+    scene_s = time.perf_counter() - t0
+    return _run_training(args, parser, data, scene_s)
+
+
+def _bench(args) -> int:
+    argv = list(args.bench_args)
+    try:
+        import bench.run as bench_run
+    except ImportError:
+        root = Path(__file__).resolve().parent.parent
+        if (root / "bench" / "run.py").is_file():
+            sys.path.insert(0, str(root))
+            import bench.run as bench_run
+        else:
+            print("nerfkern bench: the benchmark suite (bench/) ships with the repository checkout, not the installed "
+                  "package; run `nerfkern bench` (or `python -m bench.run`) from the repository root", file=sys.stderr)
+            return 2
+    return int(bench_run.main(argv) or 0)
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    """Entry point of the ``nerfkern`` command; returns the exit status."""
+    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] == "bench":
+        return _bench(argparse.Namespace(bench_args=argv[1:]))
+    args = parser.parse_args(argv)
+    if args.command == "train":
+        return _run_training(args, parser, Path(args.data))
+    if args.command == "demo":
+        return _demo(args, parser)
+    return _bench(args)  # pragma: no cover - handled above
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

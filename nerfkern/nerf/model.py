@@ -1,0 +1,189 @@
+"""The canonical NeRF MLP (Mildenhall et al. 2020), with width, depth and skips configurable.
+
+Architecture (defaults: the paper's, 595,844 trainable parameters)::
+
+    gamma(x)  = positional_encoding(x, L_pos=10)              63 values for 3-D points
+    gamma(d)  = positional_encoding(d / |d|, L_dir=4)         27 values
+    h_0 = relu(W_0 gamma(x))
+    h_i = relu(W_i h_{i-1})                 for i = 1 .. depth-1, except that a layer
+                                            listed in ``skips`` has its output
+                                            concatenated with gamma(x): the next layer
+                                            reads [gamma(x), h_i]  (the paper: skips=(4,),
+                                            so the sixth layer's input is 63 + 256 wide)
+    sigma  = act(W_sigma h)                 view-independent density >= 0 (ReLU, or softplus)
+    f      = W_f h                          256-d feature (no activation)
+    c      = sigmoid(W_c2 relu(W_c1 [f, gamma(d)]))   128-unit colour head
+
+The article's listing sizes the widened layer by ``i in skip_layers`` but concatenates
+after layer ``i``, so the widened layer is one too early and its forward raises a shape
+error; here the layer after a skip is the one that is widened (as in the original code).
+
+The direction enters only the colour head, and through a linear layer: the product
+``W_c1 [f, gamma(d)] = W_c1[:, :256] f + W_c1[:, 256:] gamma(d)`` is evaluated as written
+on the right, so ``gamma(d)`` and its projection are computed once per ray (directions
+``[..., 1, 3]`` broadcast over the samples) instead of once per sample. Same parameters,
+same function, less work.
+"""
+
+from __future__ import annotations
+
+import numbers
+from typing import Sequence, Tuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+__all__ = ["NeRFMLP", "count_parameters", "ENCODING_BACKENDS", "DENSITY_ACTIVATIONS"]
+
+ENCODING_BACKENDS = ("warp", "torch")
+DENSITY_ACTIVATIONS = ("relu", "softplus")
+
+
+def _encoder(backend: str):
+    if backend == "warp":
+        from nerfkern.encoding import positional_encoding
+    else:
+        from nerfkern.reference.encoding import positional_encoding
+    return positional_encoding
+
+
+def _check_int(value, name: str, low: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{name} must be an int, got {type(value).__name__}")
+    if value < low:
+        raise ValueError(f"{name} must be >= {low}, got {value}")
+    return int(value)
+
+
+def count_parameters(module: nn.Module) -> int:
+    """Number of trainable parameters (``requires_grad``) of a module."""
+    return sum(p.numel() for p in module.parameters() if p.requires_grad)
+
+
+class NeRFMLP(nn.Module):
+    """NeRF's radiance-field MLP: ``(x, d) -> (rgb, sigma)``.
+
+    Args:
+        depth: number of trunk layers (8).
+        width: trunk width (256).
+        skips: trunk layers (0-based) whose output is concatenated with ``gamma(x)``
+            before the next layer (``(4,)``: the sixth layer reads ``[gamma(x), h_4]``).
+            Each must be in ``[0, depth - 2]``.
+        pos_freqs: ``L`` for positions (10 -> 63 values with the raw input).
+        dir_freqs: ``L`` for directions (4 -> 27 values).
+        color_width: width of the colour head's hidden layer (default ``width // 2``).
+        density_activation: ``"relu"`` (the paper) or ``"softplus"`` (``softplus(raw - 1)``,
+            as Mip-NeRF: smooth, never stuck at zero gradient, starts near-transparent).
+        encoding_backend: ``"warp"`` (the fused :func:`nerfkern.positional_encoding`) or
+            ``"torch"`` (its twin in :mod:`nerfkern.reference`).
+        in_dim, dir_dim: coordinate dims of points and directions (3).
+
+    Shapes: :meth:`forward` takes points ``x [..., in_dim]`` and directions
+    ``d [..., dir_dim]`` whose leading dims broadcast against ``x``'s (e.g. ``x [R, S, 3]``
+    with ``d [R, 1, 3]``); it returns ``rgb [..., 3]`` in ``(0, 1)`` and ``sigma [...]``
+    ``>= 0`` over ``x``'s leading dims. Directions are normalised inside.
+    """
+
+    def __init__(
+        self,
+        depth: int = 8,
+        width: int = 256,
+        skips: Sequence[int] = (4,),
+        pos_freqs: int = 10,
+        dir_freqs: int = 4,
+        color_width: int | None = None,
+        density_activation: str = "relu",
+        encoding_backend: str = "warp",
+        in_dim: int = 3,
+        dir_dim: int = 3,
+        autocast_bf16: bool = False,
+    ) -> None:
+        super().__init__()
+        self.depth = _check_int(depth, "depth", 1)
+        self.width = _check_int(width, "width", 1)
+        self.pos_freqs = _check_int(pos_freqs, "pos_freqs", 0)
+        self.dir_freqs = _check_int(dir_freqs, "dir_freqs", 0)
+        self.in_dim = _check_int(in_dim, "in_dim", 1)
+        self.dir_dim = _check_int(dir_dim, "dir_dim", 1)
+        self.color_width = self.width // 2 if color_width is None else _check_int(color_width, "color_width", 1)
+        if self.color_width < 1:
+            raise ValueError(f"color_width must be >= 1 (width // 2 is 0 for width={width}); pass color_width")
+        if isinstance(skips, (str, bytes)) or not isinstance(skips, Sequence):
+            raise TypeError(f"skips must be a sequence of ints, got {type(skips).__name__}")
+        skips = tuple(_check_int(s, "skips[]", 0) for s in skips)
+        for s in skips:
+            if s > self.depth - 2:
+                raise ValueError(f"skip layer {s} has no next trunk layer to feed (depth={self.depth}): "
+                                 f"skips must lie in [0, {self.depth - 2}]")
+        self.skips = tuple(sorted(set(skips)))
+        if density_activation not in DENSITY_ACTIVATIONS:
+            raise ValueError(f"density_activation must be one of {DENSITY_ACTIVATIONS}, got {density_activation!r}")
+        self.density_activation = density_activation
+        if encoding_backend not in ENCODING_BACKENDS:
+            raise ValueError(f"encoding_backend must be one of {ENCODING_BACKENDS}, got {encoding_backend!r}")
+        self.encoding_backend = encoding_backend
+        self._encode = _encoder(encoding_backend)
+        if not isinstance(autocast_bf16, bool):
+            raise TypeError(f"autocast_bf16 must be a bool, got {type(autocast_bf16).__name__}")
+        self.autocast_bf16 = autocast_bf16
+
+        self.pos_dim = self.in_dim * (2 * self.pos_freqs + 1)
+        self.dir_enc_dim = self.dir_dim * (2 * self.dir_freqs + 1)
+        layers = [nn.Linear(self.pos_dim, self.width)]
+        for i in range(1, self.depth):
+            extra = self.pos_dim if (i - 1) in self.skips else 0
+            layers.append(nn.Linear(self.width + extra, self.width))
+        self.pts_linears = nn.ModuleList(layers)
+        self.density_linear = nn.Linear(self.width, 1)
+        self.feature_linear = nn.Linear(self.width, self.width)
+        self.color_hidden = nn.Linear(self.width + self.dir_enc_dim, self.color_width)
+        self.color_out = nn.Linear(self.color_width, 3)
+
+    def set_encoding_backend(self, backend: str) -> None:
+        """Switch the positional encoding between ``"warp"`` and ``"torch"`` (same values)."""
+        if backend not in ENCODING_BACKENDS:
+            raise ValueError(f"encoding_backend must be one of {ENCODING_BACKENDS}, got {backend!r}")
+        self.encoding_backend = backend
+        self._encode = _encoder(backend)
+
+    def extra_repr(self) -> str:
+        return (f"depth={self.depth}, width={self.width}, skips={self.skips}, pos_freqs={self.pos_freqs}, "
+                f"dir_freqs={self.dir_freqs}, density={self.density_activation}, encoding={self.encoding_backend}")
+
+    def density_from_features(self, h: Tensor) -> Tensor:
+        raw = self.density_linear(h)[..., 0]
+        if self.density_activation == "relu":
+            return F.relu(raw)
+        return F.softplus(raw - 1.0)
+
+    def forward(self, x: Tensor, d: Tensor) -> Tuple[Tensor, Tensor]:
+        """``rgb [..., 3]`` and ``sigma [...]`` at points ``x [..., 3]`` seen along ``d``."""
+        if x.shape[-1] != self.in_dim:
+            raise ValueError(f"x must have shape [..., {self.in_dim}], got {list(x.shape)}")
+        if d.shape[-1] != self.dir_dim:
+            raise ValueError(f"d must have shape [..., {self.dir_dim}], got {list(d.shape)}")
+        d_unit = d / torch.linalg.vector_norm(d, dim=-1, keepdim=True).clamp_min(1e-12)
+        gx = self._encode(x, self.pos_freqs)
+        gd = self._encode(d_unit, self.dir_freqs)
+        if self.autocast_bf16 and x.device.type in ("cpu", "cuda") and x.dtype == torch.float32:
+            with torch.autocast(x.device.type, dtype=torch.bfloat16):
+                # cast once: else every layer (and the skip's cat, which promotes) casts again
+                rgb, sigma = self._heads(gx.to(torch.bfloat16), gd.to(torch.bfloat16))
+            return rgb.float(), sigma.float()
+        return self._heads(gx, gd)
+
+    def _heads(self, gx: Tensor, gd: Tensor) -> Tuple[Tensor, Tensor]:
+        h = gx
+        for i, layer in enumerate(self.pts_linears):
+            h = F.relu(layer(h))
+            if i in self.skips:
+                h = torch.cat([gx, h], dim=-1)
+        sigma = self.density_from_features(h)
+        feature = self.feature_linear(h)
+        w = self.color_hidden.weight
+        # W [f, gamma(d)] + b == W_f f + (W_d gamma(d) + b), the direction term once per ray
+        dir_term = F.linear(gd, w[:, self.width:], self.color_hidden.bias)
+        hidden = F.relu(F.linear(feature, w[:, : self.width]) + dir_term)
+        rgb = torch.sigmoid(self.color_out(hidden))
+        return rgb, sigma

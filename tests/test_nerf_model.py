@@ -1,0 +1,247 @@
+"""NeRFMLP (architecture, parameter count, encodings) and the hierarchical renderer."""
+
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from nerfkern.nerf.model import NeRFMLP, count_parameters
+from nerfkern.nerf.renderer import NeRFRenderer, backend_ops, points_to_intervals, ray_aabb, stratified_samples
+
+
+def _small(**kw):
+    torch.manual_seed(kw.pop("seed", 0))
+    args = dict(depth=3, width=16, skips=(1,), pos_freqs=3, dir_freqs=2)
+    args.update(kw)
+    return NeRFMLP(**args)
+
+
+# ----------------------------------------------------------------------------- model
+
+
+def test_default_model_has_595844_parameters():
+    model = NeRFMLP()
+    assert count_parameters(model) == 595_844
+    # the sixth layer (index 5) reads [gamma(x), h_4]: 63 + 256
+    assert [layer.in_features for layer in model.pts_linears] == [63, 256, 256, 256, 256, 319, 256, 256]
+    assert model.color_hidden.in_features == 256 + 27 and model.color_hidden.out_features == 128
+
+
+def test_configurable_width_depth_skips():
+    m = NeRFMLP(depth=4, width=64, skips=(1, 2), pos_freqs=6, dir_freqs=2, color_width=24)
+    assert [layer.in_features for layer in m.pts_linears] == [39, 64, 64 + 39, 64 + 39]
+    assert m.color_hidden.out_features == 24
+    rgb, sigma = m(torch.rand(5, 7, 3), torch.randn(5, 1, 3))
+    assert rgb.shape == (5, 7, 3) and sigma.shape == (5, 7)
+    no_skip = NeRFMLP(depth=2, width=8, skips=())
+    assert no_skip(torch.rand(4, 3), torch.randn(4, 3))[0].shape == (4, 3)
+
+
+def test_forward_ranges_and_broadcast_directions():
+    m = _small()
+    x = torch.rand(6, 5, 3) * 2 - 1
+    d = torch.randn(6, 1, 3)
+    rgb, sigma = m(x, d)
+    assert rgb.shape == (6, 5, 3) and sigma.shape == (6, 5)
+    assert bool((rgb > 0).all() and (rgb < 1).all() and (sigma >= 0).all())
+    rgb2, sigma2 = m(x, d.expand(6, 5, 3) * 3.0)  # per-sample directions, and not unit length
+    assert torch.allclose(rgb, rgb2, atol=1e-6) and torch.equal(sigma, sigma2)
+
+
+def test_direction_split_equals_concatenation():
+    """W [f, gamma(d)] evaluated as W_f f + W_d gamma(d) is the canonical colour head."""
+    from nerfkern.reference import positional_encoding as pe
+
+    m = _small(density_activation="relu").double()
+    x = torch.rand(4, 3, 3, dtype=torch.float64)
+    d = F.normalize(torch.randn(4, 3, 3, dtype=torch.float64), dim=-1)
+    gx = pe(x, m.pos_freqs)
+    h = gx
+    for i, layer in enumerate(m.pts_linears):
+        h = F.relu(layer(h))
+        if i in m.skips:
+            h = torch.cat([gx, h], -1)
+    sigma = F.relu(m.density_linear(h))[..., 0]
+    hidden = F.relu(m.color_hidden(torch.cat([m.feature_linear(h), pe(d, m.dir_freqs)], -1)))
+    rgb = torch.sigmoid(m.color_out(hidden))
+    got_rgb, got_sigma = m(x, d)
+    assert torch.allclose(got_rgb, rgb, rtol=1e-12, atol=1e-14)
+    assert torch.allclose(got_sigma, sigma, rtol=1e-12, atol=1e-14)
+
+
+def test_encoding_backends_agree_and_gradients_flow():
+    m = _small(encoding_backend="warp").double()
+    x = torch.rand(8, 4, 3, dtype=torch.float64)
+    d = torch.randn(8, 1, 3, dtype=torch.float64)
+    out_w = m(x, d)
+    loss = out_w[0].sum() + out_w[1].sum()
+    grads_w = torch.autograd.grad(loss, list(m.parameters()))
+    m.set_encoding_backend("torch")
+    out_t = m(x, d)
+    grads_t = torch.autograd.grad(out_t[0].sum() + out_t[1].sum(), list(m.parameters()))
+    for a, b in zip(out_w, out_t):
+        assert torch.allclose(a, b, rtol=1e-12, atol=1e-13)
+    for a, b in zip(grads_w, grads_t):
+        assert torch.allclose(a, b, rtol=1e-10, atol=1e-12)
+
+
+def test_softplus_density_and_bf16_autocast():
+    m = _small(density_activation="softplus")
+    x, d = torch.rand(16, 8, 3), torch.randn(16, 1, 3)
+    rgb, sigma = m(x, d)
+    assert bool((sigma > 0).all())
+    m.autocast_bf16 = True
+    rgb16, sigma16 = m(x, d)
+    assert rgb16.dtype == torch.float32 and sigma16.dtype == torch.float32
+    assert (rgb16 - rgb).abs().max() < 0.05 and (sigma16 - sigma).abs().max() < 0.05 * (1 + sigma.abs().max())
+
+
+def test_model_validation():
+    with pytest.raises(ValueError, match="skip layer 7"):
+        NeRFMLP(skips=(7,))
+    with pytest.raises(TypeError, match="depth must be an int"):
+        NeRFMLP(depth=2.5)
+    with pytest.raises(ValueError, match="width must be >= 1"):
+        NeRFMLP(width=0)
+    with pytest.raises(ValueError, match="density_activation"):
+        NeRFMLP(density_activation="exp")
+    with pytest.raises(ValueError, match="encoding_backend"):
+        NeRFMLP(encoding_backend="jax")
+    with pytest.raises(TypeError, match="skips must be a sequence"):
+        NeRFMLP(skips=4)
+    with pytest.raises(ValueError, match="color_width"):
+        NeRFMLP(width=1)
+    m = _small()
+    with pytest.raises(ValueError, match=r"x must have shape \[\.\.\., 3\]"):
+        m(torch.rand(4, 2), torch.rand(4, 3))
+    with pytest.raises(ValueError, match=r"d must have shape"):
+        m(torch.rand(4, 3), torch.rand(4, 2))
+
+
+# -------------------------------------------------------------------------- renderer
+
+
+def _rays(n=64, seed=0, dtype=torch.float32):
+    g = torch.Generator().manual_seed(seed)
+    o = torch.tensor([0.0, 0.0, 4.0], dtype=dtype).expand(n, 3).clone()
+    d = torch.cat([(torch.rand(n, 2, generator=g, dtype=dtype) - 0.5) * 0.8, -torch.ones(n, 1, dtype=dtype)], -1)
+    return o, d
+
+
+def test_ray_aabb_against_brute_force():
+    o, d = _rays(200, seed=3, dtype=torch.float64)
+    d[:5, 0] = 2.0  # some rays miss the box
+    box = (-0.5, -0.4, -0.3, 0.6, 0.5, 0.4)
+    t0, t1, hit = ray_aabb(o, d, box, 2.0, 6.0)
+    t = torch.linspace(2.0, 6.0, 40001, dtype=torch.float64)
+    p = o[:, None, :] + t[None, :, None] * d[:, None, :]
+    lo, hi = torch.tensor(box[:3], dtype=torch.float64), torch.tensor(box[3:], dtype=torch.float64)
+    inside = ((p >= lo) & (p <= hi)).all(-1)
+    assert torch.equal(hit, inside.any(-1))
+    first = torch.where(inside, t, torch.full_like(t, math.inf)).amin(-1)
+    last = torch.where(inside, t, torch.full_like(t, -math.inf)).amax(-1)
+    assert torch.allclose(t0[hit], first[hit], atol=2e-4) and torch.allclose(t1[hit], last[hit], atol=2e-4)
+    assert torch.equal(t0[~hit], t1[~hit])
+    with pytest.raises(ValueError, match="min < max"):
+        ray_aabb(o, d, (1, 0, 0, 0, 1, 1), 2.0, 6.0)
+
+
+def test_samples_and_intervals_tile_the_bounds():
+    near, far = torch.tensor([2.0, 2.5]), torch.tensor([6.0, 3.0])
+    for perturb in (False, True):
+        t = stratified_samples(near, far, 8, perturb, torch.Generator().manual_seed(0))
+        assert bool((t[:, 1:] >= t[:, :-1]).all()) and bool((t >= near[:, None]).all() and (t <= far[:, None]).all())
+        ts, te, edges = points_to_intervals(t, near, far)
+        assert torch.equal(ts[:, 0], near) and torch.equal(te[:, -1], far) and torch.equal(ts[:, 1:], te[:, :-1])
+        assert bool(((ts <= t) & (t <= te)).all())
+    t = stratified_samples(near, far, 4, False)
+    assert torch.allclose(t[0], torch.tensor([2.5, 3.5, 4.5, 5.5]))
+
+
+def _renderer(backend="warp", shared=False, dtype=torch.float64, **kw):
+    coarse = _small(seed=1, density_activation="softplus")
+    fine = None if shared else _small(seed=2, density_activation="softplus")
+    r = NeRFRenderer(coarse, fine, n_coarse=kw.pop("n_coarse", 12), n_fine=kw.pop("n_fine", 10), backend=backend,
+                     aabb=kw.pop("aabb", (-1.0, -1.0, -1.0, 1.0, 1.0, 1.0)), **kw)
+    return r.to(dtype)
+
+
+@pytest.mark.parametrize("shared", [False, True])
+def test_backends_agree_in_the_same_pipeline(shared):
+    o, d = _rays(48, dtype=torch.float64)
+    d[:4, 1] = 3.0  # misses the box: pure background
+    outs, grads = [], []
+    for backend in ("warp", "torch"):
+        r = _renderer(backend, shared)
+        out = r(o, d, perturb=True, generator=torch.Generator().manual_seed(5), distortion=True)
+        loss = sum(out[k].square().sum() for k in ("rgb_coarse", "rgb_fine", "depth_fine", "distortion"))
+        grads.append(torch.autograd.grad(loss, list(r.parameters())))
+        outs.append(out)
+    assert outs[0].keys() == outs[1].keys()
+    for k in outs[0]:
+        if outs[0][k].is_floating_point():
+            assert torch.allclose(outs[0][k], outs[1][k], rtol=1e-9, atol=1e-11), k
+    assert not bool(outs[0]["hit"][:4].any())
+    assert torch.equal(outs[0]["rgb_fine"][:4], torch.ones(4, 3, dtype=torch.float64))
+    for a, b in zip(*grads):
+        assert torch.allclose(a, b, rtol=1e-7, atol=1e-10)
+
+
+def test_shared_network_reuse_equals_full_evaluation():
+    """With one network, placing the coarse outputs among the merged samples is exact."""
+    r = _renderer("warp", shared=True)
+    o, d = _rays(32, seed=1, dtype=torch.float64)
+    got = r(o, d, perturb=True, generator=torch.Generator().manual_seed(3))
+    full = NeRFRenderer(r.coarse, r.coarse, n_coarse=r.n_coarse, n_fine=r.n_fine, aabb=r.aabb, backend="warp")
+    want = full(o, d, perturb=True, generator=torch.Generator().manual_seed(3))
+    for k in ("rgb_fine", "depth_fine", "acc_fine", "rgb_coarse"):
+        assert torch.allclose(got[k], want[k], rtol=1e-12, atol=1e-13), k
+
+
+def test_gradients_reach_both_networks_and_chunking_is_exact():
+    r = _renderer("warp", dtype=torch.float32)
+    o, d = _rays(40, dtype=torch.float32)
+    out = r(o, d, perturb=True, generator=torch.Generator().manual_seed(0))
+    (out["rgb_fine"].sum() + out["rgb_coarse"].sum()).backward()
+    assert all(p.grad is not None and bool(p.grad.abs().sum() > 0) for p in r.fine.pts_linears[0].parameters())
+    assert all(p.grad is not None and bool(p.grad.abs().sum() > 0) for p in r.coarse.pts_linears[0].parameters())
+    full = r(o, d)
+    chunked = r.render_rays_chunked(o, d, chunk=7)
+    for k, v in chunked.items():
+        assert torch.allclose(v, full[k], rtol=1e-6, atol=1e-6), k
+    assert r.render_rays_chunked(o[:0], d[:0])["rgb_fine"].shape == (0, 3)
+
+
+def test_background_and_coarse_only():
+    r = _renderer("torch", n_fine=0, background=(0.2, 0.4, 0.6))
+    for p in r.parameters():
+        torch.nn.init.zeros_(p)
+    with torch.no_grad():
+        r.coarse.density_linear.bias.fill_(-50.0)  # softplus(-51) ~ 0: empty space
+    o, d = _rays(8, dtype=torch.float64)
+    out = r(o, d)
+    assert "rgb_fine" not in out
+    assert torch.allclose(out["rgb_coarse"], torch.tensor([[0.2, 0.4, 0.6]], dtype=torch.float64).expand(8, 3), atol=1e-12)
+    assert r.render_rays_chunked(o, d)["rgb_fine"].shape == (8, 3)  # falls back to the coarse pass
+    black = _renderer("torch", background=None)
+    assert black(o, d)["rgb_fine"].shape == (8, 3)
+
+
+def test_renderer_validation():
+    m = _small()
+    with pytest.raises(TypeError, match="coarse must be a NeRFMLP"):
+        NeRFRenderer(torch.nn.Linear(1, 1))
+    with pytest.raises(ValueError, match="n_coarse must be >= 2"):
+        NeRFRenderer(m, n_coarse=1)
+    with pytest.raises(ValueError, match="near < far"):
+        NeRFRenderer(m, near=3.0, far=2.0)
+    with pytest.raises(ValueError, match="backend"):
+        NeRFRenderer(m, backend="cuda")
+    with pytest.raises(ValueError, match="aabb"):
+        NeRFRenderer(m, aabb=(0, 0, 0, 1, 1))
+    with pytest.raises(ValueError, match="background"):
+        NeRFRenderer(m, background=(1.0, 1.0))
+    with pytest.raises(ValueError, match=r"rays_o and rays_d must both be \[R, 3\]"):
+        NeRFRenderer(m)(torch.zeros(4, 3), torch.zeros(4, 2))
+    assert backend_ops("torch").volume_render.__module__.startswith("nerfkern.reference")
