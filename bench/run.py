@@ -22,7 +22,7 @@ from datetime import date
 
 import torch
 
-MODULES = ["bench.bench_render", "bench.bench_sampling", "bench.bench_encoding"]
+MODULES = ["bench.bench_render", "bench.bench_sampling", "bench.bench_encoding", "bench.bench_nerf"]
 BEGIN, END = "<!-- bench:begin -->", "<!-- bench:end -->"
 
 

@@ -2,14 +2,22 @@
 
 On CUDA a launch is enqueued on torch's current stream for the tensors' device. On the
 CPU, Warp runs a launch on one thread but releases the GIL, so large launches are split
-along the ray dimension into ``torch.get_num_threads()`` chunks run from a thread pool.
-Every ray is computed by exactly one thread with the same code, so results are bitwise
-identical for every thread count.
+along the ray dimension into ``torch.get_num_threads()`` chunks run in parallel. Every ray
+is computed by exactly one thread with the same code, so results are bitwise identical for
+every thread count.
+
+The chunks run on torch's own OpenMP team when torch uses GNU OpenMP (its Linux builds):
+``GOMP_parallel`` with a callback that launches one chunk per team thread. After each
+parallel region, libgomp's idle workers spin-wait for a while; a separate thread pool of
+ours would fight them for the cores (measured: ``volume_render`` forward at 4096 x 192,
+7.8 ms from a pool against 4.6 ms on the OpenMP team, 3.7 ms of which is the kernel).
+Elsewhere (no libgomp in the process, or ``NERFKERN_OPENMP=0``) a thread pool runs them.
 """
 
 from __future__ import annotations
 
 import ctypes
+import itertools
 import os
 import sys
 import threading
@@ -20,9 +28,9 @@ import warp as wp
 
 import nerfkern.kernels  # noqa: F401  (initialises Warp quietly)
 
-#: Split a CPU launch only when each chunk gets at least this many samples: a chunked
-#: launch costs ~150 us of thread coordination.
-MIN_SAMPLES_PER_CHUNK = 131072
+#: Split a CPU launch only when each chunk gets at least this many samples (waking the
+#: OpenMP team costs tens of microseconds: measured no gain at 24576 samples, 1.6x at 196608).
+MIN_SAMPLES_PER_CHUNK = 16384
 
 _WP_SCALAR = {torch.float32: wp.float32, torch.float64: wp.float64}
 _WP_ELEMENT = {torch.float32: wp.float32, torch.float64: wp.float64, torch.int64: wp.int64, torch.int32: wp.int32}
@@ -30,6 +38,73 @@ _pool: ThreadPoolExecutor | None = None
 _pool_lock = threading.Lock()
 _array_types: dict = {}
 _overloads: dict = {}
+
+
+def _find_gomp():
+    """``GOMP_parallel`` of the libgomp torch runs on, or None (not Linux, not GNU OpenMP)."""
+    if os.environ.get("NERFKERN_OPENMP", "1").strip().lower() in ("0", "false", "no", "off"):
+        return None
+    if not sys.platform.startswith("linux") or "OpenMP" not in torch.__config__.parallel_info():
+        return None
+    try:
+        with open("/proc/self/maps") as f:
+            paths = sorted({line.split()[-1] for line in f if "libgomp" in line.rsplit("/", 1)[-1]})
+        if not paths:
+            return None
+        torch_lib = os.path.join(os.path.dirname(torch.__file__), "lib")
+        path = next((p for p in paths if p.startswith(torch_lib)), paths[0])
+        fn = ctypes.CDLL(path).GOMP_parallel  # CDLL: the GIL is released during the call
+    except (OSError, AttributeError):  # pragma: no cover - platform dependent
+        return None
+    fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_uint, ctypes.c_uint]
+    fn.restype = None
+    return fn
+
+
+class _OpenMPTeam:
+    """Runs ``n`` chunk callables on an OpenMP team: each team thread takes chunk indices
+    from a shared counter until none is left, so a smaller team (nested parallelism, a
+    dynamic team size) still runs every chunk exactly once."""
+
+    def __init__(self, gomp_parallel) -> None:
+        self._parallel = gomp_parallel
+        self._tasks: dict = {}
+        self._ids = itertools.count(1)
+        self._body = ctypes.CFUNCTYPE(None, ctypes.c_void_p)(self._run_chunks)  # keep a reference
+
+    def _run_chunks(self, task_id) -> None:
+        run, n, counter, errors = self._tasks[task_id]
+        while True:
+            k = next(counter)  # atomic under the GIL
+            if k >= n:
+                return
+            try:
+                run(k)
+            except BaseException as exc:  # noqa: BLE001 - re-raised by the caller's thread
+                errors.append(exc)
+
+    def run(self, run, n: int) -> None:
+        task_id, errors = next(self._ids), []
+        self._tasks[task_id] = (run, n, itertools.count(), errors)
+        try:
+            self._parallel(self._body, task_id, n, 0)
+        finally:
+            del self._tasks[task_id]
+        if errors:
+            raise errors[0]
+
+
+_team: "_OpenMPTeam | None | bool" = False  # False: not looked up yet
+
+
+def _get_team():
+    global _team
+    if _team is False:
+        with _pool_lock:
+            if _team is False:
+                gomp = _find_gomp()
+                _team = _OpenMPTeam(gomp) if gomp is not None else None
+    return _team
 
 
 def _get_pool() -> ThreadPoolExecutor:
@@ -124,6 +199,10 @@ def launch(kernel, n_rays: int, args: list, device: torch.device, n_samples: int
     def run(k: int) -> None:
         wp.launch(k_overload, dim=bounds[k + 1] - bounds[k], inputs=[bounds[k], *values[1:]], device="cpu")
 
+    team = _get_team()
+    if team is not None:
+        team.run(run, n_chunks)
+        return
     futures = [_get_pool().submit(run, k) for k in range(1, n_chunks)]
     run(0)
     for f in futures:
