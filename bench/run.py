@@ -118,7 +118,7 @@ def _print_case(row: dict, bw: float) -> None:
     for target, bound in row.get("targets", {}).items():
         value = _target_value(target, res)
         if value is not None:
-            print(f"  target {target} <= {bound}: {value:.2f} {'PASS' if value <= bound else 'MISS'}")
+            print(f"  target {target} <= {bound:.2f}: {value:.2f} {'PASS' if value <= bound else 'MISS'}")
 
 
 def _target_value(target: str, res: dict):
@@ -160,7 +160,7 @@ def markdown(rows: list, bw: float, command: str) -> str:
     if targets:
         lines += ["", "| target | case | size | bound | measured | |", "|---|---|---|---:|---:|---|"]
         for row, t, b, v in targets:
-            lines.append(f"| {t} | {row['name']} | {row['size']} | {b} | {v:.2f} | {'PASS' if v <= b else 'MISS'} |")
+            lines.append(f"| {t} | {row['name']} | {row['size']} | {b:.2f} | {v:.2f} | {'PASS' if v <= b else 'MISS'} |")
     return "\n".join(lines)
 
 
