@@ -150,12 +150,10 @@ def markdown(rows: list, bw: float, command: str) -> str:
         best = _best_compile(res)
         for label, r in res.items():
             floor = f"{r['time'] / (row['bytes'] / bw):.1f}" if row.get("bytes") else ""
-            lines.append(
-                f"| {row['name']} | {row['size']} | {label} | {r['time'] * 1e3:.2f} | "
-                f"{r['time'] / eager:.2f} | {r['time'] / best:.2f} | {r['memory'] / 2**20:.1f} | {floor} |"
-                if eager and best else
-                f"| {row['name']} | {row['size']} | {label} | {r['time'] * 1e3:.2f} | | | {r['memory'] / 2**20:.1f} | {floor} |"
-            )
+            vs_eager = f"{r['time'] / eager:.2f}" if eager else ""
+            vs_best = f"{r['time'] / best:.2f}" if best else ""
+            lines.append(f"| {row['name']} | {row['size']} | {label} | {r['time'] * 1e3:.2f} | {vs_eager} | {vs_best} | "
+                         f"{r['memory'] / 2**20:.1f} | {floor} |")
     targets = [(row, t, b, _target_value(t, row["results"])) for row in rows for t, b in row.get("targets", {}).items()]
     if targets:
         lines += ["", "| target | case | size | bound | measured | |", "|---|---|---|---:|---:|---|"]
