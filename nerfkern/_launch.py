@@ -17,6 +17,7 @@ Elsewhere (no libgomp in the process, or ``NERFKERN_OPENMP=0``) a thread pool ru
 from __future__ import annotations
 
 import ctypes
+import importlib
 import itertools
 import os
 import sys
@@ -129,9 +130,35 @@ def arr(t: torch.Tensor) -> torch.Tensor:
     return t
 
 
+def _find_array_descriptor():
+    """Warp's ctypes array descriptor (``array_t``), or None where this Warp hides it."""
+    for module in ("warp._src.types", "warp.types"):
+        try:
+            t = getattr(importlib.import_module(module), "array_t", None)
+        except ImportError:  # pragma: no cover - depends on the Warp version
+            continue
+        if t is not None:
+            return t
+    return None  # pragma: no cover
+
+
+_ARRAY_T = _find_array_descriptor()
+
+
+def _descriptor(a: torch.Tensor, element):
+    """A ctypes view of a tensor for a kernel argument (no gradient): built directly, ~1 us,
+    where ``wp.from_torch(..., return_ctype=True)`` takes ~3 us of checks we do not need."""
+    if _ARRAY_T is None:  # pragma: no cover - depends on the Warp version
+        return wp.from_torch(a, dtype=element, requires_grad=False, return_ctype=True)
+    size = a.element_size()
+    desc = _ARRAY_T(a.data_ptr(), 0, a.dim(), a.shape, [s * size for s in a.stride()])
+    desc._ref = a  # keep the storage alive as long as the descriptor
+    return desc
+
+
 def _convert(args: list):
-    """Kernel argument values (ctypes views of tensors: ~2 us each instead of ~6 us for a
-    ``wp.array``) and the matching Warp types (to pick the overload without inference)."""
+    """Kernel argument values (ctypes views of tensors) and the matching Warp types (to pick
+    the overload without inference)."""
     values, types = [0], [int]
     for a in args:
         if isinstance(a, torch.Tensor):
@@ -140,7 +167,7 @@ def _convert(args: list):
             t = _array_types.get(key)
             if t is None:
                 t = _array_types[key] = wp.array(dtype=element, ndim=a.dim())
-            values.append(wp.from_torch(a, dtype=element, requires_grad=False, return_ctype=True))
+            values.append(_descriptor(a, element))
             types.append(t)
         elif isinstance(a, (bool, int)):
             values.append(int(a))
