@@ -86,6 +86,17 @@ def double_angle(s: wp.float64, c: wp.float64):
     return wp.float64(2.0) * s * c, (c - s) * (c + s)
 
 
+@wp.func
+def next_octave(y: wp.float64, s: wp.float64, c: wp.float64, anchor: bool):
+    """``(sin(pi y), cos(pi y))`` for the next octave ``y``: exactly reduced at an anchor,
+    else doubled from the previous octave's ``(s, c)``."""
+    if anchor:
+        s1, c1 = sin_cos_pi(y)
+        return s1, c1
+    s2, c2 = double_angle(s, c)
+    return s2, c2
+
+
 # ------------------------------------------------------------------ generic D, flat arrays
 
 
@@ -116,11 +127,10 @@ def positional_encoding_fwd_kernel(
         left = int(0)
         col = row + base + d
         for k in range(num_freqs):
-            if left == 0:
-                s, c = sin_cos_pi(a)
+            anchor = left == 0
+            s, c = next_octave(a, s, c, anchor)
+            if anchor:
                 left = anchor_every
-            else:
-                s, c = double_angle(s, c)
             left -= 1
             out[col] = x.dtype(s)
             out[col + dim] = x.dtype(c)
@@ -154,11 +164,10 @@ def positional_encoding_bwd_kernel(
         left = int(0)
         col = row + base + d
         for k in range(num_freqs):
-            if left == 0:
-                s, c = sin_cos_pi(a)
+            anchor = left == 0
+            s, c = next_octave(a, s, c, anchor)
+            if anchor:
                 left = anchor_every
-            else:
-                s, c = double_angle(s, c)
             left -= 1
             acc += scale * (wp.float64(grad_out[col]) * c - wp.float64(grad_out[col + dim]) * s)
             col += 2 * dim
@@ -205,15 +214,12 @@ def positional_encoding3_fwd_kernel(
     c2 = wp.float64(1.0)
     left = int(0)
     for k in range(num_freqs):
-        if left == 0:
-            s0, c0 = sin_cos_pi(a0)
-            s1, c1 = sin_cos_pi(a1)
-            s2, c2 = sin_cos_pi(a2)
+        anchor = left == 0
+        s0, c0 = next_octave(a0, s0, c0, anchor)
+        s1, c1 = next_octave(a1, s1, c1, anchor)
+        s2, c2 = next_octave(a2, s2, c2, anchor)
+        if anchor:
             left = anchor_every
-        else:
-            s0, c0 = double_angle(s0, c0)
-            s1, c1 = double_angle(s1, c1)
-            s2, c2 = double_angle(s2, c2)
         left -= 1
         col = row + 6 * k
         out[col] = x.dtype(s0)
@@ -263,15 +269,12 @@ def positional_encoding3_bwd_kernel(
     scale = wp.float64(1.0)
     left = int(0)
     for k in range(num_freqs):
-        if left == 0:
-            s0, c0 = sin_cos_pi(a0)
-            s1, c1 = sin_cos_pi(a1)
-            s2, c2 = sin_cos_pi(a2)
+        anchor = left == 0
+        s0, c0 = next_octave(a0, s0, c0, anchor)
+        s1, c1 = next_octave(a1, s1, c1, anchor)
+        s2, c2 = next_octave(a2, s2, c2, anchor)
+        if anchor:
             left = anchor_every
-        else:
-            s0, c0 = double_angle(s0, c0)
-            s1, c1 = double_angle(s1, c1)
-            s2, c2 = double_angle(s2, c2)
         left -= 1
         col = row + 6 * k
         acc0 += scale * (wp.float64(grad_out[col]) * c0 - wp.float64(grad_out[col + 3]) * s0)

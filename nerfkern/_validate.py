@@ -15,6 +15,7 @@ gives meaningless numbers but never an out-of-bounds access.
 
 from __future__ import annotations
 
+import numbers
 import os
 from dataclasses import dataclass
 from typing import Optional
@@ -224,12 +225,13 @@ def resolve_layout(
 
 
 def check_int(name: str, value, *, low: Optional[int] = None) -> int:
-    """Check that ``value`` is a Python int (not a bool), optionally ``>= low``."""
-    if isinstance(value, bool) or not isinstance(value, int):
+    """Check that ``value`` is an integer (a Python or numpy int, not a bool), optionally
+    ``>= low``; returns it as a Python int."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
         raise TypeError(f"{name} must be an int, got {type(value).__name__}")
     if low is not None and value < low:
         raise ValueError(f"{name} must be >= {low}, got {value}")
-    return value
+    return int(value)
 
 
 def check_sorted(name: str, x: torch.Tensor, packed_info: Optional[torch.Tensor] = None,

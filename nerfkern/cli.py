@@ -26,44 +26,27 @@ __all__ = ["main", "build_parser", "DEFAULT_DEMO_DATA"]
 DEFAULT_DEMO_DATA = Path(os.environ.get("NERFKERN_DEMO_DATA", Path.home() / ".cache" / "nerfkern" / "demo_scene"))
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
-    return value
+def _number(kind, strict: bool):
+    """An argparse type: ``kind`` (int or float) that is finite and ``> 0`` (``strict``) or ``>= 0``."""
+    bound = "> 0" if strict else ">= 0"
+    noun = "an integer" if kind is int else "a number"
+    finite = "" if kind is int else ", finite"
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {noun}, got {text!r}") from None
+        if not (value > 0 if strict else value >= 0) or value == float("inf"):
+            raise argparse.ArgumentTypeError(f"expected {noun} {bound}{finite}, got {text}")
+        return value
+
+    parse.__name__ = f"{kind.__name__} {bound}"  # argparse names the type in its messages
+    return parse
 
 
-def _nonneg_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value > 0 or value != value or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text}")
-    return value
-
-
-def _nonneg_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value >= 0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text}")
-    return value
+_positive_int, _nonneg_int = _number(int, True), _number(int, False)
+_positive_float, _nonneg_float = _number(float, True), _number(float, False)
 
 
 def _add_training_options(p: argparse.ArgumentParser, demo: bool) -> None:

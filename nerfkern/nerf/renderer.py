@@ -42,6 +42,8 @@ from typing import Dict, Optional, Sequence, Tuple
 import torch
 from torch import Tensor, nn
 
+from nerfkern import _validate as V
+
 from .model import NeRFMLP
 
 __all__ = ["BACKENDS", "backend_ops", "ray_aabb", "points_to_intervals", "stratified_samples", "NeRFRenderer"]
@@ -120,14 +122,6 @@ def points_to_intervals(t: Tensor, near: Tensor, far: Tensor) -> Tuple[Tensor, T
     return edges[:, :-1], edges[:, 1:], edges
 
 
-def _check_count(value, name: str, low: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise TypeError(f"{name} must be an int, got {type(value).__name__}")
-    if value < low:
-        raise ValueError(f"{name} must be >= {low}, got {value}")
-    return int(value)
-
-
 @dataclass
 class _Pass:
     rgb: Tensor
@@ -167,8 +161,8 @@ class NeRFRenderer(nn.Module):
             raise TypeError(f"fine must be a NeRFMLP or None, got {type(fine).__name__}")
         self.coarse = coarse
         self.fine = fine
-        self.n_coarse = _check_count(n_coarse, "n_coarse", 2)
-        self.n_fine = _check_count(n_fine, "n_fine", 0)
+        self.n_coarse = V.check_int("n_coarse", n_coarse, low=2)
+        self.n_fine = V.check_int("n_fine", n_fine, low=0)
         for name, v in (("near", near), ("far", far), ("pdf_padding", pdf_padding)):
             if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v):
                 raise TypeError(f"{name} must be a finite real number, got {v!r}")
@@ -310,7 +304,7 @@ class NeRFRenderer(nn.Module):
         ``keys`` selects the outputs to keep (``*_fine`` falls back to ``*_coarse`` when
         ``n_fine == 0``). Returns the same shapes as :meth:`forward`, over all rays.
         """
-        chunk = _check_count(chunk, "chunk", 1)
+        chunk = V.check_int("chunk", chunk, low=1)
         lookup = {k: k[: -len("_fine")] + "_coarse" if self.n_fine == 0 and k.endswith("_fine") else k for k in keys}
         parts: Dict[str, list] = {k: [] for k in keys}
         for start in range(0, max(rays_o.shape[0], 1), chunk):

@@ -57,6 +57,8 @@ import numpy as np
 import torch
 from PIL import Image
 
+from nerfkern import _validate as V
+
 from .cameras import BLENDER_FAR, BLENDER_NEAR, focal_from_fov, get_rays, look_at
 
 __all__ = [
@@ -566,14 +568,6 @@ def _params(n_train, n_val, n_test, size, seed, supersample) -> dict:
     }
 
 
-def _check_int(value, name: str, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise TypeError(f"{name} must be an int, got {type(value).__name__}")
-    if value < minimum:
-        raise ValueError(f"{name} must be >= {minimum}, got {value}")
-    return int(value)
-
-
 def make_scene(
     out_dir,
     n_train: int = 100,
@@ -614,15 +608,15 @@ def make_scene(
     Returns:
         ``Path(out_dir)``.
     """
-    n_train = _check_int(n_train, "n_train", 1)
-    n_val = _check_int(n_val, "n_val", 1)
-    n_test = _check_int(n_test, "n_test", 1)
-    size = _check_int(size, "size", 1)
-    seed = _check_int(seed, "seed", 0)
-    supersample = _check_int(supersample, "supersample", 1)
+    n_train = V.check_int("n_train", n_train, low=1)
+    n_val = V.check_int("n_val", n_val, low=1)
+    n_test = V.check_int("n_test", n_test, low=1)
+    size = V.check_int("size", size, low=1)
+    seed = V.check_int("seed", seed, low=0)
+    supersample = V.check_int("supersample", supersample, low=1)
     if not isinstance(write_depth, bool):
         raise TypeError(f"write_depth must be a bool, got {type(write_depth).__name__}")
-    workers = min(2, os.cpu_count() or 1) if workers is None else _check_int(workers, "workers", 1)
+    workers = min(2, os.cpu_count() or 1) if workers is None else V.check_int("workers", workers, low=1)
     root = Path(out_dir)
     if root.exists() and not root.is_dir():
         raise ValueError(f"out_dir {root} exists and is not a directory")
