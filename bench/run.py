@@ -162,8 +162,8 @@ def markdown(rows: list, bw: float, command: str) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m bench.run", description=__doc__.split("\n\n")[0])
+def main(argv=None, prog: str = "python -m bench.run") -> int:
+    p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="tiny sizes, one repetition (smoke test)")
     p.add_argument("--only", action="append", default=[], help="run modules whose name contains this (repeatable)")
     p.add_argument("--repeat", type=int, default=11, help="timed repetitions per implementation (median)")
@@ -172,7 +172,7 @@ def main(argv=None) -> int:
     if args.repeat < 1:
         p.error("--repeat must be >= 1")
     rows, bw = run(args.quick, args.only, args.repeat)
-    table = markdown(rows, bw, "python -m bench.run " + " ".join(argv if argv is not None else sys.argv[1:]))
+    table = markdown(rows, bw, f"{prog} " + " ".join(argv if argv is not None else sys.argv[1:]))
     print("\n" + table)
     if args.write:
         with open(args.write) as f:

@@ -88,7 +88,8 @@ def check_floats(**tensors: Optional[torch.Tensor]) -> tuple[torch.dtype, torch.
 def check_same_shape(ref_name: str, ref: torch.Tensor, **tensors: Optional[torch.Tensor]) -> None:
     for name, t in tensors.items():
         if t is not None and t.shape != ref.shape:
-            raise ValueError(f"{name} must have the shape of {ref_name} {_shape(ref)}, got {_shape(t)}")
+            raise ValueError(f"{name} must have the shape of {ref_name}: {name} is {_shape(t)}, "
+                             f"{ref_name} is {_shape(ref)}")
 
 
 def check_values(condition: torch.Tensor, message: str) -> None:

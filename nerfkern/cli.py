@@ -90,10 +90,12 @@ def build_parser() -> argparse.ArgumentParser:
     p_train = sub.add_parser("train", help="train a NeRF on a Blender-format dataset and evaluate it")
     p_train.add_argument("--data", required=True, help="dataset root (transforms_train.json, transforms_test.json, images)")
     _add_training_options(p_train, demo=False)
+    p_train.set_defaults(subparser=p_train)
     p_demo = sub.add_parser("demo", help="make the built-in scene if missing, train, evaluate, render")
     p_demo.add_argument("--data", default=None,
                         help=f"where the built-in scene lives (default: {DEFAULT_DEMO_DATA}, or $NERFKERN_DEMO_DATA)")
     _add_training_options(p_demo, demo=True)
+    p_demo.set_defaults(subparser=p_demo)
     p_bench = sub.add_parser("bench", help="run the benchmark suite (python -m bench.run; needs the repository checkout)",
                              add_help=False)
     p_bench.add_argument("bench_args", nargs=argparse.REMAINDER, help="arguments for bench.run (try --help)")
@@ -104,8 +106,9 @@ _OVERRIDES = ["steps", "batch_rays", "lr", "lr_final", "n_coarse", "n_fine", "de
               "opacity_weight", "seed", "threads", "max_train_seconds", "eval_views", "checkpoint_every", "downscale"]
 
 
-def _run_training(args, parser: argparse.ArgumentParser, data: Path, scene_s: float = 0.0) -> int:
-    from nerfkern.nerf.train import make_config, train, tune_allocator
+def _config(args, parser: argparse.ArgumentParser):
+    """The training configuration from the preset and the command line (errors: usage + exit 2)."""
+    from nerfkern.nerf.train import make_config
 
     if args.resume and not args.name:
         parser.error("--resume needs --name (the run folder to continue)")
@@ -120,6 +123,12 @@ def _run_training(args, parser: argparse.ArgumentParser, data: Path, scene_s: fl
         cfg = dataclasses.replace(cfg, max_train_seconds=None)
     if args.fixed_threads:
         cfg = dataclasses.replace(cfg, adaptive_threads=False)
+    return cfg
+
+
+def _run_training(args, parser: argparse.ArgumentParser, cfg, data: Path, scene_s: float = 0.0) -> int:
+    from nerfkern.nerf.train import train, tune_allocator
+
     if not data.is_dir():
         parser.error(f"--data {data}: not a directory")
     if not (data / "transforms_train.json").is_file():
@@ -128,7 +137,7 @@ def _run_training(args, parser: argparse.ArgumentParser, data: Path, scene_s: fl
     try:
         result = train(data, cfg, out_dir=args.out, name=args.name, resume=args.resume, progress=not args.no_progress,
                        log=lambda s: print(s, flush=True))
-    except (FileNotFoundError, ValueError) as exc:
+    except (FileNotFoundError, FileExistsError, ValueError) as exc:
         print(f"nerfkern: error: {exc}", file=sys.stderr)
         return 1
     m, t = result.metrics, result.metrics["timing"]
@@ -137,13 +146,13 @@ def _run_training(args, parser: argparse.ArgumentParser, data: Path, scene_s: fl
               f"{t['step_ms_mean']:.0f} ms/step)", f"eval+render {t.get('eval_s', 0.0):.1f} s",
               f"total {t['total_s'] + scene_s:.1f} s"]
     print("time: " + ", ".join(parts))
-    print(f"run folder: {result.run_dir}")
     return 0
 
 
 def _demo(args, parser) -> int:
     from nerfkern.nerf.scene import ensure_scene
 
+    cfg = _config(args, parser)  # bad options fail before the scene is made
     data = Path(args.data) if args.data else DEFAULT_DEMO_DATA
     t0 = time.perf_counter()
     present = (data / "nerfkern_scene.json").is_file()
@@ -153,7 +162,7 @@ def _demo(args, parser) -> int:
     except (OSError, ValueError) as exc:
         parser.error(f"cannot create the built-in scene in {data}: {exc}")
     scene_s = time.perf_counter() - t0
-    return _run_training(args, parser, data, scene_s)
+    return _run_training(args, parser, cfg, data, scene_s)
 
 
 def _bench(args) -> int:
@@ -169,7 +178,7 @@ def _bench(args) -> int:
             print("nerfkern bench: the benchmark suite (bench/) ships with the repository checkout, not the installed "
                   "package; run `nerfkern bench` (or `python -m bench.run`) from the repository root", file=sys.stderr)
             return 2
-    return int(bench_run.main(argv) or 0)
+    return int(bench_run.main(argv, prog="nerfkern bench") or 0)
 
 
 def main(argv: Optional[List[str]] = None) -> int:
@@ -180,9 +189,9 @@ def main(argv: Optional[List[str]] = None) -> int:
         return _bench(argparse.Namespace(bench_args=argv[1:]))
     args = parser.parse_args(argv)
     if args.command == "train":
-        return _run_training(args, parser, Path(args.data))
+        return _run_training(args, args.subparser, _config(args, args.subparser), Path(args.data))
     if args.command == "demo":
-        return _demo(args, parser)
+        return _demo(args, args.subparser)
     return _bench(args)  # pragma: no cover - handled above
 
 

@@ -241,6 +241,7 @@ def volume_render_quadrature(
         raise ValueError(f"rgb must have shape [n_rays, n_samples, 3] = {[n_rays, n_samples, 3]}, got {list(rgb.shape)}")
     if V.value_checks_enabled():
         V.check_values(t_vals[:, 1:] >= t_vals[:, :-1], "t_vals must be sorted (non-decreasing) along each ray")
+        V.check_values(sigma >= 0, "sigma must be >= 0 (and not NaN) for every sample")
     t_ends = torch.cat([t_vals[:, 1:], t_vals[:, -1:] + 1e10], dim=-1)
     background = t_vals.new_ones(3) if white_background else None
     colors, opacities, _, weights = volume_render(t_vals, t_ends, sigma[..., 0], rgb, background=background)

@@ -66,6 +66,8 @@ def test_checkpoint_resume_round_trip(scene, tmp_path):
         train(scene, cfg, out_dir=tmp_path, name="nothing-here", resume=True, progress=False, log=_quiet)
     with pytest.raises(ValueError, match="needs the run name"):
         train(scene, cfg, out_dir=tmp_path, resume=True, progress=False, log=_quiet)
+    with pytest.raises(FileExistsError, match="already holds a run"):  # never overwrite a run silently
+        train(scene, cfg, out_dir=tmp_path, name="resumed", progress=False, log=_quiet)
 
 
 def test_config_presets_and_validation(scene, tmp_path):
@@ -131,4 +133,4 @@ def test_python_dash_m_and_bench_entry(capsys):
     with pytest.raises(SystemExit) as exc:
         cli.main(["bench", "--help"])
     assert exc.value.code == 0
-    assert "bench.run" in capsys.readouterr().out
+    assert "usage: nerfkern bench" in capsys.readouterr().out

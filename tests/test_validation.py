@@ -91,6 +91,8 @@ def test_quadrature_errors():
         nk.volume_render_quadrature(torch.rand(2, 4), torch.rand(2, 4, 1), t)
     with pytest.raises(ValueError, match="t_vals must be sorted"):
         nk.volume_render_quadrature(torch.rand(2, 4, 3), torch.rand(2, 4, 1), t.flip(-1))
+    with pytest.raises(ValueError, match="sigma must be >= 0"):  # its own argument name
+        nk.volume_render_quadrature(torch.rand(2, 4, 3), -torch.rand(2, 4, 1), t)
 
 
 def test_mixed_and_unsupported_devices_rejected():

@@ -393,7 +393,8 @@ def train(
         cfg: configuration (default: the ``demo`` preset).
         out_dir: parent of the run folder.
         name: run folder name (default ``<preset>-<backend>-<timestamp>``).
-        resume: continue from ``<run folder>/checkpoint.pt`` (``name`` must be given). The
+        resume: continue from ``<run folder>/checkpoint.pt`` (``name`` must be given; without
+            ``resume``, a folder that already holds a checkpoint is refused). The
             model, rendering and loss settings come from the checkpoint; ``steps``,
             ``backend``, ``threads``, ``max_train_seconds``, ``log_every``,
             ``checkpoint_every``, ``eval_chunk`` and ``eval_views`` from ``cfg`` when given
@@ -429,6 +430,8 @@ def train(
         ckpt = None
         name = name or f"{cfg.preset}-{cfg.backend}-{time.strftime('%Y%m%d-%H%M%S')}"
         run_dir = out_dir / name
+        if (run_dir / "checkpoint.pt").exists():
+            raise FileExistsError(f"{run_dir} already holds a run (checkpoint.pt): resume it, or choose another name")
     run_dir.mkdir(parents=True, exist_ok=True)
 
     if cfg.threads is not None:
