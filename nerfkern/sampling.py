@@ -114,7 +114,8 @@ def searchsorted(sorted_sequence: Tensor, values: Tensor, side: str = "left", pa
         else:
             lead = tuple(seq.batch_shape) if seq.batched else (seq.n_rays,)
             if values.dim() < 1 or tuple(values.shape[:-1]) != lead:
-                raise ValueError(f"values must have shape {list(lead) + ['K']} (one row per ray of sorted_sequence), "
+                want = ", ".join(str(d) for d in lead)
+                raise ValueError(f"values must have shape [{want}, K] for some K (one row per ray of sorted_sequence), "
                                  f"got {_shape(values)}")
             rows = values.reshape(seq.n_rays, values.shape[-1])
         val = V.resolve_layout("values", rows, batched_dims=2)

@@ -467,7 +467,7 @@ def test_other_ops_bad_input():
     # packed rays are checked separately: a drop between rays is fine
     nk.searchsorted(torch.tensor([0.0, 2.0, 1.0]), seq[0], packed_info=torch.tensor([[0, 2], [2, 1]]),
                     values_packed_info=torch.tensor([[0, 2], [2, 1]]))
-    with pytest.raises(ValueError, match=r"values must have shape \[1, 'K'\]"):
+    with pytest.raises(ValueError, match=r"values must have shape \[1, K\]"):
         nk.searchsorted(seq, torch.zeros(2, 3))
     with pytest.raises(ValueError, match="side must be 'left' or 'right'"):
         nk.searchsorted(seq, seq, side="middle")
