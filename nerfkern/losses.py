@@ -126,8 +126,8 @@ def distortion_loss(weights: Tensor, t_starts: Tensor, t_ends: Tensor, packed_in
     V.check_floats(weights=weights, t_starts=t_starts, t_ends=t_ends)
     V.check_same_shape("weights", weights, t_starts=t_starts, t_ends=t_ends)
     layout = V.resolve_layout("weights", weights, packed_info, ray_indices, n_rays)
+    V.check_ordered("t_ends must be >= t_starts for every sample", t_starts, t_ends)
     if V.value_checks_enabled():
-        V.check_values(t_ends >= t_starts, "t_ends must be >= t_starts for every sample")
         V.check_sorted("the midpoints (t_starts + t_ends) / 2", t_starts, None if layout.stride > 0 else layout.packed_info,
                        plus=t_ends)
     loss, _ = _distortion_fwd(weights.contiguous().reshape(-1), t_starts.contiguous().reshape(-1),

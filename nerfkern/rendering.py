@@ -132,9 +132,8 @@ _volume_render_fwd.register_autograd(_vr_backward, setup_context=_vr_setup)
 
 
 def _check_intervals(t_starts: Tensor, t_ends: Tensor, sigmas: Tensor) -> None:
-    if V.value_checks_enabled():  # skip even building the conditions when checks are off
-        V.check_values(t_ends >= t_starts, "t_ends must be >= t_starts for every sample")
-        V.check_values(sigmas >= 0, "sigmas must be >= 0 (and not NaN) for every sample")
+    V.check_ordered("t_ends must be >= t_starts for every sample", t_starts, t_ends)
+    V.check_range("sigmas must be >= 0 (and not NaN) for every sample", sigmas)
 
 
 def volume_render(
@@ -241,7 +240,7 @@ def volume_render_quadrature(
         raise ValueError(f"rgb must have shape [n_rays, n_samples, 3] = {[n_rays, n_samples, 3]}, got {list(rgb.shape)}")
     if V.value_checks_enabled():
         V.check_values(t_vals[:, 1:] >= t_vals[:, :-1], "t_vals must be sorted (non-decreasing) along each ray")
-        V.check_values(sigma >= 0, "sigma must be >= 0 (and not NaN) for every sample")
+        V.check_range("sigma must be >= 0 (and not NaN) for every sample", sigma)
     t_ends = torch.cat([t_vals[:, 1:], t_vals[:, -1:] + 1e10], dim=-1)
     background = t_vals.new_ones(3) if white_background else None
     colors, opacities, _, weights = volume_render(t_vals, t_ends, sigma[..., 0], rgb, background=background)
@@ -264,8 +263,7 @@ def _check_alpha_inputs(alphas, packed_info, ray_indices, n_rays, prefix_trans) 
     V.check_floats(alphas=alphas, prefix_trans=prefix_trans)
     V.check_same_shape("alphas", alphas, prefix_trans=prefix_trans)
     layout = V.resolve_layout("alphas", alphas, packed_info, ray_indices, n_rays)
-    if V.value_checks_enabled():
-        V.check_values((alphas >= 0) & (alphas <= 1), "alphas must lie in [0, 1]")
+    V.check_range("alphas must lie in [0, 1]", alphas, 0.0, 1.0)
     return layout
 
 

@@ -210,12 +210,10 @@ def sample_pdf(bins: Tensor, weights: Tensor, n_samples: int, *, stratified: boo
         if u.dim() > 1 and tuple(u.shape[:-1]) != batch:
             raise ValueError(f"u must have shape {list(batch) + [n_samples]} or [{n_samples}], got {_shape(u)}")
     V.check_sorted("bins", bins)
-    if V.value_checks_enabled():
-        V.check_values(weights >= 0, "weights must be >= 0 (and not NaN)")
+    V.check_range("weights must be >= 0 (and not NaN)", weights)
     if u is not None:
         V.check_sorted("u", u)
-        if V.value_checks_enabled():
-            V.check_values((u >= 0) & (u <= 1), "u must lie in [0, 1]")
+        V.check_range("u must lie in [0, 1]", u, 0.0, 1.0)
     else:
         u = draw_u(batch, n_samples, stratified, generator, dtype, device)
     u_rows = u.detach().contiguous().reshape(-1, n_samples)

@@ -45,6 +45,9 @@ def test_interval_and_density_values(b):
     bad_t[2] = b.t_starts[2] - 1
     with pytest.raises(ValueError, match="t_ends must be >= t_starts"):
         _vr(b, t_ends=bad_t)
+    bad_t[2] = float("nan")
+    with pytest.raises(ValueError, match="t_ends must be >= t_starts"):
+        _vr(b, t_ends=bad_t)
     bad_s = b.sigmas.clone()
     bad_s[4] = -1.0
     with pytest.raises(ValueError, match="sigmas must be >= 0"):
@@ -93,6 +96,17 @@ def test_quadrature_errors():
         nk.volume_render_quadrature(torch.rand(2, 4, 3), torch.rand(2, 4, 1), t.flip(-1))
     with pytest.raises(ValueError, match="sigma must be >= 0"):  # its own argument name
         nk.volume_render_quadrature(torch.rand(2, 4, 3), -torch.rand(2, 4, 1), t)
+
+
+def test_min_reduction_checks_keep_exact_semantics():
+    big = torch.full((3, 5), float("inf"))
+    nk.render_transmittance_from_density(big, big, torch.ones(3, 5))  # inf - inf is NaN, but inf <= inf
+    alphas = torch.rand(3, 5)
+    for bad in (float("nan"), 1.5, -0.5):
+        a = alphas.clone()
+        a[1, 2] = bad
+        with pytest.raises(ValueError, match=r"alphas must lie in \[0, 1\]"):
+            nk.render_weight_from_alpha(a)
 
 
 def test_mixed_and_unsupported_devices_rejected():
