@@ -74,8 +74,9 @@ def test_matches_twin_property(n, dim, num_freqs, inc, scale, seed):
 def test_float32_accuracy_at_high_frequency():
     """The accuracy note: float32 vs the float64 encoding of the same float32 inputs.
 
-    Exact argument reduction keeps every frequency accurate (bound: the float32 tolerance,
-    4e-6; measured ~5e-7), where the naive float32 ``sin(2^k pi x)`` errs by ~ulp(2^k pi x).
+    Exact argument reduction in float64 and one final rounding keep every frequency accurate
+    (documented bound 6e-8, half a float32 ulp at 1; measured 3.0e-8), where the naive float32
+    ``sin(2^k pi x)`` errs by ~ulp(2^k pi x).
     """
     x = _points((20000, 3), torch.float32, scale=4.0, seed=1)
     exact = reference.positional_encoding(x.double(), 16)
@@ -83,7 +84,7 @@ def test_float32_accuracy_at_high_frequency():
     naive_err = (_naive(x, 16).double() - exact).abs().max().item()
     twin32_err = (reference.positional_encoding(x, 16).double() - exact).abs().max().item()
     assert fused_err <= tolerance(torch.float32).atol
-    assert fused_err < 1e-6 and twin32_err < 1e-6
+    assert fused_err <= 6e-8 and twin32_err < 1e-6
     assert naive_err > 1e-3  # sin(2^15 pi x) at |x| ~ 4: the naive argument is off by ~0.03
     x1 = torch.full((1, 1), 1.0 - 2.0**-20)  # the brief's case: sin(2^9 pi x) for x ~ 1
     e9 = nerfkern.positional_encoding(x1, 10, include_input=False)[0, 18].double()

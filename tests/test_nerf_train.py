@@ -134,3 +134,24 @@ def test_python_dash_m_and_bench_entry(capsys):
         cli.main(["bench", "--help"])
     assert exc.value.code == 0
     assert "usage: nerfkern bench" in capsys.readouterr().out
+
+
+def test_thread_governor_moves_to_the_faster_choice_and_back():
+    from nerfkern.nerf.train import ThreadGovernor
+
+    old = torch.get_num_threads()
+    try:
+        gov = ThreadGovernor(2, probe_every=10)
+        speed = {2: 0.050, 1: 0.020}  # another process occupies a core: one thread is faster
+        for _ in range(40):
+            used = gov.before_step()
+            assert torch.get_num_threads() == used
+            gov.after_step(speed[used])
+        assert gov.current == 1 and gov.switches == 1
+        speed = {2: 0.010, 1: 0.020}  # the machine is quiet again
+        for _ in range(40):
+            gov.after_step(speed[gov.before_step()])
+        assert gov.current == 2 and gov.switches == 2
+        assert ThreadGovernor(1).options == [1]  # nothing to choose from
+    finally:
+        torch.set_num_threads(old)
