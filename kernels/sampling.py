@@ -10,7 +10,6 @@
   together, so a ray costs O(S + n) instead of a binary search per sample.
 * ``merge_sorted_fwd_kernel``: one thread per ray, a branch-free two-pointer merge (ties take
   ``a`` first, as a stable sort of ``cat([a, b])`` does).
-* ``sorted_check_kernel``: the one-pass "sorted along each ray" value check.
 
 Every loop bound comes from the array shapes or a clamped span, so no input values (unsorted,
 NaN, malformed ``packed_info``) can make these kernels read or write out of bounds. Indices
@@ -189,42 +188,9 @@ def merge_sorted_fwd_kernel(
         k += 1
 
 
-@wp.kernel(enable_backward=False)
-def sorted_check_kernel(
-    ray_offset: int,
-    packed_info: wp.array2d(dtype=wp.int64),
-    stride: int,
-    x: wp.array(dtype=Any),
-    y: wp.array(dtype=Any),
-    has_y: int,
-    # outputs
-    bad: wp.array(dtype=wp.int32),
-):
-    """``bad[ray] = 1`` unless ``x`` (``x + y`` with ``has_y``) is non-decreasing and NaN-free
-    along the ray: the one-pass value check behind ``_validate.check_sorted``."""
-    ray = wp.tid() + ray_offset
-    start, end = ray_span(packed_info, stride, ray, x.shape[0])
-    flag = int(0)
-    if end > start:
-        prev = x[start]
-        if has_y != 0:
-            prev = prev + y[start]
-        if not (prev == prev):
-            flag = 1
-        for i in range(start + 1, end):
-            cur = x[i]
-            if has_y != 0:
-                cur = cur + y[i]
-            if not (cur >= prev):
-                flag = 1
-            prev = cur
-    bad[ray] = flag
-
-
 for _T in FLOAT_TYPES:
     _a = wp.array(dtype=_T)
     _a2 = wp.array2d(dtype=_T)
     wp.overload(searchsorted_kernel, {"sorted_sequence": _a, "values": _a})
     wp.overload(sample_pdf_kernel, {"bins": _a2, "weights": _a2, "u": _a2, "padding": _T, "samples": _a2})
     wp.overload(merge_sorted_fwd_kernel, {"a": _a2, "b": _a2, "merged": _a2})
-    wp.overload(sorted_check_kernel, {"x": _a, "y": _a})

@@ -1,4 +1,4 @@
-"""Segmented scans (inclusive/exclusive sum and product) and ``pack_info``.
+"""Segmented scans: inclusive/exclusive sum and product along rays.
 
 One forward and one backward kernel serve all four scans (flags ``prod``, ``exclusive``).
 The product backward never divides by the input: with ``y`` the forward output it runs a
@@ -88,39 +88,6 @@ def scan_bwd_kernel(
                 grad_inputs[i] = y_prev * acc
                 x_next = x
         i -= 1
-
-
-@wp.kernel(enable_backward=False)
-def pack_info_kernel(
-    ray_offset: int,
-    ray_indices: wp.array(dtype=wp.int64),
-    # outputs
-    packed_info: wp.array2d(dtype=wp.int64),
-):
-    """Ray ``r``'s segment of sorted ``ray_indices`` by two binary searches (no atomics)."""
-    ray = wp.tid() + ray_offset
-    n = ray_indices.shape[0]
-    target = wp.int64(ray)
-    # lower_bound(target)
-    lo = int(0)
-    hi = n
-    while lo < hi:
-        mid = (lo + hi) // 2
-        if ray_indices[mid] < target:
-            lo = mid + 1
-        else:
-            hi = mid
-    first = lo
-    # lower_bound(target + 1), searching from first
-    hi = n
-    while lo < hi:
-        mid = (lo + hi) // 2
-        if ray_indices[mid] <= target:
-            lo = mid + 1
-        else:
-            hi = mid
-    packed_info[ray, 0] = wp.int64(first)
-    packed_info[ray, 1] = wp.int64(lo - first)
 
 
 for _T in FLOAT_TYPES:

@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 import numbers
 import os
-from typing import Callable, Optional, Sequence
+from typing import Callable, Optional, Sequence, Union
 
 import torch
 
@@ -109,12 +109,16 @@ def check_bool(name: str, value) -> bool:
 
 
 def check_choice(name: str, value, choices: Sequence):
-    """``value`` if it is one of ``choices`` (same type and equal: ``1`` is not ``True``)."""
+    """``value`` if it is one of ``choices`` (same type and equal: ``1`` is not ``True``).
+
+    ``TypeError`` when no choice has the value's type, else ``ValueError``.
+    """
     for c in choices:
         if type(value) is type(c) and value == c:
             return value
     listed = ", ".join(repr(c) for c in choices)
-    raise ValueError(f"{name} must be one of {listed}, got {value!r}")
+    error = ValueError if any(type(value) is type(c) for c in choices) else TypeError
+    raise error(f"{name} must be one of {listed}, got {value!r}")
 
 
 # ------------------------------------------------------------------------------ tensors
@@ -214,9 +218,10 @@ class ValueChecks:
         self.enabled = value_checks_enabled()
         self._items: list = []  # (0-d tensor, message or None, fallback or callback)
 
-    def require(self, ok: torch.Tensor, message: str, fallback: Optional[Callable[[], bool]] = None) -> None:
-        """Fail with ``message`` unless the 0-d tensor ``ok`` is true (or ``fallback()``, called
-        only then, returns True)."""
+    def require(self, ok: torch.Tensor, message: Union[str, Callable[[], str]],
+                fallback: Optional[Callable[[], bool]] = None) -> None:
+        """Fail with ``message`` (a string, or a function making it, called on failure only)
+        unless the 0-d tensor ``ok`` is true (or ``fallback()``, called only then, is True)."""
         if self.enabled:
             self._items.append((ok, message, fallback))
 
@@ -266,4 +271,4 @@ class ValueChecks:
             if message is None:
                 extra(v)
             elif not v and (extra is None or not extra()):
-                raise ValueError(message)
+                raise ValueError(message if isinstance(message, str) else message())

@@ -16,6 +16,7 @@ Elsewhere (no libgomp in the process, or ``NERFKERN_OPENMP=0``) a thread pool ru
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import importlib
 import itertools
@@ -37,6 +38,7 @@ _WP_SCALAR = {torch.float32: wp.float32, torch.float64: wp.float64}
 _WP_ELEMENT = {torch.float32: wp.float32, torch.float64: wp.float64, torch.int64: wp.int64, torch.int32: wp.int32}
 _pool: ThreadPoolExecutor | None = None
 _pool_lock = threading.Lock()
+_local = threading.local()
 _array_types: dict = {}
 _overloads: dict = {}
 
@@ -188,15 +190,27 @@ def _overload(kernel, types: list):
     return k
 
 
+@contextlib.contextmanager
+def fake_mode():
+    """Within this context :func:`launch` launches nothing and :func:`empty_output` touches no
+    memory: a launch function then only allocates its outputs, which is what a custom op's
+    fake (meta) implementation must do (see :mod:`nerfkern._op`)."""
+    previous = getattr(_local, "fake", False)
+    _local.fake = True
+    try:
+        yield
+    finally:
+        _local.fake = previous
+
+
+def in_fake_mode() -> bool:
+    return getattr(_local, "fake", False)
+
+
 def per_sample_like(t: torch.Tensor, covers_all: bool) -> torch.Tensor:
     """A per-sample output buffer: uninitialised when every sample belongs to a ray (the
     kernel writes it all), zero-filled when the layout may have gaps no ray writes."""
     return empty_output(t.shape, t.dtype, t.device) if covers_all else torch.zeros_like(t)
-
-
-def empty_layout(device: torch.device) -> torch.Tensor:
-    """Placeholder ``packed_info`` for batched launches (the kernel ignores it)."""
-    return torch.empty((0, 2), dtype=torch.int64, device=device)
 
 
 def launch(kernel, n_rays: int, args: list, device: torch.device, n_samples: int = 0) -> None:
@@ -206,7 +220,7 @@ def launch(kernel, n_rays: int, args: list, device: torch.device, n_samples: int
     scalars made with :func:`scalar`. ``n_samples`` is the work size used to decide whether
     to split a CPU launch.
     """
-    if n_rays <= 0:
+    if n_rays <= 0 or in_fake_mode():
         return
     values, types = _convert(args)
     k_overload = _overload(kernel, types)
@@ -270,7 +284,7 @@ def empty_output(shape, dtype: torch.dtype, device: torch.device) -> torch.Tenso
     """
     t = torch.empty(shape, dtype=dtype, device=device)
     nbytes = t.numel() * t.element_size()
-    if device.type == "cpu" and nbytes >= HUGE_PAGE_MIN_BYTES:
+    if device.type == "cpu" and nbytes >= HUGE_PAGE_MIN_BYTES and not in_fake_mode():
         madvise = _get_madvise()
         if madvise:
             p = t.data_ptr()

@@ -11,8 +11,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from nerfkern import _validate as V
+from nerfkern import _checks as C
 from nerfkern._launch import arr, empty_output, launch
+from nerfkern._op import KernelOp
 from nerfkern.kernels import encoding as K
 
 __all__ = ["positional_encoding", "encoding_dim"]
@@ -58,53 +59,28 @@ def _launch_bwd(x: Tensor, grad_out: Tensor, grad_x: Tensor, num_freqs: int, inc
         launch(K.positional_encoding_bwd_kernel, n, args, x.device, _work(n, dim, num_freqs))
 
 
-@torch.library.custom_op("nerfkern::positional_encoding_fwd", mutates_args=())
-def _positional_encoding_fwd(x: Tensor, num_freqs: int, include_input: bool) -> Tensor:
+def _encoding_forward(x: Tensor, num_freqs: int, include_input: bool) -> Tensor:
     out = empty_output((x.shape[0], encoding_dim(x.shape[1], num_freqs, include_input)), x.dtype, x.device)
     _launch_fwd(x, out, num_freqs, include_input)
     return out
 
 
-@_positional_encoding_fwd.register_fake
-def _(x, num_freqs, include_input):
-    return x.new_empty((x.shape[0], encoding_dim(x.shape[1], num_freqs, include_input)))
+def _encoding_backward(saved, grads, needs) -> dict:
+    grad_x = torch.empty_like(saved.x)
+    _launch_bwd(saved.x, grads.out, grad_x, saved.num_freqs, saved.include_input)
+    return {"x": grad_x}
 
 
-@torch.library.custom_op("nerfkern::positional_encoding_bwd", mutates_args=())
-def _positional_encoding_bwd(x: Tensor, grad_out: Tensor, num_freqs: int, include_input: bool) -> Tensor:
-    grad_x = torch.empty_like(x)
-    _launch_bwd(x, grad_out, grad_x, num_freqs, include_input)
-    return grad_x
-
-
-@_positional_encoding_bwd.register_fake
-def _(x, grad_out, num_freqs, include_input):
-    return torch.empty_like(x)
-
-
-def _pe_setup(ctx, inputs, output):
-    x, num_freqs, include_input = inputs
-    ctx.num_freqs, ctx.include_input = num_freqs, include_input
-    ctx.save_for_backward(x)
-
-
-def _pe_backward(ctx, grad):
-    (x,) = ctx.saved_tensors
-    return _positional_encoding_bwd(x, grad.contiguous(), ctx.num_freqs, ctx.include_input), None, None
-
-
-_positional_encoding_fwd.register_autograd(_pe_backward, setup_context=_pe_setup)
+_positional_encoding = KernelOp("positional_encoding", _encoding_forward, outputs=("out",),
+                                backward=_encoding_backward, differentiable=("x",), save=("x",))
 
 
 def _check_encoding_args(x, num_freqs, include_input) -> None:
-    V.check_floats(x=x)
+    C.check_floats(x=x)
     if x.dim() < 1 or x.shape[-1] < 1:
         raise ValueError(f"x must have shape [..., D] with D >= 1, got {list(x.shape)}")
-    V.check_int("num_freqs", num_freqs, low=0)
-    if num_freqs > 60:
-        raise ValueError(f"num_freqs must lie in [0, 60] (2^k x must stay finite), got {num_freqs}")
-    if not isinstance(include_input, bool):
-        raise TypeError(f"include_input must be a bool, got {type(include_input).__name__}")
+    C.check_int("num_freqs", num_freqs, ge=0, le=60)  # 2^k x must stay finite
+    C.check_bool("include_input", include_input)
     if num_freqs == 0 and not include_input:
         raise ValueError("num_freqs=0 with include_input=False gives an empty encoding")
     if x.numel() // x.shape[-1] * encoding_dim(x.shape[-1], num_freqs, include_input) > 2**31 - 1:
@@ -152,5 +128,5 @@ def positional_encoding(x: Tensor, num_freqs: int, include_input: bool = True) -
     lead = x.shape[:-1]
     dim = x.shape[-1]
     flat = x.contiguous().reshape(-1, dim)
-    out = _positional_encoding_fwd(flat, num_freqs, include_input)
+    out = _positional_encoding(flat, num_freqs, include_input)
     return out.reshape(*lead, out.shape[-1])

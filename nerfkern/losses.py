@@ -11,75 +11,47 @@ from typing import Optional, Tuple
 import torch
 from torch import Tensor
 
-from nerfkern import _validate as V
+from nerfkern import _checks as C
 from nerfkern._launch import arr, launch, per_sample_like
+from nerfkern._op import KernelOp
 from nerfkern.kernels import losses as K
+from nerfkern.pack import check_sorted, n_rays, resolve_layout
 
 __all__ = ["distortion_loss"]
 
 
-def _n_rays(x: Tensor, packed_info: Tensor, stride: int) -> int:
-    return x.shape[0] // stride if stride > 0 else packed_info.shape[0]
-
-
-@torch.library.custom_op("nerfkern::distortion_loss_fwd", mutates_args=())
-def _distortion_fwd(weights: Tensor, t_starts: Tensor, t_ends: Tensor, packed_info: Tensor, stride: int,
-                    covers_all: bool) -> Tuple[Tensor, Tensor]:
-    n_rays = _n_rays(weights, packed_info, stride)
-    loss = weights.new_empty((n_rays,))
-    totals = weights.new_empty((n_rays, 2), dtype=torch.float64)
-    launch(K.distortion_loss_fwd_kernel, n_rays,
+def _distortion_forward(weights: Tensor, t_starts: Tensor, t_ends: Tensor, packed_info: Tensor, stride: int,
+                        covers_all: bool) -> Tuple[Tensor, Tensor]:
+    rays = n_rays(weights, packed_info, stride)
+    loss = weights.new_empty((rays,))
+    totals = weights.new_empty((rays, 2), dtype=torch.float64)
+    launch(K.distortion_loss_fwd_kernel, rays,
            [arr(packed_info), stride, arr(weights), arr(t_starts), arr(t_ends), arr(loss), arr(totals)],
            weights.device, weights.shape[0])
     return loss, totals
 
 
-@_distortion_fwd.register_fake
-def _(weights, t_starts, t_ends, packed_info, stride, covers_all):
-    n_rays = _n_rays(weights, packed_info, stride)
-    return weights.new_empty((n_rays,)), weights.new_empty((n_rays, 2), dtype=torch.float64)
-
-
-@torch.library.custom_op("nerfkern::distortion_loss_bwd", mutates_args=())
-def _distortion_bwd(weights: Tensor, t_starts: Tensor, t_ends: Tensor, packed_info: Tensor, stride: int,
-                    covers_all: bool, totals: Tensor, grad_loss: Tensor,
-                    need_t_grad: bool) -> Tuple[Tensor, Tensor, Tensor]:
-    n_rays = _n_rays(weights, packed_info, stride)
+def _distortion_backward(saved, grads, needs) -> dict:
+    weights, covers_all = saved.weights, saved.covers_all
+    need_t = needs.t_starts or needs.t_ends
     # samples outside every ray (gaps in a packed buffer) get zero gradient
     grad_w = per_sample_like(weights, covers_all)
-    t_like = weights if need_t_grad else weights.new_empty((0,))
+    t_like = weights if need_t else weights.new_empty((0,))
     grad_ts = per_sample_like(t_like, covers_all)
     grad_te = per_sample_like(t_like, covers_all)
-    launch(K.distortion_loss_bwd_kernel, n_rays,
-           [arr(packed_info), stride, arr(weights), arr(t_starts), arr(t_ends), arr(totals), arr(grad_loss),
-            int(need_t_grad), arr(grad_w), arr(grad_ts), arr(grad_te)],
+    launch(K.distortion_loss_bwd_kernel, saved.totals.shape[0],
+           [arr(saved.packed_info), saved.stride, arr(weights), arr(saved.t_starts), arr(saved.t_ends),
+            arr(saved.totals), arr(grads.loss), int(need_t), arr(grad_w), arr(grad_ts), arr(grad_te)],
            weights.device, weights.shape[0])
-    return grad_w, grad_ts, grad_te
+    out = {"weights": grad_w}
+    if need_t:
+        out.update(t_starts=grad_ts, t_ends=grad_te)
+    return out
 
 
-@_distortion_bwd.register_fake
-def _(weights, t_starts, t_ends, packed_info, stride, covers_all, totals, grad_loss, need_t_grad):
-    n_t = weights.shape[0] if need_t_grad else 0
-    return torch.empty_like(weights), weights.new_empty((n_t,)), weights.new_empty((n_t,))
-
-
-def _setup(ctx, inputs, output):
-    weights, t_starts, t_ends, packed_info, stride, covers_all = inputs
-    ctx.stride, ctx.covers_all = stride, covers_all
-    ctx.save_for_backward(weights, t_starts, t_ends, packed_info, output[1])
-
-
-def _backward(ctx, grad_loss, _grad_totals):
-    weights, t_starts, t_ends, packed_info, totals = ctx.saved_tensors
-    need_t = bool(ctx.needs_input_grad[1] or ctx.needs_input_grad[2])
-    if grad_loss is None:
-        grad_loss = weights.new_zeros((totals.shape[0],))
-    g_w, g_ts, g_te = _distortion_bwd(weights, t_starts, t_ends, packed_info, ctx.stride, ctx.covers_all, totals,
-                                      grad_loss.contiguous(), need_t)
-    return g_w, (g_ts if need_t else None), (g_te if need_t else None), None, None, None
-
-
-_distortion_fwd.register_autograd(_backward, setup_context=_setup)
+_distortion = KernelOp("distortion_loss", _distortion_forward, outputs=("loss", "totals"),
+                       backward=_distortion_backward, differentiable=("weights", "t_starts", "t_ends"),
+                       differentiable_outputs=("loss",), save=("weights", "t_starts", "t_ends", "packed_info", "totals"))
 
 
 def distortion_loss(weights: Tensor, t_starts: Tensor, t_ends: Tensor, packed_info: Optional[Tensor] = None,
@@ -123,13 +95,14 @@ def distortion_loss(weights: Tensor, t_starts: Tensor, t_ends: Tensor, packed_in
         >>> distortion_loss(torch.tensor([[0.5, 0.0, 0.5]]), t[:, :-1], t[:, 1:])  # 2 * .25 * 2 + (.25 + .25) / 3
         tensor([1.1667])
     """
-    V.check_floats(weights=weights, t_starts=t_starts, t_ends=t_ends)
-    V.check_same_shape("weights", weights, t_starts=t_starts, t_ends=t_ends)
-    layout = V.resolve_layout("weights", weights, packed_info, ray_indices, n_rays)
-    V.check_ordered("t_ends must be >= t_starts for every sample", t_starts, t_ends)
-    if V.value_checks_enabled():
-        V.check_sorted("the midpoints (t_starts + t_ends) / 2", t_starts, None if layout.stride > 0 else layout.packed_info,
-                       plus=t_ends)
-    loss, _ = _distortion_fwd(weights.contiguous().reshape(-1), t_starts.contiguous().reshape(-1),
+    C.check_floats(weights=weights, t_starts=t_starts, t_ends=t_ends)
+    C.check_same_shape("weights", weights, t_starts=t_starts, t_ends=t_ends)
+    checks = C.ValueChecks()
+    layout = resolve_layout("weights", weights, packed_info, ray_indices, n_rays, checks=checks)
+    checks.ordered("t_ends must be >= t_starts for every sample", t_starts, t_ends)
+    check_sorted(checks, "the midpoints (t_starts + t_ends) / 2", t_starts,
+                 None if layout.stride > 0 else layout.packed_info, plus=t_ends)
+    checks.run()
+    loss, _ = _distortion(weights.contiguous().reshape(-1), t_starts.contiguous().reshape(-1),
                               t_ends.contiguous().reshape(-1), layout.packed_info, layout.stride, layout.covers_all)
     return loss.reshape(layout.batch_shape) if layout.batched else loss

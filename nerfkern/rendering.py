@@ -18,11 +18,13 @@ from typing import Optional, Tuple
 import torch
 from torch import Tensor
 
-from nerfkern import _validate as V
+from nerfkern import _checks as C
 from nerfkern._launch import arr, launch, per_sample_like, scalar
+from nerfkern._op import KernelOp
 from nerfkern._outputs import RenderOutput
 from nerfkern.kernels import render as K
-from nerfkern.scan import _scan_fwd
+from nerfkern.pack import Layout, n_rays as _n_rays, resolve_layout
+from nerfkern.scan import exclusive_scan
 
 __all__ = [
     "RenderOutput",
@@ -38,18 +40,12 @@ __all__ = [
 ]
 
 
-def _n_rays(x: Tensor, packed_info: Tensor, stride: int) -> int:
-    return x.shape[0] // stride if stride > 0 else packed_info.shape[0]
-
-
 # --------------------------------------------------------------------------- fused op
 
 
-@torch.library.custom_op("nerfkern::volume_render_fwd", mutates_args=())
-def _volume_render_fwd(
-    t_starts: Tensor, t_ends: Tensor, sigmas: Tensor, rgbs: Tensor, packed_info: Tensor, stride: int,
-    covers_all: bool, early_stop_eps: float,
-) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+def _volume_render_forward(t_starts: Tensor, t_ends: Tensor, sigmas: Tensor, rgbs: Tensor, packed_info: Tensor,
+                           stride: int, covers_all: bool, early_stop_eps: float
+                           ) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     n_rays = _n_rays(sigmas, packed_info, stride)
     colors = sigmas.new_empty((n_rays, 3))
     opacities = sigmas.new_empty((n_rays,))
@@ -65,75 +61,41 @@ def _volume_render_fwd(
     return colors, opacities, depths, weights, n_used
 
 
-@_volume_render_fwd.register_fake
-def _(t_starts, t_ends, sigmas, rgbs, packed_info, stride, covers_all, early_stop_eps):
-    n_rays = _n_rays(sigmas, packed_info, stride)
-    return (sigmas.new_empty((n_rays, 3)), sigmas.new_empty((n_rays,)), sigmas.new_empty((n_rays,)),
-            torch.empty_like(sigmas), sigmas.new_empty((n_rays,), dtype=torch.int32))
-
-
-@torch.library.custom_op("nerfkern::volume_render_bwd", mutates_args=())
-def _volume_render_bwd(
-    t_starts: Tensor, t_ends: Tensor, sigmas: Tensor, rgbs: Tensor, packed_info: Tensor, stride: int,
-    covers_all: bool, n_used: Tensor, grad_colors: Tensor, grad_opacities: Tensor, grad_depths: Tensor,
-    grad_weights: Tensor, need_t_grad: bool,
-) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
-    """``grad_weights`` may be empty (``[0]``): the weights output was unused."""
-    n_rays = _n_rays(sigmas, packed_info, stride)
+def _volume_render_backward(saved, grads, needs) -> dict:
+    """One kernel for every output's cotangent; the weights' is optional (empty when unused)."""
+    sigmas, covers_all = saved.sigmas, saved.covers_all
+    need_t = needs.t_starts or needs.t_ends
     grad_sigmas = per_sample_like(sigmas, covers_all)
-    grad_rgbs = per_sample_like(rgbs, covers_all)
-    t_like = sigmas if need_t_grad else sigmas.new_empty((0,))
+    grad_rgbs = per_sample_like(saved.rgbs, covers_all)
+    t_like = sigmas if need_t else sigmas.new_empty((0,))
     grad_t_starts = per_sample_like(t_like, covers_all)
     grad_t_ends = per_sample_like(t_like, covers_all)
+    g_w = grads.weights
     launch(
-        K.volume_render_bwd_kernel, n_rays,
-        [arr(packed_info), stride, arr(t_starts), arr(t_ends), arr(sigmas), arr(rgbs), arr(n_used),
-         arr(grad_colors), arr(grad_opacities), arr(grad_depths), arr(grad_weights),
-         int(grad_weights.shape[0] == sigmas.shape[0] and sigmas.shape[0] > 0), int(need_t_grad),
+        K.volume_render_bwd_kernel, saved.n_used.shape[0],
+        [arr(saved.packed_info), saved.stride, arr(saved.t_starts), arr(saved.t_ends), arr(sigmas), arr(saved.rgbs),
+         arr(saved.n_used), arr(grads.colors), arr(grads.opacities), arr(grads.depths), arr(g_w),
+         int(g_w.shape[0] == sigmas.shape[0] and sigmas.shape[0] > 0), int(need_t),
          arr(grad_sigmas), arr(grad_rgbs), arr(grad_t_starts), arr(grad_t_ends)],
         sigmas.device, sigmas.shape[0],
     )
-    return grad_sigmas, grad_rgbs, grad_t_starts, grad_t_ends
+    out = {"sigmas": grad_sigmas, "rgbs": grad_rgbs}
+    if need_t:
+        out.update(t_starts=grad_t_starts, t_ends=grad_t_ends)
+    return out
 
 
-@_volume_render_bwd.register_fake
-def _(t_starts, t_ends, sigmas, rgbs, packed_info, stride, covers_all, n_used, grad_colors, grad_opacities,
-      grad_depths, grad_weights, need_t_grad):
-    n_t = sigmas.shape[0] if need_t_grad else 0
-    return torch.empty_like(sigmas), torch.empty_like(rgbs), sigmas.new_empty((n_t,)), sigmas.new_empty((n_t,))
+_volume_render = KernelOp(
+    "volume_render", _volume_render_forward, outputs=("colors", "opacities", "depths", "weights", "n_used"),
+    backward=_volume_render_backward, differentiable=("t_starts", "t_ends", "sigmas", "rgbs"),
+    differentiable_outputs=("colors", "opacities", "depths", "weights"), optional_grads=("weights",),
+    save=("t_starts", "t_ends", "sigmas", "rgbs", "packed_info", "n_used"),
+)
 
 
-def _vr_setup(ctx, inputs, output):
-    t_starts, t_ends, sigmas, rgbs, packed_info, stride, covers_all, _ = inputs
-    ctx.stride, ctx.covers_all = stride, covers_all
-    ctx.set_materialize_grads(False)  # unused outputs get no zero-filled cotangent
-    ctx.save_for_backward(t_starts, t_ends, sigmas, rgbs, packed_info, output[4])
-
-
-def _grad_or_zeros(g: Optional[Tensor], like: Tensor) -> Tensor:
-    return torch.zeros_like(like) if g is None else g.contiguous()
-
-
-def _vr_backward(ctx, g_colors, g_opacities, g_depths, g_weights, _g_n_used):
-    t_starts, t_ends, sigmas, rgbs, packed_info, n_used = ctx.saved_tensors
-    n_rays = n_used.shape[0]
-    need_t = bool(ctx.needs_input_grad[0] or ctx.needs_input_grad[1])
-    g_s, g_rgb, g_ts, g_te = _volume_render_bwd(
-        t_starts, t_ends, sigmas, rgbs, packed_info, ctx.stride, ctx.covers_all, n_used,
-        _grad_or_zeros(g_colors, sigmas.new_empty((n_rays, 3))),
-        _grad_or_zeros(g_opacities, sigmas.new_empty((n_rays,))),
-        _grad_or_zeros(g_depths, sigmas.new_empty((n_rays,))),
-        sigmas.new_empty((0,)) if g_weights is None else g_weights.contiguous(), need_t,
-    )
-    return (g_ts if need_t else None, g_te if need_t else None, g_s, g_rgb, None, None, None, None)
-
-
-_volume_render_fwd.register_autograd(_vr_backward, setup_context=_vr_setup)
-
-
-def _check_intervals(t_starts: Tensor, t_ends: Tensor, sigmas: Tensor) -> None:
-    V.check_ordered("t_ends must be >= t_starts for every sample", t_starts, t_ends)
-    V.check_range("sigmas must be >= 0 (and not NaN) for every sample", sigmas)
+def _check_intervals(checks: C.ValueChecks, t_starts: Tensor, t_ends: Tensor, sigmas: Tensor) -> None:
+    checks.ordered("t_ends must be >= t_starts for every sample", t_starts, t_ends)
+    checks.range("sigmas must be >= 0 (and not NaN) for every sample", sigmas)
 
 
 def volume_render(
@@ -187,17 +149,19 @@ def volume_render(
         >>> round(out.opacities.item(), 6) == round(1 - torch.exp(torch.tensor(-2.0)).item(), 6)
         True
     """
-    dtype, device = V.check_floats(t_starts=t_starts, t_ends=t_ends, sigmas=sigmas, rgbs=rgbs, background=background)
-    V.check_same_shape("sigmas", sigmas, t_starts=t_starts, t_ends=t_ends)
+    C.check_floats(t_starts=t_starts, t_ends=t_ends, sigmas=sigmas, rgbs=rgbs, background=background)
+    C.check_same_shape("sigmas", sigmas, t_starts=t_starts, t_ends=t_ends)
     if rgbs.shape != (*sigmas.shape, 3):
         raise ValueError(f"rgbs must have shape {list(sigmas.shape) + [3]} (sigmas' shape + [3]), got {list(rgbs.shape)}")
-    layout = V.resolve_layout("sigmas", sigmas, packed_info, ray_indices, n_rays, batched_dims=2)
-    eps = V.check_real("early_stop_eps", early_stop_eps, low=0.0)
+    checks = C.ValueChecks()
+    layout = resolve_layout("sigmas", sigmas, packed_info, ray_indices, n_rays, checks=checks, batched_dims=2)
+    eps = C.check_real("early_stop_eps", early_stop_eps, ge=0.0)
     if background is not None and background.shape not in ((3,), (layout.n_rays, 3)):
         raise ValueError(f"background must have shape [3] or [n_rays={layout.n_rays}, 3], got {list(background.shape)}")
-    _check_intervals(t_starts, t_ends, sigmas)
+    _check_intervals(checks, t_starts, t_ends, sigmas)
+    checks.run()
 
-    colors, opacities, depths, weights, _ = _volume_render_fwd(
+    colors, opacities, depths, weights, _ = _volume_render(
         t_starts.contiguous().reshape(-1), t_ends.contiguous().reshape(-1), sigmas.contiguous().reshape(-1),
         rgbs.contiguous().reshape(-1, 3), layout.packed_info, layout.stride, layout.covers_all, eps,
     )
@@ -231,16 +195,17 @@ def volume_render_quadrature(
     Returns:
         ``(rgb_map [n_rays, 3], depth_map [n_rays], acc_map [n_rays], weights [n_rays, n_samples])``.
     """
-    V.check_floats(rgb=rgb, sigma=sigma, t_vals=t_vals)
-    V.check_tensor("t_vals", t_vals, dim=2)
+    C.check_floats(rgb=rgb, sigma=sigma, t_vals=t_vals)
+    C.check_tensor("t_vals", t_vals, dim=2)
     n_rays, n_samples = t_vals.shape
     if sigma.shape != (n_rays, n_samples, 1):
         raise ValueError(f"sigma must have shape [n_rays, n_samples, 1] = {[n_rays, n_samples, 1]}, got {list(sigma.shape)}")
     if rgb.shape != (n_rays, n_samples, 3):
         raise ValueError(f"rgb must have shape [n_rays, n_samples, 3] = {[n_rays, n_samples, 3]}, got {list(rgb.shape)}")
-    if V.value_checks_enabled():
-        V.check_values(t_vals[:, 1:] >= t_vals[:, :-1], "t_vals must be sorted (non-decreasing) along each ray")
-        V.check_range("sigma must be >= 0 (and not NaN) for every sample", sigma)
+    checks = C.ValueChecks()
+    checks.all(t_vals[:, 1:] >= t_vals[:, :-1], "t_vals must be sorted (non-decreasing) along each ray")
+    checks.range("sigma must be >= 0 (and not NaN) for every sample", sigma)
+    checks.run()
     t_ends = torch.cat([t_vals[:, 1:], t_vals[:, -1:] + 1e10], dim=-1)
     background = t_vals.new_ones(3) if white_background else None
     colors, opacities, _, weights = volume_render(t_vals, t_ends, sigma[..., 0], rgb, background=background)
@@ -251,40 +216,43 @@ def volume_render_quadrature(
 # ----------------------------------------------------- nerfacc 0.5 transmittance family
 
 
-def _check_density_inputs(t_starts, t_ends, sigmas, packed_info, ray_indices, n_rays, prefix_trans) -> V.Layout:
-    V.check_floats(t_starts=t_starts, t_ends=t_ends, sigmas=sigmas, prefix_trans=prefix_trans)
-    V.check_same_shape("sigmas", sigmas, t_starts=t_starts, t_ends=t_ends, prefix_trans=prefix_trans)
-    layout = V.resolve_layout("sigmas", sigmas, packed_info, ray_indices, n_rays)
-    _check_intervals(t_starts, t_ends, sigmas)
+def _check_density_inputs(t_starts, t_ends, sigmas, packed_info, ray_indices, n_rays, prefix_trans,
+                          **scalars) -> Layout:
+    C.check_floats(t_starts=t_starts, t_ends=t_ends, sigmas=sigmas, prefix_trans=prefix_trans)
+    C.check_same_shape("sigmas", sigmas, t_starts=t_starts, t_ends=t_ends, prefix_trans=prefix_trans)
+    checks = C.ValueChecks()
+    layout = resolve_layout("sigmas", sigmas, packed_info, ray_indices, n_rays, checks=checks)
+    for name, value in scalars.items():
+        C.check_real(name, value, ge=0.0)
+    _check_intervals(checks, t_starts, t_ends, sigmas)
+    checks.run()
     return layout
 
 
-def _check_alpha_inputs(alphas, packed_info, ray_indices, n_rays, prefix_trans) -> V.Layout:
-    V.check_floats(alphas=alphas, prefix_trans=prefix_trans)
-    V.check_same_shape("alphas", alphas, prefix_trans=prefix_trans)
-    layout = V.resolve_layout("alphas", alphas, packed_info, ray_indices, n_rays)
-    V.check_range("alphas must lie in [0, 1]", alphas, 0.0, 1.0)
+def _check_alpha_inputs(alphas, packed_info, ray_indices, n_rays, prefix_trans, **scalars) -> Layout:
+    C.check_floats(alphas=alphas, prefix_trans=prefix_trans)
+    C.check_same_shape("alphas", alphas, prefix_trans=prefix_trans)
+    checks = C.ValueChecks()
+    layout = resolve_layout("alphas", alphas, packed_info, ray_indices, n_rays, checks=checks)
+    for name, value in scalars.items():
+        C.check_real(name, value, ge=0.0)
+    checks.range("alphas must lie in [0, 1]", alphas, 0.0, 1.0)
+    checks.run()
     return layout
-
-
-def _segment_scan(x: Tensor, layout: V.Layout, prod: bool) -> Tensor:
-    """Exclusive sum/product along rays of an already validated per-sample tensor."""
-    flat = x.contiguous().reshape(-1)
-    return _scan_fwd(flat, layout.packed_info, layout.stride, prod, True, layout.covers_all).reshape(x.shape)
 
 
 def _density_trans(t_starts, t_ends, sigmas, layout, prefix_trans):
     delta = t_ends - t_starts
     tau = torch.where(delta > 0, sigmas, torch.zeros_like(sigmas)) * delta
     alphas = -torch.expm1(-tau)
-    trans = torch.exp(-_segment_scan(tau, layout, prod=False))
+    trans = torch.exp(-exclusive_scan(tau, layout, prod=False))
     if prefix_trans is not None:
         trans = trans * prefix_trans
     return trans, alphas
 
 
 def _alpha_trans(alphas, layout, prefix_trans):
-    trans = _segment_scan(1.0 - alphas, layout, prod=True)
+    trans = exclusive_scan(1.0 - alphas, layout, prod=True)
     if prefix_trans is not None:
         trans = trans * prefix_trans
     return trans
@@ -410,10 +378,9 @@ def render_visibility_from_alpha(
         ...     ray_indices=torch.tensor([0, 0, 0, 1, 1, 2, 2]), early_stop_eps=0.3, alpha_thre=0.2)
         tensor([ True,  True, False,  True, False, False,  True])
     """
-    layout = _check_alpha_inputs(alphas, packed_info, ray_indices, n_rays, prefix_trans)
-    eps = V.check_real("early_stop_eps", early_stop_eps, low=0.0)
-    thre = V.check_real("alpha_thre", alpha_thre, low=0.0)
-    return _visibility(_alpha_trans(alphas, layout, prefix_trans), alphas, eps, thre)
+    layout = _check_alpha_inputs(alphas, packed_info, ray_indices, n_rays, prefix_trans,
+                                 early_stop_eps=early_stop_eps, alpha_thre=alpha_thre)
+    return _visibility(_alpha_trans(alphas, layout, prefix_trans), alphas, float(early_stop_eps), float(alpha_thre))
 
 
 @torch.no_grad()
@@ -432,19 +399,17 @@ def render_visibility_from_density(
 
     ``early_stop_eps`` here is the same rule :func:`volume_render` uses to stop a ray.
     """
-    layout = _check_density_inputs(t_starts, t_ends, sigmas, packed_info, ray_indices, n_rays, prefix_trans)
-    eps = V.check_real("early_stop_eps", early_stop_eps, low=0.0)
-    thre = V.check_real("alpha_thre", alpha_thre, low=0.0)
+    layout = _check_density_inputs(t_starts, t_ends, sigmas, packed_info, ray_indices, n_rays, prefix_trans,
+                                   early_stop_eps=early_stop_eps, alpha_thre=alpha_thre)
     trans, alphas = _density_trans(t_starts, t_ends, sigmas, layout, prefix_trans)
-    return _visibility(trans, alphas, eps, thre)
+    return _visibility(trans, alphas, float(early_stop_eps), float(alpha_thre))
 
 
 # ---------------------------------------------------------------- accumulate_along_rays
 
 
-@torch.library.custom_op("nerfkern::accumulate_fwd", mutates_args=())
-def _accumulate_fwd(weights: Tensor, values: Tensor, packed_info: Tensor, stride: int, covers_all: bool,
-                    has_values: bool) -> Tensor:
+def _accumulate_forward(weights: Tensor, values: Tensor, packed_info: Tensor, stride: int, covers_all: bool,
+                        has_values: bool) -> Tensor:
     n_rays = _n_rays(weights, packed_info, stride)
     out = weights.new_empty((n_rays, values.shape[1]))
     launch(K.accumulate_along_rays_fwd_kernel, n_rays,
@@ -453,43 +418,19 @@ def _accumulate_fwd(weights: Tensor, values: Tensor, packed_info: Tensor, stride
     return out
 
 
-@_accumulate_fwd.register_fake
-def _(weights, values, packed_info, stride, covers_all, has_values):
-    return weights.new_empty((_n_rays(weights, packed_info, stride), values.shape[1]))
-
-
-@torch.library.custom_op("nerfkern::accumulate_bwd", mutates_args=())
-def _accumulate_bwd(weights: Tensor, values: Tensor, grad_out: Tensor, packed_info: Tensor, stride: int,
-                    covers_all: bool, has_values: bool) -> Tuple[Tensor, Tensor]:
-    grad_weights = per_sample_like(weights, covers_all)
-    grad_values = per_sample_like(values if has_values else values.new_empty((0, values.shape[1])), covers_all)
-    launch(K.accumulate_along_rays_bwd_kernel, grad_out.shape[0],
-           [arr(packed_info), stride, arr(weights), arr(values), int(has_values), arr(grad_out),
+def _accumulate_backward(saved, grads, needs) -> dict:
+    weights, values, has_values = saved.weights, saved.values, saved.has_values
+    grad_weights = per_sample_like(weights, saved.covers_all)
+    grad_values = per_sample_like(values if has_values else values.new_empty((0, values.shape[1])), saved.covers_all)
+    launch(K.accumulate_along_rays_bwd_kernel, grads.out.shape[0],
+           [arr(saved.packed_info), saved.stride, arr(weights), arr(values), int(has_values), arr(grads.out),
             arr(grad_weights), arr(grad_values)],
            weights.device, weights.shape[0] * values.shape[1])
-    return grad_weights, grad_values
+    return {"weights": grad_weights, "values": grad_values if has_values else None}
 
 
-@_accumulate_bwd.register_fake
-def _(weights, values, grad_out, packed_info, stride, covers_all, has_values):
-    grad_values = torch.empty_like(values) if has_values else values.new_empty((0, values.shape[1]))
-    return torch.empty_like(weights), grad_values
-
-
-def _acc_setup(ctx, inputs, output):
-    weights, values, packed_info, stride, covers_all, has_values = inputs
-    ctx.stride, ctx.covers_all, ctx.has_values = stride, covers_all, has_values
-    ctx.save_for_backward(weights, values, packed_info)
-
-
-def _acc_backward(ctx, grad_out):
-    weights, values, packed_info = ctx.saved_tensors
-    g_w, g_v = _accumulate_bwd(weights, values, grad_out.contiguous(), packed_info, ctx.stride, ctx.covers_all,
-                               ctx.has_values)
-    return g_w, (g_v if ctx.has_values else None), None, None, None, None
-
-
-_accumulate_fwd.register_autograd(_acc_backward, setup_context=_acc_setup)
+_accumulate = KernelOp("accumulate_along_rays", _accumulate_forward, outputs=("out",), backward=_accumulate_backward,
+                       differentiable=("weights", "values"), save=("weights", "values", "packed_info"))
 
 
 def accumulate_along_rays(
@@ -522,14 +463,16 @@ def accumulate_along_rays(
                 [0.],
                 [3.]])
     """
-    V.check_floats(weights=weights, values=values)
+    C.check_floats(weights=weights, values=values)
     if values is not None and (values.dim() != weights.dim() + 1 or values.shape[:-1] != weights.shape):
         raise ValueError(f"values must have shape {list(weights.shape)} + [D] (weights' shape + [D]), got {list(values.shape)}")
-    layout = V.resolve_layout("weights", weights, packed_info, ray_indices, n_rays)
+    checks = C.ValueChecks()
+    layout = resolve_layout("weights", weights, packed_info, ray_indices, n_rays, checks=checks)
+    checks.run()
     w = weights.contiguous().reshape(-1)
     if values is None:
-        out = _accumulate_fwd(w, w.view(-1, 1), layout.packed_info, layout.stride, layout.covers_all, False)
+        out = _accumulate(w, w.view(-1, 1), layout.packed_info, layout.stride, layout.covers_all, False)
     else:
-        out = _accumulate_fwd(w, values.contiguous().reshape(w.shape[0], values.shape[-1]), layout.packed_info,
+        out = _accumulate(w, values.contiguous().reshape(w.shape[0], values.shape[-1]), layout.packed_info,
                               layout.stride, layout.covers_all, True)
     return out.reshape(*layout.batch_shape, out.shape[-1]) if layout.batched else out

@@ -7,7 +7,7 @@ Layouts: batched tensors ``[..., n]`` hold one ray per row (leading dims are kep
 ``[n_rays, 2]`` rows of (start, count), as in the rest of nerfkern.
 
 Value checks (on by default, see :func:`nerfkern.set_value_checks`): "sorted along each ray"
-is one Warp pass writing a flag per ray (:func:`nerfkern._validate.check_sorted`), run before
+is one Warp pass writing a flag per ray (:func:`nerfkern.pack.check_sorted`), run before
 the op's kernel. With checks off, unsorted or NaN input gives meaningless numbers but never
 an out-of-bounds access.
 """
@@ -19,24 +19,22 @@ from typing import Optional, Tuple
 import torch
 from torch import Tensor
 
-from nerfkern import _validate as V
+from nerfkern import _checks as C
 from nerfkern._launch import arr, empty_output, launch, per_sample_like, scalar
+from nerfkern._op import KernelOp
 from nerfkern._strata import draw_u
 from nerfkern.kernels import sampling as K
+from nerfkern.pack import check_sorted, resolve_layout
 
 __all__ = ["searchsorted", "sample_pdf", "sample_pdf_inverse_cdf", "merge_sorted"]
-
-
-def _shape(t: Tensor) -> list:
-    return list(t.shape)
 
 
 # ------------------------------------------------------------------------ searchsorted
 
 
-@torch.library.custom_op("nerfkern::searchsorted", mutates_args=())
-def _searchsorted(sorted_sequence: Tensor, packed_info: Tensor, stride: int, values: Tensor,
-                  values_packed_info: Tensor, values_stride: int, covers_all: bool, n_rays: int, right: bool) -> Tensor:
+def _searchsorted_forward(sorted_sequence: Tensor, packed_info: Tensor, stride: int, values: Tensor,
+                          values_packed_info: Tensor, values_stride: int, covers_all: bool, n_rays: int,
+                          right: bool) -> Tensor:
     # values outside every packed segment (possible only when not covers_all) get 0
     out = per_sample_like(values.new_empty(values.shape, dtype=torch.int64), covers_all)
     launch(K.searchsorted_kernel, n_rays,
@@ -45,9 +43,7 @@ def _searchsorted(sorted_sequence: Tensor, packed_info: Tensor, stride: int, val
     return out
 
 
-@_searchsorted.register_fake
-def _(sorted_sequence, packed_info, stride, values, values_packed_info, values_stride, covers_all, n_rays, right):
-    return values.new_empty(values.shape, dtype=torch.int64)
+_searchsorted = KernelOp("searchsorted", _searchsorted_forward, outputs=("indices",))
 
 
 def searchsorted(sorted_sequence: Tensor, values: Tensor, side: str = "left", packed_info: Optional[Tensor] = None,
@@ -95,16 +91,14 @@ def searchsorted(sorted_sequence: Tensor, values: Tensor, side: str = "left", pa
         ...              packed_info=torch.tensor([[0, 2], [2, 3]]), values_packed_info=torch.tensor([[0, 1], [1, 2]]))
         tensor([1, 2, 3])
     """
-    V.check_floats(sorted_sequence=sorted_sequence, values=values)
-    if not isinstance(side, str):
-        raise TypeError(f"side must be 'left' or 'right', got {type(side).__name__}")
-    if side not in ("left", "right"):
-        raise ValueError(f"side must be 'left' or 'right', got {side!r}")
+    C.check_floats(sorted_sequence=sorted_sequence, values=values)
+    C.check_choice("side", side, ("left", "right"))
     if packed_info is None and sorted_sequence.dim() < 1:
         raise ValueError("sorted_sequence must have at least 1 dim [..., M]")
-    seq = V.resolve_layout("sorted_sequence", sorted_sequence, packed_info)
+    checks = C.ValueChecks()
+    seq = resolve_layout("sorted_sequence", sorted_sequence, packed_info, checks=checks)
     if values_packed_info is not None:
-        val = V.resolve_layout("values", values, values_packed_info)
+        val = resolve_layout("values", values, values_packed_info, checks=checks)
         if val.n_rays != seq.n_rays:
             raise ValueError(f"values_packed_info has {val.n_rays} rays but the sequence has {seq.n_rays}")
         flat_values = values.contiguous()
@@ -116,11 +110,12 @@ def searchsorted(sorted_sequence: Tensor, values: Tensor, side: str = "left", pa
             if values.dim() < 1 or tuple(values.shape[:-1]) != lead:
                 want = ", ".join(str(d) for d in lead)
                 raise ValueError(f"values must have shape [{want}, K] for some K (one row per ray of sorted_sequence), "
-                                 f"got {_shape(values)}")
+                                 f"got {C.shape_str(values)}")
             rows = values.reshape(seq.n_rays, values.shape[-1])
-        val = V.resolve_layout("values", rows, batched_dims=2)
+        val = resolve_layout("values", rows, batched_dims=2, checks=checks)
         flat_values = rows.contiguous().reshape(-1)
-    V.check_sorted("sorted_sequence", sorted_sequence, None if seq.batched else seq.packed_info)
+    check_sorted(checks, "sorted_sequence", sorted_sequence, None if seq.batched else seq.packed_info)
+    checks.run()
     flat_seq = sorted_sequence.detach().contiguous().reshape(-1)
     out = _searchsorted(flat_seq, seq.packed_info, seq.stride, flat_values.detach().reshape(-1), val.packed_info,
                         val.stride, val.covers_all, seq.n_rays, side == "right")
@@ -130,8 +125,7 @@ def searchsorted(sorted_sequence: Tensor, values: Tensor, side: str = "left", pa
 # -------------------------------------------------------------------------- sample_pdf
 
 
-@torch.library.custom_op("nerfkern::sample_pdf", mutates_args=())
-def _sample_pdf(bins: Tensor, weights: Tensor, u: Tensor, padding: float) -> Tensor:
+def _sample_pdf_forward(bins: Tensor, weights: Tensor, u: Tensor, padding: float) -> Tensor:
     n_rays = weights.shape[0]
     out = empty_output((n_rays, u.shape[1]), bins.dtype, bins.device)
     launch(K.sample_pdf_kernel, n_rays, [arr(bins), arr(weights), arr(u), scalar(padding, bins.dtype), arr(out)],
@@ -139,9 +133,7 @@ def _sample_pdf(bins: Tensor, weights: Tensor, u: Tensor, padding: float) -> Ten
     return out
 
 
-@_sample_pdf.register_fake
-def _(bins, weights, u, padding):
-    return bins.new_empty((weights.shape[0], u.shape[1]))
+_sample_pdf = KernelOp("sample_pdf", _sample_pdf_forward, outputs=("samples",))
 
 
 def sample_pdf(bins: Tensor, weights: Tensor, n_samples: int, *, stratified: bool = False, u: Optional[Tensor] = None,
@@ -189,32 +181,32 @@ def sample_pdf(bins: Tensor, weights: Tensor, n_samples: int, *, stratified: boo
         >>> sample_pdf(bins, torch.zeros(1, 3), 3)  # all-zero weights: uniform
         tensor([[0.5000, 1.5000, 2.5000]])
     """
-    dtype, device = V.check_floats(bins=bins, weights=weights, u=u)
+    dtype, device = C.check_floats(bins=bins, weights=weights, u=u)
     if weights.dim() < 1 or weights.shape[-1] < 1:
-        raise ValueError(f"weights must be [..., S] with S >= 1 bins, got shape {_shape(weights)}")
+        raise ValueError(f"weights must be [..., S] with S >= 1 bins, got shape {C.shape_str(weights)}")
     want = [*weights.shape[:-1], weights.shape[-1] + 1]
     if list(bins.shape) != want:
-        raise ValueError(f"bins must have shape [..., S + 1] = {want} for weights of shape {_shape(weights)}, "
-                         f"got {_shape(bins)}")
-    V.check_int("n_samples", n_samples, low=1)
-    if not isinstance(stratified, bool):
-        raise TypeError(f"stratified must be a bool, got {type(stratified).__name__}")
-    padding = V.check_real("padding", padding, low=0.0)
-    if generator is not None and not isinstance(generator, torch.Generator):
-        raise TypeError(f"generator must be a torch.Generator, got {type(generator).__name__}")
+        raise ValueError(f"bins must have shape [..., S + 1] = {want} for weights of shape {C.shape_str(weights)}, "
+                         f"got {C.shape_str(bins)}")
+    C.check_int("n_samples", n_samples, ge=1)
+    C.check_bool("stratified", stratified)
+    padding = C.check_real("padding", padding, ge=0.0)
+    C.check_generator("generator", generator)
     batch = tuple(weights.shape[:-1])
     n_rays = weights.numel() // weights.shape[-1]
     if u is not None:
         if u.dim() < 1 or u.shape[-1] != n_samples:
-            raise ValueError(f"u must have n_samples={n_samples} entries in its last dim, got shape {_shape(u)}")
+            raise ValueError(f"u must have n_samples={n_samples} entries in its last dim, got shape {C.shape_str(u)}")
         if u.dim() > 1 and tuple(u.shape[:-1]) != batch:
-            raise ValueError(f"u must have shape {list(batch) + [n_samples]} or [{n_samples}], got {_shape(u)}")
-    V.check_sorted("bins", bins)
-    V.check_range("weights must be >= 0 (and not NaN)", weights)
+            raise ValueError(f"u must have shape {list(batch) + [n_samples]} or [{n_samples}], got {C.shape_str(u)}")
+    checks = C.ValueChecks()
+    check_sorted(checks, "bins", bins)
+    checks.range("weights must be >= 0 (and not NaN)", weights)
     if u is not None:
-        V.check_sorted("u", u)
-        V.check_range("u must lie in [0, 1]", u, 0.0, 1.0)
-    else:
+        check_sorted(checks, "u", u)
+        checks.range("u must lie in [0, 1]", u, 0.0, 1.0)
+    checks.run()
+    if u is None:
         u = draw_u(batch, n_samples, stratified, generator, dtype, device)
     u_rows = u.detach().contiguous().reshape(-1, n_samples)
     if u_rows.shape[0] != n_rays:  # one shared row
@@ -258,12 +250,14 @@ def sample_pdf_inverse_cdf(t_coarse: Tensor, weights: Tensor, num_fine_samples: 
         >>> sample_pdf_inverse_cdf(t, torch.tensor([[0.0, 1.0, 0.0, 1.0, 9.0]]), 4, stratified=False, padding=0.0)
         tensor([[0.7500, 1.2500, 2.7500, 3.2500]])
     """
-    V.check_floats(t_coarse=t_coarse, weights=weights)
-    V.check_same_shape("t_coarse", t_coarse, weights=weights)
+    C.check_floats(t_coarse=t_coarse, weights=weights)
+    C.check_same_shape("t_coarse", t_coarse, weights=weights)
     if t_coarse.dim() < 1 or t_coarse.shape[-1] < 3:
-        raise ValueError(f"t_coarse must be [..., Nc] with Nc >= 3 coarse samples, got shape {_shape(t_coarse)}")
-    V.check_int("num_fine_samples", num_fine_samples, low=1)
-    V.check_sorted("t_coarse", t_coarse)
+        raise ValueError(f"t_coarse must be [..., Nc] with Nc >= 3 coarse samples, got shape {C.shape_str(t_coarse)}")
+    C.check_int("num_fine_samples", num_fine_samples, ge=1)
+    checks = C.ValueChecks()
+    check_sorted(checks, "t_coarse", t_coarse)
+    checks.run()
     mids = 0.5 * (t_coarse[..., 1:] + t_coarse[..., :-1])
     return sample_pdf(mids, weights[..., 1:-1], num_fine_samples, stratified=stratified, generator=generator,
                       padding=padding)
@@ -272,8 +266,7 @@ def sample_pdf_inverse_cdf(t_coarse: Tensor, weights: Tensor, num_fine_samples: 
 # ------------------------------------------------------------------------ merge_sorted
 
 
-@torch.library.custom_op("nerfkern::merge_sorted_fwd", mutates_args=())
-def _merge_sorted_fwd(a: Tensor, b: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+def _merge_sorted_forward(a: Tensor, b: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
     n_rays = a.shape[0]
     merged = empty_output((n_rays, a.shape[1] + b.shape[1]), a.dtype, a.device)
     index_a = empty_output(a.shape, torch.int64, a.device)
@@ -283,24 +276,16 @@ def _merge_sorted_fwd(a: Tensor, b: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
     return merged, index_a, index_b
 
 
-@_merge_sorted_fwd.register_fake
-def _(a, b):
-    return (a.new_empty((a.shape[0], a.shape[1] + b.shape[1])), a.new_empty(a.shape, dtype=torch.int64),
-            b.new_empty(b.shape, dtype=torch.int64))
+def _merge_sorted_backward(saved, grads, needs) -> dict:
+    """Values are only moved: gather each input's cotangent from its merged position."""
+    g = grads.merged
+    return {"a": torch.gather(g, 1, saved.index_a) if needs.a else None,
+            "b": torch.gather(g, 1, saved.index_b) if needs.b else None}
 
 
-def _merge_setup(ctx, inputs, output):
-    ctx.save_for_backward(output[1], output[2])
-
-
-def _merge_backward(ctx, g_merged, _g_index_a, _g_index_b):
-    index_a, index_b = ctx.saved_tensors
-    if g_merged is None:
-        return None, None
-    return torch.gather(g_merged, 1, index_a), torch.gather(g_merged, 1, index_b)
-
-
-_merge_sorted_fwd.register_autograd(_merge_backward, setup_context=_merge_setup)
+_merge_sorted = KernelOp("merge_sorted", _merge_sorted_forward, outputs=("merged", "index_a", "index_b"),
+                         backward=_merge_sorted_backward, differentiable=("a", "b"), differentiable_outputs=("merged",),
+                         save=("index_a", "index_b"))
 
 
 def merge_sorted(a: Tensor, b: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
@@ -330,17 +315,19 @@ def merge_sorted(a: Tensor, b: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
         >>> merged, ia, ib
         (tensor([[0., 1., 3., 3., 4.]]), tensor([[1, 2]]), tensor([[0, 3, 4]]))
     """
-    V.check_floats(a=a, b=b)
+    C.check_floats(a=a, b=b)
     if a.dim() < 1 or b.dim() < 1:
-        raise ValueError(f"a and b must be [..., Na] and [..., Nb], got shapes {_shape(a)} and {_shape(b)}")
+        raise ValueError(f"a and b must be [..., Na] and [..., Nb], got shapes {C.shape_str(a)} and {C.shape_str(b)}")
     if a.shape[:-1] != b.shape[:-1]:
-        raise ValueError(f"b must have the leading dims of a {_shape(a)[:-1]}, got shape {_shape(b)}")
+        raise ValueError(f"b must have the leading dims of a {list(a.shape[:-1])}, got shape {C.shape_str(b)}")
     batch = tuple(a.shape[:-1])
     na, nb = a.shape[-1], b.shape[-1]
     n_rays = 1
     for s in batch:
         n_rays *= s
-    V.check_sorted("a", a)
-    V.check_sorted("b", b)
-    merged, index_a, index_b = _merge_sorted_fwd(a.contiguous().reshape(n_rays, na), b.contiguous().reshape(n_rays, nb))
+    checks = C.ValueChecks()
+    check_sorted(checks, "a", a)
+    check_sorted(checks, "b", b)
+    checks.run()
+    merged, index_a, index_b = _merge_sorted(a.contiguous().reshape(n_rays, na), b.contiguous().reshape(n_rays, nb))
     return merged.reshape(*batch, na + nb), index_a.reshape(*batch, na), index_b.reshape(*batch, nb)

@@ -1,4 +1,4 @@
-"""Segmented scans along rays and ``pack_info``, as torch custom ops over Warp kernels.
+"""Segmented scans along rays, as torch custom ops over Warp kernels.
 
 Names and signatures follow nerfacc 0.5 (``inclusive_sum(inputs, packed_info=None,
 indices=None)``, ...). Layouts: batched ``inputs [..., n_samples]`` scanned along the last
@@ -13,76 +13,61 @@ from typing import Optional
 import torch
 from torch import Tensor
 
-from nerfkern import _validate as V
+from nerfkern import _checks as C
 from nerfkern._launch import arr, launch, per_sample_like
+from nerfkern._op import KernelOp
 from nerfkern.kernels import scan as K
+from nerfkern.pack import Layout, n_rays, resolve_layout
 
-__all__ = ["inclusive_sum", "exclusive_sum", "inclusive_prod", "exclusive_prod", "pack_info"]
-
-
-def _n_rays(x: Tensor, packed_info: Tensor, stride: int) -> int:
-    return x.shape[0] // stride if stride > 0 else packed_info.shape[0]
+__all__ = ["inclusive_sum", "exclusive_sum", "inclusive_prod", "exclusive_prod"]
 
 
-@torch.library.custom_op("nerfkern::scan_fwd", mutates_args=())
-def _scan_fwd(inputs: Tensor, packed_info: Tensor, stride: int, prod: bool, exclusive: bool, covers_all: bool) -> Tensor:
+def _scan_forward(inputs: Tensor, packed_info: Tensor, stride: int, prod: bool, exclusive: bool,
+                  covers_all: bool) -> Tensor:
     out = per_sample_like(inputs, covers_all)
-    launch(K.scan_fwd_kernel, _n_rays(inputs, packed_info, stride),
+    launch(K.scan_fwd_kernel, n_rays(inputs, packed_info, stride),
            [arr(packed_info), stride, arr(inputs), int(prod), int(exclusive), arr(out)],
            inputs.device, inputs.shape[0])
     return out
 
 
-@_scan_fwd.register_fake
-def _(inputs, packed_info, stride, prod, exclusive, covers_all):
-    return torch.empty_like(inputs)
+def _scan_backward(saved, grads, needs) -> dict:
+    g = grads.outputs
+    grad = per_sample_like(g, saved.covers_all)
+    # sums read neither inputs nor outputs: the cotangent stands in for both
+    x, y = (saved.inputs, saved.outputs) if saved.prod else (g, g)
+    launch(K.scan_bwd_kernel, n_rays(g, saved.packed_info, saved.stride),
+           [arr(saved.packed_info), saved.stride, arr(x), arr(y), arr(g), int(saved.prod), int(saved.exclusive),
+            arr(grad)], g.device, g.shape[0])
+    return {"inputs": grad}
 
 
-@torch.library.custom_op("nerfkern::scan_bwd", mutates_args=())
-def _scan_bwd(inputs: Tensor, outputs: Tensor, grad_outputs: Tensor, packed_info: Tensor, stride: int,
-              prod: bool, exclusive: bool, covers_all: bool) -> Tensor:
-    grad = per_sample_like(grad_outputs, covers_all)
-    if not prod:  # sums do not read inputs/outputs: pass the gradient buffer as a stand-in
-        inputs = outputs = grad_outputs
-    launch(K.scan_bwd_kernel, _n_rays(grad_outputs, packed_info, stride),
-           [arr(packed_info), stride, arr(inputs), arr(outputs), arr(grad_outputs), int(prod), int(exclusive),
-            arr(grad)], grad_outputs.device, grad_outputs.shape[0])
-    return grad
+# Two ops over the same kernels: a product's backward reads its inputs and outputs, a sum's
+# reads neither (so the sum op keeps nothing alive).
+_scan_sum = KernelOp("scan_sum", _scan_forward, outputs=("outputs",), backward=_scan_backward,
+                     differentiable=("inputs",), save=("packed_info",))
+_scan_prod = KernelOp("scan_prod", _scan_forward, outputs=("outputs",), backward=_scan_backward,
+                      differentiable=("inputs",), save=("inputs", "outputs", "packed_info"))
 
 
-@_scan_bwd.register_fake
-def _(inputs, outputs, grad_outputs, packed_info, stride, prod, exclusive, covers_all):
-    return torch.empty_like(grad_outputs)
+def segment_scan(x: Tensor, layout: Layout, prod: bool, exclusive: bool) -> Tensor:
+    """Scan along rays of a per-sample tensor whose layout is already resolved (and checked)."""
+    op = _scan_prod if prod else _scan_sum
+    flat = x.contiguous().reshape(-1)
+    return op(flat, layout.packed_info, layout.stride, prod, exclusive, layout.covers_all).reshape(x.shape)
 
 
-def _scan_setup(ctx, inputs, output):
-    x, packed_info, stride, prod, exclusive, covers_all = inputs
-    ctx.stride, ctx.prod, ctx.exclusive, ctx.covers_all = stride, prod, exclusive, covers_all
-    if prod:
-        ctx.save_for_backward(packed_info, x, output)
-    else:
-        ctx.save_for_backward(packed_info)
-
-
-def _scan_backward(ctx, grad):
-    if ctx.prod:
-        packed_info, x, y = ctx.saved_tensors
-    else:
-        (packed_info,) = ctx.saved_tensors
-        x = y = grad.new_empty(0)
-    g = _scan_bwd(x, y, grad.contiguous(), packed_info, ctx.stride, ctx.prod, ctx.exclusive, ctx.covers_all)
-    return g, None, None, None, None, None
-
-
-_scan_fwd.register_autograd(_scan_backward, setup_context=_scan_setup)
+def exclusive_scan(x: Tensor, layout: Layout, prod: bool) -> Tensor:
+    """Exclusive sum or product along rays (see :func:`segment_scan`)."""
+    return segment_scan(x, layout, prod, exclusive=True)
 
 
 def _scan(inputs: Tensor, packed_info: Optional[Tensor], indices: Optional[Tensor], prod: bool, exclusive: bool) -> Tensor:
-    V.check_floats(inputs=inputs)
-    layout = V.resolve_layout("inputs", inputs, packed_info, indices)
-    flat = inputs.contiguous().reshape(-1)
-    out = _scan_fwd(flat, layout.packed_info, layout.stride, prod, exclusive, layout.covers_all)
-    return out.reshape(inputs.shape)
+    C.check_floats(inputs=inputs)
+    checks = C.ValueChecks()
+    layout = resolve_layout("inputs", inputs, packed_info, indices, checks=checks)
+    checks.run()
+    return segment_scan(inputs, layout, prod, exclusive)
 
 
 def inclusive_sum(inputs: Tensor, packed_info: Optional[Tensor] = None, indices: Optional[Tensor] = None) -> Tensor:
@@ -145,40 +130,3 @@ def exclusive_prod(inputs: Tensor, packed_info: Optional[Tensor] = None, indices
         tensor([  1.,   1.,   1.,   3.,  12.,   1.,   6.,  42., 336.])
     """
     return _scan(inputs, packed_info, indices, prod=True, exclusive=True)
-
-
-@torch.library.custom_op("nerfkern::pack_info", mutates_args=())
-def _pack_info(ray_indices: Tensor, n_rays: int) -> Tensor:
-    out = torch.empty((n_rays, 2), dtype=torch.int64, device=ray_indices.device)
-    if n_rays > 0:
-        # One thread per ray, two binary searches each: tiny work, never worth splitting.
-        launch(K.pack_info_kernel, n_rays, [arr(ray_indices), arr(out)], ray_indices.device)
-    return out
-
-
-@_pack_info.register_fake
-def _(ray_indices, n_rays):
-    return ray_indices.new_empty((n_rays, 2))
-
-
-def pack_info(ray_indices: Tensor, n_rays: Optional[int] = None) -> Tensor:
-    """Convert sorted per-sample ``ray_indices`` to ``packed_info``.
-
-    Args:
-        ray_indices: int64 ``[n_samples]``, sorted (non-decreasing), values in ``[0, n_rays)``.
-        n_rays: number of rays; inferred as ``ray_indices.max() + 1`` when None (a device sync).
-
-    Returns:
-        int64 ``[n_rays, 2]`` rows of (start, count); rays without samples get count 0.
-        Not differentiable.
-
-    Example:
-        >>> pack_info(torch.tensor([0, 0, 2, 2, 2]), n_rays=4)
-        tensor([[0, 2],
-                [2, 0],
-                [2, 3],
-                [5, 0]])
-    """
-    V.check_tensor("ray_indices", ray_indices, dtype=torch.int64, dim=1)
-    n_rays = V.check_ray_indices(ray_indices, ray_indices.shape[0], n_rays, ray_indices.device)
-    return _pack_info(ray_indices.contiguous(), n_rays)

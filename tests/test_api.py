@@ -30,7 +30,8 @@ def test_unknown_attribute():
         nerfkern.does_not_exist
 
 
-@pytest.mark.parametrize("module", ["nerfkern.rendering", "nerfkern.scan", "nerfkern.testing"])
+@pytest.mark.parametrize("module", ["nerfkern.rendering", "nerfkern.scan", "nerfkern.pack", "nerfkern._checks",
+                                    "nerfkern.testing"])
 def test_docstring_examples_run(module):
     mod = importlib.import_module(module)
     result = doctest.testmod(mod, extraglobs={"torch": torch, **{n: getattr(mod, n) for n in getattr(mod, "__all__", [])}},

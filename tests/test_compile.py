@@ -1,45 +1,90 @@
-"""torch.library.opcheck on every custom op, and torch.compile(fullgraph=True) through the ops."""
+"""torch.library.opcheck on every custom op (forward and backward), and torch.compile(fullgraph=True)
+through the ops."""
 
 import pytest
 import torch
 
 import nerfkern as nk
-from nerfkern._launch import empty_layout
-from nerfkern.rendering import _accumulate_bwd, _accumulate_fwd, _volume_render_bwd, _volume_render_fwd
-from nerfkern.scan import _pack_info, _scan_bwd, _scan_fwd
+from nerfkern import _op, encoding, losses, pack, rendering, sampling, scan
+from nerfkern.pack import empty_layout
 from nerfkern.testing import ragged_batch
 
 
 def _cases():
     b = ragged_batch([4, 0, 6, 2], dtype=torch.float64, seed=0)
     rq = lambda x: x.clone().requires_grad_()  # noqa: E731
+    g = lambda *shape: torch.randn(*shape, dtype=torch.float64)  # noqa: E731
     cpu = torch.device("cpu")
-    n = b.n_samples
-    n_rays = b.n_rays
-    yield "volume_render_fwd/packed", _volume_render_fwd, (
-        b.t_starts, b.t_ends, rq(b.sigmas), rq(b.rgbs), b.packed_info, 0, True, 0.0)
+    n, n_rays = b.n_samples, b.n_rays
+    vr = rendering._volume_render
+    yield "volume_render/packed", vr.forward_op, (b.t_starts, b.t_ends, rq(b.sigmas), rq(b.rgbs), b.packed_info, 0,
+                                                 True, 0.0)
     bb = ragged_batch([5] * 3, dtype=torch.float32, seed=1)
     ts, te, s, rgb = bb.batched()
-    yield "volume_render_fwd/batched", _volume_render_fwd, (
-        ts.reshape(-1), te.reshape(-1), rq(s.reshape(-1)), rq(rgb.reshape(-1, 3)), empty_layout(cpu), 5, True, 0.01)
+    yield "volume_render/batched", vr.forward_op, (ts.reshape(-1), te.reshape(-1), rq(s.reshape(-1)),
+                                                  rq(rgb.reshape(-1, 3)), empty_layout(cpu), 5, True, 0.01)
     n_used = torch.tensor([4, 0, 6, 2], dtype=torch.int32)
-    g = lambda *shape: torch.randn(*shape, dtype=torch.float64)  # noqa: E731
     for need_t in (False, True):
-        yield f"volume_render_bwd/t={need_t}", _volume_render_bwd, (
-            b.t_starts, b.t_ends, b.sigmas, b.rgbs, b.packed_info, 0, need_t, n_used, g(n_rays, 3), g(n_rays), g(n_rays),
-            g(n) if need_t else g(0), need_t)
+        for g_w in (g(n), g(0)):
+            yield f"volume_render_backward/t={need_t}/w={g_w.numel()}", vr.backward_op, (
+                b.t_starts, b.t_ends, b.sigmas, b.rgbs, b.packed_info, n_used, 0, True, 0.0, g(n_rays, 3), g(n_rays),
+                g(n_rays), g_w, [need_t, need_t, True, True])
     for prod in (False, True):
+        op = scan._scan_prod if prod else scan._scan_sum
+        saved = (b.sigmas, b.sigmas.cumprod(0), b.packed_info) if prod else (b.packed_info,)
         for exclusive in (False, True):
-            yield f"scan_fwd/{prod}/{exclusive}", _scan_fwd, (rq(b.sigmas), b.packed_info, 0, prod, exclusive, True)
-            yield f"scan_bwd/{prod}/{exclusive}", _scan_bwd, (b.sigmas, b.sigmas.cumprod(0), g(n), b.packed_info, 0,
-                                                               prod, exclusive, False)
-    yield "pack_info", _pack_info, (b.ray_indices, n_rays)
+            yield f"scan/{prod}/{exclusive}", op.forward_op, (rq(b.sigmas), b.packed_info, 0, prod, exclusive, True)
+            yield f"scan_backward/{prod}/{exclusive}", op.backward_op, (*saved, 0, prod, exclusive, False, g(n), [True])
+    yield "pack_info", pack._pack_info.forward_op, (b.ray_indices, n_rays)
+    acc = rendering._accumulate
     for has_values in (False, True):
         v = rq(b.rgbs) if has_values else b.sigmas.view(-1, 1)
-        yield f"accumulate_fwd/{has_values}", _accumulate_fwd, (rq(b.sigmas), v, b.packed_info, 0, True, has_values)
-        yield f"accumulate_bwd/{has_values}", _accumulate_bwd, (b.sigmas, v.detach(), g(n_rays, v.shape[1]),
-                                                               b.packed_info, 0, has_values, has_values)
-
+        yield f"accumulate/{has_values}", acc.forward_op, (rq(b.sigmas), v, b.packed_info, 0, True, has_values)
+        yield f"accumulate_backward/{has_values}", acc.backward_op, (
+            b.sigmas, v.detach(), b.packed_info, 0, has_values, has_values, g(n_rays, v.shape[1]), [True, has_values])
+    dl = losses._distortion
+    w = b.sigmas / 10
+    yield "distortion_loss/packed", dl.forward_op, (rq(w), rq(b.t_starts), rq(b.t_ends), b.packed_info, 0, True)
+    yield "distortion_loss/batched", dl.forward_op, (rq(w[:12]), b.t_starts[:12], b.t_ends[:12], empty_layout(cpu), 4,
+                                                    True)
+    gaps = torch.tensor([[0, 3], [4, 0], [5, 5], [11, 1]])
+    yield "distortion_loss/gaps", dl.forward_op, (rq(w), b.t_starts, b.t_ends, gaps, 0, False)
+    for info, covers, name in ((b.packed_info, True, "packed"), (gaps, False, "gaps")):
+        totals = dl(w, b.t_starts, b.t_ends, info, 0, covers)[1]
+        for need_t in (False, True):
+            yield f"distortion_loss_backward/{name}/t={need_t}", dl.backward_op, (
+                w, b.t_starts, b.t_ends, info, totals, 0, covers, g(n_rays), [True, need_t, need_t])
+    pe = encoding._positional_encoding
+    for dtype in (torch.float32, torch.float64):
+        x = torch.randn(9, 3, dtype=dtype)
+        for dim in (2, 3):
+            xd = x[:, :dim].contiguous()
+            yield f"positional_encoding/{dtype}/D={dim}", pe.forward_op, (rq(xd), 4, True)
+            yield f"positional_encoding/{dtype}/D={dim}/no-input", pe.forward_op, (rq(xd), 2, False)
+            yield f"positional_encoding_backward/{dtype}/D={dim}", pe.backward_op, (
+                xd, 4, True, torch.randn(9, dim * 9, dtype=dtype), [True])
+    empty = empty_layout(cpu)
+    seq = torch.sort(torch.rand(12, dtype=torch.float64), -1).values
+    vals = torch.rand(9, dtype=torch.float64)
+    ss = sampling._searchsorted.forward_op
+    for right in (False, True):
+        yield f"searchsorted/batched/{right}", ss, (seq, empty, 4, vals, empty, 3, True, 3, right)
+        yield f"searchsorted/packed/{right}", ss, (seq, torch.tensor([[0, 5], [5, 0], [5, 7]]), 0, vals,
+                                                   torch.tensor([[0, 2], [2, 4], [6, 3]]), 0, True, 3, right)
+        yield f"searchsorted/gaps/{right}", ss, (seq, torch.tensor([[0, 5], [5, 0], [5, 7]]), 0, vals,
+                                                 torch.tensor([[0, 2], [3, 2], [6, 1]]), 0, False, 3, right)
+    sp = sampling._sample_pdf.forward_op
+    bins = torch.sort(torch.rand(4, 7), dim=-1).values
+    w4 = torch.rand(4, 6) * (torch.rand(4, 6) > 0.3)
+    u = lambda rows, dtype: torch.sort(torch.rand(rows, 7, dtype=dtype), -1).values  # noqa: E731
+    yield "sample_pdf/rows", sp, (bins, w4, u(4, torch.float32), 0.0)
+    yield "sample_pdf/shared", sp, (bins.double(), w4.double(), u(1, torch.float64), 0.01)
+    ms = sampling._merge_sorted
+    a_, b_ = torch.sort(g(3, 5), -1).values, torch.sort(g(3, 4), -1).values
+    yield "merge_sorted", ms.forward_op, (rq(a_), rq(b_))
+    yield "merge_sorted/empty", ms.forward_op, (a_[:, :0], rq(b_))
+    _, ia, ib = ms(a_, b_)
+    yield "merge_sorted_backward", ms.backward_op, (ia, ib, g(3, 9), [True, True])
 
 CASES = list(_cases())
 
@@ -47,6 +92,15 @@ CASES = list(_cases())
 @pytest.mark.parametrize("name, op, args", CASES, ids=[c[0] for c in CASES])
 def test_opcheck(name, op, args):
     torch.library.opcheck(op, args)
+
+
+def test_every_kernel_op_is_opchecked():
+    """A new KernelOp (forward or backward custom op) must get an opcheck case above."""
+    checked = {op for _, op, _ in CASES}
+    for kernel_op in _op.KernelOp.registry:
+        assert kernel_op.forward_op in checked, kernel_op.name
+        if kernel_op.backward_op is not None:
+            assert kernel_op.backward_op in checked, kernel_op.name + "_backward"
 
 
 def test_compiled_training_step_matches_eager():

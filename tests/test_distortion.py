@@ -13,9 +13,7 @@ from torch.autograd import gradcheck
 import nerfkern as nk
 import nerfkern.losses
 import nerfkern.reference as ref
-from nerfkern._launch import empty_layout
-from nerfkern._validate import set_value_checks
-from nerfkern.losses import _distortion_bwd, _distortion_fwd
+from nerfkern import set_value_checks
 from nerfkern.testing import assert_close, assert_matches_reference, ragged_batch, ragged_batches
 
 COUNTS = [5, 0, 17, 1, 64, 3, 0, 40]
@@ -222,27 +220,6 @@ def test_malformed_packed_info_with_value_checks_off_stays_in_bounds():
         set_value_checks(previous)
 
 
-def _opcheck_cases():
-    b, w = _batch(counts=[4, 0, 6, 2], seed=10)
-    rq = lambda x: x.clone().requires_grad_()  # noqa: E731
-    yield "fwd/packed", _distortion_fwd, (rq(w), rq(b.t_starts), rq(b.t_ends), b.packed_info, 0, True)
-    yield "fwd/batched", _distortion_fwd, (rq(w[:12]), b.t_starts[:12], b.t_ends[:12], empty_layout(w.device), 4, True)
-    gaps = torch.tensor([[0, 3], [4, 0], [5, 5], [11, 1]])
-    yield "fwd/gaps", _distortion_fwd, (rq(w), b.t_starts, b.t_ends, gaps, 0, False)
-    g = torch.randn(4, dtype=torch.float64)
-    for info, covers, name in ((b.packed_info, True, "packed"), (gaps, False, "gaps")):
-        totals = _distortion_fwd(w, b.t_starts, b.t_ends, info, 0, covers)[1]
-        for need_t in (False, True):
-            yield f"bwd/{name}/t={need_t}", _distortion_bwd, (w, b.t_starts, b.t_ends, info, 0, covers, totals, g,
-                                                              need_t)
-
-
-OPCHECK = list(_opcheck_cases())
-
-
-@pytest.mark.parametrize("name, op, args", OPCHECK, ids=[c[0] for c in OPCHECK])
-def test_opcheck(name, op, args):
-    torch.library.opcheck(op, args)
 
 
 def test_compiled_coarse_to_fine_step_matches_eager():

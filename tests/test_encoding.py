@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 import nerfkern
 import nerfkern.reference as reference
-from nerfkern.encoding import _positional_encoding_bwd, _positional_encoding_fwd, encoding_dim
+from nerfkern.encoding import encoding_dim
 from nerfkern.testing import assert_close, tolerance
 
 
@@ -116,14 +116,6 @@ def test_backward_through_batched_shape_and_unused_output():
     xr = x.detach().double().requires_grad_()
     reference.positional_encoding(xr, 3)[..., 5].sum().backward()
     assert_close(x.grad, xr.grad, torch.float32)
-
-
-@pytest.mark.parametrize("dtype_", [torch.float32, torch.float64])
-def test_opcheck(dtype_):
-    x = _points((9, 3), dtype_).requires_grad_()
-    torch.library.opcheck(_positional_encoding_fwd, (x, 4, True))
-    torch.library.opcheck(_positional_encoding_fwd, (x, 2, False))
-    torch.library.opcheck(_positional_encoding_bwd, (x.detach(), torch.randn(9, 27, dtype=dtype_), 4, True))
 
 
 def test_compile_fullgraph_matches_eager():

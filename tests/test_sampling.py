@@ -16,8 +16,7 @@ import nerfkern.reference as ref
 import nerfkern.sampling
 from nerfkern import _launch
 from nerfkern._strata import draw_u
-from nerfkern._validate import set_value_checks
-from nerfkern.sampling import _merge_sorted_fwd, _sample_pdf, _searchsorted
+from nerfkern import set_value_checks
 from nerfkern.testing import assert_close, sorted_rows, tolerance
 
 
@@ -444,7 +443,7 @@ _bins, _w = _pdf_batch(3, 4, torch.float32)
     (dict(weights=_w.double()), TypeError, "mixed dtypes"),
     (dict(weights=_w.int()), TypeError, "weights must be float32 or float64"),
     (dict(bins=[0.0, 1.0]), TypeError, "bins must be a torch.Tensor"),
-    (dict(padding=-1.0), ValueError, "padding must be a number >= 0"),
+    (dict(padding=-1.0), ValueError, "padding must be >= 0"),
     (dict(u=torch.rand(3, 5).sort(-1).values.flip(-1)), ValueError, "u must be sorted"),
     (dict(u=torch.linspace(0, 2, 5)), ValueError, r"u must lie in \[0, 1\]"),
     (dict(u=torch.linspace(0, 1, 4)), ValueError, "u must have n_samples=5"),
@@ -469,7 +468,7 @@ def test_other_ops_bad_input():
                     values_packed_info=torch.tensor([[0, 2], [2, 1]]))
     with pytest.raises(ValueError, match=r"values must have shape \[1, K\]"):
         nk.searchsorted(seq, torch.zeros(2, 3))
-    with pytest.raises(ValueError, match="side must be 'left' or 'right'"):
+    with pytest.raises(ValueError, match="side must be one of 'left', 'right'"):
         nk.searchsorted(seq, seq, side="middle")
     with pytest.raises(TypeError, match="mixed dtypes"):
         nk.searchsorted(seq, seq.double())
@@ -527,34 +526,6 @@ def test_malformed_input_with_value_checks_off_stays_in_bounds(checks_off):
 # ------------------------------------------------------------------ opcheck and compile
 
 
-def _opcheck_cases():
-    cpu = torch.device("cpu")
-    empty = _launch.empty_layout(cpu)
-    seq = torch.sort(torch.rand(12, dtype=torch.float64), -1).values
-    vals = torch.rand(9, dtype=torch.float64)
-    for right in (False, True):
-        yield f"searchsorted/batched/{right}", _searchsorted, (seq, empty, 4, vals, empty, 3, True, 3, right)
-        yield f"searchsorted/packed/{right}", _searchsorted, (
-            seq, torch.tensor([[0, 5], [5, 0], [5, 7]]), 0, vals, torch.tensor([[0, 2], [2, 4], [6, 3]]), 0, True, 3,
-            right)
-        yield f"searchsorted/gaps/{right}", _searchsorted, (
-            seq, torch.tensor([[0, 5], [5, 0], [5, 7]]), 0, vals, torch.tensor([[0, 2], [3, 2], [6, 1]]), 0, False, 3,
-            right)
-    bins, w = _pdf_batch(4, 6, torch.float32, seed=9)
-    yield "sample_pdf/rows", _sample_pdf, (bins, w, _sorted_u((4, 7), torch.float32), 0.0)
-    yield "sample_pdf/shared", _sample_pdf, (bins.double(), w.double(), _sorted_u((1, 7), torch.float64), 0.01)
-    a = torch.sort(torch.rand(3, 5, dtype=torch.float64), -1).values.requires_grad_()
-    b = torch.sort(torch.rand(3, 4, dtype=torch.float64), -1).values.requires_grad_()
-    yield "merge_sorted_fwd", _merge_sorted_fwd, (a, b)
-    yield "merge_sorted_fwd/empty", _merge_sorted_fwd, (a[:, :0].detach(), b)
-
-
-OPCHECK = list(_opcheck_cases())
-
-
-@pytest.mark.parametrize("name, op, args", OPCHECK, ids=[c[0] for c in OPCHECK])
-def test_opcheck(name, op, args):
-    torch.library.opcheck(op, args)
 
 
 def test_docstring_examples_run():

@@ -32,7 +32,7 @@ def _vr(b, **over):
     (dict(packed_info=torch.tensor([[0, 3], [3, -1], [3, 5]])), ValueError, "packed_info counts must be >= 0"),
     (dict(packed_info=torch.tensor([[0, 4], [3, 0], [3, 5]])), ValueError, "must not overlap"),
     (dict(background=torch.zeros(4)), ValueError, "background must have shape"),
-    (dict(early_stop_eps=-1.0), ValueError, "early_stop_eps must be a number >= 0"),
+    (dict(early_stop_eps=-1.0), ValueError, "early_stop_eps must be >= 0"),
     (dict(early_stop_eps="0"), TypeError, "early_stop_eps must be a real number"),
 ])
 def test_volume_render_bad_input(b, over, exc, match):

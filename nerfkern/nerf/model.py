@@ -33,7 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from nerfkern import _validate as V
+from nerfkern import _checks as V
 
 __all__ = ["NeRFMLP", "count_parameters", "ENCODING_BACKENDS", "DENSITY_ACTIVATIONS"]
 
@@ -93,18 +93,18 @@ class NeRFMLP(nn.Module):
         autocast_bf16: bool = False,
     ) -> None:
         super().__init__()
-        self.depth = V.check_int("depth", depth, low=1)
-        self.width = V.check_int("width", width, low=1)
-        self.pos_freqs = V.check_int("pos_freqs", pos_freqs, low=0)
-        self.dir_freqs = V.check_int("dir_freqs", dir_freqs, low=0)
-        self.in_dim = V.check_int("in_dim", in_dim, low=1)
-        self.dir_dim = V.check_int("dir_dim", dir_dim, low=1)
-        self.color_width = self.width // 2 if color_width is None else V.check_int("color_width", color_width, low=1)
+        self.depth = V.check_int("depth", depth, ge=1)
+        self.width = V.check_int("width", width, ge=1)
+        self.pos_freqs = V.check_int("pos_freqs", pos_freqs, ge=0)
+        self.dir_freqs = V.check_int("dir_freqs", dir_freqs, ge=0)
+        self.in_dim = V.check_int("in_dim", in_dim, ge=1)
+        self.dir_dim = V.check_int("dir_dim", dir_dim, ge=1)
+        self.color_width = self.width // 2 if color_width is None else V.check_int("color_width", color_width, ge=1)
         if self.color_width < 1:
             raise ValueError(f"color_width must be >= 1 (width // 2 is 0 for width={width}); pass color_width")
         if isinstance(skips, (str, bytes)) or not isinstance(skips, Sequence):
             raise TypeError(f"skips must be a sequence of ints, got {type(skips).__name__}")
-        skips = tuple(V.check_int("skips[]", s, low=0) for s in skips)
+        skips = tuple(V.check_int("skips[]", s, ge=0) for s in skips)
         for s in skips:
             if s > self.depth - 2:
                 raise ValueError(f"skip layer {s} has no next trunk layer to feed (depth={self.depth}): "

@@ -42,7 +42,7 @@ from typing import Dict, Optional, Sequence, Tuple
 import torch
 from torch import Tensor, nn
 
-from nerfkern import _validate as V
+from nerfkern import _checks as V
 
 from .model import NeRFMLP
 
@@ -161,8 +161,8 @@ class NeRFRenderer(nn.Module):
             raise TypeError(f"fine must be a NeRFMLP or None, got {type(fine).__name__}")
         self.coarse = coarse
         self.fine = fine
-        self.n_coarse = V.check_int("n_coarse", n_coarse, low=2)
-        self.n_fine = V.check_int("n_fine", n_fine, low=0)
+        self.n_coarse = V.check_int("n_coarse", n_coarse, ge=2)
+        self.n_fine = V.check_int("n_fine", n_fine, ge=0)
         for name, v in (("near", near), ("far", far), ("pdf_padding", pdf_padding)):
             if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v):
                 raise TypeError(f"{name} must be a finite real number, got {v!r}")
@@ -304,7 +304,7 @@ class NeRFRenderer(nn.Module):
         ``keys`` selects the outputs to keep (``*_fine`` falls back to ``*_coarse`` when
         ``n_fine == 0``). Returns the same shapes as :meth:`forward`, over all rays.
         """
-        chunk = V.check_int("chunk", chunk, low=1)
+        chunk = V.check_int("chunk", chunk, ge=1)
         lookup = {k: k[: -len("_fine")] + "_coarse" if self.n_fine == 0 and k.endswith("_fine") else k for k in keys}
         parts: Dict[str, list] = {k: [] for k in keys}
         for start in range(0, max(rays_o.shape[0], 1), chunk):

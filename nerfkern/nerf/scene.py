@@ -57,7 +57,7 @@ import numpy as np
 import torch
 from PIL import Image
 
-from nerfkern import _validate as V
+from nerfkern import _checks as V
 
 from .cameras import BLENDER_FAR, BLENDER_NEAR, focal_from_fov, get_rays, look_at
 
@@ -608,15 +608,15 @@ def make_scene(
     Returns:
         ``Path(out_dir)``.
     """
-    n_train = V.check_int("n_train", n_train, low=1)
-    n_val = V.check_int("n_val", n_val, low=1)
-    n_test = V.check_int("n_test", n_test, low=1)
-    size = V.check_int("size", size, low=1)
-    seed = V.check_int("seed", seed, low=0)
-    supersample = V.check_int("supersample", supersample, low=1)
+    n_train = V.check_int("n_train", n_train, ge=1)
+    n_val = V.check_int("n_val", n_val, ge=1)
+    n_test = V.check_int("n_test", n_test, ge=1)
+    size = V.check_int("size", size, ge=1)
+    seed = V.check_int("seed", seed, ge=0)
+    supersample = V.check_int("supersample", supersample, ge=1)
     if not isinstance(write_depth, bool):
         raise TypeError(f"write_depth must be a bool, got {type(write_depth).__name__}")
-    workers = min(2, os.cpu_count() or 1) if workers is None else V.check_int("workers", workers, low=1)
+    workers = min(2, os.cpu_count() or 1) if workers is None else V.check_int("workers", workers, ge=1)
     root = Path(out_dir)
     if root.exists() and not root.is_dir():
         raise ValueError(f"out_dir {root} exists and is not a directory")
