@@ -12,11 +12,62 @@ chunks), then the sample layout ``(packed_info, stride)``:
 
 ``ray_span`` clamps every segment into the sample buffer, so no input, however
 malformed, makes a kernel read or write out of bounds.
+
+Importing this package initialises Warp. On a machine without an NVIDIA driver Warp's
+native code prints "Warp CUDA warning: Could not find or load the NVIDIA CUDA driver" on
+every start; that one line is dropped (only when the driver library is indeed absent), and
+everything else Warp prints is passed on.
 """
 
+import ctypes
 import logging
+import os
+import sys
+import tempfile
 
 import warp as wp
 
+NO_DRIVER_LINE = "Could not find or load the NVIDIA CUDA driver"
+
+
+def cuda_driver_present() -> bool:
+    """Whether the NVIDIA driver library that Warp loads (libcuda / nvcuda) can be loaded."""
+    names = {"win32": ("nvcuda.dll",)}.get(sys.platform, ("libcuda.so", "libcuda.so.1"))
+    for name in names:
+        try:
+            ctypes.CDLL(name)
+            return True
+        except OSError:
+            continue
+    return False
+
+
+def init_without_driver_warning(init=wp.init) -> None:
+    """Run ``init`` with the process's stderr (file descriptor 2) captured, then write the
+    captured text back to stderr without the lines that report the missing CUDA driver."""
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError):  # no usable stderr: nothing to filter
+        init()
+        return
+    with tempfile.TemporaryFile() as captured:
+        os.dup2(captured.fileno(), 2)
+        try:
+            init()
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            captured.seek(0)
+            text = captured.read().decode("utf-8", errors="replace")
+            kept = "".join(line for line in text.splitlines(keepends=True) if NO_DRIVER_LINE not in line)
+            if kept:
+                sys.stderr.write(kept)
+                sys.stderr.flush()
+
+
 wp.config.log_level = logging.WARNING
-wp.init()
+if cuda_driver_present():
+    wp.init()
+else:
+    init_without_driver_warning()
