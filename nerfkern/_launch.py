@@ -35,7 +35,8 @@ import nerfkern.kernels  # noqa: F401  (initialises Warp quietly)
 MIN_SAMPLES_PER_CHUNK = 16384
 
 _WP_SCALAR = {torch.float32: wp.float32, torch.float64: wp.float64}
-_WP_ELEMENT = {torch.float32: wp.float32, torch.float64: wp.float64, torch.int64: wp.int64, torch.int32: wp.int32}
+_WP_ELEMENT = {torch.float32: wp.float32, torch.float64: wp.float64, torch.int64: wp.int64, torch.int32: wp.int32,
+               torch.bool: wp.bool}
 _pool: ThreadPoolExecutor | None = None
 _pool_lock = threading.Lock()
 _local = threading.local()
