@@ -29,12 +29,10 @@ Where nerfacc's loops never end or index out of bounds on degenerate input, thes
 (results there are defined, not nerfacc's, which has none):
 
 * the DDA leaves a segment when an axis index reaches *or passes* its exit index (nerfacc
-  tests equality, which a segment shorter than its ``2e-6`` inset can step over);
-* an axis with a zero direction component is never stepped (nerfacc gives it
-  ``t = segment end`` and steps it without moving, which changes nothing but, for
-  ``segment end <= 0``, loops forever); its ``tdist`` is ``+inf``, so ``t_traverse``
-  (clamped to the segment end) is unchanged;
-* a segment with a NaN or infinite end is skipped;
+  tests equality, which a segment shorter than its ``2e-6`` inset can step over, then
+  walks out of the grid);
+* a segment with a NaN or infinite end is skipped (an infinite one has infinitely many
+  samples: only a zero direction vector gives one);
 * a march step that does not move ``t_last`` (``dt`` below half an ulp of ``t``, or NaN)
   ends the ray;
 * with ``step_size <= 0`` zero-length intervals (a voxel entered and left at the same ``t``:
@@ -220,10 +218,11 @@ def voxel_of(p: Any, lo: Any, hi: Any, res: int):
 
 
 @wp.func
-def axis_setup(o: Any, d: Any, inv: Any, tmin: Any, tmax: Any, lo: Any, hi: Any, res: int, eps: Any, inf: Any):
+def axis_setup(o: Any, d: Any, inv: Any, tmin: Any, tmax: Any, lo: Any, hi: Any, res: int, eps: Any):
     """One axis of nerfacc's ``setup_traversal``: ``(tdist, delta, step, index, exit_index)``
     for the segment ``[tmin, tmax]`` of a box ``[lo, hi]`` with ``res`` voxels. The voxel
-    indices are those of ``o + d (tmin + eps)`` and ``o + d (tmax - eps)``."""
+    indices are those of ``o + d (tmin + eps)`` and ``o + d (tmax - eps)``; an axis without
+    direction (``step = 0``) has ``tdist = delta = tmax``."""
     voxel = (hi - lo) / type(o)(res)
     ray_start = o + d * (tmin + eps)
     ray_end = o + d * (tmax - eps)
@@ -231,8 +230,8 @@ def axis_setup(o: Any, d: Any, inv: Any, tmin: Any, tmax: Any, lo: Any, hi: Any,
     final = voxel_of(ray_end, lo, hi, res)
     zero = type(o)(0.0)
     step = int(0)
-    tdist = inf
-    delta = inf
+    tdist = tmax
+    delta = tmax
     if d > zero:
         step = 1
         tdist = ((lo + ((type(o)(index + 1) * voxel) - ray_start)) * inv) + tmin
@@ -277,7 +276,6 @@ def traverse_grids_kernel(
     step_size: Any,
     cone_angle: Any,
     steps_limit: int,
-    inf: Any,
     mode: int,
     edge_starts: wp.array(dtype=wp.int64),
     edge_caps: wp.array(dtype=wp.int64),
@@ -390,11 +388,11 @@ def traverse_grids_kernel(
                     break
 
         tdx, dlx, stx, cx, ovx = axis_setup(ox, dx, ix, seg_min, seg_max, aabbs[level, 0], aabbs[level, 3], res_x,
-                                            eps, inf)
+                                            eps)
         tdy, dly, sty, cy, ovy = axis_setup(oy, dy, iy, seg_min, seg_max, aabbs[level, 1], aabbs[level, 4], res_y,
-                                            eps, inf)
+                                            eps)
         tdz, dlz, stz, cz, ovz = axis_setup(oz, dz, iz, seg_min, seg_max, aabbs[level, 2], aabbs[level, 5], res_z,
-                                            eps, inf)
+                                            eps)
         while True:
             if limit > wp.int64(0) and n_samples >= limit:
                 break
@@ -467,7 +465,8 @@ def traverse_grids_kernel(
                         break
                 if alive == 0:
                     break
-            # step to the next voxel (nerfacc's single_traversal; ties go to the later axis)
+            # step to the next voxel (nerfacc's single_traversal; ties go to the later axis). An
+            # axis without direction has index == exit index: stepping it ends the segment.
             if tdx < tdy and tdx < tdz:
                 if stx == 0:
                     break
@@ -504,4 +503,4 @@ for _T in FLOAT_TYPES:
     wp.overload(grid_intersections_kernel, {"rays_o": _a2, "rays_d": _a2, "aabbs": _a2, "inf": _T, "t_sorted": _a2})
     wp.overload(traverse_grids_kernel, {"rays_o": _a2, "rays_d": _a2, "aabbs": _a2, "t_sorted": _a2,
                                         "near_planes": _a, "far_planes": _a, "step_size": _T, "cone_angle": _T,
-                                        "inf": _T, "termination": _a, "edge_vals": _a, "sample_vals": _a})
+                                        "termination": _a, "edge_vals": _a, "sample_vals": _a})

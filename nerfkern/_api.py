@@ -28,6 +28,9 @@ OPS = {
     "merge_sorted": "sampling",
     "distortion_loss": "losses",
     "positional_encoding": "encoding",
+    "ray_aabb_intersect": "grid",
+    "traverse_grids": "grid",
+    "OccGridEstimator": "estimators.occ_grid",
 }
 
 #: other public names of ``nerfkern`` -> their modules (no twins)
@@ -35,4 +38,6 @@ EXTRAS = {
     "RenderOutput": "_outputs",
     "set_value_checks": "_checks",
     "value_checks_enabled": "_checks",
+    "RayIntervals": "data_specs",
+    "RaySamples": "data_specs",
 }

@@ -74,8 +74,7 @@ def _march_args(rays_o, rays_d, rays_mask, binaries, aabbs, t_sorted, t_indices,
     dt = rays_o.dtype
     return [arr(rays_o), arr(rays_d), arr(rays_mask), int(rays_mask.shape[0] > 0), arr(binaries.reshape(-1)),
             binaries.shape[1], binaries.shape[2], binaries.shape[3], arr(aabbs), arr(t_sorted), arr(t_indices),
-            arr(hits), arr(near_planes), arr(far_planes), scalar(step_size, dt), scalar(cone_angle, dt), steps_limit,
-            scalar(_INF, dt), mode]
+            arr(hits), arr(near_planes), arr(far_planes), scalar(step_size, dt), scalar(cone_angle, dt), steps_limit, mode]
 
 
 def _traverse_count_forward(rays_o: Tensor, rays_d: Tensor, rays_mask: Tensor, binaries: Tensor, aabbs: Tensor,

@@ -191,8 +191,8 @@ class _March:
         tdist = ((lo + ((boundary * voxel) - ray_start)) * inv) + tmin
         delta = (voxel * inv) * step.to(d.dtype)
         moving = pos | neg
-        self.tdist[idx] = torch.where(moving, tdist, _INF)
-        self.delta[idx] = torch.where(moving, delta, _INF)
+        self.tdist[idx] = torch.where(moving, tdist, tmax)
+        self.delta[idx] = torch.where(moving, delta, tmax)
         self.stepi[idx], self.cur[idx], self.ovf[idx] = step, index, final + step
         self.phase[idx] = _CELL
 

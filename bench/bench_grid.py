@@ -1,0 +1,150 @@
+"""Benchmark cases for the occupancy-grid ops, forward (they have no backward).
+
+The scene: a 128^3 grid over ``[-1, 1]^3`` with about 10% of its cells occupied (a union of
+random balls, as a trained NeRF's grid looks), 65536 rays from cameras on a sphere of radius
+2.5 looking into the box, step ``2 sqrt(3) / 1024`` (1024 steps across the diagonal, as in
+nerfacc's Instant-NGP example).
+
+* ``traverse_grids``: nerfkern's kernels against the pure-torch twin (the same march,
+  vectorised over rays) and against a vectorised torch marcher of the kind one writes
+  without a kernel (uniform steps between the box entry and exit, occupancy lookup at the
+  midpoints, compaction with ``nonzero``; its samples differ slightly from nerfacc's march,
+  whose steps start at the near plane and which does not look past a voxel's exit).
+* ``OccGridEstimator.sampling`` with a cheap ``sigma_fn`` (an analytic density, so the
+  marching, the visibility test and the compaction dominate): nerfkern's estimator against
+  its twin (the same estimator on the reference ops).
+
+``python -m bench.bench_grid`` runs the cases alone and also prints samples per second.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+
+import torch
+
+import nerfkern
+import nerfkern.reference as reference
+
+TARGETS = {"time vs best torch": 0.25}
+
+
+def scene(n_rays: int, res: int, occupancy: float = 0.10, seed: int = 0):
+    """``(rays_o, rays_d, binaries [1, res, res, res], aabbs [1, 6])``, float32."""
+    g = torch.Generator().manual_seed(seed)
+    c = (torch.arange(res) + 0.5) / res * 2 - 1
+    x, y, z = torch.meshgrid(c, c, c, indexing="ij")
+    occ = torch.zeros(res, res, res, dtype=torch.bool)
+    while occ.float().mean() < occupancy:
+        ctr = torch.rand(3, generator=g) * 1.4 - 0.7
+        r = torch.rand(1, generator=g).item() * 0.25 + 0.05
+        occ |= (x - ctr[0]) ** 2 + (y - ctr[1]) ** 2 + (z - ctr[2]) ** 2 < r * r
+    dirs = torch.randn(n_rays, 3, generator=g)
+    dirs = dirs / dirs.norm(dim=-1, keepdim=True)
+    rays_o = -dirs * 2.5 + torch.randn(n_rays, 3, generator=g) * 0.3
+    rays_d = torch.rand(n_rays, 3, generator=g) * 1.2 - 0.6 - rays_o
+    rays_d = rays_d / rays_d.norm(dim=-1, keepdim=True)
+    return rays_o, rays_d, occ[None], torch.tensor([[-1.0, -1.0, -1.0, 1.0, 1.0, 1.0]])
+
+
+def torch_uniform_march(rays_o, rays_d, binaries, aabb, step_size: float, chunk: int = 4096):
+    """The plain-torch marcher: uniform steps ``[t, t + step]`` on the lattice ``k * step`` that
+    cover each ray's stretch inside the box, kept where the midpoint's voxel is occupied.
+    Returns ``(ray_indices, t_starts, t_ends)`` (one grid level)."""
+    res = torch.tensor(binaries.shape[1:], dtype=rays_o.dtype)
+    lo, hi = aabb[0, :3], aabb[0, 3:]
+    flat = binaries[0].reshape(-1)
+    out_r, out_t = [], []
+    for s in range(0, rays_o.shape[0], chunk):
+        o, d = rays_o[s:s + chunk], rays_d[s:s + chunk]
+        inv = 1.0 / d
+        t1, t2 = (lo - o) * inv, (hi - o) * inv
+        t_min = torch.minimum(t1, t2).amax(-1).clamp(min=0.0)
+        t_max = torch.maximum(t1, t2).amin(-1)
+        hit = t_max > t_min
+        k0 = torch.where(hit, torch.floor(t_min / step_size), 0)
+        n_steps = torch.where(hit, torch.ceil(t_max / step_size) - k0, 0)
+        n_max = int(n_steps.max()) if n_steps.numel() else 0
+        k = k0[:, None] + torch.arange(n_max, dtype=o.dtype)
+        t_mid = (k + 0.5) * step_size
+        inside = (t_mid >= t_min[:, None]) & (t_mid < t_max[:, None])
+        x = o[:, None, :] + d[:, None, :] * t_mid[..., None]
+        ix = ((x - lo) / (hi - lo) * res).long().clamp(min=torch.zeros(3, dtype=torch.long), max=res.long() - 1)
+        cell = (ix[..., 0] * binaries.shape[2] + ix[..., 1]) * binaries.shape[3] + ix[..., 2]
+        keep = inside & flat[cell]
+        ray, j = keep.nonzero(as_tuple=True)
+        out_r.append(ray + s)
+        out_t.append(k[ray, j] * step_size)
+    t_starts = torch.cat(out_t)
+    return torch.cat(out_r), t_starts, t_starts + step_size
+
+
+def _sigma_fn(rays_o, rays_d):
+    def sigma_fn(t_starts, t_ends, ray_indices):
+        x = rays_o[ray_indices] + rays_d[ray_indices] * ((t_starts + t_ends) * 0.5)[:, None]
+        return 20.0 * torch.relu(1.0 - x.norm(dim=-1))
+
+    return sigma_fn
+
+
+def cases(quick: bool = False) -> list:
+    n_rays, res = (64, 16) if quick else (65536, 128)
+    step = 2 * math.sqrt(3) / (64 if quick else 1024)
+    rays_o, rays_d, binaries, aabbs = scene(n_rays, res)
+    iv, samples, _ = nerfkern.traverse_grids(rays_o, rays_d, binaries, aabbs, step_size=step)
+    n_samples = samples.vals.shape[0]
+    size = f"{n_rays} rays, {res}^3, {binaries.float().mean().item():.0%} occupied, {n_samples / 1e6:.2f}M samples"
+
+    def op():
+        return nerfkern.traverse_grids(rays_o, rays_d, binaries, aabbs, step_size=step)
+
+    def twin():
+        return reference.traverse_grids(rays_o, rays_d, binaries, aabbs, step_size=step)
+
+    def uniform():
+        return torch_uniform_march(rays_o, rays_d, binaries, aabbs, step)
+
+    out = [{"name": "traverse_grids", "size": size, "samples": n_samples,
+            "fns": {"warp": op, "torch eager": twin, "torch uniform march": uniform}}]
+
+    est = nerfkern.OccGridEstimator(aabbs[0], resolution=res)
+    est.binaries = binaries.clone()
+    est_ref = reference.OccGridEstimator(aabbs[0], resolution=res)
+    est_ref.binaries = binaries.clone()
+    sigma_fn = _sigma_fn(rays_o, rays_d)
+    ri, _, _ = est.sampling(rays_o, rays_d, sigma_fn=sigma_fn, render_step_size=step)
+    out.append({"name": "OccGridEstimator.sampling (sigma_fn)", "size": size.replace(
+        f"{n_samples / 1e6:.2f}M samples", f"{ri.shape[0] / 1e6:.2f}M of {n_samples / 1e6:.2f}M samples kept"),
+        "samples": ri.shape[0],
+        "fns": {"warp": lambda: est.sampling(rays_o, rays_d, sigma_fn=sigma_fn, render_step_size=step),
+                "torch eager": lambda: est_ref.sampling(rays_o, rays_d, sigma_fn=sigma_fn, render_step_size=step)}})
+    if not quick:
+        for case in out:
+            case["targets"] = dict(TARGETS)
+    return out
+
+
+def main(argv=None) -> int:
+    """Run the cases once each, interleaved, and print times and samples per second."""
+    quick = "--quick" in (argv if argv is not None else sys.argv[1:])
+    repeat = 1 if quick else 3
+    for case in cases(quick):
+        print(f"\n{case['name']}  [{case['size']}]")
+        times = {label: [] for label in case["fns"]}
+        for _ in range(repeat + 1):  # the first round warms up
+            for label, fn in case["fns"].items():
+                t0 = time.perf_counter()
+                fn()
+                times[label].append(time.perf_counter() - t0)
+        best_torch = min(min(v[1:] or v) for k, v in times.items() if k != "warp")
+        for label, ts in times.items():
+            t = min(ts[1:] or ts)
+            print(f"  {label:<22} {t * 1e3:10.1f} ms  {case['samples'] / t / 1e6:8.2f} M samples/s  "
+                  f"{t / best_torch:6.3f}x best torch")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

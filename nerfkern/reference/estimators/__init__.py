@@ -1,0 +1,5 @@
+"""Reference twins of the estimators: the same classes on the reference ops (no Warp)."""
+
+from nerfkern.reference.estimators.occ_grid import OccGridEstimator
+
+__all__ = ["OccGridEstimator"]
