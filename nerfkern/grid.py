@@ -293,13 +293,15 @@ def traverse_grids(
     the planes, ``t_indices`` in ``[0, 2 n_grids)``. With them off, any input still gives
     bounded loops and in-bounds accesses.
 
-    Example:
-        >>> intervals, samples, t_end = traverse_grids(
-        ...     torch.tensor([[-1.0, 0.5, 0.5]]), torch.tensor([[1.0, 0.0, 0.0]]),
-        ...     torch.tensor([[[[True]], [[False]]]]), torch.tensor([[0.0, 0.0, 0.0, 1.0, 1.0, 1.0]]),
-        ...     step_size=0.0)   # one occupied voxel, x in [0, 0.5]
-        >>> intervals.vals.tolist(), samples.vals.tolist(), t_end.tolist()
-        ([1.0, 1.5], [1.25], [2.0])
+    Example (a ray along x through two voxels, the first occupied):
+        >>> args = (torch.tensor([[-1.0, 0.5, 0.5]]), torch.tensor([[1.0, 0.0, 0.0]]),
+        ...         torch.tensor([[[[True]], [[False]]]]), torch.tensor([[0.0, 0.0, 0.0, 1.0, 1.0, 1.0]]))
+        >>> intervals, samples, t_end = traverse_grids(*args, step_size=0.25)
+        >>> intervals.vals.tolist(), intervals.is_left.tolist(), samples.vals.tolist(), t_end.tolist()
+        ([1.0, 1.25, 1.5], [True, True, False], [1.125, 1.375], [2.0])
+        >>> intervals, _, _ = traverse_grids(*args, step_size=0.0)  # the voxel, less nerfacc's 1e-6 inset
+        >>> [round(v, 6) for v in intervals.vals.tolist()]
+        [1.0, 1.499999]
     """
     dtype, device = C.check_floats(rays_o=rays_o, rays_d=rays_d, aabbs=aabbs, near_planes=near_planes,
                                    far_planes=far_planes, t_sorted=t_sorted)
