@@ -5,7 +5,7 @@ import pytest
 import torch
 
 import nerfkern as nk
-from nerfkern import _op, encoding, losses, pack, rendering, sampling, scan
+from nerfkern import _op, encoding, grid, losses, pack, rendering, sampling, scan
 from nerfkern.pack import empty_layout
 from nerfkern.testing import ragged_batch
 
@@ -85,6 +85,36 @@ def _cases():
     yield "merge_sorted/empty", ms.forward_op, (a_[:, :0], rq(b_))
     _, ia, ib = ms(a_, b_)
     yield "merge_sorted_backward", ms.backward_op, (ia, ib, g(3, 9), [True, True])
+    yield from _grid_cases()
+
+
+def _grid_cases():
+    gen = torch.Generator().manual_seed(5)
+    o = torch.randn(9, 3, generator=gen)
+    d = torch.nn.functional.normalize(torch.randn(9, 3, generator=gen), dim=-1)
+    base = torch.tensor([-1.0, -1.0, -1.0, 1.0, 1.0, 1.0])
+    aabbs = torch.stack([base * 2**i for i in range(2)])
+    bins = torch.rand(2, 4, 5, 6, generator=gen) > 0.4
+    inf = float("inf")
+    yield "ray_aabb_intersect", grid._ray_aabb.forward_op, (o, d, aabbs, -inf, inf, inf)
+    yield "ray_aabb_intersect/planes/f64", grid._ray_aabb.forward_op, (o.double(), d.double(), aabbs.double(), 0.5,
+                                                                       2.0, -1.0)
+    yield "grid_intersections", grid._grid_intersections.forward_op, (o, d, aabbs)
+    t_sorted, t_indices, hits = grid._grid_intersections(o, d, aabbs)
+    near, far = torch.zeros(9), torch.full((9,), inf)
+    no_mask, mask = torch.empty(0, dtype=torch.bool), torch.arange(9) % 3 != 0
+    common = (o, d, no_mask, bins, aabbs, t_sorted, t_indices, hits, near, far)
+    yield "traverse_grids_count", grid._traverse_count.forward_op, (*common, 0.05, 0.0, -1)
+    yield "traverse_grids_count/voxels/mask/limit", grid._traverse_count.forward_op, (o, d, mask, *common[3:], 0.0,
+                                                                                      0.1, 3)
+    ec, sc, _ = grid._traverse_count(*common, 0.05, 0.0, -1)
+    e_end, s_end = ec.cumsum(0), sc.cumsum(0)
+    yield "traverse_grids_fill", grid._traverse_fill.forward_op, (*common, 0.05, 0.0, -1, e_end - ec, ec, s_end - sc,
+                                                                  sc, int(e_end[-1]), int(s_end[-1]), False)
+    caps = mask.long() * 4
+    yield "traverse_grids_fill/over_allocate", grid._traverse_fill.forward_op, (
+        o, d, mask, *common[3:], 0.05, 0.0, 4, caps.cumsum(0) * 2 - caps * 2, caps * 2, caps.cumsum(0) - caps, caps,
+        int(caps.sum()) * 2, int(caps.sum()), True)
 
 CASES = list(_cases())
 
