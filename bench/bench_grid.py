@@ -49,12 +49,15 @@ def scene(n_rays: int, res: int, occupancy: float = 0.10, seed: int = 0):
     return rays_o, rays_d, occ[None], torch.tensor([[-1.0, -1.0, -1.0, 1.0, 1.0, 1.0]])
 
 
-def torch_uniform_march(rays_o, rays_d, binaries, aabb, step_size: float, chunk: int = 4096):
+def torch_uniform_march(rays_o, rays_d, binaries, aabb, step_size: float, chunk: int = 1024):
     """The plain-torch marcher: uniform steps ``[t, t + step]`` on the lattice ``k * step`` that
     cover each ray's stretch inside the box, kept where the midpoint's voxel is occupied.
-    Returns ``(ray_indices, t_starts, t_ends)`` (one grid level)."""
-    res = torch.tensor(binaries.shape[1:], dtype=rays_o.dtype)
+    Returns ``(ray_indices, t_starts, t_ends)`` (one grid level). Written for speed: chunks
+    of rays small enough for the temporaries to stay in cache, one axis at a time, int32
+    voxel indices."""
+    _, rx, ry, rz = binaries.shape
     lo, hi = aabb[0, :3], aabb[0, 3:]
+    scale = torch.tensor([rx, ry, rz], dtype=rays_o.dtype) / (hi - lo)
     flat = binaries[0].reshape(-1)
     out_r, out_t = [], []
     for s in range(0, rays_o.shape[0], chunk):
@@ -69,11 +72,13 @@ def torch_uniform_march(rays_o, rays_d, binaries, aabb, step_size: float, chunk:
         n_max = int(n_steps.max()) if n_steps.numel() else 0
         k = k0[:, None] + torch.arange(n_max, dtype=o.dtype)
         t_mid = (k + 0.5) * step_size
-        inside = (t_mid >= t_min[:, None]) & (t_mid < t_max[:, None])
-        x = o[:, None, :] + d[:, None, :] * t_mid[..., None]
-        ix = ((x - lo) / (hi - lo) * res).long().clamp(min=torch.zeros(3, dtype=torch.long), max=res.long() - 1)
-        cell = (ix[..., 0] * binaries.shape[2] + ix[..., 1]) * binaries.shape[3] + ix[..., 2]
-        keep = inside & flat[cell]
+        keep = (t_mid >= t_min[:, None]) & (t_mid < t_max[:, None])
+        cell = None
+        for axis, res in enumerate((rx, ry, rz)):
+            u = torch.addcmul(o[:, axis:axis + 1], d[:, axis:axis + 1], t_mid).sub_(lo[axis]).mul_(scale[axis])
+            i = u.clamp_(0, res - 1).to(torch.int32)
+            cell = i if cell is None else cell.mul_(res).add_(i)
+        keep &= flat[cell]
         ray, j = keep.nonzero(as_tuple=True)
         out_r.append(ray + s)
         out_t.append(k[ray, j] * step_size)

@@ -22,7 +22,7 @@ from datetime import date
 
 import torch
 
-MODULES = ["bench.bench_render", "bench.bench_sampling", "bench.bench_encoding", "bench.bench_nerf"]
+MODULES = ["bench.bench_render", "bench.bench_sampling", "bench.bench_encoding", "bench.bench_grid", "bench.bench_nerf"]
 BEGIN, END = "<!-- bench:begin -->", "<!-- bench:end -->"
 
 
@@ -130,6 +130,8 @@ def _target_value(target: str, res: dict):
     if target == "time vs torch.compile":
         best = _best_compile(res)
         return w["time"] / best if best else None
+    if target == "time vs best torch":
+        return w["time"] / min(r["time"] for k, r in res.items() if k != "warp")
     if target == "memory vs torch eager":
         return w["memory"] / max(1, res["torch eager"]["memory"])
     raise ValueError(f"unknown target {target!r}")

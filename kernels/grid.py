@@ -40,10 +40,12 @@ Where nerfacc's loops never end or index out of bounds on degenerate input, thes
 * voxel and level indices are clamped into the grids.
 
 One kernel serves the count pass (``mode 0``: edge and sample counts and the termination
-plane of every ray), the fill pass (``mode 1``: writes a ray's edges and samples at its
-``starts``, never past its ``caps`` or the buffers) and the single over-allocated pass
-(``mode 2``: fill plus counts and termination planes). The passes run the same code, so the
-fill pass writes exactly the counted entries.
+plane of every ray), the fill pass (``mode 1``: writes a ray's edge values, edge flags and
+sample values at its ``starts``, never past its ``caps`` or the buffers, and stops after its
+last counted sample; the ray indices and ``is_valid`` are then the layout's, filled by the
+caller) and the single over-allocated pass (``mode 2``: fill, ray indices and ``is_valid``
+included, plus counts and termination planes). The passes run the same code, so the fill
+pass writes exactly the counted entries.
 """
 
 from typing import Any
@@ -55,28 +57,78 @@ from .common import FLOAT_TYPES
 
 @wp.func
 def fmin_(a: Any, b: Any):
-    """C's ``fmin``: the smaller argument, ignoring a NaN one."""
-    if wp.isnan(a):
-        return b
-    if b < a:
-        return b
-    return a
+    """C's ``fmin``: the smaller argument, ignoring a NaN one (two compares, no branch)."""
+    return wp.where(a < b, a, wp.where(b == b, b, a))
 
 
 @wp.func
 def fmax_(a: Any, b: Any):
     """C's ``fmax``: the larger argument, ignoring a NaN one."""
-    if wp.isnan(a):
-        return b
-    if b > a:
-        return b
-    return a
+    return wp.where(a > b, a, wp.where(b == b, b, a))
 
 
 @wp.func
 def calc_dt(t: Any, cone_angle: Any, step_size: Any):
     """nerfacc's step: ``clamp(t * cone_angle, step_size, 1e10)`` as ``fmax(step, fmin(., 1e10))``."""
     return fmax_(step_size, fmin_(t * cone_angle, type(t)(1e10)))
+
+
+@wp.func
+def binade_top(t: Any):
+    """``2**(e + 1)`` for ``t`` in ``[2**e, 2**(e + 1))`` (``t > 0``, normal), exactly."""
+    two = type(t)(2.0)
+    p = wp.pow(two, wp.floor(wp.log2(t)))
+    while p > t:
+        p = p * type(t)(0.5)
+    while p * two <= t:
+        p = p * two
+    return p * two
+
+
+@wp.func
+def march_to(t: Any, dt: Any, target: Any, max_steps: wp.int64):
+    """nerfacc's march loop ``while t + dt/2 < target: t += dt`` (at most ``max_steps`` steps;
+    a step that does not increase ``t`` stalls), with its exact floating-point result:
+    returns ``(t, steps, stalled)`` bitwise equal to running the loop.
+
+    Long runs jump: for ``t > 0`` in a binade ``[2**e, 2**(e+1))`` whose sums ``t + dt`` stay
+    below ``2**(e+1)``, every step adds the same ``delta = fl(t + dt) - t`` (round to nearest,
+    ties to even: after one step inside the binade a tie always lands on an even multiple of
+    the ulp, so from there on ``delta`` is constant), so ``k`` steps give ``t + k delta``
+    exactly. The jump stops two steps short of the estimate and of the binade's end; plain
+    steps finish."""
+    zero = type(t)(0.0)
+    half = type(t)(0.5)
+    h = dt * half
+    n = wp.int64(0)
+    stalled = int(0)
+    while n < max_steps:
+        if not (t + h < target):
+            break
+        t_step = t + dt
+        if not (t_step > t):
+            stalled = 1
+            break
+        t = t_step
+        n += wp.int64(1)
+        if n < max_steps and t > zero and target - t > type(t)(16.0) * dt and t + h < target:
+            top = binade_top(t)
+            b = t + dt  # one more plain step, inside the binade: from b on, delta is constant
+            if b > t and b < top:
+                t = b
+                n += wp.int64(1)
+                b2 = b + dt
+                delta = b2 - b
+                if delta > zero and b2 < top:
+                    k_float = wp.floor(wp.min((target - h - b) / delta, (top - dt - b) / delta)) - type(t)(2.0)
+                    if k_float >= type(t)(1.0):
+                        k = wp.min(wp.int64(wp.min(k_float, type(t)(1.0e15))), max_steps - n)
+                        if k >= wp.int64(1):
+                            last = b + type(t)(k - wp.int64(1)) * delta
+                            if last + h < target and last + dt < top:
+                                t = last + delta
+                                n += k
+    return t, n, stalled
 
 
 @wp.func
@@ -204,6 +256,23 @@ def grid_intersections_kernel(
         t_indices[r, b] = key_index
 
 
+@wp.kernel(enable_backward=False)
+def ray_indices_kernel(
+    ray_offset: int,
+    starts: wp.array(dtype=wp.int64),
+    counts: wp.array(dtype=wp.int64),
+    # outputs
+    ray_indices: wp.array(dtype=wp.int64),
+):
+    """``ray_indices[starts[r] : starts[r] + counts[r]] = r`` (clamped into the buffer)."""
+    r = wp.tid() + ray_offset
+    n = wp.int64(ray_indices.shape[0])
+    start = wp.clamp(starts[r], wp.int64(0), n)
+    end = wp.clamp(start + counts[r], start, n)
+    for i in range(int(start), int(end)):
+        ray_indices[i] = wp.int64(r)
+
+
 @wp.func
 def voxel_of(p: Any, lo: Any, hi: Any, res: int):
     """``int(((p - lo) / (hi - lo)) * res)`` clamped to ``[0, res - 1]`` (NaN gives 0), clamped
@@ -276,11 +345,15 @@ def traverse_grids_kernel(
     step_size: Any,
     cone_angle: Any,
     steps_limit: int,
+    inf: Any,
     mode: int,
     edge_starts: wp.array(dtype=wp.int64),
     edge_caps: wp.array(dtype=wp.int64),
     sample_starts: wp.array(dtype=wp.int64),
     sample_caps: wp.array(dtype=wp.int64),
+    use_resume: int,
+    resume_f: wp.array2d(dtype=Any),
+    resume_i: wp.array2d(dtype=wp.int32),
     # outputs
     edge_counts: wp.array(dtype=wp.int64),
     sample_counts: wp.array(dtype=wp.int64),
@@ -350,8 +423,23 @@ def traverse_grids_kernel(
     t_last = near
     continuous = int(0)
     alive = int(1)
+    # with constant steps (cone_angle = 0) consecutive marches over empty space compose into
+    # one march to the farthest target: it is deferred to the next occupied voxel (or the end)
+    defer = int(0)
+    if step_size > zero and cone_angle == zero:
+        defer = 1
+    pending = -inf
+    never = wp.int64(9223372036854775807)
 
-    for i in range(t_sorted.shape[1] - 1):
+    # The count pass saves each ray's state at its first occupied voxel (resume_f, resume_i);
+    # the fill pass starts there instead of marching the empty stretch before it again.
+    saved = int(0)
+    resumed = int(0)
+    i_first = int(0)
+    if use_resume != 0 and mode == 1:
+        resumed = 1
+        i_first = wp.clamp(int(resume_i[r, 0]), 0, wp.max(t_sorted.shape[1] - 1, 0))
+    for i in range(i_first, t_sorted.shape[1] - 1):
         if alive == 0:
             break
         if limit > wp.int64(0) and n_samples >= limit:
@@ -373,18 +461,19 @@ def traverse_grids_kernel(
             continue
         if not (wp.isfinite(seg_min) and wp.isfinite(seg_max)):
             continue
-        if continuous == 0:
+        if resumed != 0:
+            t_last = resume_f[r, 0]
+            pending = resume_f[r, 1]
+        elif continuous == 0:
             if step_size <= zero:
                 t_last = seg_min
-            else:  # march until the midpoint is past the segment start
+            elif defer != 0:  # march until the midpoint is past the segment start (deferred)
+                pending = fmax_(pending, seg_min)
+            else:
                 dt = calc_dt(t_last, cone_angle, step_size)
-                while t_last + dt * half < seg_min:
-                    t_step = t_last + dt
-                    if not (t_step > t_last):
-                        alive = 0
-                        break
-                    t_last = t_step
-                if alive == 0:
+                t_last, n_skip, stall = march_to(t_last, dt, seg_min, never)
+                if stall != 0:
+                    alive = 0
                     break
 
         tdx, dlx, stx, cx, ovx = axis_setup(ox, dx, ix, seg_min, seg_max, aabbs[level, 0], aabbs[level, 3], res_x,
@@ -393,6 +482,14 @@ def traverse_grids_kernel(
                                             eps)
         tdz, dlz, stz, cz, ovz = axis_setup(oz, dz, iz, seg_min, seg_max, aabbs[level, 2], aabbs[level, 5], res_z,
                                             eps)
+        if resumed != 0:
+            tdx = resume_f[r, 2]
+            tdy = resume_f[r, 3]
+            tdz = resume_f[r, 4]
+            cx = int(resume_i[r, 1])
+            cy = int(resume_i[r, 2])
+            cz = int(resume_i[r, 3])
+            resumed = 0
         while True:
             if limit > wp.int64(0) and n_samples >= limit:
                 break
@@ -402,19 +499,102 @@ def traverse_grids_kernel(
             if not binaries[cell]:  # empty voxel: move to its exit
                 if step_size <= zero:
                     t_last = t_traverse
+                elif defer != 0:
+                    pending = fmax_(pending, t_traverse)
                 else:
                     dt = calc_dt(t_last, cone_angle, step_size)
-                    while t_last + dt * half < t_traverse:
-                        t_step = t_last + dt
-                        if not (t_step > t_last):
-                            alive = 0
-                            break
-                        t_last = t_step
-                    if alive == 0:
+                    t_last, n_skip, stall = march_to(t_last, dt, t_traverse, never)
+                    if stall != 0:
+                        alive = 0
                         break
                 continuous = 0
             else:  # occupied voxel: emit its samples
-                while True:
+                if use_resume != 0 and mode == 0 and saved == 0:
+                    saved = 1
+                    resume_f[r, 0] = t_last
+                    resume_f[r, 1] = pending
+                    resume_f[r, 2] = tdx
+                    resume_f[r, 3] = tdy
+                    resume_f[r, 4] = tdz
+                    resume_i[r, 0] = wp.int32(i)
+                    resume_i[r, 1] = wp.int32(cx)
+                    resume_i[r, 2] = wp.int32(cy)
+                    resume_i[r, 3] = wp.int32(cz)
+                if defer != 0:  # the deferred march over the empty voxels (and gaps) before it
+                    dt = calc_dt(t_last, cone_angle, step_size)
+                    t_last, n_skip, stall = march_to(t_last, dt, pending, never)
+                    pending = -inf
+                    if stall != 0:
+                        alive = 0
+                        break
+                if defer != 0 and not filling:  # count a run of equal steps at once
+                    room = never
+                    if limit > wp.int64(0):
+                        room = limit - n_samples
+                    dt = calc_dt(t_last, cone_angle, step_size)
+                    t_last, n_run, stall = march_to(t_last, dt, t_traverse, room)
+                    if n_run > wp.int64(0):
+                        if continuous == 0:
+                            n_edges += wp.int64(1)
+                        n_edges += n_run
+                        n_samples += n_run
+                        continuous = 1
+                    if stall != 0:
+                        alive = 0
+                        break
+                if defer != 0 and filling:  # write a run of equal steps, capacity checked once
+                    room = sample_cap - n_samples
+                    if limit > wp.int64(0):
+                        room = wp.min(room, limit - n_samples)
+                    ge = edge_start + n_edges
+                    gs = sample_start + n_samples
+                    first = wp.int64(1)
+                    if continuous == 0:
+                        first = wp.int64(2)
+                    room = wp.min(room, wp.min(edge_cap - n_edges, n_edge_buf - ge) - first + wp.int64(1))
+                    room = wp.min(room, n_sample_buf - gs)
+                    if gs < wp.int64(0) or ge < wp.int64(0) or (continuous != 0 and (ge < wp.int64(1) or
+                                                                                   n_edges < wp.int64(1))):
+                        room = wp.int64(0)
+                    dt = calc_dt(t_last, cone_angle, step_size)
+                    h = dt * half
+                    e = int(ge)
+                    k = int(gs)
+                    k_end = k + int(wp.max(room, wp.int64(0)))
+                    while k < k_end:
+                        if not (t_last + h < t_traverse):
+                            break
+                        t_next = t_last + dt
+                        if not (t_next > t_last):
+                            alive = 0
+                            break
+                        if continuous == 0:
+                            edge_vals[e] = t_last
+                            is_left[e] = True
+                            if mode == 2:
+                                edge_rays[e] = wp.int64(r)
+                            e += 1
+                            continuous = 1
+                        else:
+                            is_left[e - 1] = True
+                        edge_vals[e] = t_next
+                        is_right[e] = True
+                        sample_vals[k] = (t_next + t_last) * half
+                        if mode == 2:
+                            edge_rays[e] = wp.int64(r)
+                            sample_rays[k] = wp.int64(r)
+                            is_valid[k] = True
+                        e += 1
+                        k += 1
+                        t_last = t_next
+                    n_samples += wp.int64(k) - gs
+                    n_edges = wp.int64(e) - edge_start
+                    if alive == 0:
+                        break
+                    if mode == 1 and n_samples >= sample_cap:
+                        alive = 0  # the ray's last counted sample is written
+                        break
+                while defer == 0:
                     if limit > wp.int64(0) and n_samples >= limit:
                         break
                     t_next = t_traverse
@@ -435,25 +615,28 @@ def traverse_grids_kernel(
                             if n_edges + wp.int64(1) < edge_cap and g >= wp.int64(0) and g + wp.int64(1) < n_edge_buf:
                                 gi = int(g)
                                 edge_vals[gi] = t_last
-                                edge_rays[gi] = wp.int64(r)
                                 is_left[gi] = True
                                 edge_vals[gi + 1] = t_next
-                                edge_rays[gi + 1] = wp.int64(r)
                                 is_right[gi + 1] = True
+                                if mode == 2:
+                                    edge_rays[gi] = wp.int64(r)
+                                    edge_rays[gi + 1] = wp.int64(r)
                         else:
                             g = edge_start + n_edges
                             if n_edges >= wp.int64(1) and n_edges < edge_cap and g >= wp.int64(1) and g < n_edge_buf:
                                 gi = int(g)
                                 edge_vals[gi] = t_next
-                                edge_rays[gi] = wp.int64(r)
                                 is_right[gi] = True
                                 is_left[gi - 1] = True
+                                if mode == 2:
+                                    edge_rays[gi] = wp.int64(r)
                         gs = sample_start + n_samples
                         if n_samples < sample_cap and gs >= wp.int64(0) and gs < n_sample_buf:
                             gi = int(gs)
                             sample_vals[gi] = (t_next + t_last) * half
-                            sample_rays[gi] = wp.int64(r)
-                            is_valid[gi] = True
+                            if mode == 2:
+                                sample_rays[gi] = wp.int64(r)
+                                is_valid[gi] = True
                     if continuous == 0:
                         n_edges += wp.int64(2)
                     else:
@@ -461,6 +644,9 @@ def traverse_grids_kernel(
                     n_samples += wp.int64(1)
                     continuous = 1
                     t_last = t_next
+                    if mode == 1 and n_samples >= sample_cap:
+                        alive = 0  # the ray's last counted sample is written: nothing more to do
+                        break
                     if t_next >= t_traverse:
                         break
                 if alive == 0:
@@ -489,6 +675,9 @@ def traverse_grids_kernel(
                 if (stz > 0 and cz >= ovz) or (stz < 0 and cz <= ovz):
                     break
 
+    if defer != 0 and alive != 0:
+        dt = calc_dt(t_last, cone_angle, step_size)
+        t_last, n_skip, stall = march_to(t_last, dt, pending, never)
     if counting:
         edge_counts[r] = n_edges
         sample_counts[r] = n_samples
@@ -503,4 +692,5 @@ for _T in FLOAT_TYPES:
     wp.overload(grid_intersections_kernel, {"rays_o": _a2, "rays_d": _a2, "aabbs": _a2, "inf": _T, "t_sorted": _a2})
     wp.overload(traverse_grids_kernel, {"rays_o": _a2, "rays_d": _a2, "aabbs": _a2, "t_sorted": _a2,
                                         "near_planes": _a, "far_planes": _a, "step_size": _T, "cone_angle": _T,
-                                        "termination": _a, "edge_vals": _a, "sample_vals": _a})
+                                        "resume_f": _a2,
+                                        "inf": _T, "termination": _a, "edge_vals": _a, "sample_vals": _a})

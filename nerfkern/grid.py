@@ -19,7 +19,7 @@ import torch
 from torch import Tensor
 
 from nerfkern import _checks as C
-from nerfkern._launch import arr, launch, scalar
+from nerfkern._launch import arr, empty_output, launch, scalar
 from nerfkern._op import KernelOp
 from nerfkern.data_specs import RayIntervals, RaySamples
 from nerfkern.kernels import grid as K
@@ -74,38 +74,42 @@ def _march_args(rays_o, rays_d, rays_mask, binaries, aabbs, t_sorted, t_indices,
     dt = rays_o.dtype
     return [arr(rays_o), arr(rays_d), arr(rays_mask), int(rays_mask.shape[0] > 0), arr(binaries.reshape(-1)),
             binaries.shape[1], binaries.shape[2], binaries.shape[3], arr(aabbs), arr(t_sorted), arr(t_indices),
-            arr(hits), arr(near_planes), arr(far_planes), scalar(step_size, dt), scalar(cone_angle, dt), steps_limit, mode]
+            arr(hits), arr(near_planes), arr(far_planes), scalar(step_size, dt), scalar(cone_angle, dt), steps_limit,
+            scalar(_INF, dt), mode]
 
 
 def _traverse_count_forward(rays_o: Tensor, rays_d: Tensor, rays_mask: Tensor, binaries: Tensor, aabbs: Tensor,
                             t_sorted: Tensor, t_indices: Tensor, hits: Tensor, near_planes: Tensor,
                             far_planes: Tensor, step_size: float, cone_angle: float,
-                            steps_limit: int) -> Tuple[Tensor, Tensor, Tensor]:
+                            steps_limit: int) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     n = rays_o.shape[0]
     edge_counts = torch.empty((n,), dtype=torch.int64, device=rays_o.device)
     sample_counts = torch.empty((n,), dtype=torch.int64, device=rays_o.device)
     termination = rays_o.new_empty((n,))
+    # each ray's march state at its first occupied voxel (written for rays that have one)
+    resume_f = rays_o.new_zeros((n, 5))
+    resume_i = torch.zeros((n, 4), dtype=torch.int32, device=rays_o.device)
     i64 = torch.empty((0,), dtype=torch.int64, device=rays_o.device)
     f = rays_o.new_empty((0,))
     b = torch.empty((0,), dtype=torch.bool, device=rays_o.device)
     launch(K.traverse_grids_kernel, n,
            _march_args(rays_o, rays_d, rays_mask, binaries, aabbs, t_sorted, t_indices, hits, near_planes, far_planes,
                        step_size, cone_angle, steps_limit, 0)
-           + [arr(i64), arr(i64), arr(i64), arr(i64), arr(edge_counts), arr(sample_counts), arr(termination),
-              arr(f), arr(i64), arr(b), arr(b), arr(f), arr(i64), arr(b)],
+           + [arr(i64), arr(i64), arr(i64), arr(i64), 1, arr(resume_f), arr(resume_i), arr(edge_counts),
+              arr(sample_counts), arr(termination), arr(f), arr(i64), arr(b), arr(b), arr(f), arr(i64), arr(b)],
            rays_o.device, _work(n))
-    return edge_counts, sample_counts, termination
+    return edge_counts, sample_counts, termination, resume_f, resume_i
 
 
 _traverse_count = KernelOp("traverse_grids_count", _traverse_count_forward,
-                           outputs=("edge_counts", "sample_counts", "termination"))
+                           outputs=("edge_counts", "sample_counts", "termination", "resume_f", "resume_i"))
 
 
 def _traverse_fill_forward(rays_o: Tensor, rays_d: Tensor, rays_mask: Tensor, binaries: Tensor, aabbs: Tensor,
                            t_sorted: Tensor, t_indices: Tensor, hits: Tensor, near_planes: Tensor, far_planes: Tensor,
                            step_size: float, cone_angle: float, steps_limit: int, edge_starts: Tensor,
-                           edge_caps: Tensor, sample_starts: Tensor, sample_caps: Tensor, n_edges: int,
-                           n_samples: int, over_allocate: bool) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor,
+                           edge_caps: Tensor, sample_starts: Tensor, sample_caps: Tensor, resume_f: Tensor,
+                           resume_i: Tensor, n_edges: int, n_samples: int, over_allocate: bool) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor,
                                                                          Tensor, Tensor, Tensor, Tensor]:
     device = rays_o.device
     n = rays_o.shape[0] if over_allocate else 0
@@ -114,11 +118,14 @@ def _traverse_fill_forward(rays_o: Tensor, rays_d: Tensor, rays_mask: Tensor, bi
         edge_rays = torch.zeros((n_edges,), dtype=torch.int64, device=device)
         sample_rays = torch.zeros((n_samples,), dtype=torch.int64, device=device)
         is_valid = torch.zeros((n_samples,), dtype=torch.bool, device=device)
-    else:  # every slot is written
-        edge_vals, sample_vals = rays_o.new_empty((n_edges,)), rays_o.new_empty((n_samples,))
-        edge_rays = torch.empty((n_edges,), dtype=torch.int64, device=device)
-        sample_rays = torch.empty((n_samples,), dtype=torch.int64, device=device)
-        is_valid = torch.empty((n_samples,), dtype=torch.bool, device=device)
+    else:  # the kernel writes every value (large CPU buffers get huge pages: fewer first-touch faults)
+        edge_vals = empty_output((n_edges,), rays_o.dtype, device)
+        sample_vals = empty_output((n_samples,), rays_o.dtype, device)
+        edge_rays = empty_output((n_edges,), torch.int64, device)
+        sample_rays = empty_output((n_samples,), torch.int64, device)
+        for starts, caps, out in ((edge_starts, edge_caps, edge_rays), (sample_starts, sample_caps, sample_rays)):
+            launch(K.ray_indices_kernel, rays_o.shape[0], [arr(starts), arr(caps), arr(out)], device, out.shape[0])
+        is_valid = torch.ones((n_samples,), dtype=torch.bool, device=device)
     is_left = torch.zeros((n_edges,), dtype=torch.bool, device=device)
     is_right = torch.zeros((n_edges,), dtype=torch.bool, device=device)
     edge_counts = torch.empty((n,), dtype=torch.int64, device=device)
@@ -127,7 +134,9 @@ def _traverse_fill_forward(rays_o: Tensor, rays_d: Tensor, rays_mask: Tensor, bi
     launch(K.traverse_grids_kernel, rays_o.shape[0],
            _march_args(rays_o, rays_d, rays_mask, binaries, aabbs, t_sorted, t_indices, hits, near_planes, far_planes,
                        step_size, cone_angle, steps_limit, 2 if over_allocate else 1)
-           + [arr(edge_starts), arr(edge_caps), arr(sample_starts), arr(sample_caps), arr(edge_counts),
+           + [arr(edge_starts), arr(edge_caps), arr(sample_starts), arr(sample_caps),
+              int(resume_f.shape[0] == rays_o.shape[0] and not over_allocate), arr(resume_f), arr(resume_i),
+              arr(edge_counts),
               arr(sample_counts), arr(termination), arr(edge_vals), arr(edge_rays), arr(is_left), arr(is_right),
               arr(sample_vals), arr(sample_rays), arr(is_valid)],
            device, _work(rays_o.shape[0]))
@@ -369,16 +378,17 @@ def traverse_grids(
         n_samples = int(sample_ends[-1]) if n > 0 else 0
         n_edges = 2 * n_samples
         _check_total(n_edges)
+        no_resume_f, no_resume_i = rays_o.new_empty((0, 5)), torch.empty((0, 4), dtype=torch.int32, device=device)
         out = _traverse_fill(*common, edge_ends - edge_caps, edge_caps, sample_ends - sample_caps, sample_caps,
-                             n_edges, n_samples, True)
+                             no_resume_f, no_resume_i, n_edges, n_samples, True)
         edge_counts, sample_counts, termination = out[7:]
     else:
-        edge_counts, sample_counts, termination = _traverse_count(*common)
+        edge_counts, sample_counts, termination, resume_f, resume_i = _traverse_count(*common)
         edge_ends, sample_ends = torch.cumsum(edge_counts, 0), torch.cumsum(sample_counts, 0)
         n_edges, n_samples = torch.stack([edge_ends[-1], sample_ends[-1]]).tolist() if n > 0 else (0, 0)
         _check_total(n_edges)
         out = _traverse_fill(*common, edge_ends - edge_counts, edge_counts, sample_ends - sample_counts,
-                             sample_counts, n_edges, n_samples, False)
+                             sample_counts, resume_f, resume_i, n_edges, n_samples, False)
     if over_allocate:  # packed_info of the valid entries, as if compacted
         edge_ends, sample_ends = torch.cumsum(edge_counts, 0), torch.cumsum(sample_counts, 0)
     edge_vals, edge_rays, is_left, is_right, sample_vals, sample_rays, is_valid = out[:7]

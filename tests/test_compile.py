@@ -107,14 +107,15 @@ def _grid_cases():
     yield "traverse_grids_count", grid._traverse_count.forward_op, (*common, 0.05, 0.0, -1)
     yield "traverse_grids_count/voxels/mask/limit", grid._traverse_count.forward_op, (o, d, mask, *common[3:], 0.0,
                                                                                       0.1, 3)
-    ec, sc, _ = grid._traverse_count(*common, 0.05, 0.0, -1)
+    ec, sc, _, res_f, res_i = grid._traverse_count(*common, 0.05, 0.0, -1)
     e_end, s_end = ec.cumsum(0), sc.cumsum(0)
     yield "traverse_grids_fill", grid._traverse_fill.forward_op, (*common, 0.05, 0.0, -1, e_end - ec, ec, s_end - sc,
-                                                                  sc, int(e_end[-1]), int(s_end[-1]), False)
+                                                                  sc, res_f, res_i, int(e_end[-1]), int(s_end[-1]),
+                                                                  False)
     caps = mask.long() * 4
     yield "traverse_grids_fill/over_allocate", grid._traverse_fill.forward_op, (
         o, d, mask, *common[3:], 0.05, 0.0, 4, caps.cumsum(0) * 2 - caps * 2, caps * 2, caps.cumsum(0) - caps, caps,
-        int(caps.sum()) * 2, int(caps.sum()), True)
+        torch.empty(0, 5), torch.empty(0, 4, dtype=torch.int32), int(caps.sum()) * 2, int(caps.sum()), True)
 
 CASES = list(_cases())
 
