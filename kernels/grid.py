@@ -99,9 +99,11 @@ def march_to(t: Any, dt: Any, target: Any, max_steps: wp.int64):
     steps finish."""
     zero = type(t)(0.0)
     half = type(t)(0.5)
+    two = type(t)(2.0)
     h = dt * half
     n = wp.int64(0)
     stalled = int(0)
+    top = zero  # the binade top of t, once known (then kept up to date by doubling: exact)
     while n < max_steps:
         if not (t + h < target):
             break
@@ -112,7 +114,10 @@ def march_to(t: Any, dt: Any, target: Any, max_steps: wp.int64):
         t = t_step
         n += wp.int64(1)
         if n < max_steps and t > zero and target - t > type(t)(16.0) * dt and t + h < target:
-            top = binade_top(t)
+            if top == zero:
+                top = binade_top(t)
+            while top <= t:
+                top = top * two
             b = t + dt  # one more plain step, inside the binade: from b on, delta is constant
             if b > t and b < top:
                 t = b
@@ -120,7 +125,7 @@ def march_to(t: Any, dt: Any, target: Any, max_steps: wp.int64):
                 b2 = b + dt
                 delta = b2 - b
                 if delta > zero and b2 < top:
-                    k_float = wp.floor(wp.min((target - h - b) / delta, (top - dt - b) / delta)) - type(t)(2.0)
+                    k_float = wp.floor(wp.min((target - h - b) / delta, (top - dt - b) / delta)) - two
                     if k_float >= type(t)(1.0):
                         k = wp.min(wp.int64(wp.min(k_float, type(t)(1.0e15))), max_steps - n)
                         if k >= wp.int64(1):
@@ -520,7 +525,7 @@ def traverse_grids_kernel(
                     resume_i[r, 1] = wp.int32(cx)
                     resume_i[r, 2] = wp.int32(cy)
                     resume_i[r, 3] = wp.int32(cz)
-                if defer != 0:  # the deferred march over the empty voxels (and gaps) before it
+                if defer != 0 and pending > t_last:  # the deferred march over the empty space before it
                     dt = calc_dt(t_last, cone_angle, step_size)
                     t_last, n_skip, stall = march_to(t_last, dt, pending, never)
                     pending = -inf

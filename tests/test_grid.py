@@ -803,3 +803,103 @@ def test_docstring_examples_run():
         result = doctest.testmod(mod, extraglobs={"torch": torch, **{n: getattr(mod, n) for n in mod.__all__}},
                                  optionflags=doctest.NORMALIZE_WHITESPACE)
         assert result.failed == 0 and result.attempted > 0
+
+
+# --------------------------------------------------- the closed-form march (march_to) itself
+
+import warp as wp  # noqa: E402
+
+from nerfkern.kernels import grid as KG  # noqa: E402
+
+
+@wp.kernel(enable_backward=False)
+def _march_to_kernel(t: wp.array(dtype=wp.float32), dt: wp.array(dtype=wp.float32),
+                     target: wp.array(dtype=wp.float32), max_steps: wp.array(dtype=wp.int64),
+                     out_t: wp.array(dtype=wp.float32), out_n: wp.array(dtype=wp.int64),
+                     out_stall: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    a, k, s = KG.march_to(t[i], dt[i], target[i], max_steps[i])
+    out_t[i] = a
+    out_n[i] = k
+    out_stall[i] = wp.int32(s)
+
+
+@wp.kernel(enable_backward=False)
+def _march_to_kernel64(t: wp.array(dtype=wp.float64), dt: wp.array(dtype=wp.float64),
+                       target: wp.array(dtype=wp.float64), max_steps: wp.array(dtype=wp.int64),
+                       out_t: wp.array(dtype=wp.float64), out_n: wp.array(dtype=wp.int64),
+                       out_stall: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    a, k, s = KG.march_to(t[i], dt[i], target[i], max_steps[i])
+    out_t[i] = a
+    out_n[i] = k
+    out_stall[i] = wp.int32(s)
+
+
+def _naive_march(t, dt, target, max_steps, T):
+    t, dt, target, h = T(t), T(dt), T(target), T(dt) * T(0.5)
+    n = 0
+    while n < max_steps:
+        if not (t + h < target):
+            break
+        nxt = t + dt
+        if not (nxt > t):
+            return t, n, 1
+        t = nxt
+        n += 1
+    return t, n, 0
+
+
+@pytest.mark.parametrize("f32", [True, False])
+def test_march_to_equals_the_plain_loop_bitwise(f32):
+    """The jumps over runs of equal steps give the plain loop's result exactly: across many
+    binades, with steps that round to a tie (ties-to-even) in some binade, tiny and huge
+    steps, negative starts, stalls (a step below half an ulp) and step limits."""
+    T, npt = (np.float32, torch.float32) if f32 else (np.float64, torch.float64)
+    g = np.random.default_rng(0)
+    # a step that rounds to a tie in the binade [2**12, 2**13): 1.5 ulps there
+    tie = 3 * 2.0**-12 if f32 else 3 * 2.0**-41
+    cases = [(0.0, 0.0034, 3.5, 10**9), (4095.9, tie, 4095.9 + 3000 * tie, 10**9),
+             (8191.99, tie, 8191.99 + 3000 * tie, 10**9), (4096.0, tie, 4096.0 + 2000 * tie, 10**9),
+             (-0.7, 0.01, 2.5, 10**9), (1e-3, 1e-3, 50.0, 10**9), (0.5, 0.25, 0.6, 10**9), (0.0, 0.1, 50.0, 7),
+             (3.0, 0.5, 2.0, 10**9), (1.0, 2.0**-20, 1.0 + 3000 * 2.0**-20, 10**9),
+             (2.0**-130 if f32 else 2.0**-1030, 2.0**-140 if f32 else 2.0**-1060,
+              2.0**-130 + 3000 * 2.0**-140 if f32 else 2.0**-1030 + 3000 * 2.0**-1060, 10**6)]
+    for _ in range(300):
+        t0 = float(g.uniform(-2, 60)) * float(g.choice([1e-3, 1, 100]))
+        step = float(10 ** g.uniform(-5, 0))
+        cases.append((t0, step, t0 + step * float(g.uniform(0, 3000)), int(g.integers(1, 5000)) if g.random() < 0.2
+                      else 10**9))
+    if f32:
+        cases.append((40.0, 1e-6, 41.0, 10**9))  # 1e-6 is below half an ulp at 40: the march stalls
+    t, dt, target, mx = (torch.tensor([c[i] for c in cases], dtype=npt) for i in range(3)), None, None, None
+    t, dt, target = t
+    mx = torch.tensor([c[3] for c in cases], dtype=torch.int64)
+    out_t, out_n, out_s = torch.empty_like(t), torch.empty_like(mx), torch.empty(len(cases), dtype=torch.int32)
+    kernel = _march_to_kernel if f32 else _march_to_kernel64
+    wp.launch(kernel, len(cases), [wp.from_torch(x) for x in (t, dt, target, mx, out_t, out_n, out_s)], device="cpu")
+    jumped = 0
+    for i, _ in enumerate(cases):
+        want = _naive_march(t[i].item(), dt[i].item(), target[i].item(), int(mx[i]), T)
+        got = (T(out_t[i].item()), int(out_n[i]), int(out_s[i]))
+        assert got[0] == want[0] and got[1:] == want[1:], (cases[i], got, want)
+        jumped += want[1] > 40
+    assert jumped > 100
+    assert int(out_s.sum()) >= (1 if f32 else 0)
+
+
+def test_far_from_the_origin_and_tie_steps_kernel_equals_twin():
+    """Marches far from the origin (many binades, steps near float resolution) and with a step
+    that is a tie in a binade: the kernel's jumps equal the twin's plain loop bitwise."""
+    for dtype, step, offset, n in ((torch.float32, 3 * 2.0**-12, 4096.0, 4), (torch.float32, 0.004, 300.0, 12),
+                                   (torch.float64, 2.0**-9 + 2.0**-40, 3000.0, 12)):
+        o, d = _rays(n, 30, torch.float64, kind="aimed")
+        near = torch.full((n,), offset - 1.5, dtype=torch.float64)
+        o = o - d * offset  # the boxes lie ~offset along each ray
+        o, d, near = o.to(dtype), d.to(dtype), near.to(dtype)
+        b, a = _grid(2, 8, 31, p=0.3), _levels(2, dtype)
+        for limit in (None, 50) if n > 4 else (None,):
+            kw = dict(step_size=step, near_planes=near, traverse_steps_limit=limit)
+            got = nerfkern.traverse_grids(o, d, b, a, **kw)
+            _assert_equal_outputs(got, reference.traverse_grids(o, d, b, a, **kw))
+            assert got[1].vals.numel() > 100
