@@ -1,20 +1,25 @@
 """Benchmark cases for the occupancy-grid ops, forward (they have no backward).
 
 The scene: a 128^3 grid over ``[-1, 1]^3`` with about 10% of its cells occupied (a union of
-random balls, as a trained NeRF's grid looks), 65536 rays from cameras on a sphere of radius
-2.5 looking into the box, step ``2 sqrt(3) / 1024`` (1024 steps across the diagonal, as in
+random balls, as a trained NeRF's grid looks), rays from cameras on a sphere of radius 2.5
+looking into the box, step ``2 sqrt(3) / 1024`` (1024 steps across the diagonal, as in
 nerfacc's Instant-NGP example).
 
-* ``traverse_grids``: nerfkern's kernels against the pure-torch twin (the same march,
-  vectorised over rays) and against a vectorised torch marcher of the kind one writes
-  without a kernel (uniform steps between the box entry and exit, occupancy lookup at the
-  midpoints, compaction with ``nonzero``; its samples differ slightly from nerfacc's march,
-  whose steps start at the near plane and which does not look past a voxel's exit).
+* ``traverse_grids`` at 65536 rays: nerfkern's kernels against a vectorised torch marcher of
+  the kind one writes without a kernel (uniform steps between the box entry and exit,
+  occupancy lookup at the midpoints, compaction with ``nonzero``; its samples differ
+  slightly from nerfacc's march, whose steps start at the near plane); at 2048 rays also
+  against the pure-torch twin (the same march as the kernel, vectorised over rays in
+  lock-step: one tensor pass per step of the longest ray, so far too slow for 65536 rays,
+  ~10 minutes).
 * ``OccGridEstimator.sampling`` with a cheap ``sigma_fn`` (an analytic density, so the
-  marching, the visibility test and the compaction dominate): nerfkern's estimator against
-  its twin (the same estimator on the reference ops).
+  marching, the visibility test and the compaction dominate) and the default
+  ``early_stop_eps``: nerfkern's estimator against the torch marcher followed by the field
+  and the reference visibility test, and at 2048 rays against the twin estimator (the same
+  class on the reference ops).
 
-``python -m bench.bench_grid`` runs the cases alone and also prints samples per second.
+Target: at most a quarter of the best torch time at 65536 rays. ``python -m bench.bench_grid``
+runs the cases alone, interleaved, and also prints samples per second.
 """
 
 from __future__ import annotations
@@ -94,48 +99,72 @@ def _sigma_fn(rays_o, rays_d):
     return sigma_fn
 
 
+def torch_uniform_sampling(rays_o, rays_d, binaries, aabb, step_size: float, sigma_fn, early_stop_eps: float = 1e-4):
+    """The plain-torch sampler: :func:`torch_uniform_march`, the field on every sample, and the
+    reference visibility test (transmittance >= early_stop_eps) with its compaction."""
+    ray_indices, t_starts, t_ends = torch_uniform_march(rays_o, rays_d, binaries, aabb, step_size)
+    sigmas = sigma_fn(t_starts, t_ends, ray_indices)
+    vis = reference.render_visibility_from_density(t_starts, t_ends, sigmas, ray_indices=ray_indices,
+                                                   n_rays=rays_o.shape[0], early_stop_eps=early_stop_eps)
+    return ray_indices[vis], t_starts[vis], t_ends[vis]
+
+
 def cases(quick: bool = False) -> list:
-    n_rays, res = (64, 16) if quick else (65536, 128)
+    res = 16 if quick else 128
     step = 2 * math.sqrt(3) / (64 if quick else 1024)
-    rays_o, rays_d, binaries, aabbs = scene(n_rays, res)
-    iv, samples, _ = nerfkern.traverse_grids(rays_o, rays_d, binaries, aabbs, step_size=step)
-    n_samples = samples.vals.shape[0]
-    size = f"{n_rays} rays, {res}^3, {binaries.float().mean().item():.0%} occupied, {n_samples / 1e6:.2f}M samples"
+    out = []
+    for n_rays, with_twin in ((64, True),) if quick else ((65536, False), (2048, True)):
+        rays_o, rays_d, binaries, aabbs = scene(n_rays, res)
+        _, samples, _ = nerfkern.traverse_grids(rays_o, rays_d, binaries, aabbs, step_size=step)
+        n_samples = samples.vals.shape[0]
+        size = f"{n_rays} rays, {res}^3 grid {binaries.float().mean().item():.0%} occupied, {n_samples / 1e6:.2f}M samples"
 
-    def op():
-        return nerfkern.traverse_grids(rays_o, rays_d, binaries, aabbs, step_size=step)
+        def op(rays_o=rays_o, rays_d=rays_d, binaries=binaries, aabbs=aabbs):
+            return nerfkern.traverse_grids(rays_o, rays_d, binaries, aabbs, step_size=step)
 
-    def twin():
-        return reference.traverse_grids(rays_o, rays_d, binaries, aabbs, step_size=step)
+        def twin(rays_o=rays_o, rays_d=rays_d, binaries=binaries, aabbs=aabbs):
+            return reference.traverse_grids(rays_o, rays_d, binaries, aabbs, step_size=step)
 
-    def uniform():
-        return torch_uniform_march(rays_o, rays_d, binaries, aabbs, step)
+        def uniform(rays_o=rays_o, rays_d=rays_d, binaries=binaries, aabbs=aabbs):
+            return torch_uniform_march(rays_o, rays_d, binaries, aabbs, step)
 
-    out = [{"name": "traverse_grids", "size": size, "samples": n_samples,
-            "fns": {"warp": op, "torch eager": twin, "torch uniform march": uniform}}]
+        est = nerfkern.OccGridEstimator(aabbs[0], resolution=res)
+        est.binaries = binaries.clone()
+        est_ref = reference.OccGridEstimator(aabbs[0], resolution=res)
+        est_ref.binaries = binaries.clone()
+        sigma_fn = _sigma_fn(rays_o, rays_d)
+        kept = est.sampling(rays_o, rays_d, sigma_fn=sigma_fn, render_step_size=step)[0].shape[0]
 
-    est = nerfkern.OccGridEstimator(aabbs[0], resolution=res)
-    est.binaries = binaries.clone()
-    est_ref = reference.OccGridEstimator(aabbs[0], resolution=res)
-    est_ref.binaries = binaries.clone()
-    sigma_fn = _sigma_fn(rays_o, rays_d)
-    ri, _, _ = est.sampling(rays_o, rays_d, sigma_fn=sigma_fn, render_step_size=step)
-    out.append({"name": "OccGridEstimator.sampling (sigma_fn)", "size": size.replace(
-        f"{n_samples / 1e6:.2f}M samples", f"{ri.shape[0] / 1e6:.2f}M of {n_samples / 1e6:.2f}M samples kept"),
-        "samples": ri.shape[0],
-        "fns": {"warp": lambda: est.sampling(rays_o, rays_d, sigma_fn=sigma_fn, render_step_size=step),
-                "torch eager": lambda: est_ref.sampling(rays_o, rays_d, sigma_fn=sigma_fn, render_step_size=step)}})
-    if not quick:
-        for case in out:
-            case["targets"] = dict(TARGETS)
+        def sampling(est=est, rays_o=rays_o, rays_d=rays_d, sigma_fn=sigma_fn):
+            return est.sampling(rays_o, rays_d, sigma_fn=sigma_fn, render_step_size=step)
+
+        def sampling_twin(est=est_ref, rays_o=rays_o, rays_d=rays_d, sigma_fn=sigma_fn):
+            return est.sampling(rays_o, rays_d, sigma_fn=sigma_fn, render_step_size=step)
+
+        def sampling_uniform(rays_o=rays_o, rays_d=rays_d, binaries=binaries, aabbs=aabbs, sigma_fn=sigma_fn):
+            return torch_uniform_sampling(rays_o, rays_d, binaries, aabbs, step, sigma_fn)
+
+        march = {"warp": op, "torch uniform march": uniform}
+        samp = {"warp": sampling, "torch uniform sampling": sampling_uniform}
+        extra = {}
+        if with_twin:  # the twin marches every ray in lock-step: only at a small size
+            march["torch eager"], samp["torch eager"] = twin, sampling_twin
+            extra = {"repeat": 1}
+        sampled = size.replace(f"{n_samples / 1e6:.2f}M samples", f"{kept / 1e6:.2f}M of {n_samples / 1e6:.2f}M kept")
+        out.append({"name": "traverse_grids", "size": size, "samples": n_samples, "fns": march, **extra})
+        out.append({"name": "OccGridEstimator.sampling (sigma_fn)", "size": sampled, "samples": kept, "fns": samp,
+                    **extra})
+        if not quick and not with_twin:
+            for case in out[-2:]:
+                case["targets"] = dict(TARGETS)
     return out
 
 
 def main(argv=None) -> int:
     """Run the cases once each, interleaved, and print times and samples per second."""
     quick = "--quick" in (argv if argv is not None else sys.argv[1:])
-    repeat = 1 if quick else 3
     for case in cases(quick):
+        repeat = 1 if quick else case.get("repeat", 3)
         print(f"\n{case['name']}  [{case['size']}]")
         times = {label: [] for label in case["fns"]}
         for _ in range(repeat + 1):  # the first round warms up

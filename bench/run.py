@@ -91,8 +91,9 @@ def run(quick: bool = False, only=(), repeat: int = 11) -> tuple[list, float]:
     rows = []
     for case in collect(quick, list(only)):
         res = {}
+        reps = 1 if quick else case.get("repeat", repeat)  # a case may ask for fewer (slow baselines)
         for label, fn in case["fns"].items():
-            t = time_fn(fn, repeat=1 if quick else repeat, warmup=1 if quick else 2)
+            t = time_fn(fn, repeat=reps, warmup=1 if quick or reps == 1 else 2)
             res[label] = {"time": t, "memory": peak_memory(fn)}
         rows.append({**case, "results": res})
         _print_case(rows[-1], bw)

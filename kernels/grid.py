@@ -44,8 +44,9 @@ plane of every ray), the fill pass (``mode 1``: writes a ray's edge values, edge
 sample values at its ``starts``, never past its ``caps`` or the buffers, and stops after its
 last counted sample; the ray indices and ``is_valid`` are then the layout's, filled by the
 caller) and the single over-allocated pass (``mode 2``: fill, ray indices and ``is_valid``
-included, plus counts and termination planes). The passes run the same code, so the fill
-pass writes exactly the counted entries.
+included, plus counts and termination planes); ``mode 3`` is the fill pass writing each
+sample as its ``(start, end)`` pair instead of edges (what the estimator needs). The passes
+run the same code, so the fill pass writes exactly the counted entries.
 """
 
 from typing import Any
@@ -372,11 +373,12 @@ def traverse_grids_kernel(
     is_valid: wp.array(dtype=wp.bool),
 ):
     """March one ray through the grids (see the module docstring). ``mode`` 0 counts, 1 fills,
-    2 fills and counts; ``steps_limit > 0`` caps the samples of the ray."""
+    2 fills and counts, 3 fills samples as ``(start, end)`` pairs (into ``edge_vals`` and
+    ``sample_vals``, indexed by sample); ``steps_limit > 0`` caps the samples of the ray."""
     r = wp.tid() + ray_offset
     near = near_planes[r]
     far = far_planes[r]
-    counting = mode != 1
+    counting = mode == 0 or mode == 2
     filling = mode != 0
     if has_mask != 0:
         if not rays_mask[r]:
@@ -391,7 +393,7 @@ def traverse_grids_kernel(
     sample_cap = wp.int64(0)
     if filling:
         sample_cap = sample_caps[r]
-        if mode == 1 and sample_cap <= wp.int64(0):
+        if (mode == 1 or mode == 3) and sample_cap <= wp.int64(0):
             return  # a ray without samples: nothing to write
         edge_start = edge_starts[r]
         edge_cap = edge_caps[r]
@@ -441,7 +443,7 @@ def traverse_grids_kernel(
     saved = int(0)
     resumed = int(0)
     i_first = int(0)
-    if use_resume != 0 and mode == 1:
+    if use_resume != 0 and (mode == 1 or mode == 3):
         resumed = 1
         i_first = wp.clamp(int(resume_i[r, 0]), 0, wp.max(t_sorted.shape[1] - 1, 0))
     for i in range(i_first, t_sorted.shape[1] - 1):
@@ -547,7 +549,38 @@ def traverse_grids_kernel(
                     if stall != 0:
                         alive = 0
                         break
-                if defer != 0 and filling:  # write a run of equal steps, capacity checked once
+                if defer != 0 and mode == 3:  # a run of equal steps as (start, end) pairs
+                    room = sample_cap - n_samples
+                    if limit > wp.int64(0):
+                        room = wp.min(room, limit - n_samples)
+                    gs = sample_start + n_samples
+                    room = wp.min(room, wp.min(n_sample_buf, n_edge_buf) - gs)
+                    if gs < wp.int64(0):
+                        room = wp.int64(0)
+                    dt = calc_dt(t_last, cone_angle, step_size)
+                    h = dt * half
+                    k = int(gs)
+                    k_end = k + int(wp.max(room, wp.int64(0)))
+                    while k < k_end:
+                        if not (t_last + h < t_traverse):
+                            break
+                        t_next = t_last + dt
+                        if not (t_next > t_last):
+                            alive = 0
+                            break
+                        edge_vals[k] = t_last
+                        sample_vals[k] = t_next
+                        k += 1
+                        t_last = t_next
+                    if wp.int64(k) > gs:
+                        continuous = 1
+                    n_samples += wp.int64(k) - gs
+                    if alive == 0:
+                        break
+                    if n_samples >= sample_cap:
+                        alive = 0  # the ray's last counted sample is written
+                        break
+                elif defer != 0 and filling:  # write a run of equal steps, capacity checked once
                     room = sample_cap - n_samples
                     if limit > wp.int64(0):
                         room = wp.min(room, limit - n_samples)
@@ -614,7 +647,12 @@ def traverse_grids_kernel(
                         if not (t_next > t_last):
                             alive = 0
                             break
-                    if filling:
+                    if mode == 3:
+                        gs = sample_start + n_samples
+                        if n_samples < sample_cap and gs >= wp.int64(0) and gs < wp.min(n_sample_buf, n_edge_buf):
+                            edge_vals[int(gs)] = t_last
+                            sample_vals[int(gs)] = t_next
+                    elif filling:
                         if continuous == 0:
                             g = edge_start + n_edges
                             if n_edges + wp.int64(1) < edge_cap and g >= wp.int64(0) and g + wp.int64(1) < n_edge_buf:
@@ -649,7 +687,7 @@ def traverse_grids_kernel(
                     n_samples += wp.int64(1)
                     continuous = 1
                     t_last = t_next
-                    if mode == 1 and n_samples >= sample_cap:
+                    if (mode == 1 or mode == 3) and n_samples >= sample_cap:
                         alive = 0  # the ray's last counted sample is written: nothing more to do
                         break
                     if t_next >= t_traverse:

@@ -149,6 +149,33 @@ _traverse_fill = KernelOp("traverse_grids_fill", _traverse_fill_forward,
                                    "is_valid", "edge_counts", "sample_counts", "termination"))
 
 
+def _traverse_samples_forward(rays_o: Tensor, rays_d: Tensor, rays_mask: Tensor, binaries: Tensor, aabbs: Tensor,
+                              t_sorted: Tensor, t_indices: Tensor, hits: Tensor, near_planes: Tensor,
+                              far_planes: Tensor, step_size: float, cone_angle: float, steps_limit: int,
+                              sample_starts: Tensor, sample_caps: Tensor, resume_f: Tensor, resume_i: Tensor,
+                              n_samples: int) -> Tuple[Tensor, Tensor, Tensor]:
+    device = rays_o.device
+    t_starts = empty_output((n_samples,), rays_o.dtype, device)
+    t_ends = empty_output((n_samples,), rays_o.dtype, device)
+    ray_indices = empty_output((n_samples,), torch.int64, device)
+    i64 = torch.empty((0,), dtype=torch.int64, device=device)
+    b = torch.empty((0,), dtype=torch.bool, device=device)
+    launch(K.traverse_grids_kernel, rays_o.shape[0],
+           _march_args(rays_o, rays_d, rays_mask, binaries, aabbs, t_sorted, t_indices, hits, near_planes, far_planes,
+                       step_size, cone_angle, steps_limit, 3)
+           + [arr(sample_starts), arr(sample_caps), arr(sample_starts), arr(sample_caps),
+              int(resume_f.shape[0] == rays_o.shape[0]), arr(resume_f), arr(resume_i), arr(i64), arr(i64),
+              arr(rays_o.new_empty((0,))), arr(t_starts), arr(i64), arr(b), arr(b), arr(t_ends), arr(i64), arr(b)],
+           device, _work(rays_o.shape[0]))
+    launch(K.ray_indices_kernel, rays_o.shape[0], [arr(sample_starts), arr(sample_caps), arr(ray_indices)], device,
+           n_samples)
+    return ray_indices, t_starts, t_ends
+
+
+_traverse_samples = KernelOp("traverse_grids_samples", _traverse_samples_forward,
+                             outputs=("ray_indices", "t_starts", "t_ends"))
+
+
 # ------------------------------------------------------------------------ validation
 
 
@@ -176,6 +203,27 @@ def _check_real_or_nan(name: str, value) -> float:
 def _finite(checks: C.ValueChecks, name: str, x: Tensor) -> None:
     if checks.enabled and x.numel() > 0:
         checks.require(x.detach().abs().max() < _INF, f"{name} must be finite (no inf or NaN)")
+
+
+def _check_binaries(binaries, device) -> None:
+    C.check_tensor("binaries", binaries)
+    if binaries.dtype != torch.bool:
+        raise TypeError(f"binaries must have dtype torch.bool, got {binaries.dtype}")
+    if binaries.dim() != 4 or min(binaries.shape) < 1:
+        raise ValueError(f"binaries must have shape [n_grids, res_x, res_y, res_z] (all >= 1), "
+                         f"got {C.shape_str(binaries)}")
+    C.check_device("binaries", binaries, device, "the rays")
+
+
+def _value_checks(checks: C.ValueChecks, rays_o, rays_d, aabbs, near_planes, far_planes) -> None:
+    _finite(checks, "rays_o", rays_o)
+    _finite(checks, "rays_d", rays_d)
+    _finite(checks, "aabbs", aabbs)
+    if checks.enabled:
+        checks.require((aabbs[:, 3:] - aabbs[:, :3]).min() > 0, "aabbs must have min < max on every axis")
+        for name, t in (("near_planes", near_planes), ("far_planes", far_planes)):
+            if t is not None:
+                checks.all(t == t, f"{name} must not be NaN")
 
 
 def _per_ray(name: str, t, n: int, device, dtype=None) -> Tensor:
@@ -266,7 +314,12 @@ def traverse_grids(
     * ``step_size <= 0``: one interval per occupied voxel, from where the ray enters it to
       where it leaves it (zero-length ones are dropped).
 
-    Intervals that touch share an edge. The march of a ray stops at its far plane, after
+    As in nerfacc, voxel exits are found from points ``1e-6`` inside each segment, so they
+    come ``1e-6`` (in ``t``) before the voxel planes. Intervals that touch share an edge.
+    The arithmetic is nerfacc's, operation by operation, in the input's float type (so
+    float32 results are nerfacc's float32 results; see :mod:`nerfkern.kernels.grid` for
+    the few degenerate inputs where nerfacc's march never ends or leaves its grids, and
+    what happens here instead). The march of a ray stops at its far plane, after
     its last box, or after ``traverse_steps_limit`` samples; ``termination_planes`` says
     where (a masked ray's is its near plane), so that a later call with
     ``near_planes=termination_planes`` continues the march (nerfacc's test-time loop).
@@ -315,13 +368,7 @@ def traverse_grids(
     dtype, device = C.check_floats(rays_o=rays_o, rays_d=rays_d, aabbs=aabbs, near_planes=near_planes,
                                    far_planes=far_planes, t_sorted=t_sorted)
     n = _check_rays(rays_o, rays_d)
-    C.check_tensor("binaries", binaries)
-    if binaries.dtype != torch.bool:
-        raise TypeError(f"binaries must have dtype torch.bool, got {binaries.dtype}")
-    if binaries.dim() != 4 or min(binaries.shape) < 1:
-        raise ValueError(f"binaries must have shape [n_grids, res_x, res_y, res_z] (all >= 1), "
-                         f"got {C.shape_str(binaries)}")
-    C.check_device("binaries", binaries, device, "the rays")
+    _check_binaries(binaries, device)
     m = binaries.shape[0]
     _check_aabbs(aabbs, m)
     if near_planes is not None:
@@ -346,14 +393,8 @@ def traverse_grids(
                 raise ValueError(f"{name} must have shape [n_rays={n}, {cols}], got {C.shape_str(t)}")
             C.check_device(name, t, device, "the rays")
     checks = C.ValueChecks()
-    _finite(checks, "rays_o", rays_o)
-    _finite(checks, "rays_d", rays_d)
-    _finite(checks, "aabbs", aabbs)
+    _value_checks(checks, rays_o, rays_d, aabbs, near_planes, far_planes)
     if checks.enabled:
-        checks.require((aabbs[:, 3:] - aabbs[:, :3]).min() > 0, "aabbs must have min < max on every axis")
-        for name, t in (("near_planes", near_planes), ("far_planes", far_planes)):
-            if t is not None:
-                checks.all(t == t, f"{name} must not be NaN")
         if precomputed and n > 0:
             lo, hi = torch.aminmax(t_indices)
             checks.require((lo >= 0) & (hi < 2 * m), f"t_indices must lie in [0, 2 * n_grids = {2 * m})")
@@ -397,6 +438,42 @@ def traverse_grids(
     samples = RaySamples(vals=sample_vals, packed_info=torch.stack([sample_ends - sample_counts, sample_counts], -1),
                          ray_indices=sample_rays, is_valid=is_valid)
     return intervals, samples, termination
+
+
+@torch.no_grad()
+def march_intervals(rays_o: Tensor, rays_d: Tensor, binaries: Tensor, aabbs: Tensor, near_planes: Tensor,
+                    far_planes: Tensor, step_size: float = 1e-3,
+                    cone_angle: float = 0.0) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The samples of :func:`traverse_grids` as intervals: ``(ray_indices, t_starts, t_ends,
+    packed_info)``, equal to ``(samples.ray_indices, intervals.vals[intervals.is_left],
+    intervals.vals[intervals.is_right], samples.packed_info)`` (what
+    :meth:`nerfkern.OccGridEstimator.sampling` uses), written directly by the fill pass instead
+    of as edges and flags to be compacted. Arguments as for :func:`traverse_grids` (planes
+    required, no test-mode options)."""
+    dtype, device = C.check_floats(rays_o=rays_o, rays_d=rays_d, aabbs=aabbs, near_planes=near_planes,
+                                   far_planes=far_planes)
+    n = _check_rays(rays_o, rays_d)
+    _check_binaries(binaries, device)
+    _check_aabbs(aabbs, binaries.shape[0])
+    _per_ray("near_planes", near_planes, n, device)
+    _per_ray("far_planes", far_planes, n, device)
+    step = C.check_real("step_size", step_size, finite=True)
+    cone = C.check_real("cone_angle", cone_angle, ge=0.0, finite=True)
+    checks = C.ValueChecks()
+    _value_checks(checks, rays_o, rays_d, aabbs, near_planes, far_planes)
+    checks.run()
+    rays_o, rays_d, aabbs, binaries = rays_o.contiguous(), rays_d.contiguous(), aabbs.contiguous(), binaries.contiguous()
+    t_sorted, t_indices, hits = _grid_intersections(rays_o, rays_d, aabbs)
+    mask = torch.empty((0,), dtype=torch.bool, device=device)
+    common = (rays_o, rays_d, mask, binaries, aabbs, t_sorted, t_indices, hits, near_planes.contiguous(),
+              far_planes.contiguous(), step, cone, -1)
+    _, sample_counts, _, resume_f, resume_i = _traverse_count(*common)
+    ends = torch.cumsum(sample_counts, 0)
+    n_samples = int(ends[-1]) if n > 0 else 0
+    _check_total(2 * n_samples)
+    starts = ends - sample_counts
+    ray_indices, t_starts, t_ends = _traverse_samples(*common, starts, sample_counts, resume_f, resume_i, n_samples)
+    return ray_indices, t_starts, t_ends, torch.stack([starts, sample_counts], -1)
 
 
 def _check_total(n_edges: int) -> None:

@@ -112,6 +112,11 @@ def _grid_cases():
     yield "traverse_grids_fill", grid._traverse_fill.forward_op, (*common, 0.05, 0.0, -1, e_end - ec, ec, s_end - sc,
                                                                   sc, res_f, res_i, int(e_end[-1]), int(s_end[-1]),
                                                                   False)
+    yield "traverse_grids_samples", grid._traverse_samples.forward_op, (*common, 0.05, 0.0, -1, s_end - sc, sc, res_f,
+                                                                        res_i, int(s_end[-1]))
+    ec0, sc0, _, rf0, ri0 = grid._traverse_count(*common, 0.0, 0.0, -1)
+    yield "traverse_grids_samples/voxels", grid._traverse_samples.forward_op, (*common, 0.0, 0.0, -1, sc0.cumsum(0) - sc0,
+                                                                               sc0, rf0, ri0, int(sc0.sum()))
     caps = mask.long() * 4
     yield "traverse_grids_fill/over_allocate", grid._traverse_fill.forward_op, (
         o, d, mask, *common[3:], 0.05, 0.0, 4, caps.cumsum(0) * 2 - caps * 2, caps * 2, caps.cumsum(0) - caps, caps,

@@ -17,6 +17,7 @@ from hypothesis import strategies as st
 import nerfkern
 import nerfkern.grid
 import nerfkern.reference as reference
+import nerfkern.reference.grid
 from nerfkern import _launch, set_value_checks
 from nerfkern.data_specs import RayIntervals, RaySamples
 
@@ -796,6 +797,23 @@ def test_malformed_input_with_value_checks_off_stays_in_bounds(bad):
                 _assert_equal_outputs((iv, s, term), twin)
     finally:
         set_value_checks(previous)
+
+
+@pytest.mark.parametrize("step, cone", [(0.03, 0.0), (0.0, 0.0), (0.01, 0.2)])
+def test_march_intervals_is_traverse_grids_as_intervals(dtype, step, cone):
+    o, d = _rays(50, 32, dtype, kind="aimed")
+    b, a = _grid(2, 8, 33), _levels(2, dtype)
+    near = (torch.rand(50, generator=torch.Generator().manual_seed(34)) * 0.5).to(dtype)
+    far = near + 3.0
+    iv, s, _ = nerfkern.traverse_grids(o, d, b, a, near, far, step_size=step, cone_angle=cone)
+    want = (s.ray_indices, iv.vals[iv.is_left], iv.vals[iv.is_right], s.packed_info)
+    got = nerfkern.grid.march_intervals(o, d, b, a, near, far, step, cone)
+    twin = reference.grid.march_intervals(o, d, b, a, near, far, step, cone)
+    assert want[0].numel() > 100
+    for x, y, z in zip(got, twin, want):
+        assert torch.equal(x, z) and torch.equal(y, z)
+    with pytest.raises(ValueError, match="near_planes must have one entry per ray"):
+        nerfkern.grid.march_intervals(o, d, b, a, near[:3], far, step, cone)
 
 
 def test_docstring_examples_run():

@@ -124,7 +124,7 @@ class OccGridEstimator(AbstractEstimator):
     def _ops(self):
         from nerfkern import grid, rendering
 
-        return grid.traverse_grids, rendering.render_visibility_from_density, rendering.render_visibility_from_alpha
+        return grid.march_intervals, rendering.render_visibility_from_density, rendering.render_visibility_from_alpha
 
     @torch.no_grad()
     def sampling(
@@ -167,7 +167,7 @@ class OccGridEstimator(AbstractEstimator):
             ``(ray_indices, t_starts, t_ends)``: int64 ``[n_samples]`` (sorted) and float
             ``[n_samples]`` twice. Not differentiable.
         """
-        traverse, vis_density, vis_alpha = self._ops()
+        march, vis_density, vis_alpha = self._ops()
         if not isinstance(rays_o, Tensor):
             raise TypeError(f"rays_o must be a torch.Tensor, got {type(rays_o).__name__}")
         if rays_o.dim() != 2 or rays_o.shape[-1] != 3:
@@ -192,13 +192,9 @@ class OccGridEstimator(AbstractEstimator):
             far_planes = torch.clamp(far_planes, max=t_max)
         if stratified:
             near_planes += torch.rand_like(near_planes) * render_step_size
-        intervals, samples, _ = traverse(rays_o, rays_d, self.binaries, self.aabbs.to(rays_o.dtype),
-                                         near_planes=near_planes, far_planes=far_planes,
-                                         step_size=render_step_size, cone_angle=cone_angle)
-        t_starts = intervals.vals[intervals.is_left]
-        t_ends = intervals.vals[intervals.is_right]
-        ray_indices = samples.ray_indices
-        packed_info = samples.packed_info
+        # traverse_grids' samples as intervals (vals[is_left], vals[is_right]), written directly
+        ray_indices, t_starts, t_ends, packed_info = march(rays_o, rays_d, self.binaries, self.aabbs.to(rays_o.dtype),
+                                                           near_planes, far_planes, render_step_size, cone_angle)
 
         if (alpha_thre > 0.0 or early_stop_eps > 0.0) and (sigma_fn is not None or alpha_fn is not None):
             alpha_thre = max(min(alpha_thre, self.occs.mean().item()), 0.0)  # < 0 (invisible cells): no test
@@ -217,7 +213,9 @@ class OccGridEstimator(AbstractEstimator):
             else:
                 masks = vis_alpha(values.to(t_starts.dtype), packed_info=packed_info, early_stop_eps=early_stop_eps,
                                   alpha_thre=alpha_thre)
-            ray_indices, t_starts, t_ends = ray_indices[masks], t_starts[masks], t_ends[masks]
+            if not bool(masks.all()):
+                keep = torch.nonzero(masks).squeeze(1)
+                ray_indices, t_starts, t_ends = ray_indices[keep], t_starts[keep], t_ends[keep]
         return ray_indices, t_starts, t_ends
 
     @torch.no_grad()

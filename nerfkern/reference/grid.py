@@ -18,7 +18,7 @@ from torch import Tensor
 
 from nerfkern.data_specs import RayIntervals, RaySamples
 
-__all__ = ["ray_aabb_intersect", "traverse_grids"]
+__all__ = ["ray_aabb_intersect", "traverse_grids", "march_intervals"]
 
 _INF = float("inf")
 
@@ -323,3 +323,15 @@ def traverse_grids(
                                                                    sample_counts], -1),
                          ray_indices=sample_rays, is_valid=is_valid)
     return intervals, samples, march.t_last
+
+
+@torch.no_grad()
+def march_intervals(rays_o: Tensor, rays_d: Tensor, binaries: Tensor, aabbs: Tensor, near_planes: Tensor,
+                    far_planes: Tensor, step_size: float = 1e-3,
+                    cone_angle: float = 0.0) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Twin of :func:`nerfkern.grid.march_intervals`: :func:`traverse_grids`, then nerfacc's
+    ``vals[is_left]``, ``vals[is_right]``."""
+    intervals, samples, _ = traverse_grids(rays_o, rays_d, binaries, aabbs, near_planes=near_planes,
+                                           far_planes=far_planes, step_size=step_size, cone_angle=cone_angle)
+    return (samples.ray_indices, intervals.vals[intervals.is_left], intervals.vals[intervals.is_right],
+            samples.packed_info)

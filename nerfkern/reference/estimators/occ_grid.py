@@ -13,4 +13,4 @@ class OccGridEstimator(_OccGridEstimator):
     def _ops(self):
         from nerfkern.reference import grid, rendering
 
-        return grid.traverse_grids, rendering.render_visibility_from_density, rendering.render_visibility_from_alpha
+        return grid.march_intervals, rendering.render_visibility_from_density, rendering.render_visibility_from_alpha
