@@ -12,13 +12,15 @@ nerfacc's Instant-NGP example).
   against the pure-torch twin (the same march as the kernel, vectorised over rays in
   lock-step: one tensor pass per step of the longest ray, so far too slow for 65536 rays,
   ~10 minutes).
-* ``OccGridEstimator.sampling`` with a cheap ``sigma_fn`` (an analytic density, so the
+* ``OccGridEstimator.sampling`` with a cheap ``sigma_fn`` (a density shell in ``t``, so the
   marching, the visibility test and the compaction dominate) and the default
   ``early_stop_eps``: nerfkern's estimator against the torch marcher followed by the field
   and the reference visibility test, and at 2048 rays against the twin estimator (the same
   class on the reference ops).
 
-Target: at most a quarter of the best torch time at 65536 rays. ``python -m bench.bench_grid``
+Torch runs at the default thread count and at one thread (under contention from other jobs
+its two-thread runs can be several times slower). Target: at most a quarter of the best
+torch time at 65536 rays. ``python -m bench.bench_grid``
 runs the cases alone, interleaved, and also prints samples per second.
 """
 
@@ -32,6 +34,8 @@ import torch
 
 import nerfkern
 import nerfkern.reference as reference
+
+from .common import with_threads
 
 TARGETS = {"time vs best torch": 0.25}
 
@@ -92,9 +96,10 @@ def torch_uniform_march(rays_o, rays_d, binaries, aabb, step_size: float, chunk:
 
 
 def _sigma_fn(rays_o, rays_d):
+    """A cheap field: a density shell in ``t`` (opaque enough that early stopping drops the
+    far samples of many rays), three element-wise ops per sample."""
     def sigma_fn(t_starts, t_ends, ray_indices):
-        x = rays_o[ray_indices] + rays_d[ray_indices] * ((t_starts + t_ends) * 0.5)[:, None]
-        return 20.0 * torch.relu(1.0 - x.norm(dim=-1))
+        return torch.relu(0.6 - ((t_starts + t_ends) * 0.5 - 2.6).abs()) * 40.0
 
     return sigma_fn
 
@@ -144,12 +149,14 @@ def cases(quick: bool = False) -> list:
         def sampling_uniform(rays_o=rays_o, rays_d=rays_d, binaries=binaries, aabbs=aabbs, sigma_fn=sigma_fn):
             return torch_uniform_sampling(rays_o, rays_d, binaries, aabbs, step, sigma_fn)
 
-        march = {"warp": op, "torch uniform march": uniform}
-        samp = {"warp": sampling, "torch uniform sampling": sampling_uniform}
+        march = {"warp": op, "torch uniform march": uniform,
+                 "torch uniform march 1 thread": with_threads(1, uniform)}
+        samp = {"warp": sampling, "torch uniform sampling": sampling_uniform,
+                "torch uniform sampling 1 thread": with_threads(1, sampling_uniform)}
         extra = {}
         if with_twin:  # the twin marches every ray in lock-step: only at a small size
             march["torch eager"], samp["torch eager"] = twin, sampling_twin
-            extra = {"repeat": 1}
+            extra = {"repeat": 3}
         sampled = size.replace(f"{n_samples / 1e6:.2f}M samples", f"{kept / 1e6:.2f}M of {n_samples / 1e6:.2f}M kept")
         out.append({"name": "traverse_grids", "size": size, "samples": n_samples, "fns": march, **extra})
         out.append({"name": "OccGridEstimator.sampling (sigma_fn)", "size": sampled, "samples": kept, "fns": samp,

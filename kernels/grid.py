@@ -36,14 +36,26 @@ Where nerfacc's loops never end or index out of bounds on degenerate input, thes
 * a march step that does not move ``t_last`` (``dt`` below half an ulp of ``t``, or NaN)
   ends the ray;
 * with ``step_size <= 0`` zero-length intervals (a voxel entered and left at the same ``t``:
-  axis-parallel rays at a segment's end, rays through voxel corners) are not emitted;
+  rays through voxel edges or corners) are not emitted;
 * voxel and level indices are clamped into the grids.
+
+Speed without changing a bit of the result:
+
+* ``march_to`` runs nerfacc's ``while t + dt/2 < target: t += dt`` with jumps over runs of
+  equal increments (exact: see its docstring), so a march over a long empty stretch costs a
+  few operations per binade of ``t`` instead of one per step;
+* with constant steps (``cone_angle = 0``, where ``dt`` does not depend on ``t``), the
+  marches over consecutive empty voxels and segment gaps compose into one march to the
+  farthest target, deferred to the next occupied voxel (or the end of the ray); the count
+  pass counts a voxel's samples with one ``march_to`` too;
+* the count pass saves each ray's state at its first occupied voxel, and the fill pass
+  starts there and stops after the ray's last counted sample.
 
 One kernel serves the count pass (``mode 0``: edge and sample counts and the termination
 plane of every ray), the fill pass (``mode 1``: writes a ray's edge values, edge flags and
-sample values at its ``starts``, never past its ``caps`` or the buffers, and stops after its
-last counted sample; the ray indices and ``is_valid`` are then the layout's, filled by the
-caller) and the single over-allocated pass (``mode 2``: fill, ray indices and ``is_valid``
+sample values at its ``starts``, never past its ``caps`` or the buffers; the ray indices and
+``is_valid`` are then the layout's, written by ``ray_indices_kernel`` and the caller) and the
+single over-allocated pass (``mode 2``: fill, ray indices and ``is_valid``
 included, plus counts and termination planes); ``mode 3`` is the fill pass writing each
 sample as its ``(start, end)`` pair instead of edges (what the estimator needs). The passes
 run the same code, so the fill pass writes exactly the counted entries.
@@ -53,7 +65,7 @@ from typing import Any
 
 import warp as wp
 
-from .common import FLOAT_TYPES
+from .common import FLOAT_TYPES, ray_span
 
 
 @wp.func
@@ -277,6 +289,51 @@ def ray_indices_kernel(
     end = wp.clamp(start + counts[r], start, n)
     for i in range(int(start), int(end)):
         ray_indices[i] = wp.int64(r)
+
+
+@wp.kernel(enable_backward=False)
+def count_kept_kernel(
+    ray_offset: int,
+    packed_info: wp.array2d(dtype=wp.int64),
+    mask: wp.array(dtype=wp.bool),
+    # outputs
+    kept: wp.array(dtype=wp.int64),
+):
+    """How many of ray ``r``'s samples (its ``packed_info`` segment, clamped) ``mask`` keeps."""
+    r = wp.tid() + ray_offset
+    start, end = ray_span(packed_info, 0, r, mask.shape[0])
+    n = wp.int64(0)
+    for i in range(start, end):
+        if mask[i]:
+            n += wp.int64(1)
+    kept[r] = n
+
+
+@wp.kernel(enable_backward=False)
+def compact_samples_kernel(
+    ray_offset: int,
+    packed_info: wp.array2d(dtype=wp.int64),
+    mask: wp.array(dtype=wp.bool),
+    t_starts: wp.array(dtype=Any),
+    t_ends: wp.array(dtype=Any),
+    out_starts: wp.array(dtype=wp.int64),
+    # outputs
+    ray_indices: wp.array(dtype=wp.int64),
+    kept_starts: wp.array(dtype=Any),
+    kept_ends: wp.array(dtype=Any),
+):
+    """Ray ``r``'s kept samples, in order, from ``out_starts[r]`` on (never past the buffers)."""
+    r = wp.tid() + ray_offset
+    start, end = ray_span(packed_info, 0, r, mask.shape[0])
+    j = out_starts[r]
+    n_out = wp.int64(ray_indices.shape[0])
+    for i in range(start, end):
+        if mask[i]:
+            if j >= wp.int64(0) and j < n_out:
+                ray_indices[int(j)] = wp.int64(r)
+                kept_starts[int(j)] = t_starts[i]
+                kept_ends[int(j)] = t_ends[i]
+            j += wp.int64(1)
 
 
 @wp.func
@@ -732,6 +789,7 @@ for _T in FLOAT_TYPES:
     _a2 = wp.array2d(dtype=_T)
     wp.overload(ray_aabb_intersect_kernel, {"rays_o": _a2, "rays_d": _a2, "aabbs": _a2, "near": _T, "far": _T,
                                             "miss": _T, "t_mins": _a2, "t_maxs": _a2})
+    wp.overload(compact_samples_kernel, {"t_starts": _a, "t_ends": _a, "kept_starts": _a, "kept_ends": _a})
     wp.overload(grid_intersections_kernel, {"rays_o": _a2, "rays_d": _a2, "aabbs": _a2, "inf": _T, "t_sorted": _a2})
     wp.overload(traverse_grids_kernel, {"rays_o": _a2, "rays_d": _a2, "aabbs": _a2, "t_sorted": _a2,
                                         "near_planes": _a, "far_planes": _a, "step_size": _T, "cone_angle": _T,

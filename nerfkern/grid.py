@@ -176,6 +176,48 @@ _traverse_samples = KernelOp("traverse_grids_samples", _traverse_samples_forward
                              outputs=("ray_indices", "t_starts", "t_ends"))
 
 
+def _count_kept_forward(mask: Tensor, packed_info: Tensor) -> Tensor:
+    kept = torch.empty((packed_info.shape[0],), dtype=torch.int64, device=mask.device)
+    launch(K.count_kept_kernel, packed_info.shape[0], [arr(packed_info), arr(mask), arr(kept)], mask.device,
+           mask.shape[0])
+    return kept
+
+
+_count_kept = KernelOp("count_kept", _count_kept_forward, outputs=("kept",))
+
+
+def _compact_forward(mask: Tensor, packed_info: Tensor, out_starts: Tensor, t_starts: Tensor, t_ends: Tensor,
+                     n_kept: int) -> Tuple[Tensor, Tensor, Tensor]:
+    device = mask.device
+    ray_indices = empty_output((n_kept,), torch.int64, device)
+    kept_starts = empty_output((n_kept,), t_starts.dtype, device)
+    kept_ends = empty_output((n_kept,), t_starts.dtype, device)
+    launch(K.compact_samples_kernel, packed_info.shape[0],
+           [arr(packed_info), arr(mask), arr(t_starts), arr(t_ends), arr(out_starts), arr(ray_indices),
+            arr(kept_starts), arr(kept_ends)], device, mask.shape[0])
+    return ray_indices, kept_starts, kept_ends
+
+
+_compact = KernelOp("compact_samples", _compact_forward, outputs=("ray_indices", "t_starts", "t_ends"))
+
+
+def compact_samples(mask: Tensor, packed_info: Tensor, ray_indices: Tensor, t_starts: Tensor,
+                    t_ends: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+    """``(ray_indices[mask], t_starts[mask], t_ends[mask])`` for packed samples whose
+    ``packed_info`` covers them in ray order (as :func:`march_intervals` gives them): one
+    counting and one copying pass per ray instead of a ``nonzero`` and three gathers. Used
+    by :meth:`nerfkern.OccGridEstimator.sampling`; the inputs are trusted (internal)."""
+    if packed_info.shape[0] == 0:
+        return ray_indices[:0], t_starts[:0], t_ends[:0]
+    mask, packed_info = mask.contiguous(), packed_info.contiguous()
+    kept = _count_kept(mask, packed_info)
+    ends = torch.cumsum(kept, 0)
+    n_kept = int(ends[-1])
+    if n_kept == mask.shape[0]:
+        return ray_indices, t_starts, t_ends
+    return _compact(mask, packed_info, ends - kept, t_starts.contiguous(), t_ends.contiguous(), n_kept)
+
+
 # ------------------------------------------------------------------------ validation
 
 

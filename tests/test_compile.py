@@ -117,6 +117,11 @@ def _grid_cases():
     ec0, sc0, _, rf0, ri0 = grid._traverse_count(*common, 0.0, 0.0, -1)
     yield "traverse_grids_samples/voxels", grid._traverse_samples.forward_op, (*common, 0.0, 0.0, -1, sc0.cumsum(0) - sc0,
                                                                                sc0, rf0, ri0, int(sc0.sum()))
+    ri, t0, t1, pinfo = grid.march_intervals(o, d, bins, aabbs, near, torch.full((9,), 10.0), 0.05, 0.0)
+    keep = torch.rand(t0.shape[0], generator=gen) > 0.3
+    yield "count_kept", grid._count_kept.forward_op, (keep, pinfo)
+    kept = grid._count_kept(keep, pinfo)
+    yield "compact_samples", grid._compact.forward_op, (keep, pinfo, kept.cumsum(0) - kept, t0, t1, int(kept.sum()))
     caps = mask.long() * 4
     yield "traverse_grids_fill/over_allocate", grid._traverse_fill.forward_op, (
         o, d, mask, *common[3:], 0.05, 0.0, 4, caps.cumsum(0) * 2 - caps * 2, caps * 2, caps.cumsum(0) - caps, caps,

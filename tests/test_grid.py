@@ -814,6 +814,14 @@ def test_march_intervals_is_traverse_grids_as_intervals(dtype, step, cone):
         assert torch.equal(x, z) and torch.equal(y, z)
     with pytest.raises(ValueError, match="near_planes must have one entry per ray"):
         nerfkern.grid.march_intervals(o, d, b, a, near[:3], far, step, cone)
+    # the estimator's compaction of the visible samples equals boolean indexing
+    ri, t0, t1, info = got
+    for keep in (torch.rand(t0.shape[0], generator=torch.Generator().manual_seed(35)) > 0.4,
+                 torch.ones(t0.shape[0], dtype=torch.bool), torch.zeros(t0.shape[0], dtype=torch.bool)):
+        want = (ri[keep], t0[keep], t1[keep])
+        for got_c in (nerfkern.grid.compact_samples(keep, info, ri, t0, t1),
+                      reference.grid.compact_samples(keep, info, ri, t0, t1)):
+            assert all(torch.equal(x, y) for x, y in zip(got_c, want))
 
 
 def test_docstring_examples_run():

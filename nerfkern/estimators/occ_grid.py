@@ -124,7 +124,8 @@ class OccGridEstimator(AbstractEstimator):
     def _ops(self):
         from nerfkern import grid, rendering
 
-        return grid.march_intervals, rendering.render_visibility_from_density, rendering.render_visibility_from_alpha
+        return (grid.march_intervals, rendering.render_visibility_from_density, rendering.render_visibility_from_alpha,
+                grid.compact_samples)
 
     @torch.no_grad()
     def sampling(
@@ -167,7 +168,7 @@ class OccGridEstimator(AbstractEstimator):
             ``(ray_indices, t_starts, t_ends)``: int64 ``[n_samples]`` (sorted) and float
             ``[n_samples]`` twice. Not differentiable.
         """
-        march, vis_density, vis_alpha = self._ops()
+        march, vis_density, vis_alpha, compact = self._ops()
         if not isinstance(rays_o, Tensor):
             raise TypeError(f"rays_o must be a torch.Tensor, got {type(rays_o).__name__}")
         if rays_o.dim() != 2 or rays_o.shape[-1] != 3:
@@ -213,9 +214,7 @@ class OccGridEstimator(AbstractEstimator):
             else:
                 masks = vis_alpha(values.to(t_starts.dtype), packed_info=packed_info, early_stop_eps=early_stop_eps,
                                   alpha_thre=alpha_thre)
-            if not bool(masks.all()):
-                keep = torch.nonzero(masks).squeeze(1)
-                ray_indices, t_starts, t_ends = ray_indices[keep], t_starts[keep], t_ends[keep]
+            ray_indices, t_starts, t_ends = compact(masks, packed_info, ray_indices, t_starts, t_ends)
         return ray_indices, t_starts, t_ends
 
     @torch.no_grad()

@@ -18,7 +18,7 @@ from torch import Tensor
 
 from nerfkern.data_specs import RayIntervals, RaySamples
 
-__all__ = ["ray_aabb_intersect", "traverse_grids", "march_intervals"]
+__all__ = ["ray_aabb_intersect", "traverse_grids", "march_intervals", "compact_samples"]
 
 _INF = float("inf")
 
@@ -335,3 +335,9 @@ def march_intervals(rays_o: Tensor, rays_d: Tensor, binaries: Tensor, aabbs: Ten
                                            far_planes=far_planes, step_size=step_size, cone_angle=cone_angle)
     return (samples.ray_indices, intervals.vals[intervals.is_left], intervals.vals[intervals.is_right],
             samples.packed_info)
+
+
+def compact_samples(mask: Tensor, packed_info: Tensor, ray_indices: Tensor, t_starts: Tensor,
+                    t_ends: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+    """Twin of :func:`nerfkern.grid.compact_samples`: boolean indexing."""
+    return ray_indices[mask], t_starts[mask], t_ends[mask]

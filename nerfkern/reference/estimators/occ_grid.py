@@ -13,4 +13,5 @@ class OccGridEstimator(_OccGridEstimator):
     def _ops(self):
         from nerfkern.reference import grid, rendering
 
-        return grid.march_intervals, rendering.render_visibility_from_density, rendering.render_visibility_from_alpha
+        return (grid.march_intervals, rendering.render_visibility_from_density, rendering.render_visibility_from_alpha,
+                grid.compact_samples)
