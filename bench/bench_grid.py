@@ -168,22 +168,36 @@ def cases(quick: bool = False) -> list:
 
 
 def main(argv=None) -> int:
-    """Run the cases once each, interleaved, and print times and samples per second."""
-    quick = "--quick" in (argv if argv is not None else sys.argv[1:])
-    for case in cases(quick):
-        repeat = 1 if quick else case.get("repeat", 3)
+    """Run the cases interleaved (A B A B ...) and print the best wall time of each, its
+    process CPU time and samples per second. ``--threads N`` sets torch's (and so the
+    launcher's) thread count; ``--quick`` the tiny sizes."""
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m bench.bench_grid", description=main.__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--repeat", type=int, default=3)
+    args = p.parse_args(argv)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    print(f"torch threads: {torch.get_num_threads()}")
+    for case in cases(args.quick):
+        repeat = 1 if args.quick else min(args.repeat, case.get("repeat", args.repeat))
         print(f"\n{case['name']}  [{case['size']}]")
-        times = {label: [] for label in case["fns"]}
+        wall = {label: [] for label in case["fns"]}
+        cpu = {label: [] for label in case["fns"]}
         for _ in range(repeat + 1):  # the first round warms up
             for label, fn in case["fns"].items():
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 fn()
-                times[label].append(time.perf_counter() - t0)
-        best_torch = min(min(v[1:] or v) for k, v in times.items() if k != "warp")
-        for label, ts in times.items():
-            t = min(ts[1:] or ts)
-            print(f"  {label:<22} {t * 1e3:10.1f} ms  {case['samples'] / t / 1e6:8.2f} M samples/s  "
-                  f"{t / best_torch:6.3f}x best torch")
+                wall[label].append(time.perf_counter() - t0)
+                cpu[label].append(time.process_time() - c0)
+        best = {label: min(v[1:] or v) for label, v in wall.items()}
+        best_torch = min(v for k, v in best.items() if k != "warp")
+        for label, t in best.items():
+            c = min(cpu[label][1:] or cpu[label])
+            print(f"  {label:<32} {t * 1e3:10.1f} ms (cpu {c * 1e3:8.1f} ms)  {case['samples'] / t / 1e6:7.2f} M "
+                  f"samples/s  {t / best_torch:6.3f}x best torch")
     return 0
 
 
