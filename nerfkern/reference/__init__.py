@@ -8,7 +8,7 @@ to verify the kernels, or as a readable specification of what each op computes. 
 import importlib
 
 from nerfkern._api import OPS
-from nerfkern._outputs import RenderOutput
+from nerfkern._outputs import RenderOutput  # noqa: F401  (the result type of volume_render)
 
 __all__ = list(OPS)
 
