@@ -149,8 +149,8 @@ def volume_render_bwd_kernel(
         grad_rgbs[i, 2] = g_b * w
         if need_t_grad != 0:
             g_delta = zero
-            if delta > zero:
-                g_delta = sigmas[i] * g_tau
+            if delta > zero and g_tau != zero:  # 0 * inf = 0, as in optical_depth: an infinite
+                g_delta = sigmas[i] * g_tau       # density past which nothing is seen has g_tau == 0
             g_mid = g_d * w * half
             grad_t_starts[i] = g_mid - g_delta
             grad_t_ends[i] = g_mid + g_delta

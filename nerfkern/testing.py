@@ -74,11 +74,14 @@ def tolerance(dtype: torch.dtype) -> Tolerance:
 
 
 def assert_close(actual: Tensor, expected: Tensor, dtype: Optional[torch.dtype] = None, *, name: str = "output",
-                 tol: Optional[Tolerance] = None) -> None:
+                 tol: Optional[Tolerance] = None, relative: bool = False) -> None:
     """Assert ``actual`` matches ``expected`` within the tolerance of ``dtype`` (default: actual's).
 
     Shapes must match exactly; boolean/integer tensors must be equal; infinities and NaNs
-    must sit in the same places.
+    must sit in the same places. ``relative=True`` judges every value on its own magnitude,
+    ``|actual - expected| <= rtol |expected|`` (``atol`` unused): for values far below 1
+    whose contract is relative (``alpha = 1 - exp(-tau)`` at small ``tau``, say), which the
+    default bound would pass at any relative error below ``atol``.
     """
     if actual.shape != expected.shape:
         raise AssertionError(f"{name}: shape {tuple(actual.shape)} != expected {tuple(expected.shape)}")
@@ -99,13 +102,14 @@ def assert_close(actual: Tensor, expected: Tensor, dtype: Optional[torch.dtype] 
         return
     scale = max(1.0, float(e[finite].abs().max()))
     err = (a - e).abs()
-    bound = tol.rtol * e.abs() + tol.atol * scale
+    bound = tol.rtol * e.abs() + (0.0 if relative else tol.atol * scale)
     bad = finite & (err > bound)
     if bool(bad.any()):
         i = int(bad.flatten().nonzero()[0])
-        worst = float((err[finite] / bound[finite]).max())
+        worst = float((err[finite] / bound[finite].clamp_min(1e-300)).max())
         raise AssertionError(
-            f"{name}: {int(bad.sum())} of {bad.numel()} values exceed rtol={tol.rtol}, atol={tol.atol} "
+            f"{name}: {int(bad.sum())} of {bad.numel()} values exceed rtol={tol.rtol}, "
+            f"{'relative' if relative else f'atol={tol.atol}'} "
             f"(first at flat index {i}: {float(a.flatten()[i])!r} vs {float(e.flatten()[i])!r}; worst {worst:.3g}x the bound)"
         )
 
@@ -310,19 +314,22 @@ def ragged_batches(max_rays: int = 8, max_samples: int = 12, *, dtype: torch.dty
 
 
 def sorted_rows(max_rows: int = 6, max_len: int = 12, *, dtype: torch.dtype = torch.float64, min_rows: int = 0,
-                min_len: int = 0, n_rows: Optional[int] = None, pool=None):
+                min_len: int = 0, n_rows: Optional[int] = None, pool=None, nan: bool = False):
     """Strategy: a ``[n_rows, n]`` tensor sorted along the last dim (per-ray sorted sequences).
 
     Entries are drawn either from ``pool`` (default: a few small integers and +-inf, so
     repeated values, ties across rows and constant rows are common) or from arbitrary finite
     floats of ``dtype``'s width; each row is then sorted, and some rows are made constant.
     ``n_rows`` fixes the number of rows (to pair sequences with values drawn for the same
-    rays). Use it for searchsorted / merge / sampler property tests.
+    rays). ``nan=True`` also draws NaN entries (sorted last, as ``torch.sort`` puts them):
+    search values, not sequences. Use it for searchsorted / merge / sampler property tests.
     """
     st = _st()
     width = 32 if dtype == torch.float32 else 64
     pool = [-2.0, -1.0, 0.0, 0.5, 1.0, 3.0, math.inf, -math.inf] if pool is None else list(pool)
     entry = st.one_of(st.sampled_from(pool), st.floats(-1e6, 1e6, allow_nan=False, width=width))
+    if nan:
+        entry = st.one_of(entry, st.just(math.nan))
 
     @st.composite
     def build(draw):

@@ -91,20 +91,23 @@ def test_float32_accuracy_at_high_frequency():
     assert abs(e9.item() - math.sin(2**9 * math.pi * float(x1))) < 2e-7
 
 
-def test_gradcheck_float64():
-    x = _points((5, 3), torch.float64, scale=1.5).requires_grad_()
+@pytest.mark.parametrize("dim", [1, 2, 3, 4, 5])  # D == 3 and the generic kernel pair
+def test_gradcheck_float64(dim):
+    x = _points((5, dim), torch.float64, scale=1.5).requires_grad_()
     for num_freqs, inc in ((4, True), (3, False), (0, True)):
         assert torch.autograd.gradcheck(lambda v: nerfkern.positional_encoding(v, num_freqs, inc), (x,),
                                         eps=1e-6, atol=1e-8, rtol=1e-6)
 
 
-def test_gradient_matches_twin(device, dtype):
-    x = _points((64, 3), dtype, device, scale=2.0)
-    g = torch.randn(64, 63, generator=torch.Generator().manual_seed(2), dtype=torch.float64).to(device)
+@pytest.mark.parametrize("dim, include_input", [(3, True), (1, True), (2, False), (4, True), (5, False)])
+def test_gradient_matches_twin(device, dtype, dim, include_input):
+    x = _points((64, dim), dtype, device, scale=2.0)
+    width = dim * (2 * 10 + include_input)
+    g = torch.randn(64, width, generator=torch.Generator().manual_seed(2), dtype=torch.float64).to(device)
     xr = x.double().requires_grad_()
-    (want,) = torch.autograd.grad(reference.positional_encoding(xr, 10), xr, g)
+    (want,) = torch.autograd.grad(reference.positional_encoding(xr, 10, include_input), xr, g)
     xk = x.clone().requires_grad_()
-    (got,) = torch.autograd.grad(nerfkern.positional_encoding(xk, 10), xk, g.to(dtype))
+    (got,) = torch.autograd.grad(nerfkern.positional_encoding(xk, 10, include_input), xk, g.to(dtype))
     # the gradient is a sum of 2L terms of size up to 2^(L-1) pi |g|: compare on its own scale
     assert_close(got, want, dtype)
 

@@ -199,10 +199,12 @@ def test_samples_outside_every_ray_get_zero_gradient():
     xs = [x.clone().requires_grad_() for x in (w, b.t_starts, b.t_ends)]
     loss = nk.distortion_loss(*xs, packed_info=gaps)
     assert_matches_reference(loss, ref.distortion_loss, (w, b.t_starts, b.t_ends), {"packed_info": gaps})
-    grads = torch.autograd.grad(loss, xs, torch.randn(4, dtype=torch.float64))
-    want = torch.autograd.grad(ref.distortion_loss(*xs, packed_info=gaps), xs, torch.randn(4, dtype=torch.float64))
-    for g_ in grads:
+    cot = torch.randn(4, dtype=torch.float64, generator=torch.Generator().manual_seed(5))
+    grads = torch.autograd.grad(loss, xs, cot)
+    want = torch.autograd.grad(ref.distortion_loss(*xs, packed_info=gaps), xs, cot)
+    for g_, w_, name in zip(grads, want, ("weights", "t_starts", "t_ends")):
         assert g_[3] == 0 and g_[10] == 0
+        assert_close(g_, w_, name=f"grad {name}")
     assert all(bool((x[[3, 10]] == 0).all()) for x in want)
 
 

@@ -12,7 +12,7 @@ from torch.autograd import gradcheck
 
 import nerfkern as nk
 import nerfkern.reference as ref
-from nerfkern.testing import assert_close, assert_matches_reference, ragged_batch, ragged_batches
+from nerfkern.testing import Tolerance, assert_close, assert_matches_reference, ragged_batch, ragged_batches, tolerance
 
 import oracle
 from helpers import _batch, _packed, _req, _vjp_pair
@@ -160,6 +160,36 @@ def test_accumulate_along_rays(device, dtype, values_dim, layout):
     assert_matches_reference(got, ref.accumulate_along_rays, (w, v), kw)
 
 
+@pytest.mark.parametrize("layout", ["batched", "packed"])
+def test_small_optical_depths_are_relatively_accurate(device, dtype, layout):
+    """alpha = 1 - exp(-tau) without cancellation: weights (and their sigma gradients) for tau from
+    1e-9 to 3 match the float64 reference *relative to their own size* (the default bound would
+    accept any error below atol)."""
+    tau = torch.logspace(-9, 0.5, 400, dtype=torch.float64)
+    tau = tau[torch.randperm(tau.shape[0], generator=torch.Generator().manual_seed(0))]
+    # rays of two samples: w_0 = alpha_0, w_1 = T_1 alpha_1
+    ts = torch.stack([torch.zeros(200), torch.full((200,), 0.5)], -1).to(dtype=dtype, device=device)
+    te = ts + 0.5
+    sigmas = (tau.reshape(200, 2) / 0.5).to(dtype=dtype, device=device)
+    rgbs = torch.ones(200, 2, 3, dtype=dtype, device=device)
+    kw = {}
+    args = [ts, te, sigmas, rgbs]
+    if layout == "packed":
+        args = [x.reshape(400, *x.shape[2:]) for x in args]
+        kw = {"packed_info": torch.stack([torch.arange(0, 400, 2), torch.full((200,), 2)], -1).to(device)}
+    s = args[2].clone().requires_grad_()
+    out = nk.volume_render(args[0], args[1], s, args[3], **kw)
+    sr = args[2].detach().double().requires_grad_()
+    want = ref.volume_render(args[0].double(), args[1].double(), sr, args[3].double(), **kw)
+    assert_close(out.weights, want.weights, dtype, name="weights", relative=True)
+    assert_close(out.opacities, want.opacities, dtype, name="opacities", relative=True)
+    cot = torch.rand(want.weights.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(1)) + 0.5
+    (g,) = torch.autograd.grad(out.weights, s, cot.to(dtype=dtype, device=device))
+    (gr,) = torch.autograd.grad(want.weights, sr, cot)
+    assert_close(g, gr, dtype, name="grad sigmas", tol=Tolerance(rtol=10 * tolerance(dtype).rtol, atol=0),
+                 relative=True)
+
+
 def test_golden_table():
     """Hand-computed answers, an empty ray included (alpha and density agree on them)."""
     alphas = torch.tensor([0.5, 0.5, 1.0, 0.25, 0.0, 0.75], dtype=torch.float64)
@@ -176,7 +206,8 @@ def test_golden_table():
     out = nk.volume_render(ts[None], ts[None] + 1, torch.full((1, 3), float(ln2), dtype=torch.float64),
                            torch.ones(1, 3, 3, dtype=torch.float64))
     assert torch.allclose(out.weights, torch.tensor([[0.5, 0.25, 0.125]], dtype=torch.float64), rtol=1e-15, atol=0)
-    assert torch.allclose(out.depths, torch.tensor([[0.5 * 0.5 + 0.25 * 1.5 + 0.125 * 2.5]], dtype=torch.float64))
+    assert torch.allclose(out.depths, torch.tensor([[0.5 * 0.5 + 0.25 * 1.5 + 0.125 * 2.5]], dtype=torch.float64),
+                          rtol=1e-12, atol=0)
 
 
 def test_empty_and_zero_rays(device, dtype):
@@ -221,6 +252,17 @@ def test_packed_info_with_gaps_zero_fills_untouched_samples(dtype):
         w = b.sigmas.clone().requires_grad_()
         (gw,) = torch.autograd.grad(nk.accumulate_along_rays(w, packed_info=info).sum(), w)
         assert bool((gw[gap] == 0).all())
+    # random cotangents on every output, every input's gradient against the reference
+    ts, te = b.t_starts.clone().requires_grad_(), b.t_ends.clone().requires_grad_()
+    xs = [ts, te, s, rgb]
+    out = nk.volume_render(*xs, packed_info=info)
+    g = torch.Generator().manual_seed(3)
+    cots = [torch.randn(o.shape, generator=g, dtype=torch.float64) for o in out]
+    got = torch.autograd.grad(list(out), xs, [c.to(dtype) for c in cots])
+    xr = [x.detach().double().requires_grad_() for x in xs]
+    want = torch.autograd.grad(list(ref.volume_render(*xr, packed_info=info)), xr, cots)
+    for a, e, name in zip(got, want, ("t_starts", "t_ends", "sigmas", "rgbs")):
+        assert_close(a, e, dtype, name=f"grad {name}")
 
 
 # ------------------------------------------------ reference against the oracle
@@ -381,6 +423,7 @@ def test_weights_nonnegative_and_sum_at_most_one(batch):
     assert bool((out.weights >= 0).all())
     assert bool((out.opacities <= 1 + 1e-6).all()) and bool((out.opacities >= 0).all())
     assert _all_finite(out.colors, out.opacities, out.weights)
+    assert_matches_reference(out, ref.volume_render, batch.packed_args())  # extremes too, in float32
 
 
 @given(ragged_batches(max_rays=8, max_samples=16, dtype=torch.float64, extreme=True))
@@ -418,6 +461,29 @@ def test_extremes_give_finite_values_and_gradients(batch):
     assert _all_finite(w, t, a.grad)
 
 
+@given(ragged_batches(max_rays=6, max_samples=12, dtype=torch.float32, extreme=True),
+       st.sampled_from([torch.float32, torch.float64]))
+def test_extremes_match_the_reference_values_and_gradients(batch, dtype):
+    """Extreme densities and intervals, random cotangents on every output, gradients of every
+    input (t_starts and t_ends included) against the float64 reference of the same inputs."""
+    batch = batch.to(dtype=dtype)
+    xs = [x.clone().requires_grad_() for x in (batch.t_starts, batch.t_ends, batch.sigmas, batch.rgbs)]
+    bg = torch.ones(3, dtype=dtype)
+    out = nk.volume_render(*xs, packed_info=batch.packed_info, background=bg)
+    xr = [x.detach().double().requires_grad_() for x in xs]
+    want = ref.volume_render(*xr, packed_info=batch.packed_info, background=bg.double())
+    for a, e, name in zip(out, want, out._fields):
+        assert_close(a, e, dtype, name=name)
+    g = torch.Generator().manual_seed(0)
+    cots = [torch.randn(o.shape, generator=g, dtype=torch.float64) for o in out]
+    got = torch.autograd.grad(list(out), xs, [c.to(dtype) for c in cots])
+    exp = torch.autograd.grad(list(want), xr, cots)
+    assert _all_finite(*got)
+    for a, e, name in zip(got, exp, ("t_starts", "t_ends", "sigmas", "rgbs")):
+        finite = torch.isfinite(e)  # the twin's autograd can give inf * 0 = NaN at sigma = inf
+        assert_close(a[finite], e[finite], dtype, name=f"grad {name}")
+
+
 @given(ragged_batches(max_rays=6, max_samples=12, dtype=torch.float64, uniform=True))
 def test_visibility_agrees_with_early_stopping(batch):
     eps = 0.05
@@ -425,6 +491,25 @@ def test_visibility_agrees_with_early_stopping(batch):
                                             early_stop_eps=eps)
     out = nk.volume_render(*batch.packed_args(), early_stop_eps=eps)
     assert bool((out.weights[~vis] == 0).all())
+    # and the visible samples keep exactly the weights they have without early stopping
+    full = nk.volume_render(*batch.packed_args())
+    assert torch.equal(out.weights[vis], full.weights[vis])
+
+
+@pytest.mark.parametrize("eps", [1e-4, 0.05])
+def test_early_stopping_threshold_is_exact(eps):
+    """A ray whose transmittance falls through [eps, 4 eps] keeps every sample with T >= eps."""
+    n = 64
+    ts = torch.linspace(0.0, 8.0, n + 1, dtype=torch.float64)
+    sigmas = torch.full((1, n), 7.2, dtype=torch.float64)  # tau = 0.9 per sample
+    args = (ts[None, :-1], ts[None, 1:], sigmas, torch.rand(1, n, 3, dtype=torch.float64))
+    trans, _ = nk.render_transmittance_from_density(*args[:3])
+    keep = trans >= eps
+    assert bool(((trans >= eps) & (trans < 4 * eps)).any()) and bool((~keep).any())  # the case is sharp
+    out = nk.volume_render(*args, early_stop_eps=eps)
+    full = nk.volume_render(*args)
+    assert torch.equal(out.weights[keep], full.weights[keep]) and bool((out.weights[~keep] == 0).all())
+    assert bool((out.weights[keep] > 0).all())
 
 
 def test_constant_density_closed_form():

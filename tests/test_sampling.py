@@ -64,7 +64,7 @@ def test_searchsorted_golden_table():
 @given(data=st.data(), dtype=st.sampled_from([torch.float32, torch.float64]), side=st.sampled_from(["left", "right"]))
 def test_searchsorted_equals_torch(data, dtype, side):
     seq = data.draw(sorted_rows(dtype=dtype))
-    values = data.draw(sorted_rows(n_rows=seq.shape[0], dtype=dtype))
+    values = data.draw(sorted_rows(n_rows=seq.shape[0], dtype=dtype, nan=True))  # NaN values included
     values = values[:, torch.randperm(values.shape[1], generator=torch.Generator().manual_seed(0))]
     got = nk.searchsorted(seq, values, side=side)
     assert got.dtype == torch.int64
@@ -191,8 +191,11 @@ def test_sample_pdf_properties(data, dtype, stratified):
     assert bool(((t >= bins[:, :1]) & (t <= bins[:, -1:])).all())
     positive = w > 0
     has_weight = positive.any(-1)
+    wide = bins[:, 1:] > bins[:, :-1]
     in_bin = (bins[:, None, :-1] <= t[..., None]) & (t[..., None] <= bins[:, None, 1:])
-    eligible = torch.where(has_weight[:, None], positive, (bins[:, 1:] > bins[:, :-1]) | ~positive)
+    # rows of zero weight sample uniformly: only bins of positive width (any bin if none has width)
+    uniform_ok = torch.where(wide.any(-1, keepdim=True), wide, torch.ones_like(wide))
+    eligible = torch.where(has_weight[:, None], positive, uniform_ok)
     ok = (in_bin & eligible[:, None, :]).any(-1)
     assert bool(ok.all()), (bins, w, t)
     u = draw_u((n_rays,), n, stratified, torch.Generator().manual_seed(0), dtype, torch.device("cpu"))
