@@ -7,7 +7,7 @@ import torch
 import nerfkern
 import nerfkern.reference as reference
 
-from bench.common import backward_of, compiled
+from .common import backward_of, compiled, no_grad
 
 
 def article_encoding(x: torch.Tensor, num_freqs: int, include_input: bool = True) -> torch.Tensor:
@@ -20,7 +20,7 @@ def article_encoding(x: torch.Tensor, num_freqs: int, include_input: bool = True
     return torch.cat(out, dim=-1)
 
 
-def cases(quick: bool = False) -> list:
+def cases(quick: bool = False, device: str = "cpu") -> list:
     """Forward and forward+backward of ``positional_encoding`` on 3-D points, L = 10 (63 outputs).
 
     Sizes: one training batch of the demo (4096 rays x 64 samples) and the large case
@@ -34,7 +34,7 @@ def cases(quick: bool = False) -> list:
     out = []
     for n_rays, n_samples in sizes:
         n = n_rays * n_samples
-        x = (torch.rand(n, 3, generator=torch.Generator().manual_seed(0)) * 2.4 - 1.2).requires_grad_()
+        x = (torch.rand(n, 3, generator=torch.Generator().manual_seed(0)) * 2.4 - 1.2).to(device).requires_grad_()
         size = f"{n_rays}x{n_samples} points, L={num_freqs}"
 
         def op(x):
@@ -47,8 +47,8 @@ def cases(quick: bool = False) -> list:
             return article_encoding(x, num_freqs)
 
         twin_c = compiled(twin)
-        fns_fwd = {"warp": _no_grad(op, x), "torch eager": _no_grad(twin, x), "torch.compile": _no_grad(twin_c, x),
-                   "torch eager (article)": _no_grad(article, x)}
+        fns_fwd = {"warp": no_grad(op, x), "torch eager": no_grad(twin, x), "torch.compile": no_grad(twin_c, x),
+                   "torch eager (article)": no_grad(article, x)}
         fns_fb = {"warp": backward_of(op, (x,)), "torch eager": backward_of(twin, (x,)),
                   "torch.compile": backward_of(twin_c, (x,)), "torch eager (article)": backward_of(article, (x,))}
         out.append({"name": "positional_encoding forward", "size": size, "bytes": 4 * 66 * n, "fns": fns_fwd})
@@ -57,11 +57,3 @@ def cases(quick: bool = False) -> list:
             case["targets"] = {"time vs torch eager": 0.5, "memory vs torch eager": 0.5}
         out.append(case)
     return out
-
-
-def _no_grad(f, x):
-    def run():
-        with torch.no_grad():
-            return f(x)
-
-    return run

@@ -1,10 +1,11 @@
 """One NeRF training step of the demo preset, on the warp backend and on the torch backend.
 
-    python -m bench.bench_nerf [--steps N] [--quick]     # standalone: median step time per backend
+    python -m nerfkern.bench.bench_nerf [--steps N] [--quick] [--device cuda]   # median step time per backend
 
 Both backends run the very same pipeline (:class:`nerfkern.nerf.renderer.NeRFRenderer`)
 with the same networks, rays and seeds; only the ops differ (nerfkern's Warp ops vs their
-twins in :mod:`nerfkern.reference`). ``cases()`` follows the ``bench.run`` convention.
+twins in :mod:`nerfkern.reference`). ``cases()`` follows the suite's convention (see
+:mod:`nerfkern.bench`); standalone, the backends' steps are interleaved.
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ import torch
 from nerfkern.nerf.renderer import NeRFRenderer
 from nerfkern.nerf.train import build_renderer, make_config, tune_allocator
 
+from .measure import synchronize
+
 
 def _rays(n: int, seed: int = 0):
     """Rays of cameras on a radius-4 sphere looking at the origin (through the demo's scene box)."""
@@ -28,14 +31,15 @@ def _rays(n: int, seed: int = 0):
     return eye, torch.nn.functional.normalize(target - eye, dim=-1), torch.rand(n, 3, generator=g)
 
 
-def make_step(backend: str, preset: str = "demo", batch_rays: int | None = None, seed: int = 0, **overrides):
-    """A zero-argument callable running one optimisation step (forward, loss, backward, Adam)."""
+def make_step(backend: str, preset: str = "demo", batch_rays: int | None = None, seed: int = 0, device: str = "cpu",
+              **overrides):
+    """A zero-argument callable running one optimisation step (forward, loss, backward, Adam) on ``device``."""
     cfg = make_config(preset, backend=backend, **({"batch_rays": batch_rays} if batch_rays else {}), **overrides)
     torch.manual_seed(seed)
-    renderer: NeRFRenderer = build_renderer(cfg, 2.0, 6.0, aabb=(-1.0, -1.0, -0.85, 1.1, 1.1, 0.65))
+    renderer: NeRFRenderer = build_renderer(cfg, 2.0, 6.0, aabb=(-1.0, -1.0, -0.85, 1.1, 1.1, 0.65)).to(device)
     opt = torch.optim.Adam(renderer.parameters(), lr=cfg.lr)
-    rays_o, rays_d, rgb = _rays(cfg.batch_rays, seed)
-    gen = torch.Generator().manual_seed(seed)
+    rays_o, rays_d, rgb = (t.to(device) for t in _rays(cfg.batch_rays, seed))
+    gen = torch.Generator(device=device).manual_seed(seed)
 
     def step():
         out = renderer(rays_o, rays_d, perturb=True, generator=gen)
@@ -47,25 +51,29 @@ def make_step(backend: str, preset: str = "demo", batch_rays: int | None = None,
     return step
 
 
-def cases(quick: bool = False) -> list:
+def cases(quick: bool = False, device: str = "cpu") -> list:
     batch = 64 if quick else None
     return [{
         "name": "NeRF training step (demo preset)",
         "size": f"{batch or make_config('demo').batch_rays} rays",
-        "fns": {"warp": make_step("warp", batch_rays=batch), "torch eager": make_step("torch", batch_rays=batch)},
+        "fns": {"warp": make_step("warp", batch_rays=batch, device=device),
+                "torch eager": make_step("torch", batch_rays=batch, device=device)},
     }]
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m bench.bench_nerf", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m nerfkern.bench.bench_nerf", description=__doc__.split("\n\n")[0])
     p.add_argument("--steps", type=int, default=20, help="timed steps per backend (after 3 warm-up steps)")
     p.add_argument("--quick", action="store_true", help="64-ray batches, 2 steps")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     args = p.parse_args(argv)
+    if args.device == "cuda" and not torch.cuda.is_available():
+        p.error("--device cuda: no CUDA device available (torch.cuda.is_available() is False)")
     tune_allocator()
     torch.set_num_threads(args.threads)
     steps = 2 if args.quick else args.steps
-    for case in cases(args.quick):
+    for case in cases(args.quick, args.device):
         print(f"{case['name']} [{case['size']}], {args.threads} threads, median of {steps} steps")
         times = {}
         # interleave the backends so that background load hits both alike
@@ -76,8 +84,10 @@ def main(argv=None) -> int:
         samples = {k: [] for k in fns}
         for _ in range(steps):
             for k, fn in fns.items():
+                synchronize(args.device)
                 t0 = time.perf_counter()
                 fn()
+                synchronize(args.device)
                 samples[k].append(time.perf_counter() - t0)
         for k, v in samples.items():
             times[k] = statistics.median(v)

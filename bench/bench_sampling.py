@@ -16,44 +16,35 @@ import nerfkern
 import nerfkern.reference as reference
 from nerfkern.testing import ragged_batch
 
-from bench.common import backward_of, compiled, with_threads
+from .common import backward_of, compile_variants, compiled, no_grad
 
 TARGETS = {"time vs torch eager": 1 / 3}
 
 
-def _pdf_inputs(n_rays: int, n_bins: int, seed: int = 0):
+def _pdf_inputs(n_rays: int, n_bins: int, device: str, seed: int = 0):
     g = torch.Generator().manual_seed(seed)
     bins = 2.0 + 4.0 * torch.sort(torch.rand(n_rays, n_bins + 1, generator=g), -1).values
     weights = torch.rand(n_rays, n_bins, generator=g) ** 4
-    return bins, weights
+    return bins.to(device), weights.to(device)
 
 
-def _sorted(n_rays: int, n: int, seed: int):
+def _sorted(n_rays: int, n: int, seed: int, device: str):
     g = torch.Generator().manual_seed(seed)
-    return torch.sort(2.0 + 4.0 * torch.rand(n_rays, n, generator=g), -1).values
+    return torch.sort(2.0 + 4.0 * torch.rand(n_rays, n, generator=g), -1).values.to(device)
 
 
-def _no_grad(f, *args):
-    def run():
-        with torch.no_grad():
-            return f(*args)
-
-    return run
-
-
-def _variants(op, twin, args, extra=None):
-    twin_c = compiled(twin)
-    fns = {"warp": _no_grad(op, *args), "torch eager": _no_grad(twin, *args),
-           "torch.compile": _no_grad(twin_c, *args), "torch.compile 1 thread": with_threads(1, _no_grad(twin_c, *args))}
+def _variants(op, twin, args, device, extra=None):
+    fns = {"warp": no_grad(op, *args), "torch eager": no_grad(twin, *args),
+           **compile_variants(compiled(twin), lambda f: no_grad(f, *args), device)}
     fns.update(extra or {})
     return fns
 
 
-def _sample_pdf_cases(quick: bool) -> list:
+def _sample_pdf_cases(quick: bool, device: str) -> list:
     out = []
     sizes = [(8, 6, 10)] if quick else [(4096, 64, 128), (65536, 64, 128)]
     for k, (n_rays, n_bins, n_fine) in enumerate(sizes):
-        bins, weights = _pdf_inputs(n_rays, n_bins)
+        bins, weights = _pdf_inputs(n_rays, n_bins, device)
 
         def op(bins, weights, _n=n_fine):
             return nerfkern.sample_pdf(bins, weights, _n)
@@ -62,49 +53,49 @@ def _sample_pdf_cases(quick: bool) -> list:
             return reference.sample_pdf(bins, weights, _n)
 
         case = {"name": "sample_pdf", "size": f"{n_rays} rays, {n_bins} bins -> {n_fine}",
-                "bytes": 4 * n_rays * (2 * n_bins + 1 + n_fine), "fns": _variants(op, twin, (bins, weights))}
+                "bytes": 4 * n_rays * (2 * n_bins + 1 + n_fine), "fns": _variants(op, twin, (bins, weights), device)}
         if not quick and k == len(sizes) - 1:
             case["targets"] = dict(TARGETS)
         out.append(case)
     return out
 
 
-def _merge_cases(quick: bool) -> list:
+def _merge_cases(quick: bool, device: str) -> list:
     out = []
     sizes = [(8, 5, 7)] if quick else [(4096, 64, 128), (65536, 64, 128)]
     for k, (n_rays, na, nb) in enumerate(sizes):
-        a, b = _sorted(n_rays, na, 1), _sorted(n_rays, nb, 2)
+        a, b = _sorted(n_rays, na, 1, device), _sorted(n_rays, nb, 2, device)
 
         def sort_cat(a, b):
             return torch.sort(torch.cat([a, b], -1), -1)
 
-        extra = {"torch.sort(cat) eager": _no_grad(sort_cat, a, b)}
+        extra = {"torch.sort(cat) eager": no_grad(sort_cat, a, b)}
         case = {"name": "merge_sorted", "size": f"{n_rays} rays, {na} + {nb}",
-                "bytes": n_rays * (na + nb) * (4 + 4 + 8), "fns": _variants(nerfkern.merge_sorted, reference.merge_sorted,
-                                                                             (a, b), extra)}
+                "bytes": n_rays * (na + nb) * (4 + 4 + 8),
+                "fns": _variants(nerfkern.merge_sorted, reference.merge_sorted, (a, b), device, extra)}
         if not quick and k == len(sizes) - 1:
             case["targets"] = dict(TARGETS)
         out.append(case)
     return out
 
 
-def _distortion_cases(quick: bool) -> list:
+def _distortion_cases(quick: bool, device: str) -> list:
     out = []
     sizes = [("batched", 16, 8), ("packed", 32, (0, 9))] if quick else [("batched", 4096, 192),
                                                                           ("packed", 65536, (24, 72))]
     for k, (kind, n_rays, n_samples) in enumerate(sizes):
         if kind == "batched":
-            b = ragged_batch([n_samples] * n_rays, dtype=torch.float32, seed=3)
+            b = ragged_batch([n_samples] * n_rays, dtype=torch.float32, device=device, seed=3)
             shape = (n_rays, n_samples)
             ts, te = b.t_starts.reshape(shape), b.t_ends.reshape(shape)
             layout, size = {}, f"{n_rays}x{n_samples}"
         else:
             lo, hi = n_samples
             counts = torch.randint(lo, hi + 1, (n_rays,), generator=torch.Generator().manual_seed(3)).tolist()
-            b = ragged_batch(counts, dtype=torch.float32, seed=3)
+            b = ragged_batch(counts, dtype=torch.float32, device=device, seed=3)
             ts, te = b.t_starts, b.t_ends
             layout, size = {"packed_info": b.packed_info}, f"{n_rays}x{lo}-{hi} packed"
-        w = (torch.rand(ts.shape, generator=torch.Generator().manual_seed(4)) / 16).requires_grad_()
+        w = (torch.rand(ts.shape, generator=torch.Generator().manual_seed(4)) / 16).to(device).requires_grad_()
 
         def op(w, ts, te, _layout=layout):
             return nerfkern.distortion_loss(w, ts, te, **_layout)
@@ -117,15 +108,14 @@ def _distortion_cases(quick: bool) -> list:
         n = b.n_samples
         case = {"name": "distortion_loss forward+backward", "size": size, "bytes": 4 * 7 * n,
                 "fns": {"warp": backward_of(op, args), "torch eager": backward_of(twin, args),
-                        "torch.compile": backward_of(twin_c, args),
-                        "torch.compile 1 thread": with_threads(1, backward_of(twin_c, args))}}
+                        **compile_variants(twin_c, lambda f: backward_of(f, args), device)}}
         if not quick and k == len(sizes) - 1:
             case["targets"] = dict(TARGETS)
         out.append(case)
     return out
 
 
-def cases(quick: bool = False) -> list:
+def cases(quick: bool = False, device: str = "cpu") -> list:
     """Benchmark cases: dicts with ``name``, ``size``, ``fns`` (label -> zero-arg callable:
     "warp", "torch eager", "torch.compile", ...), and optionally ``bytes`` and ``targets``."""
-    return _sample_pdf_cases(quick) + _merge_cases(quick) + _distortion_cases(quick)
+    return _sample_pdf_cases(quick, device) + _merge_cases(quick, device) + _distortion_cases(quick, device)

@@ -1,4 +1,4 @@
-"""Shared pieces of the benchmark cases: thread control and compile wrappers."""
+"""Shared pieces of the benchmark cases: thread control, compile wrappers, backward runners."""
 
 from __future__ import annotations
 
@@ -19,14 +19,37 @@ def with_threads(n: int, fn):
     return run
 
 
+#: Compiled entries allowed per function: each (shape, grad mode, thread count) of a case is one.
+RECOMPILE_LIMIT = 64
+
+
 def compiled(fn):
-    """``torch.compile`` of a reference function (graph breaks allowed: it is a baseline)."""
+    """``torch.compile`` of a reference function (graph breaks allowed: it is a baseline).
+
+    Raises dynamo's recompile limit to :data:`RECOMPILE_LIMIT`: every size of a case, with and
+    without grad, at each thread count, is a separate compiled entry of the same function, and
+    past the default limit of 8 dynamo would silently run the function eagerly.
+    """
+    cfg = torch._dynamo.config
+    name = "recompile_limit" if hasattr(cfg, "recompile_limit") else "cache_size_limit"
+    setattr(cfg, name, max(getattr(cfg, name), RECOMPILE_LIMIT))
     return torch.compile(fn, dynamic=False)
+
+
+def no_grad(f, *args):
+    """A zero-arg callable running ``f(*args)`` under ``torch.no_grad()``."""
+
+    def run():
+        with torch.no_grad():
+            return f(*args)
+
+    return run
 
 
 def backward_of(forward, inputs, seed: int = 0):
     """A zero-arg callable running ``forward(*inputs)`` then backward with fixed random cotangents
-    on every float output."""
+    on every float output that requires grad (drawn once, on the CPU, then moved to the output's
+    device); the inputs' gradients are reset after each call."""
     g = torch.Generator().manual_seed(seed)
     cache = {}
 
@@ -34,10 +57,19 @@ def backward_of(forward, inputs, seed: int = 0):
         outs = forward(*inputs)
         outs = [o for o in (outs if isinstance(outs, (tuple, list)) else (outs,)) if o.is_floating_point() and o.requires_grad]
         if "cots" not in cache:
-            cache["cots"] = [torch.randn(o.shape, generator=g, dtype=o.dtype) for o in outs]
+            cache["cots"] = [torch.randn(o.shape, generator=g, dtype=o.dtype).to(o.device) for o in outs]
         torch.autograd.backward(outs, cache["cots"])
         for x in inputs:
             if isinstance(x, torch.Tensor):
                 x.grad = None
 
     return run
+
+
+def compile_variants(twin_c, wrap, device: str) -> dict:
+    """``torch.compile`` entries of a case: default threads and, on the CPU, one thread (where
+    ``torch.compile``'s CPU code is often fastest). ``wrap(f)`` makes the zero-arg callable."""
+    fns = {"torch.compile": wrap(twin_c)}
+    if torch.device(device).type == "cpu":
+        fns["torch.compile 1 thread"] = with_threads(1, wrap(twin_c))
+    return fns

@@ -2,9 +2,11 @@
 
     nerfkern demo [--backend warp|torch] [...]        built-in scene (made if missing), train, evaluate
     nerfkern train --data DIR [--preset demo|vanilla|tiny] [--backend warp|torch] [...]
-    nerfkern bench [--quick] [--only NAME] [...]     the benchmark suite (python -m bench.run)
+    nerfkern bench [--quick] [--only NAME] [--device cpu|cuda] [...]   the benchmark suite (python -m nerfkern.bench)
 
-``python -m nerfkern ...`` is the same command. Training prints the run folder first and
+``python -m nerfkern ...`` is the same command. Building the parser, ``--help`` and argument
+errors import neither torch nor the NeRF modules; ``train`` and ``demo`` import them once
+their arguments are parsed, ``bench`` once its own arguments are. Training prints the run folder first and
 a summary last; the folder holds ``metrics.json``, ``history.json``, ``config.json``,
 ``checkpoint.pt``, ``training_curve.png`` and ``test/r_<k>.png`` (ground truth |
 prediction | depth).
@@ -48,11 +50,13 @@ def _number(kind, strict: bool):
 _positive_int, _nonneg_int = _number(int, True), _number(int, False)
 _positive_float, _nonneg_float = _number(float, True), _number(float, False)
 
+#: The names of the training presets (the keys of ``nerfkern.nerf``'s ``PRESETS``, which the
+#: test suite checks against this list), here so that parsing imports no torch.
+PRESET_NAMES = ("demo", "tiny", "vanilla")
+
 
 def _add_training_options(p: argparse.ArgumentParser, demo: bool) -> None:
-    from nerfkern.nerf.train import PRESETS
-
-    p.add_argument("--preset", choices=sorted(PRESETS), default="demo",
+    p.add_argument("--preset", choices=PRESET_NAMES, default="demo",
                    help="configuration preset (default: demo, sized for a laptop CPU; vanilla: the paper's, for a GPU)")
     p.add_argument("--backend", choices=["warp", "torch"], default="warp",
                    help="nerfkern's Warp ops (default) or their pure-torch reference twins, in the same pipeline")
@@ -96,9 +100,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help=f"where the built-in scene lives (default: {DEFAULT_DEMO_DATA}, or $NERFKERN_DEMO_DATA)")
     _add_training_options(p_demo, demo=True)
     p_demo.set_defaults(subparser=p_demo)
-    p_bench = sub.add_parser("bench", help="run the benchmark suite (python -m bench.run; needs the repository checkout)",
-                             add_help=False)
-    p_bench.add_argument("bench_args", nargs=argparse.REMAINDER, help="arguments for bench.run (try --help)")
+    p_bench = sub.add_parser("bench", help="run the benchmark suite (python -m nerfkern.bench)", add_help=False)
+    p_bench.add_argument("bench_args", nargs=argparse.REMAINDER, help="arguments of the benchmark suite (try --help)")
     return parser
 
 
@@ -108,13 +111,13 @@ _OVERRIDES = ["steps", "batch_rays", "lr", "lr_final", "n_coarse", "n_fine", "de
 
 def _config(args, parser: argparse.ArgumentParser):
     """The training configuration from the preset and the command line (errors: usage + exit 2)."""
-    from nerfkern.nerf.train import make_config
-
     if args.resume and not args.name:
         parser.error("--resume needs --name (the run folder to continue)")
-    overrides = {k: getattr(args, k) for k in _OVERRIDES}
     if args.no_time_limit and args.max_train_seconds is not None:
         parser.error("--no-time-limit and --max-train-seconds exclude each other")
+    from nerfkern.nerf.train import make_config
+
+    overrides = {k: getattr(args, k) for k in _OVERRIDES}
     try:
         cfg = make_config(args.preset, backend=args.backend, **overrides)
     except (TypeError, ValueError) as exc:
@@ -126,13 +129,17 @@ def _config(args, parser: argparse.ArgumentParser):
     return cfg
 
 
-def _run_training(args, parser: argparse.ArgumentParser, cfg, data: Path, scene_s: float = 0.0) -> int:
-    from nerfkern.nerf.train import train, tune_allocator
-
+def _check_data(parser: argparse.ArgumentParser, data: Path) -> None:
     if not data.is_dir():
         parser.error(f"--data {data}: not a directory")
     if not (data / "transforms_train.json").is_file():
         parser.error(f"--data {data}: no transforms_train.json (expected a Blender-format dataset)")
+
+
+def _run_training(args, parser: argparse.ArgumentParser, cfg, data: Path, scene_s: float = 0.0) -> int:
+    _check_data(parser, data)
+    from nerfkern.nerf.train import train, tune_allocator
+
     tune_allocator()
     try:
         result = train(data, cfg, out_dir=args.out, name=args.name, resume=args.resume, progress=not args.no_progress,
@@ -150,9 +157,9 @@ def _run_training(args, parser: argparse.ArgumentParser, cfg, data: Path, scene_
 
 
 def _demo(args, parser) -> int:
+    cfg = _config(args, parser)  # bad options fail before the scene is made
     from nerfkern.nerf.scene import ensure_scene
 
-    cfg = _config(args, parser)  # bad options fail before the scene is made
     data = Path(args.data) if args.data else DEFAULT_DEMO_DATA
     t0 = time.perf_counter()
     present = (data / "nerfkern_scene.json").is_file()
@@ -166,19 +173,9 @@ def _demo(args, parser) -> int:
 
 
 def _bench(args) -> int:
-    argv = list(args.bench_args)
-    try:
-        import bench.run as bench_run
-    except ImportError:
-        root = Path(__file__).resolve().parent.parent
-        if (root / "bench" / "run.py").is_file():
-            sys.path.insert(0, str(root))
-            import bench.run as bench_run
-        else:
-            print("nerfkern bench: the benchmark suite (bench/) ships with the repository checkout, not the installed "
-                  "package; run `nerfkern bench` (or `python -m bench.run`) from the repository root", file=sys.stderr)
-            return 2
-    return int(bench_run.main(argv, prog="nerfkern bench") or 0)
+    from nerfkern.bench.run import main as bench_main  # imports torch only after parsing its arguments
+
+    return int(bench_main(list(args.bench_args), prog="nerfkern bench") or 0)
 
 
 def main(argv: Optional[List[str]] = None) -> int:
@@ -189,6 +186,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         return _bench(argparse.Namespace(bench_args=argv[1:]))
     args = parser.parse_args(argv)
     if args.command == "train":
+        _check_data(args.subparser, Path(args.data))  # before _config, which imports the NeRF modules
         return _run_training(args, args.subparser, _config(args, args.subparser), Path(args.data))
     if args.command == "demo":
         return _demo(args, args.subparser)

@@ -1,24 +1,99 @@
-"""Every benchmark case runs at tiny size (its numbers are not checked here: speed targets
-live in bench/, never in unit tests)."""
+"""The benchmark runner's pieces, without running the suite: tests/test_install.py runs every
+case at tiny size from an installed copy (its numbers are not checked there either: speed
+targets live in bench/, never in unit tests)."""
+
+import json
 
 import pytest
+import torch
 
-bench_run = pytest.importorskip("bench.run", reason="run from a repository checkout (bench/ is not installed)")
-
-
-def test_every_benchmark_case_runs_quick(capsys):
-    rows, bandwidth = bench_run.run(quick=True)
-    assert bandwidth > 0
-    names = {row["name"] for row in rows}
-    assert {"volume_render forward", "volume_render forward+backward"} <= names
-    for row in rows:
-        assert {"warp", "torch eager"} <= set(row["results"]), row["name"]
-        for label, r in row["results"].items():
-            assert r["time"] > 0 and r["memory"] >= 0, (row["name"], label)
-    table = bench_run.markdown(rows, bandwidth, "python -m bench.run --quick")
-    assert table.count("\n| ") >= len(rows)
+from nerfkern.bench import bench_render, measure
+from nerfkern.bench import run as bench_run
 
 
-def test_bench_cli_rejects_bad_arguments():
-    with pytest.raises(SystemExit):
-        bench_run.main(["--repeat", "0"])
+def _rows():
+    """Two synthetic rows as ``run`` returns them: one with targets (one met, one missed)."""
+    res = {"warp": {"time": 0.002, "memory": 1 << 20}, "torch eager": {"time": 0.004, "memory": 8 << 20},
+           "torch.compile": {"time": 0.0025, "memory": 2 << 20}}
+    return [
+        {"name": "op forward+backward", "size": "4x4", "bytes": 1 << 20, "fns": {}, "results": res,
+         "targets": {"time vs torch eager": 0.4, "memory vs torch eager": 0.25}},
+        {"name": "step", "size": "8 rays", "fns": {}, "results": {"warp": {"time": 0.01, "memory": 0}}},
+    ]
+
+
+def test_bench_cli_rejects_bad_arguments(tmp_path, capsys):
+    no_markers = tmp_path / "notes.md"
+    no_markers.write_text("no table here\n")
+    for argv, message in [(["--repeat", "0"], "--repeat must be >= 1"), (["--device", "tpu"], "invalid choice: 'tpu'"),
+                          (["--write", str(no_markers)], "has no <!-- bench:begin -->"),
+                          (["--write", str(tmp_path / "missing.md")], "No such file")]:
+        with pytest.raises(SystemExit) as exc:
+            bench_run.main(argv)
+        assert exc.value.code == 2
+        assert message in capsys.readouterr().err, argv
+    if not torch.cuda.is_available():
+        with pytest.raises(SystemExit) as exc:
+            bench_run.main(["--device", "cuda"])
+        assert exc.value.code == 2 and "no CUDA device available" in capsys.readouterr().err
+
+
+def test_markdown_and_json_report_every_row_and_target():
+    rows, bw = _rows(), 10e9
+    table = bench_run.markdown(rows, bw, "nerfkern bench")
+    lines = table.splitlines()
+    assert "Command: `nerfkern bench`" in lines[0] and "copy bandwidth 10.0 GB/s" in lines[0]
+    assert "| op forward+backward | 4x4 | warp | 2.00 | 0.50 | 0.80 | 1.0 | 19.1 |" in lines
+    assert "| step | 8 rays | warp | 10.00 |  |  | 0.0 |  |" in lines
+    assert "| time vs torch eager | op forward+backward | 4x4 | 0.40 | 0.50 | MISS |" in lines
+    assert "| memory vs torch eager | op forward+backward | 4x4 | 0.25 | 0.12 | PASS |" in lines
+    data = json.loads(json.dumps(bench_run.as_json(rows, bw, "nerfkern bench")))
+    assert data["command"] == "nerfkern bench" and data["device"] == "cpu" and data["copy_bandwidth_gbs"] == 10.0
+    assert len(data["rows"]) == 4
+    warp = data["rows"][0]
+    assert warp["case"] == "op forward+backward" and warp["size"] == "4x4" and warp["impl"] == "warp"
+    assert warp["median_ms"] == pytest.approx(2.0) and warp["peak_mib"] == pytest.approx(1.0)
+    assert warp["vs_eager"] == pytest.approx(0.5) and warp["vs_best_compile"] == pytest.approx(0.8)
+    assert data["rows"][3]["vs_eager"] is None and data["rows"][3]["x_floor"] is None
+    assert [(t["target"], t["pass"]) for t in data["targets"]] == [("time vs torch eager", False),
+                                                                   ("memory vs torch eager", True)]
+
+
+def test_write_replaces_only_the_table_and_json_is_written(tmp_path, monkeypatch, capsys):
+    notes = tmp_path / "README.md"
+    notes.write_text(f"head\n{bench_run.BEGIN}\nold table\n{bench_run.END}\ntail\n")
+    out = tmp_path / "rows.json"
+    seen = {}
+
+    def fake_run(quick, only, repeat, device):
+        seen.update(quick=quick, only=only, repeat=repeat, device=device)
+        return _rows(), 10e9
+
+    monkeypatch.setattr(bench_run, "run", fake_run)
+    assert bench_run.main(["--quick", "--only", "render", "--repeat", "3", "--write", str(notes), "--json", str(out)]) == 0
+    assert seen == {"quick": True, "only": ["render"], "repeat": 3, "device": "cpu"}
+    text = notes.read_text()
+    assert text.startswith(f"head\n{bench_run.BEGIN}\nMeasured ") and text.endswith(f"\n{bench_run.END}\ntail\n")
+    assert "old table" not in text and "| op forward+backward | 4x4 | warp |" in text
+    assert len(json.loads(out.read_text())["rows"]) == 4
+    assert "| step | 8 rays | warp |" in capsys.readouterr().out
+
+
+def test_time_fn_runs_the_interleaved_work_before_every_call():
+    calls = []
+    t = measure.time_fn(lambda: calls.append("fn"), repeat=3, warmup=2, before=lambda: calls.append("before"))
+    assert t >= 0 and calls == ["before", "fn"] * 5
+
+
+def test_quick_render_cases_cover_every_kind_of_case():
+    """``--quick`` keeps one tiny case of each layout x (forward, forward+backward, interleaved)."""
+    full = {(kind, fwd, inter) for kind, _, _, fwd, _, inter in bench_render.SIZES}
+    quick = bench_render._specs(quick=True)
+    assert all((n_rays, n_samples) == bench_render.QUICK[kind] and targets is None
+               for kind, n_rays, n_samples, _, targets, _ in quick)
+    for kind, fwd, inter in full:
+        assert any(k == kind and (f or not fwd) and (i or not inter) for k, _, _, f, _, i in quick), (kind, fwd, inter)
+
+
+def test_mlp_work_runs_forward_and_backward():
+    bench_render.mlp_work(32, "cpu", width=8)()

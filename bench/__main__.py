@@ -1,0 +1,7 @@
+"""``python -m nerfkern.bench ...``: the benchmark suite (see :mod:`nerfkern.bench.run`)."""
+
+import sys
+
+from .run import main
+
+sys.exit(main())
