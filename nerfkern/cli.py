@@ -109,12 +109,17 @@ _OVERRIDES = ["steps", "batch_rays", "lr", "lr_final", "n_coarse", "n_fine", "de
               "opacity_weight", "seed", "threads", "max_train_seconds", "eval_views", "checkpoint_every", "downscale"]
 
 
-def _config(args, parser: argparse.ArgumentParser):
-    """The training configuration from the preset and the command line (errors: usage + exit 2)."""
+def _check_options(args, parser: argparse.ArgumentParser) -> None:
+    """Checks of option combinations that need no configuration module (errors: usage + exit 2)."""
     if args.resume and not args.name:
         parser.error("--resume needs --name (the run folder to continue)")
     if args.no_time_limit and args.max_train_seconds is not None:
         parser.error("--no-time-limit and --max-train-seconds exclude each other")
+
+
+def _config(args, parser: argparse.ArgumentParser):
+    """The training configuration from the preset and the command line (errors: usage + exit 2)."""
+    _check_options(args, parser)
     from nerfkern.nerf.train import make_config
 
     overrides = {k: getattr(args, k) for k in _OVERRIDES}
@@ -186,7 +191,8 @@ def main(argv: Optional[List[str]] = None) -> int:
         return _bench(argparse.Namespace(bench_args=argv[1:]))
     args = parser.parse_args(argv)
     if args.command == "train":
-        _check_data(args.subparser, Path(args.data))  # before _config, which imports the NeRF modules
+        _check_options(args, args.subparser)  # these two before _config, which imports the NeRF modules
+        _check_data(args.subparser, Path(args.data))
         return _run_training(args, args.subparser, _config(args, args.subparser), Path(args.data))
     if args.command == "demo":
         return _demo(args, args.subparser)
