@@ -34,27 +34,29 @@ def copy_bandwidth(device: str = "cpu", n_bytes: int = 256 << 20, repeat: int = 
     return 2 * n_bytes / min(times)
 
 
-def time_fn(fn: Callable[[], object], repeat: int, warmup: int = 2, device: str = "cpu",
-            before: Optional[Callable[[], object]] = None) -> float:
-    """Median seconds of ``fn()`` over ``repeat`` calls after ``warmup`` calls.
-
-    ``before`` (optional) runs, untimed, before every call of ``fn`` (warm-up calls included):
-    the torch work a training step does between two calls of the measured op.
-    """
+def time_interleaved(fns: dict, repeat: int, warmup: int = 2, device: str = "cpu",
+                     before: Optional[Callable[[], object]] = None) -> dict:
+    """Median seconds of each callable in ``fns`` (label -> callable), timed in rounds: every
+    round calls each implementation once, in turn, so drifting machine load (another process,
+    thermal state) affects all of them alike. ``before`` (optional) runs, untimed, before every
+    call (warm-up calls included): the torch work a training step does between two calls of
+    the measured op."""
     for _ in range(warmup):
-        if before is not None:
-            before()
-        fn()
-    times = []
+        for fn in fns.values():
+            if before is not None:
+                before()
+            fn()
+    times: dict = {label: [] for label in fns}
     for _ in range(repeat):
-        if before is not None:
-            before()
-        synchronize(device)
-        t0 = time.perf_counter()
-        fn()
-        synchronize(device)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        for label, fn in fns.items():
+            if before is not None:
+                before()
+            synchronize(device)
+            t0 = time.perf_counter()
+            fn()
+            synchronize(device)
+            times[label].append(time.perf_counter() - t0)
+    return {label: statistics.median(v) for label, v in times.items()}
 
 
 def peak_memory(fn: Callable[[], object], device: str = "cpu") -> int:

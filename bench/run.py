@@ -6,7 +6,8 @@
     python -m nerfkern.bench --only render --write bench/README.md
 
 ``nerfkern bench ...`` is the same command. Each case times every implementation in this one
-process: median of ``--repeat`` runs after warm-up, peak extra memory from the torch
+process: median of ``--repeat`` rounds after warm-up (each round runs every implementation
+once, in turn, so load drift affects all alike), peak extra memory from the torch
 profiler's allocation events (CPU) or ``torch.cuda.max_memory_allocated`` (CUDA), and the
 ratio to the memory-bandwidth floor (the bytes the op must move over the copy bandwidth
 measured in the same run). This module imports torch only once the arguments are parsed.
@@ -49,18 +50,19 @@ def run(quick: bool = False, only=(), repeat: int = 11, device: str = "cpu") -> 
     ``interleave``) plus ``results``: implementation label -> ``{"time": s, "memory": bytes}``.
     A case's ``interleave`` callable runs, untimed, before every call of each implementation.
     """
-    from .measure import copy_bandwidth, peak_memory, time_fn
+    from .measure import copy_bandwidth, peak_memory, time_interleaved
 
     bw = copy_bandwidth(device, 1 << 20 if quick else 256 << 20, repeat=2 if quick else 7)
     rows = []
     for case in collect(quick, list(only), device):
         before = case.get("interleave")
+        times = time_interleaved(case["fns"], repeat=1 if quick else repeat, warmup=1 if quick else 2, device=device,
+                                 before=before)
         res = {}
         for label, fn in case["fns"].items():
-            t = time_fn(fn, repeat=1 if quick else repeat, warmup=1 if quick else 2, device=device, before=before)
             if before is not None:
                 before()
-            res[label] = {"time": t, "memory": peak_memory(fn, device)}
+            res[label] = {"time": times[label], "memory": peak_memory(fn, device)}
         rows.append({**case, "results": res})
         _print_case(rows[-1], bw)
     return rows, bw

@@ -79,10 +79,12 @@ def test_write_replaces_only_the_table_and_json_is_written(tmp_path, monkeypatch
     assert "| step | 8 rays | warp |" in capsys.readouterr().out
 
 
-def test_time_fn_runs_the_interleaved_work_before_every_call():
+def test_timing_alternates_implementations_and_runs_the_interleaved_work_before_every_call():
     calls = []
-    t = measure.time_fn(lambda: calls.append("fn"), repeat=3, warmup=2, before=lambda: calls.append("before"))
-    assert t >= 0 and calls == ["before", "fn"] * 5
+    fns = {"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}
+    t = measure.time_interleaved(fns, repeat=3, warmup=2, before=lambda: calls.append("before"))
+    assert set(t) == {"a", "b"} and all(v >= 0 for v in t.values())
+    assert calls == ["before", "a", "before", "b"] * 5
 
 
 def test_quick_render_cases_cover_every_kind_of_case():
