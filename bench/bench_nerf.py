@@ -16,8 +16,10 @@ import time
 
 import torch
 
+from nerfkern.nerf.config import make_config
 from nerfkern.nerf.renderer import NeRFRenderer
-from nerfkern.nerf.train import build_renderer, make_config, tune_allocator
+from nerfkern.nerf.runtime import tune_allocator
+from nerfkern.nerf.train import build_renderer
 
 
 def _rays(n: int, seed: int = 0):
@@ -39,7 +41,7 @@ def make_step(backend: str, preset: str = "demo", batch_rays: int | None = None,
 
     def step():
         out = renderer(rays_o, rays_d, perturb=True, generator=gen)
-        loss = torch.mean((out["rgb_fine"] - rgb) ** 2) + cfg.coarse_weight * torch.mean((out["rgb_coarse"] - rgb) ** 2)
+        loss = torch.mean((out.final.rgb - rgb) ** 2) + cfg.coarse_weight * torch.mean((out.coarse.rgb - rgb) ** 2)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

@@ -26,31 +26,30 @@ __all__ = ["main", "build_parser", "DEFAULT_DEMO_DATA"]
 DEFAULT_DEMO_DATA = Path(os.environ.get("NERFKERN_DEMO_DATA", Path.home() / ".cache" / "nerfkern" / "demo_scene"))
 
 
-def _number(kind, strict: bool):
-    """An argparse type: ``kind`` (int or float) that is finite and ``> 0`` (``strict``) or ``>= 0``."""
-    bound = "> 0" if strict else ">= 0"
+def _number(kind, name: str, **bounds):
+    """An argparse type: the text parsed as ``kind`` (int or float), then checked with
+    :func:`nerfkern._checks.check_int` / :func:`~nerfkern._checks.check_real` (``bounds``:
+    ``ge``/``gt``/``le``/``lt``, ``finite``) under the configuration field's ``name``."""
     noun = "an integer" if kind is int else "a number"
-    finite = "" if kind is int else ", finite"
 
     def parse(text: str):
+        from nerfkern._checks import check_int, check_real
+
         try:
             value = kind(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected {noun}, got {text!r}") from None
-        if not (value > 0 if strict else value >= 0) or value == float("inf"):
-            raise argparse.ArgumentTypeError(f"expected {noun} {bound}{finite}, got {text}")
-        return value
+        try:
+            return check_int(name, value, **bounds) if kind is int else check_real(name, value, **bounds)
+        except (TypeError, ValueError) as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
 
-    parse.__name__ = f"{kind.__name__} {bound}"  # argparse names the type in its messages
+    parse.__name__ = kind.__name__  # argparse names the type in its messages
     return parse
 
 
-_positive_int, _nonneg_int = _number(int, True), _number(int, False)
-_positive_float, _nonneg_float = _number(float, True), _number(float, False)
-
-
 def _add_training_options(p: argparse.ArgumentParser, demo: bool) -> None:
-    from nerfkern.nerf.train import PRESETS
+    from nerfkern.nerf.config import PRESETS
 
     p.add_argument("--preset", choices=sorted(PRESETS), default="demo",
                    help="configuration preset (default: demo, sized for a laptop CPU; vanilla: the paper's, for a GPU)")
@@ -60,26 +59,31 @@ def _add_training_options(p: argparse.ArgumentParser, demo: bool) -> None:
     p.add_argument("--name", help="run folder name (default: <preset>-<backend>-<timestamp>)")
     p.add_argument("--resume", action="store_true", help="continue the run --name from its checkpoint.pt")
     g = p.add_argument_group("overrides of the preset")
-    g.add_argument("--steps", type=_positive_int, help="training steps")
-    g.add_argument("--batch-rays", type=_positive_int, help="rays per step")
-    g.add_argument("--lr", type=_positive_float, help="initial learning rate")
-    g.add_argument("--lr-final", type=_positive_float, help="final learning rate (exponential decay)")
-    g.add_argument("--n-coarse", type=_positive_int, help="coarse samples per ray (>= 2)")
-    g.add_argument("--n-fine", type=_nonneg_int, help="fine samples per ray (0: coarse pass only)")
-    g.add_argument("--depth", type=_positive_int, help="MLP trunk depth")
-    g.add_argument("--width", type=_positive_int, help="MLP trunk width")
-    g.add_argument("--distortion-weight", type=_nonneg_float, help="weight of the distortion loss (0: off)")
-    g.add_argument("--opacity-weight", type=_nonneg_float, help="weight of the opacity penalty (0: off)")
-    g.add_argument("--seed", type=_nonneg_int, help="random seed")
-    g.add_argument("--threads", type=_positive_int, help="torch threads (default: the preset's, 2 for demo)")
-    g.add_argument("--max-train-seconds", type=_positive_float,
+    g.add_argument("--steps", type=_number(int, "steps", ge=1), help="training steps")
+    g.add_argument("--batch-rays", type=_number(int, "batch_rays", ge=1), help="rays per step")
+    g.add_argument("--lr", type=_number(float, "lr", gt=0, finite=True), help="initial learning rate")
+    g.add_argument("--lr-final", type=_number(float, "lr_final", gt=0, finite=True),
+                   help="final learning rate (exponential decay)")
+    g.add_argument("--n-coarse", type=_number(int, "n_coarse", ge=2), help="coarse samples per ray (>= 2)")
+    g.add_argument("--n-fine", type=_number(int, "n_fine", ge=0),
+                   help="fine samples per ray (0: coarse pass only)")
+    g.add_argument("--depth", type=_number(int, "depth", ge=1), help="MLP trunk depth")
+    g.add_argument("--width", type=_number(int, "width", ge=1), help="MLP trunk width")
+    g.add_argument("--distortion-weight", type=_number(float, "distortion_weight", ge=0, finite=True),
+                   help="weight of the distortion loss (0: off)")
+    g.add_argument("--opacity-weight", type=_number(float, "opacity_weight", ge=0, finite=True),
+                   help="weight of the opacity penalty (0: off)")
+    g.add_argument("--seed", type=_number(int, "seed", ge=0), help="random seed")
+    g.add_argument("--threads", type=_number(int, "threads", ge=1), help="torch threads (default: the preset's, 2 for demo)")
+    g.add_argument("--max-train-seconds", type=_number(float, "max_train_seconds", gt=0, finite=True),
                    help="stop training after this many seconds (demo preset: 240, so the demo ends within 5 minutes)")
     g.add_argument("--no-time-limit", action="store_true", help="no max-train-seconds cap: always run every step")
     g.add_argument("--fixed-threads", action="store_true",
                    help="keep --threads throughout (default for demo: drop to 1 thread while that is faster)")
-    g.add_argument("--eval-views", type=_positive_int, help="evaluate only the first N test views")
-    g.add_argument("--checkpoint-every", type=_nonneg_int, help="save a checkpoint every N steps (0: at the end)")
-    g.add_argument("--downscale", type=_positive_int, help="image downscale factor")
+    g.add_argument("--eval-views", type=_number(int, "eval_views", ge=1), help="evaluate only the first N test views")
+    g.add_argument("--checkpoint-every", type=_number(int, "checkpoint_every", ge=0),
+                   help="save a checkpoint every N steps (0: at the end)")
+    g.add_argument("--downscale", type=_number(int, "downscale", ge=1), help="image downscale factor")
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -108,7 +112,7 @@ _OVERRIDES = ["steps", "batch_rays", "lr", "lr_final", "n_coarse", "n_fine", "de
 
 def _config(args, parser: argparse.ArgumentParser):
     """The training configuration from the preset and the command line (errors: usage + exit 2)."""
-    from nerfkern.nerf.train import make_config
+    from nerfkern.nerf.config import make_config
 
     if args.resume and not args.name:
         parser.error("--resume needs --name (the run folder to continue)")
@@ -127,7 +131,8 @@ def _config(args, parser: argparse.ArgumentParser):
 
 
 def _run_training(args, parser: argparse.ArgumentParser, cfg, data: Path, scene_s: float = 0.0) -> int:
-    from nerfkern.nerf.train import train, tune_allocator
+    from nerfkern.nerf.runtime import tune_allocator
+    from nerfkern.nerf.train import train
 
     if not data.is_dir():
         parser.error(f"--data {data}: not a directory")
@@ -150,13 +155,16 @@ def _run_training(args, parser: argparse.ArgumentParser, cfg, data: Path, scene_
 
 
 def _demo(args, parser) -> int:
-    from nerfkern.nerf.scene import ensure_scene
+    from nerfkern.nerf.scene import ensure_scene, scene_is_current
 
     cfg = _config(args, parser)  # bad options fail before the scene is made
     data = Path(args.data) if args.data else DEFAULT_DEMO_DATA
     t0 = time.perf_counter()
-    present = (data / "nerfkern_scene.json").is_file()
-    print(f"built-in scene: {data}" + ("" if present else " (generating...)"), flush=True)
+    if scene_is_current(data):
+        note = ""
+    else:
+        note = " (regenerating...)" if (data / "nerfkern_scene.json").is_file() else " (generating...)"
+    print(f"built-in scene: {data}{note}", flush=True)
     try:
         ensure_scene(data)
     except (OSError, ValueError) as exc:

@@ -1,13 +1,16 @@
 """NeRFMLP (architecture, parameter count, encodings) and the hierarchical renderer."""
 
+import dataclasses
 import math
 
 import pytest
 import torch
 import torch.nn.functional as F
 
+from nerfkern.nerf.backend import ops as backend_ops
+from nerfkern.nerf.bounds import ray_aabb
 from nerfkern.nerf.model import NeRFMLP, count_parameters
-from nerfkern.nerf.renderer import NeRFRenderer, backend_ops, points_to_intervals, ray_aabb, stratified_samples
+from nerfkern.nerf.renderer import NeRFRenderer, points_to_intervals, stratified_samples
 
 
 def _small(**kw):
@@ -159,6 +162,15 @@ def test_samples_and_intervals_tile_the_bounds():
     assert torch.allclose(t[0], torch.tensor([2.5, 3.5, 4.5, 5.5]))
 
 
+def _flat(out):
+    """Every tensor of a RenderResult by name (``rgb_fine``, ``weights_coarse``, ``hit``, ...)."""
+    d = {"distortion": out.distortion, "near": out.bounds.near, "far": out.bounds.far, "hit": out.bounds.hit}
+    for name, p in (("coarse", out.coarse), ("fine", out.fine)):
+        if p is not None:
+            d.update({f"{f.name}_{name}": getattr(p, f.name) for f in dataclasses.fields(p)})
+    return {k: v for k, v in d.items() if v is not None}
+
+
 def _renderer(backend="warp", shared=False, dtype=torch.float64, **kw):
     coarse = _small(seed=1, density_activation="softplus")
     fine = None if shared else _small(seed=2, density_activation="softplus")
@@ -175,9 +187,9 @@ def test_backends_agree_in_the_same_pipeline(shared):
     for backend in ("warp", "torch"):
         r = _renderer(backend, shared)
         out = r(o, d, perturb=True, generator=torch.Generator().manual_seed(5), distortion=True)
-        loss = sum(out[k].square().sum() for k in ("rgb_coarse", "rgb_fine", "depth_fine", "distortion"))
+        loss = sum(t.square().sum() for t in (out.coarse.rgb, out.fine.rgb, out.fine.depth, out.distortion))
         grads.append(torch.autograd.grad(loss, list(r.parameters())))
-        outs.append(out)
+        outs.append(_flat(out))
     assert outs[0].keys() == outs[1].keys()
     for k in outs[0]:
         if outs[0][k].is_floating_point():
@@ -195,6 +207,7 @@ def test_shared_network_reuse_equals_full_evaluation():
     got = r(o, d, perturb=True, generator=torch.Generator().manual_seed(3))
     full = NeRFRenderer(r.coarse, r.coarse, n_coarse=r.n_coarse, n_fine=r.n_fine, aabb=r.aabb, backend="warp")
     want = full(o, d, perturb=True, generator=torch.Generator().manual_seed(3))
+    got, want = _flat(got), _flat(want)
     for k in ("rgb_fine", "depth_fine", "acc_fine", "rgb_coarse"):
         assert torch.allclose(got[k], want[k], rtol=1e-12, atol=1e-13), k
 
@@ -203,14 +216,14 @@ def test_gradients_reach_both_networks_and_chunking_is_exact():
     r = _renderer("warp", dtype=torch.float32)
     o, d = _rays(40, dtype=torch.float32)
     out = r(o, d, perturb=True, generator=torch.Generator().manual_seed(0))
-    (out["rgb_fine"].sum() + out["rgb_coarse"].sum()).backward()
+    (out.fine.rgb.sum() + out.coarse.rgb.sum()).backward()
     assert all(p.grad is not None and bool(p.grad.abs().sum() > 0) for p in r.fine.pts_linears[0].parameters())
     assert all(p.grad is not None and bool(p.grad.abs().sum() > 0) for p in r.coarse.pts_linears[0].parameters())
-    full = r(o, d)
+    full = r(o, d).final
     chunked = r.render_rays_chunked(o, d, chunk=7)
-    for k, v in chunked.items():
-        assert torch.allclose(v, full[k], rtol=1e-6, atol=1e-6), k
-    assert r.render_rays_chunked(o[:0], d[:0])["rgb_fine"].shape == (0, 3)
+    for k in ("rgb", "depth", "acc"):
+        assert torch.allclose(getattr(chunked, k), getattr(full, k), rtol=1e-6, atol=1e-6), k
+    assert r.render_rays_chunked(o[:0], d[:0]).rgb.shape == (0, 3)
 
 
 def test_background_and_coarse_only():
@@ -221,11 +234,12 @@ def test_background_and_coarse_only():
         r.coarse.density_linear.bias.fill_(-50.0)  # softplus(-51) ~ 0: empty space
     o, d = _rays(8, dtype=torch.float64)
     out = r(o, d)
-    assert "rgb_fine" not in out
-    assert torch.allclose(out["rgb_coarse"], torch.tensor([[0.2, 0.4, 0.6]], dtype=torch.float64).expand(8, 3), atol=1e-12)
-    assert r.render_rays_chunked(o, d)["rgb_fine"].shape == (8, 3)  # falls back to the coarse pass
+    assert out.fine is None and out.final is out.coarse
+    assert torch.allclose(out.coarse.rgb, torch.tensor([[0.2, 0.4, 0.6]], dtype=torch.float64).expand(8, 3), atol=1e-12)
+    chunked = r.render_rays_chunked(o, d)
+    assert chunked.rgb.shape == (8, 3) and torch.equal(chunked.rgb, out.coarse.rgb)  # the coarse pass is the final one
     black = _renderer("torch", background=None)
-    assert black(o, d)["rgb_fine"].shape == (8, 3)
+    assert black(o, d).fine.rgb.shape == (8, 3)
 
 
 def test_renderer_validation():

@@ -1,4 +1,5 @@
-"""Tests for nerfkern.nerf.scene: analytic ray tracer, cameras, writer, conventions."""
+"""Tests for the built-in scene: objects (nerfkern.nerf.shapes), analytic ray tracer
+(nerfkern.nerf.tracing), cameras and writer (nerfkern.nerf.scene), conventions."""
 
 import hashlib
 import json
@@ -12,19 +13,9 @@ from PIL import Image
 from nerfkern.nerf import scene
 from nerfkern.nerf.cameras import BLENDER_FAR, BLENDER_NEAR, focal_from_fov, get_rays, world_to_pixel
 from nerfkern.nerf.data import load_blender
-from nerfkern.nerf.scene import (
-    CAMERA_ANGLE_X,
-    CAMERA_RADIUS,
-    LIGHT_DIR,
-    OBJECT_NAMES,
-    describe_scene,
-    ensure_scene,
-    intersect_objects,
-    make_scene,
-    render_analytic,
-    render_view,
-    scene_cameras,
-)
+from nerfkern.nerf.scene import CAMERA_ANGLE_X, CAMERA_RADIUS, ensure_scene, make_scene, scene_cameras
+from nerfkern.nerf.shapes import OBJECT_NAMES, describe_scene
+from nerfkern.nerf.tracing import LIGHT_DIR, intersect_objects, render_analytic, render_view
 
 OBJ = {d["name"]: d for d in describe_scene()}
 

@@ -9,8 +9,11 @@ import torch
 
 from nerfkern import cli
 from nerfkern.nerf.scene import make_scene
-from nerfkern.nerf.train import (PRESETS, TrainConfig, builtin_scene_aabb, make_config, resolve_aabb, train,
-                                 tune_allocator)
+from nerfkern.nerf.config import PRESETS, TrainConfig, make_config
+from nerfkern.nerf.data import load_blender
+from nerfkern.nerf.runtime import tune_allocator
+from nerfkern.nerf.shapes import scene_aabb
+from nerfkern.nerf.train import Trainer, train
 
 
 @pytest.fixture(scope="module")
@@ -76,19 +79,18 @@ def test_config_presets_and_validation(scene, tmp_path):
     assert (vanilla.depth, vanilla.width, vanilla.n_coarse, vanilla.n_fine, vanilla.skips) == (8, 256, 64, 128, (4,))
     cfg = make_config("demo", steps=7)
     assert cfg.steps == 7 and TrainConfig.from_dict(cfg.to_dict()) == cfg
-    with pytest.raises(ValueError, match="unknown preset"):
+    with pytest.raises(ValueError, match="preset must be one of"):
         make_config("huge")
     with pytest.raises(ValueError, match="backend"):
         make_config("demo", backend="jax")
     with pytest.raises(ValueError, match="n_coarse must be >= 2"):
         make_config("demo", n_coarse=1)
-    with pytest.raises(ValueError, match="lr must be a positive number"):
+    with pytest.raises(ValueError, match="lr must be > 0"):
         make_config("demo", lr=-1.0)
     with pytest.raises(ValueError, match="unknown config keys"):
         TrainConfig.from_dict({"nope": 1})
-    box = builtin_scene_aabb()
-    assert all(-1.2 <= v <= 1.2 for v in box) and resolve_aabb("auto", scene) == box
-    assert resolve_aabb("auto", tmp_path) is None and resolve_aabb(None, scene) is None
+    box = scene_aabb()
+    assert all(-1.2 <= v <= 1.2 for v in box) and load_blender(scene).aabb == box  # the box travels with the dataset
     assert isinstance(tune_allocator(), bool)
 
 
@@ -106,10 +108,10 @@ def test_cli_argument_errors(capsys, tmp_path):
     assert "required: --data" in _cli_error(["train"], capsys)
     assert "not a directory" in _cli_error(["train", "--data", str(tmp_path / "missing")], capsys)
     assert "no transforms_train.json" in _cli_error(["train", "--data", str(tmp_path)], capsys)
-    assert "expected an integer > 0" in _cli_error(["train", "--data", str(tmp_path), "--steps", "0"], capsys)
+    assert "steps must be >= 1, got 0" in _cli_error(["train", "--data", str(tmp_path), "--steps", "0"], capsys)
     assert "invalid choice: 'cuda'" in _cli_error(["demo", "--backend", "cuda"], capsys)
     assert "invalid choice: 'huge'" in _cli_error(["demo", "--preset", "huge"], capsys)
-    assert "expected a number > 0, finite" in _cli_error(["demo", "--lr", "nan"], capsys)
+    assert "lr must be a number, got nan" in _cli_error(["demo", "--lr", "nan"], capsys)
     assert "--resume needs --name" in _cli_error(["train", "--data", str(tmp_path), "--resume"], capsys)
     assert "invalid choice" in _cli_error(["fly"], capsys)
     assert "required" in _cli_error([], capsys)
@@ -137,7 +139,7 @@ def test_python_dash_m_and_bench_entry(capsys):
 
 
 def test_thread_governor_moves_to_the_faster_choice_and_back():
-    from nerfkern.nerf.train import ThreadGovernor
+    from nerfkern.nerf.runtime import ThreadGovernor
 
     old = torch.get_num_threads()
     try:

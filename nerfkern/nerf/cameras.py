@@ -37,11 +37,12 @@ Conventions (used by every module in :mod:`nerfkern.nerf`)
 from __future__ import annotations
 
 import math
-import numbers
 from typing import Sequence, Tuple, Union
 
 import numpy as np
 import torch
+
+from nerfkern._checks import check_bool, check_int, check_real
 
 __all__ = [
     "BLENDER_NEAR",
@@ -66,32 +67,6 @@ ArrayLike = Union[torch.Tensor, np.ndarray, Sequence]
 
 
 # ----------------------------------------------------------------------------- helpers
-def _check_positive_int(value, name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise TypeError(f"{name} must be an int, got {type(value).__name__}")
-    if value <= 0:
-        raise ValueError(f"{name} must be positive, got {value}")
-    return int(value)
-
-
-def _check_positive_float(value, name: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise TypeError(f"{name} must be a real number, got {type(value).__name__}")
-    value = float(value)
-    if not math.isfinite(value) or value <= 0.0:
-        raise ValueError(f"{name} must be positive and finite, got {value}")
-    return value
-
-
-def _check_float(value, name: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise TypeError(f"{name} must be a real number or None, got {type(value).__name__}")
-    value = float(value)
-    if not math.isfinite(value):
-        raise ValueError(f"{name} must be finite, got {value}")
-    return value
-
-
 def _focal_pair(focal, name: str = "focal") -> Tuple[float, float]:
     """Accept ``f`` or ``(fx, fy)``; return ``(fx, fy)`` as floats."""
     if isinstance(focal, torch.Tensor) or isinstance(focal, np.ndarray):
@@ -102,9 +77,9 @@ def _focal_pair(focal, name: str = "focal") -> Tuple[float, float]:
     if isinstance(focal, (list, tuple)):
         if len(focal) != 2:
             raise ValueError(f"{name} must be a number or a pair (fx, fy), got {len(focal)} values")
-        return (_check_positive_float(focal[0], f"{name}[0]"),
-                _check_positive_float(focal[1], f"{name}[1]"))
-    f = _check_positive_float(focal, name)
+        return (check_real(f"{name}[0]", focal[0], gt=0, finite=True),
+                check_real(f"{name}[1]", focal[1], gt=0, finite=True))
+    f = check_real(name, focal, gt=0, finite=True)
     return f, f
 
 
@@ -176,13 +151,12 @@ def get_rays(
         >>> d[0].tolist()   # top-left pixel: left (-x) and up (+y), looking down -z
         [-0.5, 0.5, -1.0]
     """
-    height = _check_positive_int(height, "height")
-    width = _check_positive_int(width, "width")
+    height = check_int("height", height, ge=1)
+    width = check_int("width", width, ge=1)
     fx, fy = _focal_pair(focal)
-    cx = width / 2.0 if cx is None else _check_float(cx, "cx")
-    cy = height / 2.0 if cy is None else _check_float(cy, "cy")
-    if not isinstance(normalize, bool):
-        raise TypeError(f"normalize must be a bool, got {type(normalize).__name__}")
+    cx = width / 2.0 if cx is None else check_real("cx", cx, finite=True)
+    cy = height / 2.0 if cy is None else check_real("cy", cy, finite=True)
+    check_bool("normalize", normalize)
     if dtype is not None and not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
         raise TypeError(f"dtype must be a floating torch.dtype, got {dtype!r}")
     pose = _as_pose_tensor(c2w, "c2w", dtype)
@@ -245,17 +219,15 @@ def focal_from_fov(width: float, camera_angle_x: float) -> float:
         >>> round(focal_from_fov(800, 0.6911112070083618), 3)
         1111.111
     """
-    width = _check_positive_float(width, "width")
-    angle = _check_positive_float(camera_angle_x, "camera_angle_x")
-    if angle >= math.pi:
-        raise ValueError(f"camera_angle_x must be in (0, pi) radians, got {angle}")
+    width = check_real("width", width, gt=0, finite=True)
+    angle = check_real("camera_angle_x", camera_angle_x, gt=0, lt=math.pi)
     return 0.5 * width / math.tan(0.5 * angle)
 
 
 def fov_from_focal(width: float, focal: float) -> float:
     """Inverse of :func:`focal_from_fov`: ``2 * atan(0.5 * width / focal)`` in radians."""
-    width = _check_positive_float(width, "width")
-    focal = _check_positive_float(focal, "focal")
+    width = check_real("width", width, gt=0, finite=True)
+    focal = check_real("focal", focal, gt=0, finite=True)
     return 2.0 * math.atan(0.5 * width / focal)
 
 
@@ -378,11 +350,11 @@ def world_to_pixel(
         :func:`get_rays` through ``uv`` reaches the point at ``t = z``.
         dtype/device follow ``c2w`` as in :func:`get_rays`.
     """
-    height = _check_positive_int(height, "height")
-    width = _check_positive_int(width, "width")
+    height = check_int("height", height, ge=1)
+    width = check_int("width", width, ge=1)
     fx, fy = _focal_pair(focal)
-    cx = width / 2.0 if cx is None else _check_float(cx, "cx")
-    cy = height / 2.0 if cy is None else _check_float(cy, "cy")
+    cx = width / 2.0 if cx is None else check_real("cx", cx, finite=True)
+    cy = height / 2.0 if cy is None else check_real("cy", cy, finite=True)
     pose = _as_pose_tensor(c2w, "c2w")
     if pose.ndim != 2:
         raise ValueError(f"c2w must be a single pose [4, 4] or [3, 4], got {list(pose.shape)}")
@@ -432,8 +404,8 @@ def near_far_from_poses(
     Returns:
         ``(near, far)`` as Python floats with ``0 < near < far``.
     """
-    radius = _check_positive_float(scene_radius, "scene_radius")
-    min_near = _check_positive_float(min_near, "min_near")
+    radius = check_real("scene_radius", scene_radius, gt=0, finite=True)
+    min_near = check_real("min_near", min_near, gt=0, finite=True)
     pose = _as_pose_tensor(poses, "poses", torch.float64)
     centres = pose[..., :3, 3].reshape(-1, 3)
     c = torch.as_tensor(np.asarray(center, dtype=np.float64))
@@ -446,8 +418,8 @@ def near_far_from_poses(
     if any(given):
         if not all(given):
             raise ValueError("height, width and focal must be given together")
-        h = _check_positive_int(height, "height")
-        w = _check_positive_int(width, "width")
+        h = check_int("height", height, ge=1)
+        w = check_int("width", width, ge=1)
         fx, fy = _focal_pair(focal)
         tan2 = (0.5 * w / fx) ** 2 + (0.5 * h / fy) ** 2
         near = near / math.sqrt(1.0 + tan2)

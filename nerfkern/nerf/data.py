@@ -5,6 +5,8 @@ A dataset root contains ``transforms_{split}.json`` files (``split`` is usually
 
     {
         "camera_angle_x": 0.6911112070083618,          # horizontal FOV, radians
+        "near": 2.0, "far": 6.0,                       # optional z-depth bounds (default 2, 6)
+        "aabb": [xmin, ymin, zmin, xmax, ymax, zmax],  # optional scene box
         "frames": [
             {"file_path": "./train/r_0",                 # relative to root, no extension
              "transform_matrix": [[...4 numbers...], ...4 rows...]},   # OpenGL c2w
@@ -16,14 +18,15 @@ and RGBA PNG images at ``root / (file_path + ".png")``.  The poses are camera-to
 matrices in the OpenGL/Blender camera convention of :mod:`nerfkern.nerf.cameras`, so
 ``get_rays(ds.height, ds.width, ds.focal, ds.poses[k])`` gives the rays of image ``k``
 (ray ``j * width + i`` <-> ``ds.images[k, j, i]``).  The built-in scene of
-:mod:`nerfkern.nerf.scene` is written in this format.
+:mod:`nerfkern.nerf.scene` is written in this format, with its bounding box as ``aabb``;
+the loader returns the box as :attr:`BlenderDataset.aabb`, so the scene's bounds travel
+with the dataset.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import numbers
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import List, Optional, Tuple
@@ -32,9 +35,12 @@ import numpy as np
 import torch
 from PIL import Image, UnidentifiedImageError
 
+from nerfkern._checks import check_bool, check_int, check_real
+
+from .bounds import check_aabb
 from .cameras import BLENDER_FAR, BLENDER_NEAR, focal_from_fov, get_rays
 
-__all__ = ["BlenderDataset", "load_blender", "resolve_image_path"]
+__all__ = ["BlenderDataset", "load_blender", "resolve_image_path", "depth_path", "has_depth_maps"]
 
 
 @dataclass
@@ -58,6 +64,8 @@ class BlenderDataset:
         depths: ``[N, H, W]`` z-depth maps (``inf`` where empty) when loaded with
             ``load_depth=True`` (``{file_path}_depth.npy`` files, as written by
             :func:`nerfkern.nerf.scene.make_scene`), else ``None``.
+        aabb: the scene's axis-aligned box ``(xmin, ymin, zmin, xmax, ymax, zmax)`` from
+            the JSON's ``aabb`` key, ``None`` when it has none.
     """
 
     images: torch.Tensor
@@ -73,6 +81,7 @@ class BlenderDataset:
     split: str
     root: Path
     depths: Optional[torch.Tensor] = field(default=None)
+    aabb: Optional[Tuple[float, ...]] = None
 
     def __len__(self) -> int:
         return int(self.images.shape[0])
@@ -102,6 +111,35 @@ def resolve_image_path(root: Path, file_path: str) -> Path:
             return cand
     tried = " or ".join(str(c) for c in candidates)
     raise FileNotFoundError(f"image file for file_path={file_path!r} not found: tried {tried}")
+
+
+def depth_path(root: Path, file_path: str) -> Path:
+    """The depth map of a frame: ``root / file_path`` (without a ``.png`` suffix) + ``_depth.npy``."""
+    p = Path(root) / file_path
+    if p.name.lower().endswith(".png"):
+        p = p.with_name(p.name[:-4])
+    return p.with_name(p.name + "_depth.npy")
+
+
+def has_depth_maps(root, split: str = "test") -> bool:
+    """Whether the first frame of ``transforms_{split}.json`` under ``root`` has a depth map
+    (:func:`depth_path`); False when the file cannot be read."""
+    root = Path(root)
+    try:
+        meta = json.loads((root / f"transforms_{split}.json").read_text(encoding="utf-8"))
+        first = meta["frames"][0]["file_path"]
+        return depth_path(root, first).is_file()
+    except (OSError, ValueError, KeyError, IndexError, TypeError, AttributeError):
+        return False
+
+
+def _json_real(json_path: Path, key: str, value, **bounds) -> float:
+    """A number of the JSON file checked with :func:`nerfkern._checks.check_real`; any
+    failure is a ``ValueError`` naming the file and the key (bad file content)."""
+    try:
+        return check_real(f"{json_path}: {key!r}", value, **bounds)
+    except TypeError as exc:
+        raise ValueError(str(exc)) from None
 
 
 def _read_json(path: Path) -> dict:
@@ -199,7 +237,8 @@ def load_blender(
     Raises:
         FileNotFoundError: missing root, JSON file, image or depth file (the message
             names the path).
-        ValueError: invalid JSON, missing/invalid keys, a ``transform_matrix`` that is not
+        ValueError: invalid JSON, missing/invalid keys (``aabb``, if present, must be 6
+            finite numbers with min < max per axis), a ``transform_matrix`` that is not
             4x4 with last row ``[0, 0, 0, 1]``, unreadable images, images of different
             sizes, or a ``downscale`` that does not divide the image size (the message
             names the file and what is wrong).
@@ -209,17 +248,11 @@ def load_blender(
         raise TypeError(f"root must be a str or pathlib.Path, got {type(root).__name__}")
     if not isinstance(split, str) or not split:
         raise TypeError(f"split must be a non-empty str, got {split!r}")
-    if isinstance(downscale, bool) or not isinstance(downscale, numbers.Integral):
-        raise TypeError(f"downscale must be an int, got {type(downscale).__name__}")
-    if downscale < 1:
-        raise ValueError(f"downscale must be >= 1, got {downscale}")
-    downscale = int(downscale)
-    if not isinstance(white_background, bool):
-        raise TypeError(f"white_background must be a bool, got {type(white_background).__name__}")
+    downscale = check_int("downscale", downscale, ge=1)
+    check_bool("white_background", white_background)
     if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
         raise TypeError(f"dtype must be a floating torch.dtype, got {dtype!r}")
-    if not isinstance(load_depth, bool):
-        raise TypeError(f"load_depth must be a bool, got {type(load_depth).__name__}")
+    check_bool("load_depth", load_depth)
 
     root = Path(root)
     if not root.exists():
@@ -233,22 +266,22 @@ def load_blender(
 
     if "camera_angle_x" not in meta:
         raise ValueError(f"{json_path}: missing key 'camera_angle_x'")
-    angle = meta["camera_angle_x"]
-    if isinstance(angle, bool) or not isinstance(angle, numbers.Real) or not (0.0 < angle < math.pi):
-        raise ValueError(f"{json_path}: 'camera_angle_x' must be a number in (0, pi) radians, got {angle!r}")
+    angle = _json_real(json_path, "camera_angle_x", meta["camera_angle_x"], gt=0.0, lt=math.pi)
     if "frames" not in meta:
         raise ValueError(f"{json_path}: missing key 'frames'")
     frames = meta["frames"]
     if not isinstance(frames, list) or not frames:
         raise ValueError(f"{json_path}: 'frames' must be a non-empty list")
-    bounds = {}
-    for key, default in (("near", BLENDER_NEAR), ("far", BLENDER_FAR)):
-        v = meta.get(key, default)
-        if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v) or v < 0:
-            raise ValueError(f"{json_path}: {key!r} must be a non-negative number, got {v!r}")
-        bounds[key] = float(v)
+    bounds = {key: _json_real(json_path, key, meta.get(key, default), ge=0.0, finite=True)
+              for key, default in (("near", BLENDER_NEAR), ("far", BLENDER_FAR))}
     if not bounds["near"] < bounds["far"]:
         raise ValueError(f"{json_path}: 'near' ({bounds['near']}) must be smaller than 'far' ({bounds['far']})")
+    aabb = None
+    if meta.get("aabb") is not None:
+        try:
+            aabb = check_aabb(f"{json_path}: 'aabb'", meta["aabb"])
+        except TypeError as exc:
+            raise ValueError(str(exc)) from None
 
     n = len(frames)
     images = alphas = depths = None  # allocated once the image size is known
@@ -295,18 +328,15 @@ def load_blender(
         alphas[idx] = torch.from_numpy(alpha)
         names.append(img_path.relative_to(root).as_posix())
         if load_depth:
-            depth_path = (root / file_path)
-            if depth_path.name.lower().endswith(".png"):
-                depth_path = depth_path.with_name(depth_path.name[:-4])
-            depth_path = depth_path.with_name(depth_path.name + "_depth.npy")
-            if not depth_path.is_file():
-                raise FileNotFoundError(f"depth file {depth_path} not found (load_depth=True)")
+            dpath = depth_path(root, file_path)
+            if not dpath.is_file():
+                raise FileNotFoundError(f"depth file {dpath} not found (load_depth=True)")
             try:
-                depth = np.load(depth_path, allow_pickle=False).astype(np.float64)
+                depth = np.load(dpath, allow_pickle=False).astype(np.float64)
             except ValueError as exc:
-                raise ValueError(f"{depth_path}: cannot read depth map ({exc})") from exc
+                raise ValueError(f"{dpath}: cannot read depth map ({exc})") from exc
             if depth.shape != full_size:
-                raise ValueError(f"{depth_path}: depth shape {list(depth.shape)} != image shape {list(full_size)}")
+                raise ValueError(f"{dpath}: depth shape {list(depth.shape)} != image shape {list(full_size)}")
             if downscale > 1:
                 depth = _block_mean_finite(depth, downscale)
             depths[idx] = torch.from_numpy(depth)
@@ -325,4 +355,5 @@ def load_blender(
         split=split,
         root=root,
         depths=depths,
+        aabb=aabb,
     )

@@ -7,12 +7,13 @@ they are evaluation metrics, not differentiable losses.
 from __future__ import annotations
 
 import math
-import numbers
 from typing import Tuple
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+
+from nerfkern._checks import check_int, check_real
 
 __all__ = ["psnr", "mse_to_psnr", "ssim", "gaussian_window"]
 
@@ -42,15 +43,6 @@ def _pair(pred, gt) -> Tuple[torch.Tensor, torch.Tensor]:
     return p, g
 
 
-def _check_range(data_range) -> float:
-    if isinstance(data_range, bool) or not isinstance(data_range, numbers.Real):
-        raise TypeError(f"data_range must be a real number, got {type(data_range).__name__}")
-    value = float(data_range)
-    if not math.isfinite(value) or value <= 0.0:
-        raise ValueError(f"data_range must be positive and finite, got {value}")
-    return value
-
-
 def mse_to_psnr(mse, data_range: float = 1.0) -> float:
     """``10 * log10(data_range**2 / mse)``; ``inf`` for ``mse == 0``.
 
@@ -60,17 +52,13 @@ def mse_to_psnr(mse, data_range: float = 1.0) -> float:
         >>> mse_to_psnr(0.01)
         20.0
     """
-    r = _check_range(data_range)
+    r = check_real("data_range", data_range, gt=0, finite=True)
     if isinstance(mse, (torch.Tensor, np.ndarray)):
         count = mse.size if isinstance(mse, np.ndarray) else mse.numel()
         if count != 1:
             raise ValueError(f"mse must hold exactly one value, got shape {list(mse.shape)}")
         mse = float(mse.reshape(-1)[0].item())
-    if isinstance(mse, bool) or not isinstance(mse, numbers.Real):
-        raise TypeError(f"mse must be a real number, got {type(mse).__name__}")
-    mse = float(mse)
-    if math.isnan(mse) or mse < 0.0:
-        raise ValueError(f"mse must be non-negative, got {mse}")
+    mse = check_real("mse", mse, ge=0)
     if mse == 0.0:
         return math.inf
     return 10.0 * math.log10(r * r / mse)
@@ -103,15 +91,13 @@ def gaussian_window(win_size: int = 11, sigma: float = 1.5) -> torch.Tensor:
     ``r = (win_size - 1) // 2``; identical to the kernel of
     ``scipy.ndimage.gaussian_filter(sigma=1.5, truncate=3.5)`` used by scikit-image.
     """
-    if isinstance(win_size, bool) or not isinstance(win_size, numbers.Integral):
-        raise TypeError(f"win_size must be an int, got {type(win_size).__name__}")
-    if win_size < 1 or win_size % 2 == 0:
-        raise ValueError(f"win_size must be a positive odd int, got {win_size}")
-    if isinstance(sigma, bool) or not isinstance(sigma, numbers.Real) or not sigma > 0:
-        raise ValueError(f"sigma must be a positive number, got {sigma!r}")
+    win_size = check_int("win_size", win_size, ge=1)
+    if win_size % 2 == 0:
+        raise ValueError(f"win_size must be odd, got {win_size}")
+    sigma = check_real("sigma", sigma, gt=0, finite=True)
     r = (win_size - 1) // 2
     x = torch.arange(-r, r + 1, dtype=torch.float64)
-    w = torch.exp(-0.5 * (x / float(sigma)) ** 2)
+    w = torch.exp(-0.5 * (x / sigma) ** 2)
     return w / w.sum()
 
 
@@ -147,10 +133,9 @@ def ssim(
     Returns:
         The mean SSIM as a Python float (1.0 for identical images).
     """
-    r = _check_range(data_range)
-    for name, v in (("k1", k1), ("k2", k2)):
-        if isinstance(v, bool) or not isinstance(v, numbers.Real) or not v >= 0:
-            raise ValueError(f"{name} must be a non-negative number, got {v!r}")
+    r = check_real("data_range", data_range, gt=0, finite=True)
+    k1 = check_real("k1", k1, ge=0, finite=True)
+    k2 = check_real("k2", k2, ge=0, finite=True)
     window = gaussian_window(win_size, sigma)
     p, g = _pair(pred, gt)
     if p.ndim == 2:
@@ -172,7 +157,7 @@ def ssim(
     var_x = e_xx - mu_x * mu_x
     var_y = e_yy - mu_y * mu_y
     cov = e_xy - mu_x * mu_y
-    c1 = (float(k1) * r) ** 2
-    c2 = (float(k2) * r) ** 2
+    c1 = (k1 * r) ** 2
+    c2 = (k2 * r) ** 2
     s_map = ((2 * mu_x * mu_y + c1) * (2 * cov + c2)) / ((mu_x**2 + mu_y**2 + c1) * (var_x + var_y + c2))
     return float(s_map.mean(dim=(1, 2, 3)).mean())

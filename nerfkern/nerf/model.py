@@ -33,20 +33,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from nerfkern import _validate as V
+from nerfkern._checks import check_bool, check_choice, check_int
 
-__all__ = ["NeRFMLP", "count_parameters", "ENCODING_BACKENDS", "DENSITY_ACTIVATIONS"]
+from . import backend as B
 
-ENCODING_BACKENDS = ("warp", "torch")
+__all__ = ["NeRFMLP", "count_parameters", "DENSITY_ACTIVATIONS"]
+
 DENSITY_ACTIVATIONS = ("relu", "softplus")
-
-
-def _encoder(backend: str):
-    if backend == "warp":
-        from nerfkern.encoding import positional_encoding
-    else:
-        from nerfkern.reference.encoding import positional_encoding
-    return positional_encoding
 
 
 def count_parameters(module: nn.Module) -> int:
@@ -69,7 +62,10 @@ class NeRFMLP(nn.Module):
         density_activation: ``"relu"`` (the paper) or ``"softplus"`` (``softplus(raw - 1)``,
             as Mip-NeRF: smooth, never stuck at zero gradient, starts near-transparent).
         encoding_backend: ``"warp"`` (the fused :func:`nerfkern.positional_encoding`) or
-            ``"torch"`` (its twin in :mod:`nerfkern.reference`).
+            ``"torch"`` (its twin in :mod:`nerfkern.reference`), from
+            :func:`nerfkern.nerf.backend.ops`.
+        autocast_bf16: run the linear layers under bfloat16 autocast (float32 inputs on
+            cpu/cuda); the outputs are float32.
         in_dim, dir_dim: coordinate dims of points and directions (3).
 
     Shapes: :meth:`forward` takes points ``x [..., in_dim]`` and directions
@@ -93,33 +89,26 @@ class NeRFMLP(nn.Module):
         autocast_bf16: bool = False,
     ) -> None:
         super().__init__()
-        self.depth = V.check_int("depth", depth, low=1)
-        self.width = V.check_int("width", width, low=1)
-        self.pos_freqs = V.check_int("pos_freqs", pos_freqs, low=0)
-        self.dir_freqs = V.check_int("dir_freqs", dir_freqs, low=0)
-        self.in_dim = V.check_int("in_dim", in_dim, low=1)
-        self.dir_dim = V.check_int("dir_dim", dir_dim, low=1)
-        self.color_width = self.width // 2 if color_width is None else V.check_int("color_width", color_width, low=1)
+        self.depth = check_int("depth", depth, ge=1)
+        self.width = check_int("width", width, ge=1)
+        self.pos_freqs = check_int("pos_freqs", pos_freqs, ge=0)
+        self.dir_freqs = check_int("dir_freqs", dir_freqs, ge=0)
+        self.in_dim = check_int("in_dim", in_dim, ge=1)
+        self.dir_dim = check_int("dir_dim", dir_dim, ge=1)
+        self.color_width = self.width // 2 if color_width is None else check_int("color_width", color_width, ge=1)
         if self.color_width < 1:
             raise ValueError(f"color_width must be >= 1 (width // 2 is 0 for width={width}); pass color_width")
         if isinstance(skips, (str, bytes)) or not isinstance(skips, Sequence):
             raise TypeError(f"skips must be a sequence of ints, got {type(skips).__name__}")
-        skips = tuple(V.check_int("skips[]", s, low=0) for s in skips)
+        skips = tuple(check_int(f"skips[{k}]", s, ge=0) for k, s in enumerate(skips))
         for s in skips:
             if s > self.depth - 2:
                 raise ValueError(f"skip layer {s} has no next trunk layer to feed (depth={self.depth}): "
                                  f"skips must lie in [0, {self.depth - 2}]")
         self.skips = tuple(sorted(set(skips)))
-        if density_activation not in DENSITY_ACTIVATIONS:
-            raise ValueError(f"density_activation must be one of {DENSITY_ACTIVATIONS}, got {density_activation!r}")
-        self.density_activation = density_activation
-        if encoding_backend not in ENCODING_BACKENDS:
-            raise ValueError(f"encoding_backend must be one of {ENCODING_BACKENDS}, got {encoding_backend!r}")
-        self.encoding_backend = encoding_backend
-        self._encode = _encoder(encoding_backend)
-        if not isinstance(autocast_bf16, bool):
-            raise TypeError(f"autocast_bf16 must be a bool, got {type(autocast_bf16).__name__}")
-        self.autocast_bf16 = autocast_bf16
+        self.density_activation = check_choice("density_activation", density_activation, DENSITY_ACTIVATIONS)
+        self.set_encoding_backend(encoding_backend)
+        self.autocast_bf16 = check_bool("autocast_bf16", autocast_bf16)
 
         self.pos_dim = self.in_dim * (2 * self.pos_freqs + 1)
         self.dir_enc_dim = self.dir_dim * (2 * self.dir_freqs + 1)
@@ -134,11 +123,10 @@ class NeRFMLP(nn.Module):
         self.color_out = nn.Linear(self.color_width, 3)
 
     def set_encoding_backend(self, backend: str) -> None:
-        """Switch the positional encoding between ``"warp"`` and ``"torch"`` (same values)."""
-        if backend not in ENCODING_BACKENDS:
-            raise ValueError(f"encoding_backend must be one of {ENCODING_BACKENDS}, got {backend!r}")
+        """Switch the positional encoding between ``"warp"`` and ``"torch"`` (same values;
+        :func:`nerfkern.nerf.backend.ops`)."""
+        self._encode = B.ops(backend, name="encoding_backend").positional_encoding
         self.encoding_backend = backend
-        self._encode = _encoder(backend)
 
     def extra_repr(self) -> str:
         return (f"depth={self.depth}, width={self.width}, skips={self.skips}, pos_freqs={self.pos_freqs}, "

@@ -3,9 +3,12 @@
 One ray ``r(t) = o + t d`` with the un-normalised directions of
 :func:`nerfkern.nerf.cameras.get_rays` (camera-space z = -1, so ``t`` is the z-depth):
 
-1. **Bounds.** ``[near, far]`` per ray: the dataset's z-depth bounds, optionally
-   tightened to the segment inside an axis-aligned scene box (``aabb``, slab test in
-   ``t``). A ray that misses the box renders as pure background and evaluates no network.
+1. **Bounds** (:meth:`NeRFRenderer.ray_bounds`). ``[near, far]`` per ray: the dataset's
+   z-depth bounds, optionally tightened to the segment inside an axis-aligned scene box
+   (``aabb``, slab test in ``t``: :func:`~nerfkern.nerf.bounds.ray_aabb`). A ray that
+   misses the box gets an empty interval (``near == far``): every sample interval has
+   zero length, its weights are exactly 0 and it renders as pure background, with no
+   data-dependent branch (no host synchronisation).
 2. **Coarse samples.** ``n_coarse`` stratified points: one per equal stratum of
    ``[near, far]``, uniformly jittered in training (``perturb``), at the stratum centre
    otherwise.
@@ -13,10 +16,11 @@ One ray ``r(t) = o + t d`` with the un-normalised directions of
    ``[near, (t_0 + t_1)/2], ..., [(t_{n-2} + t_{n-1})/2, far]``: they tile ``[near, far]``
    exactly (no 1e10 last interval, so nothing beyond ``far`` turns opaque). Densities are
    multiplied by ``|d|``, so ``tau_i = sigma_i * |d| * (t_end_i - t_start_i)`` is density x
-   Euclidean length while depths stay z-depths.
+   Euclidean length while depths stay z-depths. Each pass builds its interval edges once
+   (:func:`points_to_intervals`) and keeps them in its :class:`PassResult`.
 4. **Coarse pass.** The coarse MLP at the coarse points, then
    ``volume_render`` -> coarse colour, depth, opacity and weights ``w_c``.
-5. **Fine samples.** ``sample_pdf(bins = the coarse intervals' edges, weights = w_c,
+5. **Fine samples.** ``sample_pdf(bins = the coarse pass's edges, weights = w_c,
    n_fine)`` (detached; stratified in training), then ``merge_sorted`` of the coarse and
    the fine points.
 6. **Fine pass.** The fine MLP at all ``n_coarse + n_fine`` merged points (it is a
@@ -25,74 +29,28 @@ One ray ``r(t) = o + t d`` with the un-normalised directions of
    exact for the coarse points, so only the ``n_fine`` new points are evaluated and the
    coarse outputs are placed with ``merge_sorted``'s index (gradients flow to both).
 
-``backend="warp"`` uses :mod:`nerfkern` (``volume_render``, ``sample_pdf``,
-``merge_sorted``, ``distortion_loss``, ``positional_encoding`` in the MLPs);
-``backend="torch"`` uses the same-named twins in :mod:`nerfkern.reference`, in this very
-code path. Outputs are colours composited on ``background`` (white by default).
+The ops come from :func:`nerfkern.nerf.backend.ops`: ``backend="warp"`` uses
+:mod:`nerfkern` (``volume_render``, ``sample_pdf``, ``merge_sorted``, ``distortion_loss``,
+``positional_encoding`` in the MLPs), ``backend="torch"`` the same-named twins in
+:mod:`nerfkern.reference`, in this very code path. Outputs are colours composited on
+``background`` (white by default).
 """
 
 from __future__ import annotations
 
-import math
-import numbers
 from dataclasses import dataclass
-from types import SimpleNamespace
 from typing import Dict, Optional, Sequence, Tuple
 
 import torch
 from torch import Tensor, nn
 
-from nerfkern import _validate as V
+from nerfkern._checks import check_bool, check_int, check_real
 
+from . import backend as B
+from .bounds import RayBounds, check_aabb, full_bounds, ray_aabb
 from .model import NeRFMLP
 
-__all__ = ["BACKENDS", "backend_ops", "ray_aabb", "points_to_intervals", "stratified_samples", "NeRFRenderer"]
-
-BACKENDS = ("warp", "torch")
-_OPS = ("volume_render", "sample_pdf", "merge_sorted", "distortion_loss", "positional_encoding")
-
-
-def backend_ops(backend: str) -> SimpleNamespace:
-    """The ops of a backend: ``volume_render``, ``sample_pdf``, ``merge_sorted``,
-    ``distortion_loss`` and ``positional_encoding`` from :mod:`nerfkern` (``"warp"``) or
-    :mod:`nerfkern.reference` (``"torch"``); same names, same signatures."""
-    if backend == "warp":
-        import nerfkern as mod
-    elif backend == "torch":
-        import nerfkern.reference as mod
-    else:
-        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
-    return SimpleNamespace(name=backend, **{name: getattr(mod, name) for name in _OPS})
-
-
-def ray_aabb(rays_o: Tensor, rays_d: Tensor, aabb: Sequence[float], near: float, far: float
-             ) -> Tuple[Tensor, Tensor, Tensor]:
-    """Clip ``[near, far]`` to the segment of each ray inside an axis-aligned box (slab test).
-
-    Args:
-        rays_o, rays_d: ``[R, 3]`` (``t`` is measured along ``rays_d`` as given, e.g. z-depth).
-        aabb: ``(xmin, ymin, zmin, xmax, ymax, zmax)``.
-        near, far: global bounds.
-
-    Returns:
-        ``(t_near [R], t_far [R], hit [R] bool)`` with ``near <= t_near < t_far <= far`` where
-        ``hit``; where the ray misses the box (or the box lies outside ``[near, far]``),
-        ``hit`` is False and ``t_near == t_far``.
-    """
-    box = torch.as_tensor(aabb, dtype=rays_o.dtype, device=rays_o.device)
-    if box.shape != (6,):
-        raise ValueError(f"aabb must be (xmin, ymin, zmin, xmax, ymax, zmax), got {list(box.shape)} values")
-    if not bool((box[:3] < box[3:]).all()):
-        raise ValueError(f"aabb must have min < max on every axis, got {box.tolist()}")
-    inv = 1.0 / torch.where(rays_d == 0, torch.full_like(rays_d, 1e-30), rays_d)
-    t0 = (box[:3] - rays_o) * inv
-    t1 = (box[3:] - rays_o) * inv
-    t_near = torch.minimum(t0, t1).amax(-1).clamp(min=near)
-    t_far = torch.maximum(t0, t1).amin(-1).clamp(max=far)
-    hit = t_far > t_near
-    t_near = torch.where(hit, t_near, t_far.clamp(min=near, max=far))
-    t_far = torch.where(hit, t_far, t_near)
-    return t_near, t_far, hit
+__all__ = ["RayOutputs", "PassResult", "RenderResult", "points_to_intervals", "stratified_samples", "NeRFRenderer"]
 
 
 def stratified_samples(near: Tensor, far: Tensor, n: int, perturb: bool,
@@ -115,21 +73,60 @@ def points_to_intervals(t: Tensor, near: Tensor, far: Tensor) -> Tuple[Tensor, T
     """Intervals owned by sorted points ``t [R, n]``: between midpoints, ends at ``near``/``far``.
 
     Returns ``(t_starts [R, n], t_ends [R, n], edges [R, n + 1])`` with
-    ``edges = [near, (t_0 + t_1)/2, ..., (t_{n-2} + t_{n-1})/2, far]``.
+    ``edges = [near, (t_0 + t_1)/2, ..., (t_{n-2} + t_{n-1})/2, far]`` and the starts and
+    ends views of it (``edges[:, :-1]``, ``edges[:, 1:]``).
     """
     mids = 0.5 * (t[:, 1:] + t[:, :-1])
     edges = torch.cat([near[:, None], mids, far[:, None]], dim=-1)
     return edges[:, :-1], edges[:, 1:], edges
 
 
-@dataclass
-class _Pass:
+@dataclass(frozen=True)
+class RayOutputs:
+    """Per-ray outputs of a pass: ``rgb [R, 3]`` (composited on the background), ``depth [R]``
+    (``sum_i w_i (t_start_i + t_end_i) / 2``, a z-depth not divided by the opacity) and
+    ``acc [R]`` (opacity ``sum_i w_i``)."""
+
     rgb: Tensor
     depth: Tensor
     acc: Tensor
+
+
+@dataclass(frozen=True)
+class PassResult(RayOutputs):
+    """One volume-rendering pass over ``R`` rays of ``n`` samples each: the per-ray outputs of
+    :class:`RayOutputs`, the sample weights ``weights [R, n]``, the sample points
+    ``t [R, n]`` and their intervals: ``edges [R, n + 1]`` with ``t_starts = edges[:, :-1]``
+    and ``t_ends = edges[:, 1:]`` (built once, by :func:`points_to_intervals`)."""
+
     weights: Tensor
+    t: Tensor
+    edges: Tensor
     t_starts: Tensor
     t_ends: Tensor
+
+
+@dataclass(frozen=True)
+class RenderResult:
+    """What :meth:`NeRFRenderer.forward` returns.
+
+    Attributes:
+        coarse: the coarse pass.
+        fine: the fine pass (None when ``n_fine == 0``).
+        bounds: the rays' sampling bounds (``bounds.hit``: the ray meets the box).
+        distortion: ``[R]`` distortion loss of the final pass (measured in units of
+            ``far - near`` of each ray), when asked for; else None.
+        final: the pass whose colours are the result: ``fine`` if present, else ``coarse``.
+    """
+
+    coarse: PassResult
+    fine: Optional[PassResult]
+    bounds: RayBounds
+    distortion: Optional[Tensor] = None
+
+    @property
+    def final(self) -> PassResult:
+        return self.coarse if self.fine is None else self.fine
 
 
 class NeRFRenderer(nn.Module):
@@ -143,7 +140,7 @@ class NeRFRenderer(nn.Module):
         n_fine: fine samples per ray (>= 0; 0 renders the coarse pass only).
         near, far: z-depth bounds (``0 <= near < far``).
         aabb: optional scene box ``(xmin, ymin, zmin, xmax, ymax, zmax)`` to tighten the
-            bounds per ray (:func:`ray_aabb`).
+            bounds per ray (:func:`~nerfkern.nerf.bounds.ray_aabb`); checked here, once.
         background: ``[3]`` colour composited behind every ray (``None``: black, no
             compositing). Default white.
         backend: ``"warp"`` or ``"torch"``; also sets the networks' encoding backend.
@@ -161,21 +158,15 @@ class NeRFRenderer(nn.Module):
             raise TypeError(f"fine must be a NeRFMLP or None, got {type(fine).__name__}")
         self.coarse = coarse
         self.fine = fine
-        self.n_coarse = V.check_int("n_coarse", n_coarse, low=2)
-        self.n_fine = V.check_int("n_fine", n_fine, low=0)
-        for name, v in (("near", near), ("far", far), ("pdf_padding", pdf_padding)):
-            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v):
-                raise TypeError(f"{name} must be a finite real number, got {v!r}")
-        if not 0.0 <= near < far:
+        self.n_coarse = check_int("n_coarse", n_coarse, ge=2)
+        self.n_fine = check_int("n_fine", n_fine, ge=0)
+        self.near = check_real("near", near, ge=0, finite=True)
+        self.far = check_real("far", far, finite=True)
+        if not self.near < self.far:
             raise ValueError(f"need 0 <= near < far, got near={near}, far={far}")
-        if pdf_padding < 0:
-            raise ValueError(f"pdf_padding must be >= 0, got {pdf_padding}")
-        self.near, self.far, self.pdf_padding = float(near), float(far), float(pdf_padding)
-        if aabb is not None:
-            aabb = tuple(float(v) for v in aabb)
-            if len(aabb) != 6 or not all(lo < hi for lo, hi in zip(aabb[:3], aabb[3:])):
-                raise ValueError(f"aabb must be (xmin, ymin, zmin, xmax, ymax, zmax) with min < max, got {aabb}")
-        self.aabb = aabb
+        self.pdf_padding = check_real("pdf_padding", pdf_padding, ge=0, finite=True)
+        self.aabb = None if aabb is None else check_aabb("aabb", aabb)
+        self._boxes: Dict[Tuple[torch.dtype, torch.device], Tensor] = {}
         if background is not None:
             bg = torch.as_tensor(background, dtype=torch.float32).reshape(-1)
             if bg.shape != (3,):
@@ -192,21 +183,38 @@ class NeRFRenderer(nn.Module):
 
     def set_backend(self, backend: str) -> None:
         """Switch every op (and the networks' encoding) between ``"warp"`` and ``"torch"``."""
-        self.ops = backend_ops(backend)
+        self.ops = B.ops(backend)
         self.backend = backend
         self.coarse.set_encoding_backend(backend)
         if self.fine is not None:
             self.fine.set_encoding_backend(backend)
 
-    # ------------------------------------------------------------------ one pass
-    def _composite(self, rgb: Tensor, sigma: Tensor, t: Tensor, near: Tensor, far: Tensor, dnorm: Tensor) -> _Pass:
-        ts, te, _ = points_to_intervals(t, near, far)
+    # ------------------------------------------------------------------ bounds
+    def _box(self, like: Tensor) -> Tensor:
+        """The checked ``aabb`` as a ``[6]`` tensor of ``like``'s dtype and device (made once)."""
+        key = (like.dtype, like.device)
+        box = self._boxes.get(key)
+        if box is None:
+            box = self._boxes[key] = torch.tensor(self.aabb, dtype=like.dtype, device=like.device)
+        return box
+
+    def ray_bounds(self, rays_o: Tensor, rays_d: Tensor) -> RayBounds:
+        """Per-ray :class:`~nerfkern.nerf.bounds.RayBounds` ``(near [R], far [R], hit [R])``:
+        the global bounds, clipped to ``aabb`` if set (misses: ``near == far``)."""
+        if self.aabb is None:
+            return full_bounds(rays_o, self.near, self.far)
+        return ray_aabb(rays_o, rays_d, self._box(rays_o), self.near, self.far)
+
+    # ------------------------------------------------------------------ passes
+    def _composite(self, rgb: Tensor, sigma: Tensor, t: Tensor, near: Tensor, far: Tensor, dnorm: Tensor) -> PassResult:
+        ts, te, edges = points_to_intervals(t, near, far)
         bg = None if self.background is None else self.background.to(rgb.dtype)
         out = self.ops.volume_render(ts, te, (sigma * dnorm).contiguous(), rgb.contiguous(), background=bg)
-        return _Pass(out.colors, out.depths[:, 0], out.opacities[:, 0], out.weights, ts, te)
+        return PassResult(rgb=out.colors, depth=out.depths[:, 0], acc=out.opacities[:, 0], weights=out.weights, t=t,
+                          edges=edges, t_starts=ts, t_ends=te)
 
-    def _render_hits(self, rays_o: Tensor, rays_d: Tensor, near: Tensor, far: Tensor, perturb: bool,
-                     generator: Optional[torch.Generator]) -> Tuple[_Pass, Optional[_Pass]]:
+    def _render(self, rays_o: Tensor, rays_d: Tensor, near: Tensor, far: Tensor, perturb: bool,
+                generator: Optional[torch.Generator]) -> Tuple[PassResult, Optional[PassResult]]:
         dnorm = torch.linalg.vector_norm(rays_d, dim=-1, keepdim=True)
         dirs = rays_d[:, None, :]
         t_c = stratified_samples(near, far, self.n_coarse, perturb, generator)
@@ -215,8 +223,7 @@ class NeRFRenderer(nn.Module):
         coarse = self._composite(rgb_c, sigma_c, t_c, near, far, dnorm)
         if self.n_fine == 0:
             return coarse, None
-        edges = torch.cat([coarse.t_starts, coarse.t_ends[:, -1:]], dim=-1)
-        t_f = self.ops.sample_pdf(edges.detach(), coarse.weights.detach(), self.n_fine, stratified=perturb,
+        t_f = self.ops.sample_pdf(coarse.edges.detach(), coarse.weights.detach(), self.n_fine, stratified=perturb,
                                   generator=generator, padding=self.pdf_padding)
         t_all, index_c, index_f = self.ops.merge_sorted(t_c, t_f)
         if self.fine is not None:
@@ -235,80 +242,75 @@ class NeRFRenderer(nn.Module):
         fine = self._composite(rgb_all, sigma_all, t_all, near, far, dnorm)
         return coarse, fine
 
-    def ray_bounds(self, rays_o: Tensor, rays_d: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
-        """Per-ray ``(near [R], far [R], hit [R])``: the global bounds, clipped to ``aabb`` if set."""
-        r = rays_o.shape[0]
-        if self.aabb is None:
-            near = rays_o.new_full((r,), self.near)
-            far = rays_o.new_full((r,), self.far)
-            return near, far, torch.ones(r, dtype=torch.bool, device=rays_o.device)
-        return ray_aabb(rays_o, rays_d, self.aabb, self.near, self.far)
-
     def forward(self, rays_o: Tensor, rays_d: Tensor, *, perturb: bool = False,
-                generator: Optional[torch.Generator] = None, distortion: bool = False) -> Dict[str, Tensor]:
+                generator: Optional[torch.Generator] = None, distortion: bool = False,
+                bounds: Optional[RayBounds] = None) -> RenderResult:
         """Render rays ``rays_o, rays_d [R, 3]`` (``rays_d`` un-normalised, ``t`` = z-depth).
+
+        Every ray is rendered; a ray that misses the box has an empty interval and gets the
+        background colour, zero depth and zero opacity (and no gradient). Nothing here
+        reads a tensor on the host.
 
         Args:
             perturb: stratified jitter of the coarse points and of ``sample_pdf``'s strata
                 (training); deterministic otherwise.
             generator: ``torch.Generator`` for the jitter.
-            distortion: also return the per-ray distortion loss of the last pass.
+            distortion: also compute the per-ray distortion loss of the final pass.
+            bounds: the rays' :meth:`ray_bounds`, if the caller has them already.
 
         Returns:
-            dict of ``rgb_coarse [R, 3]``, ``depth_coarse [R]``, ``acc_coarse [R]`` and, with
-            ``n_fine > 0``, ``rgb_fine``, ``depth_fine``, ``acc_fine``; ``hit [R]`` (ray meets
-            the box); ``distortion [R]`` if asked (measured in units of ``far - near`` of
-            each ray). Depths are ``sum_i w_i (t_start_i + t_end_i) / 2`` (z-depth, not
-            divided by the opacity); colours include the background.
+            :class:`RenderResult` (``.coarse``, ``.fine``, ``.final``, ``.bounds``,
+            ``.distortion``).
         """
         if rays_o.dim() != 2 or rays_o.shape[-1] != 3 or rays_d.shape != rays_o.shape:
             raise ValueError(f"rays_o and rays_d must both be [R, 3], got {list(rays_o.shape)} and {list(rays_d.shape)}")
-        near, far, hit = self.ray_bounds(rays_o, rays_d)
-        all_hit = bool(hit.all())
-        idx = None
-        if not all_hit:
-            idx = hit.nonzero()[:, 0]
-            rays_o, rays_d, near, far = rays_o[idx], rays_d[idx], near[idx], far[idx]
-        coarse, fine = self._render_hits(rays_o, rays_d, near, far, perturb, generator)
-        out: Dict[str, Tensor] = {"hit": hit}
-        passes = [("coarse", coarse)] + ([("fine", fine)] if fine is not None else [])
-        r = hit.shape[0]
-        for name, p in passes:
-            for key, value, empty in (("rgb", p.rgb, self._bg(r, p.rgb)), ("depth", p.depth, None),
-                                      ("acc", p.acc, None)):
-                out[f"{key}_{name}"] = value if all_hit else self._scatter(value, idx, r, empty)
+        check_bool("perturb", perturb)
+        check_bool("distortion", distortion)
+        if bounds is None:
+            bounds = self.ray_bounds(rays_o, rays_d)
+        near, far = bounds.near, bounds.far
+        coarse, fine = self._render(rays_o, rays_d, near, far, perturb, generator)
+        dist = None
         if distortion:
-            last = passes[-1][1]
-            span = (far - near).clamp_min(1e-12)[:, None]
-            s0 = (last.t_starts - near[:, None]) / span
-            s1 = (last.t_ends - near[:, None]) / span
-            d = self.ops.distortion_loss(last.weights, s0.contiguous(), s1.contiguous())
-            out["distortion"] = d if all_hit else self._scatter(d, idx, r, None)
-        return out
+            last = coarse if fine is None else fine
+            s = (last.edges - near[:, None]) / (far - near).clamp_min(1e-12)[:, None]
+            dist = self.ops.distortion_loss(last.weights, s[:, :-1].contiguous(), s[:, 1:].contiguous())
+        return RenderResult(coarse=coarse, fine=fine, bounds=bounds, distortion=dist)
 
-    def _bg(self, r: int, like: Tensor) -> Tensor:
+    def _background(self, r: int, like: Tensor) -> Tensor:
         if self.background is None:
             return like.new_zeros((r, 3))
         return self.background.to(like.dtype).expand(r, 3)
 
-    @staticmethod
-    def _scatter(value: Tensor, idx: Tensor, r: int, fill: Optional[Tensor]) -> Tensor:
-        base = value.new_zeros((r, *value.shape[1:])) if fill is None else fill.clone()
-        return base.index_copy(0, idx, value)
-
     @torch.no_grad()
-    def render_rays_chunked(self, rays_o: Tensor, rays_d: Tensor, chunk: int = 8192,
-                            keys: Sequence[str] = ("rgb_fine", "depth_fine", "acc_fine")) -> Dict[str, Tensor]:
+    def render_rays_chunked(self, rays_o: Tensor, rays_d: Tensor, chunk: int = 8192) -> RayOutputs:
         """Render many rays in chunks of ``chunk`` rays, without autograd (bounded memory).
 
-        ``keys`` selects the outputs to keep (``*_fine`` falls back to ``*_coarse`` when
-        ``n_fine == 0``). Returns the same shapes as :meth:`forward`, over all rays.
+        Evaluation, not training: each chunk's rays that miss the box are left out of the
+        networks (their outputs are the background, 0 and 0, as :meth:`forward` gives
+        them). Returns the final pass's :class:`RayOutputs` over all rays.
         """
-        chunk = V.check_int("chunk", chunk, low=1)
-        lookup = {k: k[: -len("_fine")] + "_coarse" if self.n_fine == 0 and k.endswith("_fine") else k for k in keys}
-        parts: Dict[str, list] = {k: [] for k in keys}
-        for start in range(0, max(rays_o.shape[0], 1), chunk):
-            out = self.forward(rays_o[start:start + chunk], rays_d[start:start + chunk], perturb=False)
-            for k in keys:
-                parts[k].append(out[lookup[k]])
-        return {k: torch.cat(v) for k, v in parts.items()}
+        chunk = check_int("chunk", chunk, ge=1)
+        if rays_o.dim() != 2 or rays_o.shape[-1] != 3 or rays_d.shape != rays_o.shape:
+            raise ValueError(f"rays_o and rays_d must both be [R, 3], got {list(rays_o.shape)} and {list(rays_d.shape)}")
+        rgb, depth, acc = [], [], []
+        for start in range(0, rays_o.shape[0], chunk):
+            o, d = rays_o[start:start + chunk], rays_d[start:start + chunk]
+            bounds = self.ray_bounds(o, d)
+            idx = bounds.hit.nonzero()[:, 0]
+            if idx.numel() == o.shape[0]:
+                out = self.forward(o, d, bounds=bounds).final
+                rgb.append(out.rgb), depth.append(out.depth), acc.append(out.acc)
+                continue
+            r = o.shape[0]
+            c_rgb, c_depth, c_acc = self._background(r, o).clone(), o.new_zeros(r), o.new_zeros(r)
+            if idx.numel() > 0:
+                sub = RayBounds(bounds.near[idx], bounds.far[idx], bounds.hit[idx])
+                out = self.forward(o[idx], d[idx], bounds=sub).final
+                c_rgb = c_rgb.index_copy(0, idx, out.rgb)
+                c_depth = c_depth.index_copy(0, idx, out.depth)
+                c_acc = c_acc.index_copy(0, idx, out.acc)
+            rgb.append(c_rgb), depth.append(c_depth), acc.append(c_acc)
+        if not rgb:
+            return RayOutputs(rays_o.new_zeros((0, 3)), rays_o.new_zeros(0), rays_o.new_zeros(0))
+        return RayOutputs(torch.cat(rgb), torch.cat(depth), torch.cat(acc))

@@ -7,13 +7,13 @@ so it needs no display and leaves matplotlib's global state alone.
 
 from __future__ import annotations
 
-import math
-import numbers
 from pathlib import Path
 from typing import Optional, Sequence
 
 import numpy as np
 import torch
+
+from nerfkern._checks import check_int, check_real
 
 __all__ = ["to_numpy_image", "save_png", "colorize_depth", "side_by_side", "plot_training_curve"]
 
@@ -96,11 +96,9 @@ def colorize_depth(
     """
     import matplotlib
 
-    for name, v in (("near", near), ("far", far), ("background", background)):
-        if isinstance(v, bool) or not isinstance(v, numbers.Real):
-            raise TypeError(f"{name} must be a real number, got {type(v).__name__}")
-        if not math.isfinite(v):
-            raise ValueError(f"{name} must be finite, got {v}")
+    near = check_real("near", near, finite=True)
+    far = check_real("far", far, finite=True)
+    background = check_real("background", background, finite=True)
     if not near < far:
         raise ValueError(f"near must be smaller than far, got near={near}, far={far}")
     d = to_numpy_image(depth, "depth")
@@ -140,10 +138,8 @@ def side_by_side(*images, gap: int = 4, gap_value: float = 1.0) -> np.ndarray:
     """
     if not images:
         raise ValueError("side_by_side needs at least one image")
-    if isinstance(gap, bool) or not isinstance(gap, numbers.Integral) or gap < 0:
-        raise ValueError(f"gap must be a non-negative int, got {gap!r}")
-    if isinstance(gap_value, bool) or not isinstance(gap_value, numbers.Real):
-        raise TypeError(f"gap_value must be a real number, got {type(gap_value).__name__}")
+    gap = check_int("gap", gap, ge=0)
+    gap_value = check_real("gap_value", gap_value)
     arrs = []
     for k, img in enumerate(images):
         a = to_numpy_image(img, f"images[{k}]")
@@ -220,6 +216,7 @@ def plot_training_curve(
         vs, vp = _as_1d(val_steps, "val_steps"), _as_1d(val_psnr, "val_psnr")
         if len(vs) != len(vp):
             raise ValueError(f"val_steps and val_psnr must have the same length, got {len(vs)} and {len(vp)}")
+    dpi = check_int("dpi", dpi, ge=1)
     if title is not None and not isinstance(title, str):
         raise TypeError(f"title must be a str or None, got {type(title).__name__}")
 

@@ -1,0 +1,171 @@
+"""The configuration of a NeRF training run: :class:`TrainConfig`, the :data:`PRESETS` and
+:func:`make_config`, which checks every field (:func:`validate_config`).
+
+Importing this module imports neither torch nor Warp (the command line builds its parser
+from :data:`PRESETS`); the checks load :mod:`nerfkern._checks` when they run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Dict, Optional, Tuple
+
+__all__ = ["TrainConfig", "PRESETS", "RUN_FIELDS", "make_config", "validate_config"]
+
+
+@dataclass
+class TrainConfig:
+    """Every knob of a training run (a preset fills them; keywords override).
+
+    Model: ``depth``/``width``/``skips``/``pos_freqs``/``dir_freqs``/``color_width``/
+    ``density_activation`` of both networks (see :class:`~nerfkern.nerf.model.NeRFMLP`);
+    ``fine_network=False`` shares one network between the passes; ``autocast_bf16`` runs
+    the MLPs' linear layers in bfloat16.
+    Rendering: ``n_coarse``, ``n_fine`` samples per ray; ``aabb`` scene box: ``"auto"``
+    (the dataset's box, :attr:`BlenderDataset.aabb <nerfkern.nerf.data.BlenderDataset>`,
+    when its transforms JSON records one), 6 numbers, or None (the dataset's near/far
+    only); ``pdf_padding``.
+    Optimisation: ``steps``, ``batch_rays``, ``lr`` -> ``lr_final`` (exponential), Adam
+    ``adam_eps``, ``coarse_weight``, ``distortion_weight``, ``opacity_weight``.
+    Run: ``seed``, ``threads`` (``torch.set_num_threads``), ``adaptive_threads`` (let a
+    :class:`~nerfkern.nerf.runtime.ThreadGovernor` drop to one thread while that is
+    faster), ``max_train_seconds`` (stop training when exceeded; None: no limit),
+    ``log_every``, ``checkpoint_every`` (0: only at the end), ``eval_chunk`` rays per chunk
+    at evaluation, ``eval_views`` (None: the whole test split), ``downscale`` of the images.
+    """
+
+    preset: str = "demo"
+    backend: str = "warp"
+    # model (the defaults are the demo preset)
+    depth: int = 4
+    width: int = 64
+    skips: Tuple[int, ...] = (2,)
+    pos_freqs: int = 10
+    dir_freqs: int = 4
+    color_width: Optional[int] = None
+    density_activation: str = "softplus"
+    fine_network: bool = False
+    autocast_bf16: bool = True
+    # rendering
+    n_coarse: int = 24
+    n_fine: int = 24
+    aabb: Optional[object] = "auto"
+    pdf_padding: float = 1e-5
+    # optimisation
+    steps: int = 2500
+    batch_rays: int = 1024
+    lr: float = 5e-3
+    lr_final: float = 5e-4
+    adam_eps: float = 1e-8
+    coarse_weight: float = 0.1
+    distortion_weight: float = 0.0
+    opacity_weight: float = 0.0
+    # run
+    seed: int = 0
+    threads: Optional[int] = 2
+    adaptive_threads: bool = True
+    max_train_seconds: Optional[float] = 240.0
+    log_every: int = 10
+    checkpoint_every: int = 0
+    eval_chunk: int = 8192
+    eval_views: Optional[int] = None
+    downscale: int = 1
+
+    def to_dict(self) -> dict:
+        """The fields as JSON-ready values (tuples as lists)."""
+        d = dataclasses.asdict(self)
+        d["skips"] = list(self.skips)
+        d["aabb"] = self.aabb if self.aabb is None or isinstance(self.aabb, str) else list(self.aabb)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError``."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown config keys: {unknown}")
+        d = dict(d)
+        if "skips" in d:
+            d["skips"] = tuple(d["skips"])
+        if d.get("aabb") is not None and not isinstance(d["aabb"], str):
+            d["aabb"] = tuple(d["aabb"])
+        return cls(**d)
+
+
+#: Named presets: overrides of :class:`TrainConfig`'s defaults.
+PRESETS: Dict[str, dict] = {
+    # For 2 CPU cores and the built-in 100x100 scene: the defaults of TrainConfig. One 4x64
+    # network serves both passes (Mip-NeRF style, its coarse outputs reused among the merged
+    # samples), bf16 autocast for the MLP, 24 + 24 samples inside the scene box, 2500 steps
+    # of 1024 rays, training capped at 240 s.
+    "demo": dict(),
+    # The paper's configuration, for a GPU: two 8x256 networks, 64 + 128 samples in [near, far].
+    "vanilla": dict(depth=8, width=256, skips=(4,), density_activation="relu", fine_network=True, autocast_bf16=False,
+                    n_coarse=64, n_fine=128, aabb=None, steps=200_000, batch_rays=4096, lr=5e-4, lr_final=5e-5,
+                    coarse_weight=1.0, threads=None, adaptive_threads=False, max_train_seconds=None, log_every=100,
+                    checkpoint_every=10_000, eval_chunk=16384),
+    # Unit tests and smoke runs: 2x32 networks, 8 + 8 samples, 100 steps of 256 rays (fp32,
+    # fixed threads: reproducible).
+    "tiny": dict(depth=2, width=32, skips=(), pos_freqs=4, dir_freqs=2, fine_network=True, autocast_bf16=False,
+                 n_coarse=8, n_fine=8, steps=100, batch_rays=256, lr=1e-2, lr_final=1e-3, coarse_weight=1.0,
+                 adaptive_threads=False, max_train_seconds=None, log_every=5, eval_chunk=4096),
+}
+
+#: Fields that a resumed run takes from the caller's configuration (the rest: from the checkpoint).
+RUN_FIELDS = ("steps", "backend", "threads", "adaptive_threads", "max_train_seconds", "log_every", "checkpoint_every",
+              "eval_chunk", "eval_views")
+
+
+def make_config(preset: str = "demo", **overrides) -> TrainConfig:
+    """A :class:`TrainConfig` from a preset name and keyword overrides (``None`` values are
+    ignored), checked with :func:`validate_config`."""
+    from nerfkern._checks import check_choice
+
+    check_choice("preset", preset, tuple(PRESETS))
+    values = {**PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None}}
+    cfg = TrainConfig(preset=preset, **values)
+    validate_config(cfg)
+    return cfg
+
+
+def validate_config(cfg: TrainConfig) -> None:
+    """Check every field of ``cfg``: ``TypeError``/``ValueError`` naming the field."""
+    from nerfkern._checks import check_bool, check_choice, check_int, check_real
+
+    from .backend import check_backend
+    from .bounds import check_aabb
+    from .model import DENSITY_ACTIVATIONS
+
+    if not isinstance(cfg, TrainConfig):
+        raise TypeError(f"cfg must be a TrainConfig, got {type(cfg).__name__}")
+    if not isinstance(cfg.preset, str):
+        raise TypeError(f"preset must be a str, got {type(cfg.preset).__name__}")
+    for name in ("depth", "width", "steps", "batch_rays", "log_every", "eval_chunk", "downscale"):
+        check_int(name, getattr(cfg, name), ge=1)
+    check_int("n_coarse", cfg.n_coarse, ge=2)
+    for name in ("n_fine", "pos_freqs", "dir_freqs", "checkpoint_every", "seed"):
+        check_int(name, getattr(cfg, name), ge=0)
+    for name in ("threads", "eval_views", "color_width"):
+        if getattr(cfg, name) is not None:
+            check_int(name, getattr(cfg, name), ge=1)
+    if isinstance(cfg.skips, (str, bytes)) or not isinstance(cfg.skips, (tuple, list)):
+        raise TypeError(f"skips must be a sequence of ints, got {type(cfg.skips).__name__}")
+    for k, s in enumerate(cfg.skips):
+        check_int(f"skips[{k}]", s, ge=0)
+    check_backend(cfg.backend)
+    check_choice("density_activation", cfg.density_activation, DENSITY_ACTIVATIONS)
+    for name in ("fine_network", "autocast_bf16", "adaptive_threads"):
+        check_bool(name, getattr(cfg, name))
+    for name in ("lr", "lr_final", "adam_eps"):
+        check_real(name, getattr(cfg, name), gt=0, finite=True)
+    for name in ("coarse_weight", "distortion_weight", "opacity_weight", "pdf_padding"):
+        check_real(name, getattr(cfg, name), ge=0, finite=True)
+    if cfg.max_train_seconds is not None:
+        check_real("max_train_seconds", cfg.max_train_seconds, gt=0)
+    if isinstance(cfg.aabb, str):
+        if cfg.aabb != "auto":
+            raise ValueError(f"aabb must be 'auto', None or 6 numbers, got {cfg.aabb!r}")
+    elif cfg.aabb is not None:
+        check_aabb("aabb", cfg.aabb)
