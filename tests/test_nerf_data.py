@@ -212,3 +212,57 @@ def test_bad_arguments(tmp_path, kwargs, exc, match):
         load_blender(root, **kwargs)
     with pytest.raises(TypeError, match="root"):
         load_blender(123)
+
+
+# ------------------------------------------------------------------------- scene box
+
+
+def test_aabb_travels_with_the_dataset(tmp_path):
+    """The scene writer records the box in every transforms JSON; the loader returns it."""
+    from nerfkern.nerf.shapes import scene_aabb
+
+    root = make_scene(tmp_path / "scene", n_train=2, n_val=1, n_test=1, size=8, supersample=1)
+    for split in ("train", "val", "test"):
+        meta = json.loads((root / f"transforms_{split}.json").read_text())
+        assert meta["aabb"] == list(scene_aabb())
+        ds = load_blender(root, split)
+        assert ds.aabb == scene_aabb() and isinstance(ds.aabb, tuple)
+    box = [-1, -2.5, -0.5, 1, 2.5, 0.5]
+    assert load_blender(_write_dataset(tmp_path / "box", [_rgba()], meta_extra={"aabb": box})).aabb == tuple(
+        float(v) for v in box)
+    assert load_blender(_write_dataset(tmp_path / "none", [_rgba()])).aabb is None  # a real Blender scene has none
+    assert load_blender(_write_dataset(tmp_path / "null", [_rgba()], meta_extra={"aabb": None})).aabb is None
+
+
+@pytest.mark.parametrize(
+    "aabb, match",
+    [
+        ([0, 0, 0, 1, 1], "6 numbers"),
+        ([0, 0, 0, 1, 1, 1, 1], "6 numbers"),
+        ([0, 0, 1, 1, 1, 0], "min < max"),
+        ([0, 0, 0, 0, 1, 1], "min < max"),
+        ([0, 0, "a", 1, 1, 1], r"'aabb'\[2\] must be a real number"),
+        ([0, 0, 0, 1, 1, float("inf")], "finite"),
+        ([0, 0, 0, 1, 1, True], "real number"),
+        ("box", "6 numbers"),
+        ({"min": [0, 0, 0]}, "6 numbers"),
+    ],
+)
+def test_bad_aabb_in_json(tmp_path, aabb, match):
+    root = _write_dataset(tmp_path / "ds", [_rgba()], meta_extra={"aabb": aabb})
+    with pytest.raises(ValueError, match=match) as info:
+        load_blender(root)
+    assert "transforms_train.json" in str(info.value) and "aabb" in str(info.value)
+
+
+def test_has_depth_maps(tmp_path):
+    from nerfkern.nerf.data import has_depth_maps
+
+    root = make_scene(tmp_path / "scene", n_train=1, n_val=1, n_test=1, size=4, supersample=1)
+    assert has_depth_maps(root) and has_depth_maps(root, "train")
+    no_depth = make_scene(tmp_path / "nodepth", n_train=1, n_val=1, n_test=1, size=4, supersample=1, write_depth=False)
+    assert not has_depth_maps(no_depth)
+    assert not has_depth_maps(tmp_path / "missing")
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "transforms_test.json").write_text("[]")
+    assert not has_depth_maps(tmp_path / "bad")

@@ -259,3 +259,145 @@ def test_renderer_validation():
     with pytest.raises(ValueError, match=r"rays_o and rays_d must both be \[R, 3\]"):
         NeRFRenderer(m)(torch.zeros(4, 3), torch.zeros(4, 2))
     assert backend_ops("torch").volume_render.__module__.startswith("nerfkern.reference")
+
+
+# ------------------------------------------------------------- typed results, bounds
+
+
+def test_render_result_is_typed_and_keeps_each_pass_intervals():
+    from nerfkern.nerf.renderer import PassResult, RenderResult
+
+    r = _renderer("warp", shared=True)
+    o, d = _rays(16, dtype=torch.float64)
+    out = r(o, d, perturb=True, generator=torch.Generator().manual_seed(0))
+    assert isinstance(out, RenderResult) and out.distortion is None
+    assert isinstance(out.coarse, PassResult) and isinstance(out.fine, PassResult) and out.final is out.fine
+    for p, n in ((out.coarse, r.n_coarse), (out.fine, r.n_coarse + r.n_fine)):
+        assert p.rgb.shape == (16, 3) and p.depth.shape == (16,) and p.acc.shape == (16,)
+        assert p.weights.shape == p.t.shape == p.t_starts.shape == p.t_ends.shape == (16, n)
+        assert p.edges.shape == (16, n + 1)
+        # the starts and ends are views of the edges built once for the pass
+        assert p.t_starts.data_ptr() == p.edges.data_ptr() and torch.equal(p.t_ends, p.edges[:, 1:])
+        assert torch.equal(p.edges[:, 0], out.bounds.near) and torch.equal(p.edges[:, -1], out.bounds.far)
+        assert torch.allclose(p.acc, p.weights.sum(-1), rtol=1e-12, atol=1e-14)
+        assert torch.allclose(p.depth, (p.weights * 0.5 * (p.t_starts + p.t_ends)).sum(-1), rtol=1e-12, atol=1e-14)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        out.coarse.rgb = None
+    coarse_only = _renderer("warp", n_fine=0)(o, d)
+    assert coarse_only.fine is None and coarse_only.final is coarse_only.coarse
+
+
+@pytest.mark.parametrize("backend", ["warp", "torch"])
+def test_rays_that_miss_the_box_render_as_background_with_no_gradient(backend):
+    """A miss gets an empty interval: weights exactly 0, the background colour, no gradient."""
+    r = _renderer(backend, shared=True, background=(0.1, 0.5, 0.9))
+    o, d = _rays(24, seed=2, dtype=torch.float64)
+    d[::3, 0] = 2.5  # every third ray misses the box
+    out = r(o, d, distortion=True)
+    miss = ~out.bounds.hit
+    n = int(miss.sum())
+    assert bool(miss[::3].all()) and 8 <= n < 24
+    assert torch.equal(out.bounds.near[miss], out.bounds.far[miss])
+    for p in (out.coarse, out.fine):
+        assert torch.equal(p.weights[miss], torch.zeros_like(p.weights[miss]))
+        assert torch.equal(p.rgb[miss], r.background.expand(n, 3))  # exactly the background colour
+        assert torch.equal(p.depth[miss], torch.zeros(n, dtype=torch.float64))
+        assert torch.equal(p.acc[miss], torch.zeros(n, dtype=torch.float64))
+        assert bool((p.acc[~miss] > 0).all())
+    assert torch.equal(out.distortion[miss], torch.zeros(n, dtype=torch.float64))
+    assert torch.allclose(r.background, torch.tensor([0.1, 0.5, 0.9], dtype=torch.float64))
+    # the misses change neither the hits' outputs nor the gradients
+    target = torch.rand(24, 3, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    grads_all = torch.autograd.grad(((out.final.rgb - target) ** 2).sum(), list(r.parameters()))
+    hit = out.bounds.hit.nonzero()[:, 0]
+    sub = r(o[hit], d[hit])
+    assert torch.allclose(sub.final.rgb, out.final.rgb[hit], rtol=1e-12, atol=1e-14)
+    grads_hit = torch.autograd.grad(((sub.final.rgb - target[hit]) ** 2).sum(), list(r.parameters()))
+    for a, b in zip(grads_all, grads_hit):
+        assert torch.allclose(a, b, rtol=1e-10, atol=1e-13)
+    # evaluation leaves the misses out of the networks and gives the same values
+    chunked = r.render_rays_chunked(o, d, chunk=10)
+    for k in ("rgb", "depth", "acc"):
+        assert torch.allclose(getattr(chunked, k), getattr(out.final, k), rtol=1e-12, atol=1e-14), k
+
+
+_SYNCS = ("__bool__", "__int__", "__float__", "__index__", "item", "tolist", "nonzero", "numpy")
+
+
+@pytest.mark.parametrize("backend", ["warp", "torch"])
+@pytest.mark.parametrize("shared", [False, True])
+def test_forward_and_backward_read_nothing_on_the_host(backend, shared, monkeypatch):
+    """No host synchronisation in a training step's rendering: with the ops' value checks
+    off (they legitimately read their reductions), a forward and backward pass with rays
+    that miss the box completes while every Python-level tensor-to-host read raises."""
+    import nerfkern
+
+    r = _renderer(backend, shared, dtype=torch.float32)
+    o, d = _rays(32, dtype=torch.float32)
+    d[:5, 1] = 3.0  # misses
+    r(o, d, perturb=True, distortion=True)  # first call: kernels load
+
+    def refuse(name):
+        def read(*args, **kwargs):
+            raise AssertionError(f"host read in the training step: {name}")
+        return read
+
+    previous = nerfkern.set_value_checks(False)
+    try:
+        with monkeypatch.context() as m:
+            for name in _SYNCS:
+                m.setattr(torch.Tensor, name, refuse(f"Tensor.{name}"))
+            m.setattr(torch, "nonzero", refuse("torch.nonzero"))
+            out = r(o, d, perturb=True, generator=torch.Generator().manual_seed(1), distortion=True)
+            loss = (out.final.rgb.square().mean() + out.coarse.rgb.square().mean() + out.distortion.mean()
+                    + out.final.acc.mean())
+            loss.backward()
+    finally:
+        nerfkern.set_value_checks(previous)
+    assert all(p.grad is not None for p in r.coarse.parameters())
+    with monkeypatch.context() as m:  # the probe itself works: the old filter's bool() would fail
+        m.setattr(torch.Tensor, "__bool__", refuse("Tensor.__bool__"))
+        with pytest.raises(AssertionError, match="host read"):
+            bool(out.bounds.hit.all())
+
+
+def test_the_box_is_checked_once_at_construction(monkeypatch):
+    from nerfkern.nerf import bounds
+
+    with pytest.raises(ValueError, match="min < max"):
+        _renderer(aabb=(0.0, 0.0, 0.0, 1.0, -1.0, 1.0))
+    with pytest.raises(ValueError, match=r"aabb\[4\] must be finite"):
+        _renderer(aabb=(0.0, 0.0, 0.0, 1.0, math.inf, 1.0))
+    r = _renderer("torch")
+    assert r.aabb == (-1.0, -1.0, -1.0, 1.0, 1.0, 1.0)
+    calls = []
+    o, d = _rays(8, dtype=torch.float64)
+    with monkeypatch.context() as m:
+        m.setattr(bounds, "check_aabb", lambda *a: calls.append(a))
+        r(o, d)
+        r.render_rays_chunked(o, d)
+    assert calls == []  # forward and evaluation use the box checked at construction
+    want = ray_aabb(o, d, (-1.0, -1.0, -1.0, 1.0, 1.0, 1.0), r.near, r.far)
+    got = r.ray_bounds(o, d)
+    assert all(torch.equal(a, b) for a, b in zip(got, want))
+
+
+def test_one_backend_switch_serves_renderer_and_model():
+    import nerfkern
+    import nerfkern.reference as reference
+    from nerfkern.nerf.backend import BACKENDS, OPS, ops
+
+    assert BACKENDS == ("warp", "torch")
+    for name in OPS:
+        assert getattr(ops("warp"), name) is getattr(nerfkern, name)
+        assert getattr(ops("torch"), name) is getattr(reference, name)
+    r = _renderer("warp", shared=False)
+    assert r.ops is ops("warp") and r.coarse._encode is r.ops.positional_encoding
+    r.set_backend("torch")
+    assert r.ops is ops("torch") and r.backend == "torch"
+    assert r.coarse._encode is r.fine._encode is reference.positional_encoding
+    assert r.coarse.encoding_backend == "torch"
+    with pytest.raises(ValueError, match="backend must be one of 'warp', 'torch', got 'jax'"):
+        ops("jax")
+    with pytest.raises(ValueError, match="encoding_backend"):
+        NeRFMLP(encoding_backend="cuda")

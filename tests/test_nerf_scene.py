@@ -336,3 +336,48 @@ def test_render_view_supersample_consistency():
     assert set(np.unique(np.round(a3 * 9)).tolist()) <= set(range(10))
     with pytest.raises(ValueError, match="supersample"):
         render_view(c2w, 4, 4, f, supersample=0)
+
+
+def test_ensure_scene_regenerates_an_older_scene_with_identical_images(tmp_path, monkeypatch):
+    """A scene written before the transforms recorded the box (marker version 1, no "aabb")
+    is regenerated; the images and depth maps come out byte-identical, the box is added."""
+    from nerfkern.nerf.scene import SCENE_VERSION, scene_is_current
+    from nerfkern.nerf.shapes import scene_aabb
+
+    kw = dict(n_train=2, n_val=1, n_test=1, size=12, supersample=2)
+    root = ensure_scene(tmp_path / "s", **kw)
+    assert scene_is_current(root, **kw) and SCENE_VERSION >= 2
+    images = {p.relative_to(root): p.read_bytes() for p in root.rglob("*") if p.suffix in (".png", ".npy")}
+    marker = root / "nerfkern_scene.json"
+    info = json.loads(marker.read_text())
+    marker.write_text(json.dumps(dict(info, version=1)))
+    for split in ("train", "val", "test"):
+        path = root / f"transforms_{split}.json"
+        meta = json.loads(path.read_text())
+        del meta["aabb"]
+        path.write_text(json.dumps(meta))
+    assert load_blender(root).aabb is None and not scene_is_current(root, **kw)
+    calls = []
+    real = scene.make_scene
+    monkeypatch.setattr(scene, "make_scene", lambda *a, **k: calls.append(a) or real(*a, **k))
+    ensure_scene(root, **kw)
+    assert len(calls) == 1 and scene_is_current(root, **kw)
+    assert load_blender(root).aabb == scene_aabb()
+    assert {p.relative_to(root): p.read_bytes() for p in root.rglob("*") if p.suffix in (".png", ".npy")} == images
+
+
+def test_scene_aabb_contains_every_object():
+    """The recorded box holds every surface point the tracer can hit (sampled from many rays)."""
+    from nerfkern.nerf.shapes import scene_aabb
+
+    box = np.array(scene_aabb())
+    rng = np.random.default_rng(0)
+    eye = rng.normal(size=(20000, 3))
+    eye = 4.0 * eye / np.linalg.norm(eye, axis=1, keepdims=True)
+    target = rng.uniform(-1.2, 1.2, size=(20000, 3))
+    _, alpha, t = render_analytic(eye, target - eye)
+    p = (eye + t[:, None] * (target - eye))[alpha > 0]
+    assert len(p) > 2000
+    assert np.all(p >= box[:3] + 0.05 - 1e-9) and np.all(p <= box[3:] - 0.05 + 1e-9)  # inside the ungrown box
+    for k in range(3):  # and the box is tight: some hit reaches within 0.05 of each face
+        assert p[:, k].min() < box[k] + 0.1 and p[:, k].max() > box[3 + k] - 0.1

@@ -157,3 +157,145 @@ def test_thread_governor_moves_to_the_faster_choice_and_back():
         assert ThreadGovernor(1).options == [1]  # nothing to choose from
     finally:
         torch.set_num_threads(old)
+
+
+# ---------------------------------------------------------------- setup, step, io
+
+
+def test_training_takes_the_box_from_the_dataset(scene, tmp_path):
+    """cfg.aabb == "auto": the dataset's box (None for a scene without one); a given box wins."""
+    import shutil
+
+    cfg = make_config("tiny", steps=2, threads=1)
+    trainer = Trainer(scene, cfg, out_dir=tmp_path, name="auto", log=_quiet)
+    assert trainer.renderer.aabb == load_blender(scene).aabb == scene_aabb()
+    n_all = trainer.train_ds.images.shape[0] * trainer.train_ds.height * trainer.train_ds.width
+    assert 0 < trainer.rays_o.shape[0] < n_all  # rays that miss the box are left out once, at setup
+    box = (-0.5, -0.5, -0.5, 0.5, 0.5, 0.5)
+    assert Trainer(scene, make_config("tiny", aabb=box, threads=1), out_dir=tmp_path, name="given",
+                   log=_quiet).renderer.aabb == box
+    bare = tmp_path / "bare"
+    shutil.copytree(scene, bare)
+    for split in ("train", "test"):
+        path = bare / f"transforms_{split}.json"
+        meta = json.loads(path.read_text())
+        del meta["aabb"]
+        path.write_text(json.dumps(meta))
+    lines = []
+    trainer = Trainer(bare, cfg, out_dir=tmp_path, name="bare", log=lines.append)
+    assert trainer.renderer.aabb is None and trainer.rays_o.shape[0] == n_all
+    assert any("records no scene box" in line for line in lines)
+
+
+def test_trainer_phases_equal_train(scene, tmp_path):
+    """Trainer(...) + step() x n + finish() is what train() does."""
+    cfg = make_config("tiny", steps=6, threads=1, log_every=2)
+    want = train(scene, cfg, out_dir=tmp_path, name="train", progress=False, evaluate_after=False, log=_quiet)
+    trainer = Trainer(scene, cfg, out_dir=tmp_path, name="phases", log=_quiet)
+    losses = [trainer.step() for _ in range(6)]
+    assert trainer.global_step == 6
+    assert all(loss.dim() == 0 and not loss.requires_grad for pair in losses for loss in pair)
+    assert [float(losses[k][0]) for k in (1, 3, 5)] == pytest.approx([h["loss"] for h in want.history], rel=1e-6)
+    res = trainer.finish(evaluate_after=False)
+    assert (res.run_dir / "checkpoint.pt").is_file() and (res.run_dir / "history.json").is_file()
+    for a, b in zip(want.renderer.state_dict().values(), res.renderer.state_dict().values()):
+        assert torch.allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_training_loss_terms():
+    from nerfkern.nerf.bounds import RayBounds
+    from nerfkern.nerf.renderer import PassResult, RenderResult
+    from nerfkern.nerf.train import training_loss
+
+    def pas(rgb, acc):
+        z = torch.zeros(2, 1)
+        return PassResult(rgb=rgb, depth=torch.zeros(2), acc=acc, weights=z, t=z, edges=torch.zeros(2, 2), t_starts=z,
+                          t_ends=z)
+
+    target = torch.zeros(2, 3)
+    coarse, fine = pas(torch.full((2, 3), 0.5), torch.full((2,), 0.25)), pas(torch.full((2, 3), 0.1), torch.ones(2))
+    bounds = RayBounds(torch.zeros(2), torch.ones(2), torch.ones(2, dtype=torch.bool))
+    out = RenderResult(coarse, fine, bounds, distortion=torch.full((2,), 3.0))
+    cfg = make_config("tiny", coarse_weight=0.5, distortion_weight=0.1, opacity_weight=0.2)
+    loss, mse = training_loss(cfg, out, target)
+    assert float(mse) == pytest.approx(0.01)
+    assert float(loss) == pytest.approx(0.01 + 0.5 * 0.25 + 0.1 * 3.0 + 0.2 * 1.0)
+    coarse_only = RenderResult(coarse, None, bounds)
+    loss, mse = training_loss(make_config("tiny", coarse_weight=0.5), coarse_only, target)
+    assert float(loss) == float(mse) == pytest.approx(0.25)  # the coarse pass is the final one, counted once
+
+
+def test_config_checks_every_field():
+    from nerfkern.nerf.config import validate_config
+
+    for kw, exc, match in [
+        (dict(steps=0), ValueError, "steps must be >= 1, got 0"),
+        (dict(steps=2.5), TypeError, "steps must be an int"),
+        (dict(batch_rays=True), TypeError, "batch_rays must be an int"),
+        (dict(n_fine=-1), ValueError, "n_fine must be >= 0"),
+        (dict(threads=0), ValueError, "threads must be >= 1"),
+        (dict(color_width=0), ValueError, "color_width must be >= 1"),
+        (dict(skips=(1, -1)), ValueError, r"skips\[1\] must be >= 0"),
+        (dict(lr=float("inf")), ValueError, "lr must be finite"),
+        (dict(lr="fast"), TypeError, "lr must be a real number"),
+        (dict(coarse_weight=-0.1), ValueError, "coarse_weight must be >= 0"),
+        (dict(pdf_padding=float("nan")), ValueError, "pdf_padding must be a number"),
+        (dict(max_train_seconds=0.0), ValueError, "max_train_seconds must be > 0"),
+        (dict(density_activation="exp"), ValueError, "density_activation must be one of"),
+        (dict(fine_network=1), TypeError, "fine_network must be a bool"),
+        (dict(aabb="box"), ValueError, "aabb must be 'auto', None or 6 numbers"),
+        (dict(aabb=(0, 0, 0, 1, 1)), ValueError, "aabb must be 6 numbers"),
+        (dict(aabb=(1, 0, 0, 0, 1, 1)), ValueError, "min < max"),
+    ]:
+        with pytest.raises(exc, match=match):
+            make_config("demo", **kw)
+    cfg = make_config("demo", aabb=(0, 0, 0, 1, 1, 1))
+    assert TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == make_config("demo", aabb=(0, 0, 0, 1, 1, 1))
+    with pytest.raises(TypeError, match="TrainConfig"):
+        validate_config({"steps": 1})
+
+
+def test_config_and_cli_parser_import_without_torch():
+    code = ("import sys\n"
+            "from nerfkern.nerf.config import PRESETS, TrainConfig\n"
+            "from nerfkern.cli import build_parser\n"
+            "build_parser()\n"
+            "assert 'demo' in PRESETS and TrainConfig().preset == 'demo'\n"
+            "assert 'torch' not in sys.modules, 'torch imported'\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+
+
+def test_cli_numbers_go_through_the_checks(capsys, tmp_path):
+    data = str(tmp_path)
+    assert "argument --n-coarse: n_coarse must be >= 2, got 1" in _cli_error(["train", "--data", data, "--n-coarse",
+                                                                             "1"], capsys)
+    assert "argument --lr: lr must be finite, got inf" in _cli_error(["demo", "--lr", "inf"], capsys)
+    assert "argument --lr-final: lr_final must be > 0" in _cli_error(["demo", "--lr-final", "0"], capsys)
+    assert "argument --steps: expected an integer, got '1.5'" in _cli_error(["demo", "--steps", "1.5"], capsys)
+    assert "argument --seed: seed must be >= 0, got -1" in _cli_error(["demo", "--seed", "-1"], capsys)
+    assert "expected a number, got 'fast'" in _cli_error(["demo", "--opacity-weight", "fast"], capsys)
+    assert "max_train_seconds must be finite" in _cli_error(["demo", "--max-train-seconds", "inf"], capsys)
+    args = cli.build_parser().parse_args(["demo", "--steps", "12", "--lr", "1e-3", "--n-fine", "0"])
+    assert (args.steps, args.lr, args.n_fine) == (12, 1e-3, 0) and type(args.steps) is int
+
+
+def test_atomic_writes(tmp_path):
+    from nerfkern.nerf.io import atomic_write, save_torch, write_json, write_text
+
+    path = write_json(tmp_path / "a.json", {"x": [1, 2]})
+    assert json.loads(path.read_text()) == {"x": [1, 2]} and path.read_text().endswith("\n")
+    assert write_json(tmp_path / "b.json", {"b": 1, "a": 2}, indent=4, sort_keys=True).read_text() == (
+        '{\n    "a": 2,\n    "b": 1\n}\n')
+    save_torch(tmp_path / "t.pt", {"w": torch.arange(3)})
+    assert torch.equal(torch.load(tmp_path / "t.pt")["w"], torch.arange(3))
+
+    def failing(tmp):
+        tmp.write_text("partial")
+        raise RuntimeError("disk full")
+
+    write_text(tmp_path / "keep.txt", "old")
+    with pytest.raises(RuntimeError, match="disk full"):
+        atomic_write(tmp_path / "keep.txt", failing)
+    assert (tmp_path / "keep.txt").read_text() == "old"  # the target is untouched
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json", "b.json", "keep.txt", "t.pt"]  # no .tmp left
