@@ -74,7 +74,8 @@ def _add_training_options(p: argparse.ArgumentParser, demo: bool) -> None:
     g.add_argument("--opacity-weight", type=_number(float, "opacity_weight", ge=0, finite=True),
                    help="weight of the opacity penalty (0: off)")
     g.add_argument("--seed", type=_number(int, "seed", ge=0), help="random seed")
-    g.add_argument("--threads", type=_number(int, "threads", ge=1), help="torch threads (default: the preset's, 2 for demo)")
+    g.add_argument("--threads", type=_number(int, "threads", ge=1),
+                   help="torch threads (default: the preset's, 2 for demo)")
     g.add_argument("--max-train-seconds", type=_number(float, "max_train_seconds", gt=0, finite=True),
                    help="stop training after this many seconds (demo preset: 240, so the demo ends within 5 minutes)")
     g.add_argument("--no-time-limit", action="store_true", help="no max-train-seconds cap: always run every step")

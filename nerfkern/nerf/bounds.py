@@ -43,7 +43,8 @@ def check_aabb(name: str, aabb) -> Tuple[float, ...]:
         raise ValueError(f"{name} must be 6 numbers (xmin, ymin, zmin, xmax, ymax, zmax), got {len(values)} values")
     box = tuple(check_real(f"{name}[{k}]", v, finite=True) for k, v in enumerate(values))
     if not all(lo < hi for lo, hi in zip(box[:3], box[3:])):
-        raise ValueError(f"{name} must have min < max on every axis (xmin, ymin, zmin, xmax, ymax, zmax), got {list(box)}")
+        raise ValueError(f"{name} must have min < max on every axis (xmin, ymin, zmin, xmax, ymax, zmax), "
+                         f"got {list(box)}")
     return box
 
 

@@ -81,6 +81,11 @@ def points_to_intervals(t: Tensor, near: Tensor, far: Tensor) -> Tuple[Tensor, T
     return edges[:, :-1], edges[:, 1:], edges
 
 
+def _check_rays(rays_o: Tensor, rays_d: Tensor) -> None:
+    if rays_o.dim() != 2 or rays_o.shape[-1] != 3 or rays_d.shape != rays_o.shape:
+        raise ValueError(f"rays_o and rays_d must both be [R, 3], got {list(rays_o.shape)} and {list(rays_d.shape)}")
+
+
 @dataclass(frozen=True)
 class RayOutputs:
     """Per-ray outputs of a pass: ``rgb [R, 3]`` (composited on the background), ``depth [R]``
@@ -262,8 +267,7 @@ class NeRFRenderer(nn.Module):
             :class:`RenderResult` (``.coarse``, ``.fine``, ``.final``, ``.bounds``,
             ``.distortion``).
         """
-        if rays_o.dim() != 2 or rays_o.shape[-1] != 3 or rays_d.shape != rays_o.shape:
-            raise ValueError(f"rays_o and rays_d must both be [R, 3], got {list(rays_o.shape)} and {list(rays_d.shape)}")
+        _check_rays(rays_o, rays_d)
         check_bool("perturb", perturb)
         check_bool("distortion", distortion)
         if bounds is None:
@@ -291,8 +295,7 @@ class NeRFRenderer(nn.Module):
         them). Returns the final pass's :class:`RayOutputs` over all rays.
         """
         chunk = check_int("chunk", chunk, ge=1)
-        if rays_o.dim() != 2 or rays_o.shape[-1] != 3 or rays_d.shape != rays_o.shape:
-            raise ValueError(f"rays_o and rays_d must both be [R, 3], got {list(rays_o.shape)} and {list(rays_d.shape)}")
+        _check_rays(rays_o, rays_d)
         rgb, depth, acc = [], [], []
         for start in range(0, rays_o.shape[0], chunk):
             o, d = rays_o[start:start + chunk], rays_d[start:start + chunk]

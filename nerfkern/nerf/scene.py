@@ -80,7 +80,8 @@ def scene_cameras(n_train: int = 100, n_val: int = 10, n_test: int = 20, seed: i
         ``{"train": [n_train, 4, 4], "val": [n_val, 4, 4], "test": [n_test, 4, 4]}`` float64
         camera-to-world matrices.
     """
-    counts = {name: check_int(name, v, ge=1) for name, v in (("n_train", n_train), ("n_val", n_val), ("n_test", n_test))}
+    counts = {name: check_int(name, v, ge=1)
+              for name, v in (("n_train", n_train), ("n_val", n_val), ("n_test", n_test))}
     rng = np.random.default_rng(check_int("seed", seed, ge=0))
     z_lo, z_hi = _ELEV_Z_RANGE
     n = counts["n_train"]
@@ -153,8 +154,8 @@ def make_scene(
     ``frames`` with ``file_path`` (``"./{split}/r_{k}"``, no extension), ``rotation`` (0)
     and the 4x4 OpenGL camera-to-world ``transform_matrix``, like the Blender files, plus
     ``near``/``far`` (2 and 6) and ``aabb``, the objects' bounding box grown by 0.05
-    (:func:`~nerfkern.nerf.shapes.scene_aabb`, ``[xmin, ymin, zmin, xmax, ymax, zmax]``).  The output is deterministic: identical arguments give
-    identical bytes.
+    (:func:`~nerfkern.nerf.shapes.scene_aabb`, ``[xmin, ymin, zmin, xmax, ymax, zmax]``).
+    The output is deterministic: identical arguments give identical bytes.
 
     Args:
         out_dir: target directory.

@@ -147,12 +147,14 @@ class Trainer:
             if given is not None:  # the model, rendering and loss come from the checkpoint; how to run, from the caller
                 cfg = dataclasses.replace(cfg, **{k: getattr(given, k) for k in RUN_FIELDS})
             if cfg.steps < ckpt["step"]:
-                raise ValueError(f"cannot resume to steps={cfg.steps}: the checkpoint is already at step {ckpt['step']}")
+                raise ValueError(f"cannot resume to steps={cfg.steps}: "
+                                 f"the checkpoint is already at step {ckpt['step']}")
         else:
             name = name or f"{cfg.preset}-{cfg.backend}-{time.strftime('%Y%m%d-%H%M%S')}"
             run_dir = out_dir / name
             if (run_dir / "checkpoint.pt").exists():
-                raise FileExistsError(f"{run_dir} already holds a run (checkpoint.pt): resume it, or choose another name")
+                raise FileExistsError(f"{run_dir} already holds a run (checkpoint.pt): "
+                                      "resume it, or choose another name")
         run_dir.mkdir(parents=True, exist_ok=True)
         self.cfg, self.run_dir, self.start_step = cfg, run_dir, 0 if ckpt is None else ckpt["step"]
 
@@ -278,7 +280,8 @@ class Trainer:
 
             h = self.history
             plot_training_curve(run_dir / "training_curve.png", [e["step"] for e in h], [e["loss"] for e in h],
-                                psnr=[e["psnr"] for e in h], title=f"{cfg.preset} ({cfg.backend}): training loss and PSNR")
+                                psnr=[e["psnr"] for e in h],
+                                title=f"{cfg.preset} ({cfg.backend}): training loss and PSNR")
         steps_run = self.global_step - self.start_step
         loop_time = self.loop_time
         timing = {"load_s": self.t_load, "train_s": loop_time, "steps_run": steps_run,
