@@ -94,6 +94,49 @@ def test_config_presets_and_validation(scene, tmp_path):
     assert isinstance(tune_allocator(), bool)
 
 
+# ---------------------------------------------------------------- setup, step, io
+
+
+def test_training_takes_the_box_from_the_dataset(scene, tmp_path):
+    """cfg.aabb == "auto": the dataset's box (None for a scene without one); a given box wins."""
+    import shutil
+
+    cfg = make_config("tiny", steps=2, threads=1)
+    trainer = Trainer(scene, cfg, out_dir=tmp_path, name="auto", log=_quiet)
+    assert trainer.renderer.aabb == load_blender(scene).aabb == scene_aabb()
+    n_all = trainer.train_ds.images.shape[0] * trainer.train_ds.height * trainer.train_ds.width
+    assert 0 < trainer.rays_o.shape[0] < n_all  # rays that miss the box are left out once, at setup
+    box = (-0.5, -0.5, -0.5, 0.5, 0.5, 0.5)
+    assert Trainer(scene, make_config("tiny", aabb=box, threads=1), out_dir=tmp_path, name="given",
+                   log=_quiet).renderer.aabb == box
+    bare = tmp_path / "bare"
+    shutil.copytree(scene, bare)
+    for split in ("train", "test"):
+        path = bare / f"transforms_{split}.json"
+        meta = json.loads(path.read_text())
+        del meta["aabb"]
+        path.write_text(json.dumps(meta))
+    lines = []
+    trainer = Trainer(bare, cfg, out_dir=tmp_path, name="bare", log=lines.append)
+    assert trainer.renderer.aabb is None and trainer.rays_o.shape[0] == n_all
+    assert any("records no scene box" in line for line in lines)
+
+
+def test_trainer_phases_equal_train(scene, tmp_path):
+    """Trainer(...) + step() x n + finish() is what train() does."""
+    cfg = make_config("tiny", steps=6, threads=1, log_every=2)
+    want = train(scene, cfg, out_dir=tmp_path, name="train", progress=False, evaluate_after=False, log=_quiet)
+    trainer = Trainer(scene, cfg, out_dir=tmp_path, name="phases", log=_quiet)
+    losses = [trainer.step() for _ in range(6)]
+    assert trainer.global_step == 6
+    assert all(loss.dim() == 0 and not loss.requires_grad for pair in losses for loss in pair)
+    assert [float(losses[k][0]) for k in (1, 3, 5)] == pytest.approx([h["loss"] for h in want.history], rel=1e-6)
+    res = trainer.finish(evaluate_after=False)
+    assert (res.run_dir / "checkpoint.pt").is_file() and (res.run_dir / "history.json").is_file()
+    for a, b in zip(want.renderer.state_dict().values(), res.renderer.state_dict().values()):
+        assert torch.allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
 # ------------------------------------------------------------------------------- CLI
 
 
@@ -157,49 +200,6 @@ def test_thread_governor_moves_to_the_faster_choice_and_back():
         assert ThreadGovernor(1).options == [1]  # nothing to choose from
     finally:
         torch.set_num_threads(old)
-
-
-# ---------------------------------------------------------------- setup, step, io
-
-
-def test_training_takes_the_box_from_the_dataset(scene, tmp_path):
-    """cfg.aabb == "auto": the dataset's box (None for a scene without one); a given box wins."""
-    import shutil
-
-    cfg = make_config("tiny", steps=2, threads=1)
-    trainer = Trainer(scene, cfg, out_dir=tmp_path, name="auto", log=_quiet)
-    assert trainer.renderer.aabb == load_blender(scene).aabb == scene_aabb()
-    n_all = trainer.train_ds.images.shape[0] * trainer.train_ds.height * trainer.train_ds.width
-    assert 0 < trainer.rays_o.shape[0] < n_all  # rays that miss the box are left out once, at setup
-    box = (-0.5, -0.5, -0.5, 0.5, 0.5, 0.5)
-    assert Trainer(scene, make_config("tiny", aabb=box, threads=1), out_dir=tmp_path, name="given",
-                   log=_quiet).renderer.aabb == box
-    bare = tmp_path / "bare"
-    shutil.copytree(scene, bare)
-    for split in ("train", "test"):
-        path = bare / f"transforms_{split}.json"
-        meta = json.loads(path.read_text())
-        del meta["aabb"]
-        path.write_text(json.dumps(meta))
-    lines = []
-    trainer = Trainer(bare, cfg, out_dir=tmp_path, name="bare", log=lines.append)
-    assert trainer.renderer.aabb is None and trainer.rays_o.shape[0] == n_all
-    assert any("records no scene box" in line for line in lines)
-
-
-def test_trainer_phases_equal_train(scene, tmp_path):
-    """Trainer(...) + step() x n + finish() is what train() does."""
-    cfg = make_config("tiny", steps=6, threads=1, log_every=2)
-    want = train(scene, cfg, out_dir=tmp_path, name="train", progress=False, evaluate_after=False, log=_quiet)
-    trainer = Trainer(scene, cfg, out_dir=tmp_path, name="phases", log=_quiet)
-    losses = [trainer.step() for _ in range(6)]
-    assert trainer.global_step == 6
-    assert all(loss.dim() == 0 and not loss.requires_grad for pair in losses for loss in pair)
-    assert [float(losses[k][0]) for k in (1, 3, 5)] == pytest.approx([h["loss"] for h in want.history], rel=1e-6)
-    res = trainer.finish(evaluate_after=False)
-    assert (res.run_dir / "checkpoint.pt").is_file() and (res.run_dir / "history.json").is_file()
-    for a, b in zip(want.renderer.state_dict().values(), res.renderer.state_dict().values()):
-        assert torch.allclose(a, b, rtol=1e-5, atol=1e-6)
 
 
 def test_training_loss_terms():
