@@ -28,7 +28,7 @@ def test_unknown_attribute():
         nerfkern.does_not_exist
 
 
-@pytest.mark.parametrize("module", ["nerfkern.rendering", "nerfkern.scan", "nerfkern.pack", "nerfkern._checks",
+@pytest.mark.parametrize("module", ["nerfkern.rendering", "nerfkern.scan", "nerfkern.pack", "nerfkern._scalars",
                                     "nerfkern.testing"])
 def test_docstring_examples_run(module):
     mod = importlib.import_module(module)

@@ -137,8 +137,6 @@ def test_cli_help_and_argument_errors_import_no_torch(tmp_path):
 def test_cli_preset_names_are_the_presets():
     from nerfkern import cli
 
-    try:
-        from nerfkern.nerf.config import PRESETS
-    except ImportError:
-        from nerfkern.nerf.train import PRESETS
+    from nerfkern.nerf.config import PRESETS
+
     assert tuple(sorted(PRESETS)) == cli.PRESET_NAMES
