@@ -1,8 +1,9 @@
 """The one place that turns tensors into Warp arrays, picks device and stream, and launches.
 
-On CUDA a launch is enqueued on torch's current stream for the tensors' device. On the
-CPU, Warp runs a launch on one thread but releases the GIL, so large launches are split
-along the ray dimension into ``torch.get_num_threads()`` chunks run in parallel. Every ray
+On CUDA a launch is enqueued on torch's current stream for the tensors' device (inside
+``torch.cuda.device(index)`` when that is not torch's current device). On the CPU, Warp
+runs a launch on one thread but releases the GIL, so large launches are split along the ray
+dimension into ``torch.get_num_threads()`` chunks run in parallel. Every ray
 is computed by exactly one thread with the same code, so results are bitwise identical for
 every thread count.
 
@@ -23,6 +24,7 @@ import os
 import sys
 import threading
 from concurrent.futures import ThreadPoolExecutor
+from typing import NamedTuple, Optional
 
 import torch
 import warp as wp
@@ -199,29 +201,108 @@ def empty_layout(device: torch.device) -> torch.Tensor:
     return torch.empty((0, 2), dtype=torch.int64, device=device)
 
 
+class LaunchPlan(NamedTuple):
+    """How :func:`launch` runs one kernel launch (what :func:`launch_plan` decides).
+
+    ``path`` is ``"none"`` (no rays: nothing is launched), ``"cuda"``, ``"cpu"`` (one
+    ``wp.launch`` of every ray) or ``"cpu_chunked"`` (``len(bounds) - 1`` launches run in
+    parallel, chunk ``k`` covering rays ``[bounds[k], bounds[k + 1])``).
+    """
+
+    path: str
+    #: CUDA ordinal the kernel runs on (the input's device); -1 on the CPU.
+    device_index: int = -1
+    #: CUDA only: the input's device is not torch's current device, so the launch runs inside
+    #: ``torch.cuda.device(device_index)`` (Warp's launch makes the kernel's context current and
+    #: leaves it so; the guard hands torch's current device back afterwards).
+    switch_device: bool = False
+    #: cpu_chunked only: ray bounds of the chunks, ``0 = b_0 < b_1 < ... < b_k = n_rays``.
+    bounds: tuple = ()
+
+    @property
+    def n_chunks(self) -> int:
+        return max(1, len(self.bounds) - 1) if self.path != "none" else 0
+
+
+def launch_plan(device_type: str, device_index: Optional[int], n_rays: int, n_samples: int = 0,
+                num_threads: int = 1, current_cuda_device: int = 0,
+                min_samples_per_chunk: Optional[int] = None) -> LaunchPlan:
+    """Choose the launch path for ``n_rays`` rays of ``n_samples`` samples in all (pure).
+
+    * ``n_rays <= 0``: ``"none"``.
+    * CUDA: ``"cuda"`` on ``device_index`` (``None``, as in ``torch.device("cuda")``: the
+      current device ``current_cuda_device``); one launch over every ray on torch's current
+      stream of that device. No CPU machinery (OpenMP team, chunking) is involved.
+    * CPU: ``k = min(num_threads, n_rays, n_samples // min_samples_per_chunk)`` chunks
+      (``min_samples_per_chunk`` defaults to :data:`MIN_SAMPLES_PER_CHUNK`, read at call time);
+      ``k <= 1`` is ``"cpu"``, otherwise ``"cpu_chunked"`` with ``bounds[j] = n_rays * j // k``
+      (contiguous, non-empty, covering every ray once).
+
+    Any other device type raises ``ValueError``.
+    """
+    if device_type not in ("cpu", "cuda"):
+        raise ValueError(f"nerfkern runs on 'cpu' and 'cuda' tensors, got device type {device_type!r}")
+    if n_rays <= 0:
+        return LaunchPlan("none")
+    if device_type == "cuda":
+        index = current_cuda_device if device_index is None else int(device_index)
+        return LaunchPlan("cuda", index, index != current_cuda_device)
+    per_chunk = MIN_SAMPLES_PER_CHUNK if min_samples_per_chunk is None else min_samples_per_chunk
+    n_chunks = min(max(1, int(num_threads)), n_rays, max(1, n_samples // max(1, per_chunk)))
+    if n_chunks <= 1:
+        return LaunchPlan("cpu")
+    return LaunchPlan("cpu_chunked", bounds=tuple(n_rays * k // n_chunks for k in range(n_chunks + 1)))
+
+
+_warp_streams: dict = {}
+
+
+def _launch_cuda(kernel, n_rays: int, values: list, index: int) -> None:
+    """One launch on torch's current stream of CUDA device ``index``.
+
+    Warp's native calls make the device's context current and leave it so (its context
+    guard does not restore by default), both when a ``wp.Stream`` registers a stream handle
+    and when a kernel launches: :func:`launch` calls this inside ``torch.cuda.device(index)``
+    when ``index`` is not torch's current device. The ``wp.Stream`` wrapping a torch stream is
+    kept per (device, handle): making one registers the handle and creates an event, and
+    dropping it unregisters the handle for every wrapper of that stream.
+    """
+    torch_stream = torch.cuda.current_stream(index)
+    key = (index, torch_stream.cuda_stream)
+    stream = _warp_streams.get(key)
+    if stream is None:
+        if len(_warp_streams) >= 256:  # external streams come and go; torch's own are pooled
+            _warp_streams.clear()
+        stream = _warp_streams[key] = wp.stream_from_torch(torch_stream)
+    wp.launch(kernel, dim=n_rays, inputs=values, device=stream.device, stream=stream)
+
+
 def launch(kernel, n_rays: int, args: list, device: torch.device, n_samples: int = 0) -> None:
     """Launch a per-ray kernel whose first parameter is ``ray_offset``.
 
     ``args`` are the remaining kernel arguments in order: tensors (``arr``), ints, and float
     scalars made with :func:`scalar`. ``n_samples`` is the work size used to decide whether
-    to split a CPU launch.
+    to split a CPU launch. The path is :func:`launch_plan`'s.
     """
     if n_rays <= 0:
         return
+    cuda = device.type == "cuda"
+    plan = launch_plan(device.type, device.index, n_rays, n_samples,
+                       num_threads=1 if cuda else torch.get_num_threads(),
+                       current_cuda_device=torch.cuda.current_device() if cuda else 0)
     values, types = _convert(args)
     k_overload = _overload(kernel, types)
-    if device.type == "cuda":
-        wp_device = wp.device_from_torch(device)
-        stream = wp.stream_from_torch(torch.cuda.current_stream(device))
-        wp.launch(k_overload, dim=n_rays, inputs=values, device=wp_device, stream=stream)
+    if plan.path == "cuda":
+        if plan.switch_device:
+            with torch.cuda.device(plan.device_index):
+                _launch_cuda(k_overload, n_rays, values, plan.device_index)
+        else:
+            _launch_cuda(k_overload, n_rays, values, plan.device_index)
         return
-    if device.type != "cpu":
-        raise ValueError(f"nerfkern runs on 'cpu' and 'cuda' tensors, got device {device}")
-    n_chunks = min(torch.get_num_threads(), n_rays, max(1, n_samples // MIN_SAMPLES_PER_CHUNK))
-    if n_chunks <= 1:
+    if plan.path == "cpu":
         wp.launch(k_overload, dim=n_rays, inputs=values, device="cpu")
         return
-    bounds = [n_rays * k // n_chunks for k in range(n_chunks + 1)]
+    bounds, n_chunks = plan.bounds, plan.n_chunks
 
     def run(k: int) -> None:
         wp.launch(k_overload, dim=bounds[k + 1] - bounds[k], inputs=[bounds[k], *values[1:]], device="cpu")

@@ -1,0 +1,233 @@
+"""What the CPU can check of the ops' CUDA behaviour.
+
+* Fake (meta) implementations allocate on the input's device: every public op runs under
+  ``FakeTensorMode`` on fake ``cuda:1`` tensors (no GPU needed; value checks off, no
+  autograd: the engine's device guard needs a CUDA build) and every output must be on
+  ``cuda:1``.
+* Device-to-host syncs: each op is run on the CPU under modes that count what would block
+  the host on CUDA (a tensor read as a Python number or list, ``.cpu()``/``.numpy()``, and the
+  data-dependent shapes of ``nonzero``/boolean-mask indexing). ``SYNC_BUDGET`` holds today's
+  counts as upper bounds: lower one when an op needs fewer, never raise one (the aim is one
+  sync per op call, all value checks resolved together).
+"""
+
+from __future__ import annotations
+
+import collections
+
+import pytest
+import torch
+from torch.overrides import TorchFunctionMode
+from torch.utils._python_dispatch import TorchDispatchMode
+
+import nerfkern
+from nerfkern import _validate as V
+from nerfkern.testing import ragged_batch
+
+
+def _inputs():
+    b = ragged_batch([5, 0, 3, 7], dtype=torch.float32, seed=0)
+    ts, te, s, rgb = ragged_batch([6] * 4, dtype=torch.float32, seed=1).batched()
+    ri = torch.repeat_interleave(torch.arange(4), b.packed_info[:, 1])
+    bins = torch.cat([ts, te[:, -1:]], 1)
+    return b, ts, te, s, rgb, ri, bins
+
+
+def _calls():
+    """name -> zero-argument call of a public op on CPU inputs (tensors made by ``_inputs``)."""
+    b, ts, te, s, rgb, ri, bins = _inputs()
+    alphas = 0.5 * b.sigmas / b.sigmas.max()
+    packed = dict(packed_info=b.packed_info)
+    return {
+        "volume_render batched": (nerfkern.volume_render, (ts, te, s, rgb), {}),
+        "volume_render packed_info": (nerfkern.volume_render, (b.t_starts, b.t_ends, b.sigmas, b.rgbs), packed),
+        "volume_render ray_indices": (nerfkern.volume_render, (b.t_starts, b.t_ends, b.sigmas, b.rgbs),
+                                      dict(ray_indices=ri, n_rays=4)),
+        "volume_render_quadrature": (nerfkern.volume_render_quadrature, (rgb, s[..., None], ts), {}),
+        "render_transmittance_from_density": (nerfkern.render_transmittance_from_density,
+                                              (b.t_starts, b.t_ends, b.sigmas), packed),
+        "render_transmittance_from_alpha": (nerfkern.render_transmittance_from_alpha, (alphas,), packed),
+        "render_weight_from_density": (nerfkern.render_weight_from_density, (b.t_starts, b.t_ends, b.sigmas), packed),
+        "render_weight_from_alpha": (nerfkern.render_weight_from_alpha, (alphas,), packed),
+        "render_visibility_from_density": (nerfkern.render_visibility_from_density, (ts, te, s), {}),
+        "render_visibility_from_alpha": (nerfkern.render_visibility_from_alpha, (alphas,), packed),
+        "accumulate_along_rays": (nerfkern.accumulate_along_rays, (b.sigmas, b.rgbs, ri), dict(n_rays=4)),
+        "accumulate_along_rays batched": (nerfkern.accumulate_along_rays, (s,), {}),
+        "inclusive_sum": (nerfkern.inclusive_sum, (b.sigmas, b.packed_info), {}),
+        "exclusive_sum batched": (nerfkern.exclusive_sum, (s,), {}),
+        "inclusive_prod": (nerfkern.inclusive_prod, (s,), {}),
+        "exclusive_prod": (nerfkern.exclusive_prod, (b.sigmas,), dict(indices=ri)),
+        "pack_info": (nerfkern.pack_info, (ri,), dict(n_rays=4)),
+        "searchsorted": (nerfkern.searchsorted, (ts, te), {}),
+        "searchsorted packed": (nerfkern.searchsorted, (b.t_starts, b.t_ends), dict(packed_info=b.packed_info,
+                                                                                     values_packed_info=b.packed_info)),
+        "sample_pdf": (nerfkern.sample_pdf, (bins, s, 8), {}),
+        "sample_pdf stratified": (nerfkern.sample_pdf, (bins, s, 8), dict(stratified=True)),
+        "sample_pdf given u": (nerfkern.sample_pdf, (bins, s, 8), dict(u=torch.linspace(0, 1, 8))),
+        "sample_pdf_inverse_cdf": (nerfkern.sample_pdf_inverse_cdf, (ts, s, 8), dict(stratified=False)),
+        "merge_sorted": (nerfkern.merge_sorted, (ts, te), {}),
+        "distortion_loss": (nerfkern.distortion_loss, (s, ts, te), {}),
+        "distortion_loss packed_info": (nerfkern.distortion_loss, (b.sigmas, b.t_starts, b.t_ends), packed),
+        "positional_encoding": (nerfkern.positional_encoding, (torch.rand(5, 3), 4), {}),
+        "positional_encoding 2-D": (nerfkern.positional_encoding, (torch.rand(5, 2), 3), dict(include_input=False)),
+    }
+
+
+CALLS = sorted(_calls())
+
+
+def test_every_public_op_is_called_here():
+    called = {name.split()[0] for name in CALLS}
+    ops = {n for n in nerfkern.__all__ if callable(getattr(nerfkern, n))}
+    assert ops <= called, f"add a call of {sorted(ops - called)} to _calls()"
+
+
+# ------------------------------------------------------------------ fakes on cuda:1
+
+
+def _tensors(x):
+    if isinstance(x, torch.Tensor):
+        yield x
+    elif isinstance(x, (tuple, list)):
+        for y in x:
+            yield from _tensors(y)
+
+
+@pytest.mark.parametrize("name", CALLS)
+def test_fake_implementations_allocate_on_the_input_cuda_device(name):
+    from torch._subclasses.fake_tensor import DataDependentOutputException, FakeTensor, FakeTensorMode
+
+    fn, args, kwargs = _calls()[name]
+    mode = FakeTensorMode()
+    # not the default index, so that "cuda" alone would be caught (a one-GPU machine has no cuda:1)
+    device = torch.device("cuda", 1 if not torch.cuda.is_available() or torch.cuda.device_count() > 1 else 0)
+
+    def fake(x):
+        return FakeTensor(mode, x.to("meta"), device) if isinstance(x, torch.Tensor) else x
+
+    args = [fake(a) for a in args]
+    kwargs = {k: fake(v) for k, v in kwargs.items()}
+    previous = V.set_value_checks(False)  # value checks read data, which fake tensors have not
+    try:
+        with torch.no_grad(), mode:
+            out = fn(*args, **kwargs)
+    except DataDependentOutputException:
+        pytest.skip("this call reads data (n_rays inferred from ray indices)")
+    except RuntimeError as exc:
+        if "not linked with support for cuda" not in str(exc):
+            raise
+        pytest.skip("views of fake CUDA tensors need a CUDA build of torch")  # runs on GPU machines
+    finally:
+        V.set_value_checks(previous)
+    outputs = list(_tensors(out))
+    assert outputs
+    assert all(isinstance(t, FakeTensor) and t.device == device for t in outputs), \
+        [(type(t).__name__, t.device) for t in outputs]
+
+
+# ------------------------------------------------------------------------- syncs
+
+#: Host syncs of one call with value checks on (the checks are what syncs), as counted today.
+SYNC_BUDGET = {
+    "volume_render batched": 2,
+    "volume_render packed_info": 9,
+    "volume_render ray_indices": 4,
+    "volume_render_quadrature": 4,
+    "render_transmittance_from_density": 9,
+    "render_transmittance_from_alpha": 8,
+    "render_weight_from_density": 9,
+    "render_weight_from_alpha": 8,
+    "render_visibility_from_density": 2,
+    "render_visibility_from_alpha": 8,
+    "accumulate_along_rays": 2,
+    "accumulate_along_rays batched": 0,
+    "inclusive_sum": 7,
+    "exclusive_sum batched": 0,
+    "inclusive_prod": 0,
+    "exclusive_prod": 3,
+    "pack_info": 2,
+    "searchsorted": 1,
+    "searchsorted packed": 15,
+    "sample_pdf": 2,
+    "sample_pdf stratified": 2,
+    "sample_pdf given u": 4,
+    "sample_pdf_inverse_cdf": 3,
+    "merge_sorted": 2,
+    "distortion_loss": 2,
+    "distortion_loss packed_info": 9,
+    "positional_encoding": 0,
+    "positional_encoding 2-D": 0,
+}
+
+#: Syncs that remain with value checks off: the scans' ``indices`` form infers ``n_rays`` as
+#: ``indices.max() + 1`` (nerfacc's signature has no ``n_rays``).
+UNCHECKED_SYNCS = {"exclusive_prod": 1}
+
+_READS = {"item", "tolist", "cpu", "numpy", "__bool__", "__int__", "__float__", "__index__"}
+_DATA_SHAPED = {"aten.nonzero.default", "aten.masked_select.default", "aten.unique_consecutive.default",
+                "aten._unique2.default", "aten.repeat_interleave.Tensor"}
+
+
+class _CountSyncs(TorchFunctionMode):
+    """Counts, on the CPU, the calls that block the host on CUDA: reads of tensor data into
+    Python (``bool(t)``, ``int(t)``, ``.item()``, ``.tolist()``, ``.cpu()``, ``.numpy()``,
+    ``.to("cpu")``) and ops whose output shape depends on the data."""
+
+    def __init__(self):
+        super().__init__()
+        self.counts = collections.Counter()
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        name = getattr(func, "__name__", "")
+        if name in _READS:
+            self.counts[name] += 1
+        elif name == "to" and any(str(a).startswith("cpu") for a in (*args[1:], kwargs.get("device"))):
+            self.counts["to(cpu)"] += 1
+        return func(*args, **kwargs)
+
+
+class _CountDataShaped(TorchDispatchMode):
+    def __init__(self, counts):
+        super().__init__()
+        self.counts = counts
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        name = str(func)
+        if name in _DATA_SHAPED or (name == "aten.index.Tensor" and any(
+                isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in args[1] if i is not None)):
+            self.counts[name] += 1
+        return func(*args, **(kwargs or {}))
+
+
+def count_syncs(fn, *args, **kwargs) -> collections.Counter:
+    fn(*args, **kwargs)  # warm (first calls may set up state)
+    reads = _CountSyncs()
+    with reads, _CountDataShaped(reads.counts):
+        fn(*args, **kwargs)
+    return reads.counts
+
+
+def test_the_sync_counter_counts_what_blocks_the_host():
+    x = torch.arange(5.0)
+    counts = count_syncs(lambda: (bool(x.min() >= 0), x.tolist(), x[x > 2], int(x.sum()), x.nonzero()))
+    assert sum(counts.values()) == 5, counts
+    assert sum(count_syncs(lambda: (x * 2).cumsum(0)).values()) == 0
+
+
+def test_every_call_has_a_sync_budget():
+    assert set(SYNC_BUDGET) == set(CALLS)
+
+
+@pytest.mark.parametrize("name", CALLS)
+def test_value_checks_stay_within_their_sync_budget(name):
+    fn, args, kwargs = _calls()[name]
+    assert V.value_checks_enabled()
+    counts = count_syncs(fn, *args, **kwargs)
+    assert sum(counts.values()) <= SYNC_BUDGET[name], dict(counts)
+    previous = V.set_value_checks(False)
+    try:
+        unchecked = count_syncs(fn, *args, **kwargs)
+    finally:
+        V.set_value_checks(previous)
+    assert sum(unchecked.values()) <= UNCHECKED_SYNCS.get(name, 0), f"{name} syncs with value checks off: {dict(unchecked)}"

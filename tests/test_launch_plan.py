@@ -1,0 +1,204 @@
+"""The launcher's choice of path (``nerfkern._launch.launch_plan``, pure) and ``launch``
+following it; the CUDA half runs where a GPU is present (two GPUs for the device test).
+
+What the CPU cannot run is covered by the plan: a CUDA input never takes the CPU machinery
+(OpenMP team, chunking), runs on the input's own device, and asks for a device guard exactly
+when that device is not torch's current one.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+
+import nerfkern
+from nerfkern import _launch
+from nerfkern import _validate as V
+from nerfkern import reference
+from nerfkern._launch import LaunchPlan, launch_plan
+from nerfkern.kernels import scan as K
+from nerfkern.testing import ragged_batch
+
+HAS_CUDA = torch.cuda.is_available()
+needs_cuda = pytest.mark.skipif(not HAS_CUDA, reason="no CUDA GPU on this machine")
+needs_two_gpus = pytest.mark.skipif(not HAS_CUDA or torch.cuda.device_count() < 2, reason="needs two CUDA GPUs")
+
+
+# ------------------------------------------------------------------------- the plan (CPU)
+
+
+@pytest.mark.parametrize("device_type", ["cpu", "cuda"])
+@pytest.mark.parametrize("n_rays", [0, -3])
+def test_no_rays_launch_nothing(device_type, n_rays):
+    plan = launch_plan(device_type, 0, n_rays, 10**9, num_threads=8)
+    assert plan == LaunchPlan("none") and plan.n_chunks == 0
+
+
+@pytest.mark.parametrize("threads", [1, 2, 16, 64])
+@pytest.mark.parametrize("n_samples", [0, 1, 10**6, 10**9])
+def test_cuda_inputs_take_one_launch_on_their_device(threads, n_samples):
+    for index, current in [(0, 0), (1, 0), (3, 3), (2, 5)]:
+        plan = launch_plan("cuda", index, 4096, n_samples, num_threads=threads, current_cuda_device=current,
+                           min_samples_per_chunk=1)
+        assert plan.path == "cuda" and plan.device_index == index
+        assert plan.switch_device == (index != current)
+        assert plan.bounds == () and plan.n_chunks == 1  # no CPU chunking, whatever the thread count
+
+
+def test_cuda_device_without_index_is_the_current_device():
+    plan = launch_plan("cuda", None, 10, current_cuda_device=2)
+    assert plan == LaunchPlan("cuda", 2, False)
+
+
+def test_small_cpu_launches_are_not_split():
+    assert launch_plan("cpu", None, 4096, _launch.MIN_SAMPLES_PER_CHUNK * 2 - 1, num_threads=16) == LaunchPlan("cpu")
+    assert launch_plan("cpu", None, 1, 10**9, num_threads=16) == LaunchPlan("cpu")  # one ray: one chunk
+    assert launch_plan("cpu", None, 4096, 10**9, num_threads=1) == LaunchPlan("cpu")
+
+
+def test_cpu_chunk_count_is_threads_rays_or_work_bound():
+    m = _launch.MIN_SAMPLES_PER_CHUNK
+    assert launch_plan("cpu", None, 4096, 3 * m, num_threads=16).n_chunks == 3  # work-bound
+    assert launch_plan("cpu", None, 4096, 100 * m, num_threads=4).n_chunks == 4  # thread-bound
+    assert launch_plan("cpu", None, 5, 100 * m, num_threads=16).n_chunks == 5  # ray-bound
+    assert launch_plan("cpu", None, 7, 100 * m, num_threads=2).bounds == (0, 3, 7)
+
+
+def test_the_chunk_threshold_is_read_at_call_time(monkeypatch):
+    assert launch_plan("cpu", None, 100, 200, num_threads=4).path == "cpu"
+    monkeypatch.setattr(_launch, "MIN_SAMPLES_PER_CHUNK", 1)  # what the bitwise-identity tests do
+    assert launch_plan("cpu", None, 100, 200, num_threads=4).n_chunks == 4
+
+
+@given(n_rays=st.integers(1, 10**7), n_samples=st.integers(0, 10**9), threads=st.integers(1, 256),
+       per_chunk=st.integers(1, 10**6))
+def test_cpu_chunks_cover_every_ray_once(n_rays, n_samples, threads, per_chunk):
+    plan = launch_plan("cpu", None, n_rays, n_samples, num_threads=threads, min_samples_per_chunk=per_chunk)
+    want = min(threads, n_rays, max(1, n_samples // per_chunk))
+    assert plan.n_chunks == want
+    if want == 1:
+        assert plan == LaunchPlan("cpu")
+        return
+    b = plan.bounds
+    assert plan.path == "cpu_chunked" and len(b) == want + 1 and b[0] == 0 and b[-1] == n_rays
+    sizes = [hi - lo for lo, hi in zip(b, b[1:])]
+    assert min(sizes) >= 1 and max(sizes) - min(sizes) <= 1  # contiguous, non-empty, balanced
+
+
+@pytest.mark.parametrize("device_type", ["mps", "meta", "xpu", "cuda:0"])
+def test_other_devices_are_rejected(device_type):
+    with pytest.raises(ValueError, match="nerfkern runs on 'cpu' and 'cuda' tensors"):
+        launch_plan(device_type, 0, 10, 10)
+
+
+# ------------------------------------------------------------ launch() follows the plan
+
+
+def _spy_launches(monkeypatch):
+    calls = []
+    real = _launch.wp.launch
+
+    def spy(kernel, dim, inputs, **kwargs):
+        calls.append((dim, inputs[0], str(kwargs.get("device"))))
+        return real(kernel, dim=dim, inputs=inputs, **kwargs)
+
+    monkeypatch.setattr(_launch.wp, "launch", spy)
+    return calls
+
+
+@pytest.mark.parametrize("threads", [1, 3])
+def test_cpu_launch_runs_the_planned_chunks(monkeypatch, threads):
+    monkeypatch.setattr(_launch, "MIN_SAMPLES_PER_CHUNK", 1)
+    b = ragged_batch([4, 0, 9, 2, 7, 1, 3], dtype=torch.float64, seed=2)
+    plan = launch_plan("cpu", None, 7, b.n_samples, num_threads=threads)
+    calls = _spy_launches(monkeypatch)
+    old = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        out = nerfkern.exclusive_sum(b.sigmas, b.packed_info)
+    finally:
+        torch.set_num_threads(old)
+    if plan.path == "cpu_chunked":
+        assert sorted((off, dim) for dim, off, _ in calls) == [(lo, hi - lo) for lo, hi in zip(plan.bounds, plan.bounds[1:])]
+    else:
+        assert calls == [(7, 0, "cpu")]
+    torch.testing.assert_close(out, reference.exclusive_sum(b.sigmas, b.packed_info), rtol=0, atol=1e-15)
+
+
+def test_launch_rejects_other_devices_before_launching(monkeypatch):
+    calls = _spy_launches(monkeypatch)
+    x = torch.zeros(3, dtype=torch.float32)
+    with pytest.raises(ValueError, match="got device type 'meta'"):
+        _launch.launch(K.scan_fwd_kernel, 1, [_launch.arr(_launch.empty_layout(torch.device("cpu"))), 3, x, 0, 0, x],
+                       torch.device("meta"), 3)
+    assert calls == []
+
+
+# ---------------------------------------------------------------- on a GPU (skipped here)
+
+
+def _render_inputs(device, seed=0):
+    b = ragged_batch([6] * 64, dtype=torch.float32, seed=seed)
+    return [t.to(device) for t in b.batched()]
+
+
+@needs_cuda
+def test_cuda_launch_goes_to_the_current_stream_graph_capture():
+    """A launch on any stream but the capturing (current) one fails or escapes the graph; the
+    replayed graph recomputes from new inputs only if the kernel was captured."""
+    dev = torch.device("cuda", torch.cuda.current_device())
+    static = _render_inputs(dev)
+    previous = V.set_value_checks(False)  # value checks sync, which a capture forbids
+    try:
+        side = torch.cuda.Stream(dev)
+        side.wait_stream(torch.cuda.current_stream(dev))
+        with torch.cuda.stream(side):
+            nerfkern.volume_render(*static)  # warm-up: loads the Warp module outside the capture
+        torch.cuda.current_stream(dev).wait_stream(side)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph, stream=side):  # the warmed-up stream: its wp.Stream already exists
+            out = nerfkern.volume_render(*static)
+        for seed in (1, 2):
+            for dst, src in zip(static, _render_inputs(dev, seed)):
+                dst.copy_(src)
+            graph.replay()
+            torch.cuda.synchronize(dev)
+            want = reference.volume_render(*static)
+            for got, ref in zip(out, want):
+                torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-6)
+    finally:
+        V.set_value_checks(previous)
+
+
+@needs_cuda
+def test_cuda_launch_on_a_side_stream_is_ordered_with_torch_work():
+    dev = torch.device("cuda", torch.cuda.current_device())
+    side = torch.cuda.Stream(dev)
+    with torch.cuda.stream(side):
+        ts, te, s, rgb = _render_inputs(dev, seed=3)  # written on the side stream
+        s = s * 2.0  # queued just before the launch, on the same stream
+        out = nerfkern.volume_render(ts, te, s, rgb)
+        want = reference.volume_render(ts, te, s, rgb)
+    side.synchronize()
+    for got, ref in zip(out, want):
+        torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-6)
+
+
+@needs_two_gpus
+def test_cuda_inputs_on_device_1_run_there_and_keep_the_current_device():
+    torch.cuda.set_device(0)
+    dev = torch.device("cuda", 1)
+    ts, te, s, rgb = _render_inputs(dev, seed=5)
+    s.requires_grad_()
+    out = nerfkern.volume_render(ts, te, s, rgb)
+    assert torch.cuda.current_device() == 0  # the launch on device 1 handed device 0 back
+    (g,) = torch.autograd.grad(out.colors.sum() + out.weights.sum(), s)
+    assert torch.cuda.current_device() == 0
+    assert all(t.device == dev for t in (*out, g))
+    s_ref = s.detach().clone().requires_grad_()
+    want = reference.volume_render(ts, te, s_ref, rgb)
+    (g_ref,) = torch.autograd.grad(want.colors.sum() + want.weights.sum(), s_ref)
+    for got, ref in zip((*out, g), (*want, g_ref)):
+        torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-5)
