@@ -13,7 +13,8 @@ Three kinds:
   them with a single device-to-host transfer (on CUDA, one sync per call instead of one per
   check). They are on by default; turn them off with :func:`set_value_checks` or the
   environment variable ``NERFKERN_CHECK_VALUES=0``. They are skipped while
-  ``torch.compile`` traces (data-dependent branches would break the graph).
+  ``torch.compile`` traces (data-dependent branches would break the graph) and while a CUDA
+  graph is captured.
 
 Every failure raises ``TypeError`` (wrong kind of thing) or ``ValueError`` (wrong value)
 with a message that names the argument. The kernels clamp every segment into the buffers,
@@ -103,9 +104,15 @@ def check_device(name: str, t: torch.Tensor, device: torch.device, what: str = "
         raise ValueError(f"{name} is on {t.device} but {what} are on {device}")
 
 
-def check_generator(name: str, generator) -> Optional[torch.Generator]:
-    if generator is not None and not isinstance(generator, torch.Generator):
+def check_generator(name: str, generator, device: Optional[torch.device] = None) -> Optional[torch.Generator]:
+    """``generator`` if it is None or a ``torch.Generator`` (on ``device``'s type, if given:
+    torch draws on the generator's device)."""
+    if generator is None:
+        return None
+    if not isinstance(generator, torch.Generator):
         raise TypeError(f"{name} must be a torch.Generator or None, got {type(generator).__name__}")
+    if device is not None and generator.device.type != device.type:
+        raise ValueError(f"{name} is a {generator.device.type} generator but the samples are on {device}")
     return generator
 
 
@@ -123,8 +130,11 @@ def set_value_checks(enabled: bool) -> bool:
 
 
 def value_checks_enabled() -> bool:
-    """Whether value checks run now (never while ``torch.compile`` traces)."""
-    return _value_checks and not torch.compiler.is_compiling()
+    """Whether value checks run now: never while ``torch.compile`` traces or a CUDA graph is
+    being captured (a check reads its result on the host, which neither allows)."""
+    if not _value_checks or torch.compiler.is_compiling():
+        return False
+    return not (torch.cuda.is_initialized() and torch.cuda.is_current_stream_capturing())
 
 
 class ValueChecks:

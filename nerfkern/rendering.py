@@ -160,7 +160,12 @@ def volume_render(
         raise ValueError(f"background must have shape [3] or [n_rays={layout.n_rays}, 3], got {list(background.shape)}")
     _check_intervals(checks, t_starts, t_ends, sigmas)
     checks.run()
+    return _render(t_starts, t_ends, sigmas, rgbs, layout, background, eps)
 
+
+def _render(t_starts: Tensor, t_ends: Tensor, sigmas: Tensor, rgbs: Tensor, layout: Layout, background, eps: float
+            ) -> RenderOutput:
+    """:func:`volume_render` on checked inputs."""
     colors, opacities, depths, weights, _ = _volume_render(
         t_starts.contiguous().reshape(-1), t_ends.contiguous().reshape(-1), sigmas.contiguous().reshape(-1),
         rgbs.contiguous().reshape(-1, 3), layout.packed_info, layout.stride, layout.covers_all, eps,
@@ -203,12 +208,13 @@ def volume_render_quadrature(
     if rgb.shape != (n_rays, n_samples, 3):
         raise ValueError(f"rgb must have shape [n_rays, n_samples, 3] = {[n_rays, n_samples, 3]}, got {list(rgb.shape)}")
     checks = C.ValueChecks()
+    layout = resolve_layout("t_vals", t_vals, checks=checks, batched_dims=2)
     checks.all(t_vals[:, 1:] >= t_vals[:, :-1], "t_vals must be sorted (non-decreasing) along each ray")
     checks.range("sigma must be >= 0 (and not NaN) for every sample", sigma)
-    checks.run()
+    checks.run()  # sorted t_vals make every interval [t_i, t_{i+1}] (and the last, 1e10 long) valid
     t_ends = torch.cat([t_vals[:, 1:], t_vals[:, -1:] + 1e10], dim=-1)
     background = t_vals.new_ones(3) if white_background else None
-    colors, opacities, _, weights = volume_render(t_vals, t_ends, sigma[..., 0], rgb, background=background)
+    colors, opacities, _, weights = _render(t_vals, t_ends, sigma[..., 0], rgb, layout, background, 0.0)
     depth_map = (weights * t_vals).sum(-1)
     return colors, depth_map, opacities[:, 0], weights
 

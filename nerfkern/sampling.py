@@ -181,6 +181,13 @@ def sample_pdf(bins: Tensor, weights: Tensor, n_samples: int, *, stratified: boo
         >>> sample_pdf(bins, torch.zeros(1, 3), 3)  # all-zero weights: uniform
         tensor([[0.5000, 1.5000, 2.5000]])
     """
+    return _sample_pdf_checked(bins, weights, n_samples, stratified, u, generator, padding, C.ValueChecks(), True)
+
+
+def _sample_pdf_checked(bins, weights, n_samples, stratified, u, generator, padding, checks: C.ValueChecks,
+                        check_bins: bool) -> Tensor:
+    """:func:`sample_pdf` adding its value checks to ``checks`` (``check_bins=False``: the caller
+    knows the bins are sorted)."""
     dtype, device = C.check_floats(bins=bins, weights=weights, u=u)
     if weights.dim() < 1 or weights.shape[-1] < 1:
         raise ValueError(f"weights must be [..., S] with S >= 1 bins, got shape {C.shape_str(weights)}")
@@ -191,7 +198,7 @@ def sample_pdf(bins: Tensor, weights: Tensor, n_samples: int, *, stratified: boo
     C.check_int("n_samples", n_samples, ge=1)
     C.check_bool("stratified", stratified)
     padding = C.check_real("padding", padding, ge=0.0)
-    C.check_generator("generator", generator)
+    C.check_generator("generator", generator, device if stratified and u is None else None)
     batch = tuple(weights.shape[:-1])
     n_rays = weights.numel() // weights.shape[-1]
     if u is not None:
@@ -199,8 +206,8 @@ def sample_pdf(bins: Tensor, weights: Tensor, n_samples: int, *, stratified: boo
             raise ValueError(f"u must have n_samples={n_samples} entries in its last dim, got shape {C.shape_str(u)}")
         if u.dim() > 1 and tuple(u.shape[:-1]) != batch:
             raise ValueError(f"u must have shape {list(batch) + [n_samples]} or [{n_samples}], got {C.shape_str(u)}")
-    checks = C.ValueChecks()
-    check_sorted(checks, "bins", bins)
+    if check_bins:
+        check_sorted(checks, "bins", bins)
     checks.range("weights must be >= 0 (and not NaN)", weights)
     if u is not None:
         check_sorted(checks, "u", u)
@@ -256,11 +263,10 @@ def sample_pdf_inverse_cdf(t_coarse: Tensor, weights: Tensor, num_fine_samples: 
         raise ValueError(f"t_coarse must be [..., Nc] with Nc >= 3 coarse samples, got shape {C.shape_str(t_coarse)}")
     C.check_int("num_fine_samples", num_fine_samples, ge=1)
     checks = C.ValueChecks()
-    check_sorted(checks, "t_coarse", t_coarse)
-    checks.run()
+    check_sorted(checks, "t_coarse", t_coarse)  # midpoints of sorted samples are sorted
     mids = 0.5 * (t_coarse[..., 1:] + t_coarse[..., :-1])
-    return sample_pdf(mids, weights[..., 1:-1], num_fine_samples, stratified=stratified, generator=generator,
-                      padding=padding)
+    return _sample_pdf_checked(mids, weights[..., 1:-1], num_fine_samples, stratified, None, generator, padding, checks,
+                               False)
 
 
 # ------------------------------------------------------------------------ merge_sorted
