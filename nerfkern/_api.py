@@ -28,6 +28,8 @@ OPS = {
     "merge_sorted": "sampling",
     "distortion_loss": "losses",
     "positional_encoding": "encoding",
+    "hash_grid_encoding": "hashgrid",
+    "spherical_harmonics_encoding": "harmonics",
 }
 
 #: other public names of ``nerfkern`` -> their modules (no twins)
@@ -35,4 +37,5 @@ EXTRAS = {
     "RenderOutput": "_outputs",
     "set_value_checks": "_checks",
     "value_checks_enabled": "_checks",
+    "HashGridEncoding": "hashgrid",
 }
