@@ -11,9 +11,9 @@ it first) and level ``l`` of resolution ``N_l`` (an int, computed on the host)::
                                        (uint32 products; T is a power of two, so mod T = and (T - 1))
     out[p, l F + f] = sum_c w_c table[l, row_c, f]
 
-Numerics: ``p`` and ``f`` are computed in float64 (exact for float32 inputs: ``x N_l`` has at
-most 24 + 31 significant bits... and is exact whenever ``N_l < 2^29``), the eight weights are
-rounded once to the table's type, and the sums run in the table's type.
+Numerics: ``p`` and ``f`` are computed in float64 (exact for float32 inputs, whose 24-bit
+significands times ``N_l <= 2^29`` fit in 53 bits), the eight weights ``wx (wy wz)`` in
+float64 and rounded once to the table's type, the sums run in the table's type.
 
 Layout: ``x`` flat ``[N * 3]``, ``table`` flat ``[L * T * F]`` (row-major ``[L, T, F]``),
 ``out`` and ``grad_out`` flat ``[N * L * F]`` (row-major ``[N, L, F]``), ``resolutions``
@@ -22,9 +22,11 @@ Layout: ``x`` flat ``[N * 3]``, ``table`` flat ``[L * T * F]`` (row-major ``[L, 
 Kernels (all bounds-safe for any finite or non-finite ``x``: NaN coordinates index cell 0 and
 give NaN weights):
 
-* ``hash_grid_encoding_fwd_kernel``: one thread per (level, point), level-major (thread
-  ``t = l N + p``), so a chunk of consecutive threads works on one level's table at a time.
-* ``hash_grid_encoding_bwd_table_kernel``: one thread per level. It zeroes its level of
+* ``hash_grid_encoding_fwd_kernel``: one thread per (level, block of points), level-major
+  (thread ``t = l B + b``), so a chunk of consecutive threads works on one level's table at
+  a time (the CPU launch passes blocks of 64 points, CUDA blocks of one).
+* ``hash_grid_encoding_bwd_table_kernel``: one thread per level (even levels first, so that
+  contiguous CPU chunks get alike work). It zeroes its level of
   ``grad_table`` and scatters every point's eight contributions in point order: each row's
   sum has one order, ``(p, c)`` ascending, whatever the number of threads.
 * ``hash_grid_encoding_bwd_table_atomic_kernel``: one thread per (level, point) with
@@ -50,23 +52,32 @@ _PRIME_Z = wp.constant(wp.uint32(805459861))
 
 
 @wp.func
+def grid_level(r: int, n_levels: int):
+    """Level of launch index ``r``: even levels first, then odd ones (0, 2, 4, .., 1, 3, ..), so
+    two contiguous halves of the launch get alike mixes of coarse and fine levels."""
+    half = (n_levels + 1) / 2
+    level = 2 * (r - half) + 1
+    if r < half:
+        level = 2 * r
+    return level
+
+
+@wp.func
 def grid_axis(v: Any, res: int):
     """``(i0, f)`` of one coordinate at resolution ``res``: ``v`` clamped to ``[0, 1]``,
-    ``p = v res`` in float64, ``i0 = min(floor(p), res - 1)`` (NaN: ``i0 = 0``), ``f = p - i0``."""
-    a = wp.float64(v)
-    a = wp.where(a > wp.float64(1.0), wp.float64(1.0), a)
-    a = wp.where(a < wp.float64(0.0), wp.float64(0.0), a)  # NaN passes both: p, f are NaN
-    p = a * wp.float64(res)
-    safe = wp.where(p >= wp.float64(0.0), p, wp.float64(0.0))  # NaN -> 0 for the index only
-    i0 = wp.min(int(wp.floor(safe)), res - 1)
-    return i0, p - wp.float64(i0)
+    ``p = v res`` in float64, ``i0 = min(floor(p), res - 1)``, ``f = p - i0`` (float64). A NaN
+    coordinate indexes cell 0 and gets ``f = NaN``."""
+    a = wp.min(wp.max(v, type(v)(0.0)), type(v)(1.0))  # NaN -> 0 (max(NaN, 0) is 0)
+    p = wp.float64(a) * wp.float64(res)
+    i0 = wp.min(int(p), res - 1)  # p >= 0: truncation is floor
+    f = p - wp.float64(i0)
+    return i0, wp.where(wp.isnan(v), wp.float64(v), f)
 
 
 @wp.func
 def grid_inside(v: Any):
     """1.0 where the coordinate was not clamped (``0 <= v <= 1``), else 0.0 (float64)."""
-    a = wp.float64(v)
-    return wp.where(a >= wp.float64(0.0) and a <= wp.float64(1.0), wp.float64(1.0), wp.float64(0.0))
+    return wp.where(v >= type(v)(0.0) and v <= type(v)(1.0), wp.float64(1.0), wp.float64(0.0))
 
 
 @wp.func
@@ -77,8 +88,9 @@ def grid_is_dense(res: int, table_size: int):
 
 
 @wp.func
-def grid_rows(ix: int, iy: int, iz: int, res: int, table_size: int):
-    """Rows of the eight corners ``c = dx + 2 dy + 4 dz`` of the cell at ``(ix, iy, iz)``."""
+def grid_rows(ix: int, iy: int, iz: int, dense: bool, s: int, mask: wp.uint32):
+    """Rows of the eight corners ``c = dx + 2 dy + 4 dz`` of the cell at ``(ix, iy, iz)`` of a
+    level with ``s = N_l + 1`` vertices per axis (dense) or ``mask = T - 1`` (hashed)."""
     r0 = int(0)
     r1 = int(0)
     r2 = int(0)
@@ -87,62 +99,71 @@ def grid_rows(ix: int, iy: int, iz: int, res: int, table_size: int):
     r5 = int(0)
     r6 = int(0)
     r7 = int(0)
-    if grid_is_dense(res, table_size):
-        s = res + 1
-        y0 = iy * s
-        y1 = y0 + s
-        z0 = iz * s * s
-        z1 = z0 + s * s
-        r0 = ix + y0 + z0
+    if dense:
+        r0 = ix + iy * s + iz * s * s
+        r2 = r0 + s
+        r4 = r0 + s * s
+        r6 = r4 + s
         r1 = r0 + 1
-        r2 = ix + y1 + z0
         r3 = r2 + 1
-        r4 = ix + y0 + z1
         r5 = r4 + 1
-        r6 = ix + y1 + z1
         r7 = r6 + 1
     else:
-        mask = wp.uint32(table_size - 1)
         hx0 = wp.uint32(ix)
-        hx1 = wp.uint32(ix + 1)
+        hx = hx0 ^ (hx0 + wp.uint32(1))  # x xor-difference of the dx = 0 and dx = 1 corners
         hy0 = wp.uint32(iy) * _PRIME_Y
-        hy1 = wp.uint32(iy + 1) * _PRIME_Y
+        hy1 = hy0 + _PRIME_Y
         hz0 = wp.uint32(iz) * _PRIME_Z
-        hz1 = wp.uint32(iz + 1) * _PRIME_Z
-        r0 = int((hx0 ^ hy0 ^ hz0) & mask)
-        r1 = int((hx1 ^ hy0 ^ hz0) & mask)
-        r2 = int((hx0 ^ hy1 ^ hz0) & mask)
-        r3 = int((hx1 ^ hy1 ^ hz0) & mask)
-        r4 = int((hx0 ^ hy0 ^ hz1) & mask)
-        r5 = int((hx1 ^ hy0 ^ hz1) & mask)
-        r6 = int((hx0 ^ hy1 ^ hz1) & mask)
-        r7 = int((hx1 ^ hy1 ^ hz1) & mask)
+        hz1 = hz0 + _PRIME_Z
+        h0 = hx0 ^ hy0 ^ hz0
+        h2 = hx0 ^ hy1 ^ hz0
+        h4 = hx0 ^ hy0 ^ hz1
+        h6 = hx0 ^ hy1 ^ hz1
+        r0 = int(h0 & mask)
+        r1 = int((h0 ^ hx) & mask)
+        r2 = int(h2 & mask)
+        r3 = int((h2 ^ hx) & mask)
+        r4 = int(h4 & mask)
+        r5 = int((h4 ^ hx) & mask)
+        r6 = int(h6 & mask)
+        r7 = int((h6 ^ hx) & mask)
     return r0, r1, r2, r3, r4, r5, r6, r7
 
 
 @wp.func
-def grid_row(ix: int, iy: int, iz: int, c: int, res: int, table_size: int):
-    """Row of corner ``c`` alone (the same formula as :func:`grid_rows`)."""
+def grid_row(ix: int, iy: int, iz: int, c: int, dense: bool, s: int, mask: wp.uint32):
+    """Row of corner ``c`` alone (the definition, corner by corner)."""
     vx = ix + (c & 1)
     vy = iy + ((c >> 1) & 1)
     vz = iz + ((c >> 2) & 1)
     row = int(0)
-    if grid_is_dense(res, table_size):
-        s = res + 1
+    if dense:
         row = vx + vy * s + vz * s * s
     else:
-        mask = wp.uint32(table_size - 1)
         row = int((wp.uint32(vx) ^ (wp.uint32(vy) * _PRIME_Y) ^ (wp.uint32(vz) * _PRIME_Z)) & mask)
     return row
 
 
 @wp.func
 def grid_weight(fx: wp.float64, fy: wp.float64, fz: wp.float64, c: int):
-    """Trilinear weight of corner ``c`` (float64), the product in the order x, y, z."""
+    """Trilinear weight of corner ``c`` in float64: ``wx * (wy * wz)``."""
     wx = wp.where((c & 1) == 1, fx, wp.float64(1.0) - fx)
     wy = wp.where(((c >> 1) & 1) == 1, fy, wp.float64(1.0) - fy)
     wz = wp.where(((c >> 2) & 1) == 1, fz, wp.float64(1.0) - fz)
-    return wx * wy * wz
+    return wx * (wy * wz)
+
+
+@wp.func
+def grid_weights(fx: wp.float64, fy: wp.float64, fz: wp.float64):
+    """The eight weights ``wx * (wy * wz)`` (float64), corners in order."""
+    gx = wp.float64(1.0) - fx
+    gy = wp.float64(1.0) - fy
+    gz = wp.float64(1.0) - fz
+    a0 = gy * gz
+    a1 = fy * gz
+    a2 = gy * fz
+    a3 = fy * fz
+    return gx * a0, fx * a0, gx * a1, fx * a1, gx * a2, fx * a2, gx * a3, fx * a3
 
 
 # ------------------------------------------------------------------------------- forward
@@ -158,42 +179,76 @@ def hash_grid_encoding_fwd_kernel(
     n_levels: int,
     table_size: int,
     n_features: int,
+    block: int,
     # outputs
     out: wp.array(dtype=Any),
 ):
-    """Thread ``t = l N + p``: ``out[p, l F : (l+1) F]``."""
+    """Thread ``t = r B + b`` (``B = ceil(N / block)``): ``out[p, l F : (l+1) F]`` for the points
+    ``p`` of block ``b`` and level ``l = grid_level(r)`` (level-major, so consecutive threads
+    share a level's table)."""
     t = wp.tid() + ray_offset
-    l = t / n_points
-    p = t - l * n_points
+    n_blocks = (n_points + block - 1) / block
+    r = t / n_blocks
+    b = t - r * n_blocks
+    l = grid_level(r, n_levels)
     res = int(resolutions[l])
-    ix, fx = grid_axis(x[3 * p], res)
-    iy, fy = grid_axis(x[3 * p + 1], res)
-    iz, fz = grid_axis(x[3 * p + 2], res)
-    r0, r1, r2, r3, r4, r5, r6, r7 = grid_rows(ix, iy, iz, res, table_size)
-    one = wp.float64(1.0)
-    gx = one - fx
-    gy = one - fy
-    gz = one - fz
-    w0 = x.dtype(gx * gy * gz)
-    w1 = x.dtype(fx * gy * gz)
-    w2 = x.dtype(gx * fy * gz)
-    w3 = x.dtype(fx * fy * gz)
-    w4 = x.dtype(gx * gy * fz)
-    w5 = x.dtype(fx * gy * fz)
-    w6 = x.dtype(gx * fy * fz)
-    w7 = x.dtype(fx * fy * fz)
+    dense = grid_is_dense(res, table_size)
+    s = res + 1
+    mask = wp.uint32(table_size - 1)
     base = l * table_size * n_features
-    col = (p * n_levels + l) * n_features
-    for f in range(n_features):
-        acc = w0 * table[base + r0 * n_features + f]
-        acc += w1 * table[base + r1 * n_features + f]
-        acc += w2 * table[base + r2 * n_features + f]
-        acc += w3 * table[base + r3 * n_features + f]
-        acc += w4 * table[base + r4 * n_features + f]
-        acc += w5 * table[base + r5 * n_features + f]
-        acc += w6 * table[base + r6 * n_features + f]
-        acc += w7 * table[base + r7 * n_features + f]
-        out[col + f] = acc
+    for p in range(b * block, wp.min((b + 1) * block, n_points)):
+        ix, fx = grid_axis(x[3 * p], res)
+        iy, fy = grid_axis(x[3 * p + 1], res)
+        iz, fz = grid_axis(x[3 * p + 2], res)
+        r0, r1, r2, r3, r4, r5, r6, r7 = grid_rows(ix, iy, iz, dense, s, mask)
+        v0, v1, v2, v3, v4, v5, v6, v7 = grid_weights(fx, fy, fz)
+        w0 = x.dtype(v0)
+        w1 = x.dtype(v1)
+        w2 = x.dtype(v2)
+        w3 = x.dtype(v3)
+        w4 = x.dtype(v4)
+        w5 = x.dtype(v5)
+        w6 = x.dtype(v6)
+        w7 = x.dtype(v7)
+        q0 = base + r0 * n_features
+        q1 = base + r1 * n_features
+        q2 = base + r2 * n_features
+        q3 = base + r3 * n_features
+        q4 = base + r4 * n_features
+        q5 = base + r5 * n_features
+        q6 = base + r6 * n_features
+        q7 = base + r7 * n_features
+        col = (p * n_levels + l) * n_features
+        if n_features == 2:  # the common case, unrolled
+            a0 = w0 * table[q0]
+            a1 = w0 * table[q0 + 1]
+            a0 += w1 * table[q1]
+            a1 += w1 * table[q1 + 1]
+            a0 += w2 * table[q2]
+            a1 += w2 * table[q2 + 1]
+            a0 += w3 * table[q3]
+            a1 += w3 * table[q3 + 1]
+            a0 += w4 * table[q4]
+            a1 += w4 * table[q4 + 1]
+            a0 += w5 * table[q5]
+            a1 += w5 * table[q5 + 1]
+            a0 += w6 * table[q6]
+            a1 += w6 * table[q6 + 1]
+            a0 += w7 * table[q7]
+            a1 += w7 * table[q7 + 1]
+            out[col] = a0
+            out[col + 1] = a1
+        else:
+            for f in range(n_features):
+                acc = w0 * table[q0 + f]
+                acc += w1 * table[q1 + f]
+                acc += w2 * table[q2 + f]
+                acc += w3 * table[q3 + f]
+                acc += w4 * table[q4 + f]
+                acc += w5 * table[q5 + f]
+                acc += w6 * table[q6 + f]
+                acc += w7 * table[q7 + f]
+                out[col + f] = acc
 
 
 # ------------------------------------------------------------------------------ backward
@@ -212,49 +267,69 @@ def hash_grid_encoding_bwd_table_kernel(
     # outputs
     grad_table: wp.array(dtype=Any),
 ):
-    """Thread ``l`` owns ``grad_table[l]``: zeroes it, then adds ``w_c g[p, l, f]`` into row
-    ``row_c`` for ``p = 0 .. N-1``, ``c = 0 .. 7`` in that order."""
-    l = wp.tid() + ray_offset
+    """Thread ``r`` owns level ``l = grid_level(r)`` of ``grad_table``: zeroes it, then adds
+    ``w_c g[p, l, f]`` into row ``row_c`` for ``p = 0 .. N-1``, ``c = 0 .. 7`` in that order."""
+    l = grid_level(wp.tid() + ray_offset, n_levels)
     res = int(resolutions[l])
+    dense = grid_is_dense(res, table_size)
+    s = res + 1
+    mask = wp.uint32(table_size - 1)
     base = l * table_size * n_features
     for i in range(table_size * n_features):
         grad_table[base + i] = grad_table.dtype(0.0)
-    one = wp.float64(1.0)
     for p in range(n_points):
         ix, fx = grid_axis(x[3 * p], res)
         iy, fy = grid_axis(x[3 * p + 1], res)
         iz, fz = grid_axis(x[3 * p + 2], res)
-        r0, r1, r2, r3, r4, r5, r6, r7 = grid_rows(ix, iy, iz, res, table_size)
-        gx = one - fx
-        gy = one - fy
-        gz = one - fz
-        w0 = x.dtype(gx * gy * gz)
-        w1 = x.dtype(fx * gy * gz)
-        w2 = x.dtype(gx * fy * gz)
-        w3 = x.dtype(fx * fy * gz)
-        w4 = x.dtype(gx * gy * fz)
-        w5 = x.dtype(fx * gy * fz)
-        w6 = x.dtype(gx * fy * fz)
-        w7 = x.dtype(fx * fy * fz)
+        r0, r1, r2, r3, r4, r5, r6, r7 = grid_rows(ix, iy, iz, dense, s, mask)
+        v0, v1, v2, v3, v4, v5, v6, v7 = grid_weights(fx, fy, fz)
+        w0 = x.dtype(v0)
+        w1 = x.dtype(v1)
+        w2 = x.dtype(v2)
+        w3 = x.dtype(v3)
+        w4 = x.dtype(v4)
+        w5 = x.dtype(v5)
+        w6 = x.dtype(v6)
+        w7 = x.dtype(v7)
+        q0 = base + r0 * n_features
+        q1 = base + r1 * n_features
+        q2 = base + r2 * n_features
+        q3 = base + r3 * n_features
+        q4 = base + r4 * n_features
+        q5 = base + r5 * n_features
+        q6 = base + r6 * n_features
+        q7 = base + r7 * n_features
         col = (p * n_levels + l) * n_features
+        if n_features == 2:  # the common case, unrolled (same operations, same order)
+            g0 = grad_out[col]
+            g1 = grad_out[col + 1]
+            grad_table[q0] = grad_table[q0] + w0 * g0
+            grad_table[q0 + 1] = grad_table[q0 + 1] + w0 * g1
+            grad_table[q1] = grad_table[q1] + w1 * g0
+            grad_table[q1 + 1] = grad_table[q1 + 1] + w1 * g1
+            grad_table[q2] = grad_table[q2] + w2 * g0
+            grad_table[q2 + 1] = grad_table[q2 + 1] + w2 * g1
+            grad_table[q3] = grad_table[q3] + w3 * g0
+            grad_table[q3 + 1] = grad_table[q3 + 1] + w3 * g1
+            grad_table[q4] = grad_table[q4] + w4 * g0
+            grad_table[q4 + 1] = grad_table[q4 + 1] + w4 * g1
+            grad_table[q5] = grad_table[q5] + w5 * g0
+            grad_table[q5 + 1] = grad_table[q5 + 1] + w5 * g1
+            grad_table[q6] = grad_table[q6] + w6 * g0
+            grad_table[q6 + 1] = grad_table[q6 + 1] + w6 * g1
+            grad_table[q7] = grad_table[q7] + w7 * g0
+            grad_table[q7 + 1] = grad_table[q7 + 1] + w7 * g1
+            continue
         for f in range(n_features):
             g = grad_out[col + f]
-            i0 = base + r0 * n_features + f
-            grad_table[i0] = grad_table[i0] + w0 * g
-            i1 = base + r1 * n_features + f
-            grad_table[i1] = grad_table[i1] + w1 * g
-            i2 = base + r2 * n_features + f
-            grad_table[i2] = grad_table[i2] + w2 * g
-            i3 = base + r3 * n_features + f
-            grad_table[i3] = grad_table[i3] + w3 * g
-            i4 = base + r4 * n_features + f
-            grad_table[i4] = grad_table[i4] + w4 * g
-            i5 = base + r5 * n_features + f
-            grad_table[i5] = grad_table[i5] + w5 * g
-            i6 = base + r6 * n_features + f
-            grad_table[i6] = grad_table[i6] + w6 * g
-            i7 = base + r7 * n_features + f
-            grad_table[i7] = grad_table[i7] + w7 * g
+            grad_table[q0 + f] = grad_table[q0 + f] + w0 * g
+            grad_table[q1 + f] = grad_table[q1 + f] + w1 * g
+            grad_table[q2 + f] = grad_table[q2 + f] + w2 * g
+            grad_table[q3 + f] = grad_table[q3 + f] + w3 * g
+            grad_table[q4 + f] = grad_table[q4 + f] + w4 * g
+            grad_table[q5 + f] = grad_table[q5 + f] + w5 * g
+            grad_table[q6 + f] = grad_table[q6 + f] + w6 * g
+            grad_table[q7 + f] = grad_table[q7 + f] + w7 * g
 
 
 @wp.kernel(enable_backward=False)
@@ -279,31 +354,21 @@ def hash_grid_encoding_bwd_table_atomic_kernel(
     ix, fx = grid_axis(x[3 * p], res)
     iy, fy = grid_axis(x[3 * p + 1], res)
     iz, fz = grid_axis(x[3 * p + 2], res)
-    r0, r1, r2, r3, r4, r5, r6, r7 = grid_rows(ix, iy, iz, res, table_size)
-    one = wp.float64(1.0)
-    gx = one - fx
-    gy = one - fy
-    gz = one - fz
-    w0 = x.dtype(gx * gy * gz)
-    w1 = x.dtype(fx * gy * gz)
-    w2 = x.dtype(gx * fy * gz)
-    w3 = x.dtype(fx * fy * gz)
-    w4 = x.dtype(gx * gy * fz)
-    w5 = x.dtype(fx * gy * fz)
-    w6 = x.dtype(gx * fy * fz)
-    w7 = x.dtype(fx * fy * fz)
+    r0, r1, r2, r3, r4, r5, r6, r7 = grid_rows(ix, iy, iz, grid_is_dense(res, table_size), res + 1,
+                                               wp.uint32(table_size - 1))
+    v0, v1, v2, v3, v4, v5, v6, v7 = grid_weights(fx, fy, fz)
     base = l * table_size * n_features
     col = (p * n_levels + l) * n_features
     for f in range(n_features):
         g = grad_out[col + f]
-        wp.atomic_add(grad_table, base + r0 * n_features + f, w0 * g)
-        wp.atomic_add(grad_table, base + r1 * n_features + f, w1 * g)
-        wp.atomic_add(grad_table, base + r2 * n_features + f, w2 * g)
-        wp.atomic_add(grad_table, base + r3 * n_features + f, w3 * g)
-        wp.atomic_add(grad_table, base + r4 * n_features + f, w4 * g)
-        wp.atomic_add(grad_table, base + r5 * n_features + f, w5 * g)
-        wp.atomic_add(grad_table, base + r6 * n_features + f, w6 * g)
-        wp.atomic_add(grad_table, base + r7 * n_features + f, w7 * g)
+        wp.atomic_add(grad_table, base + r0 * n_features + f, x.dtype(v0) * g)
+        wp.atomic_add(grad_table, base + r1 * n_features + f, x.dtype(v1) * g)
+        wp.atomic_add(grad_table, base + r2 * n_features + f, x.dtype(v2) * g)
+        wp.atomic_add(grad_table, base + r3 * n_features + f, x.dtype(v3) * g)
+        wp.atomic_add(grad_table, base + r4 * n_features + f, x.dtype(v4) * g)
+        wp.atomic_add(grad_table, base + r5 * n_features + f, x.dtype(v5) * g)
+        wp.atomic_add(grad_table, base + r6 * n_features + f, x.dtype(v6) * g)
+        wp.atomic_add(grad_table, base + r7 * n_features + f, x.dtype(v7) * g)
 
 
 @wp.kernel(enable_backward=False)
@@ -324,7 +389,8 @@ def hash_grid_encoding_bwd_keys_kernel(
     ix, fx = grid_axis(x[3 * p], res)
     iy, fy = grid_axis(x[3 * p + 1], res)
     iz, fz = grid_axis(x[3 * p + 2], res)
-    r0, r1, r2, r3, r4, r5, r6, r7 = grid_rows(ix, iy, iz, res, table_size)
+    r0, r1, r2, r3, r4, r5, r6, r7 = grid_rows(ix, iy, iz, grid_is_dense(res, table_size), res + 1,
+                                               wp.uint32(table_size - 1))
     base = l * table_size
     keys[8 * t] = base + r0
     keys[8 * t + 1] = base + r1
@@ -353,7 +419,8 @@ def hash_grid_encoding_bwd_segments_kernel(
 ):
     """Thread ``i`` (a sorted position): if it starts a run of equal keys, it sums the run's
     contributions ``m = order[j]`` in sorted order into its row of ``grad_table`` (which
-    must start at zero; rows without contributions stay zero)."""
+    must start at zero; rows without contributions stay zero). The weight of contribution
+    ``m = 8 (l N + p) + c`` is recomputed with :func:`grid_weight`."""
     i = wp.tid() + ray_offset
     n = sorted_keys.shape[0]
     key = sorted_keys[i]
@@ -403,12 +470,13 @@ def hash_grid_encoding_bwd_x_kernel(
     ax = wp.float64(0.0)
     ay = wp.float64(0.0)
     az = wp.float64(0.0)
+    mask = wp.uint32(table_size - 1)
     for l in range(n_levels):
         res = int(resolutions[l])
         ix, fx = grid_axis(v0, res)
         iy, fy = grid_axis(v1, res)
         iz, fz = grid_axis(v2, res)
-        r0, r1, r2, r3, r4, r5, r6, r7 = grid_rows(ix, iy, iz, res, table_size)
+        r0, r1, r2, r3, r4, r5, r6, r7 = grid_rows(ix, iy, iz, grid_is_dense(res, table_size), res + 1, mask)
         gx = one - fx
         gy = one - fy
         gz = one - fz

@@ -101,14 +101,18 @@ def _table_grad(x: Tensor, grad_out: Tensor, res: Tensor, shape, deterministic: 
 
 # ------------------------------------------------------------------------------ the op
 
+#: Points per forward thread on the CPU (one level each; CUDA runs one point per thread).
+_FWD_BLOCK = 64
+
 
 def _forward(x: Tensor, table: Tensor, base_resolution: int, per_level_scale: float, deterministic: bool) -> Tensor:
     n_levels, table_size, n_features = table.shape
     n = x.shape[0]
     out = empty_output((n, n_levels * n_features), x.dtype, x.device)
     res = _resolutions(n_levels, base_resolution, per_level_scale, x.device)
-    launch(K.hash_grid_encoding_fwd_kernel, n * n_levels,
-           [arr(x.reshape(-1)), arr(table.reshape(-1)), arr(res), n, n_levels, table_size, n_features,
+    block = _FWD_BLOCK if x.device.type == "cpu" else 1
+    launch(K.hash_grid_encoding_fwd_kernel, n_levels * ((n + block - 1) // block),
+           [arr(x.reshape(-1)), arr(table.reshape(-1)), arr(res), n, n_levels, table_size, n_features, block,
             arr(out.reshape(-1))], x.device, 4 * n * n_levels)
     return out
 

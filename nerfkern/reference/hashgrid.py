@@ -23,8 +23,9 @@ def hash_grid_encoding(x: Tensor, table: Tensor, base_resolution: int, per_level
     ``f = p - i0``; for each corner ``c = dx + 2 dy + 4 dz`` (in that order) the row is the
     dense index ``vx + vy (N_l+1) + vz (N_l+1)^2`` where ``(N_l+1)^3 <= T`` and otherwise
     ``(vx * 1 ^ vy * 2654435761 ^ vz * 805459861) & (T - 1)`` (int64 products: their low 32
-    bits are the uint32 products), the weight ``wx * wy * wz``; the output accumulates
-    ``w_c * table[l, row_c]`` over ``c = 0 .. 7``. Autograd differentiates through ``f`` (and the
+    bits are the uint32 products), the weight ``wx * (wy * wz)``. One ``index_select`` gathers
+    the ``8 N L`` rows (its backward is one ``index_add``); the output accumulates
+    ``w_c * table[l, row_c]`` over ``c = 0 .. 7`` in that order. Autograd differentiates through ``f`` (and the
     clamp) and through the gathers. ``deterministic`` is accepted for the op's signature;
     the twin's table gradient is torch's indexing backward.
 
@@ -51,17 +52,19 @@ def hash_grid_encoding(x: Tensor, table: Tensor, base_resolution: int, per_level
     strides = torch.stack([torch.ones_like(side), side, side * side], -1)  # [L, 3]
     primes = torch.tensor(_PRIMES, dtype=torch.int64, device=device)
     level_base = (torch.arange(n_levels, device=device) * table_size)[None, :]  # [1, L]
+    corners = torch.tensor([[c & 1, (c >> 1) & 1, (c >> 2) & 1] for c in range(8)], device=device)  # [8, 3]
+    v = i0[:, :, None, :] + corners  # [N, L, 8, 3]
+    dense_row = (v * strides[None, :, None, :]).sum(-1)
+    h = v * primes
+    hash_row = (h[..., 0] ^ h[..., 1] ^ h[..., 2]) & (table_size - 1)
+    rows = torch.where(dense[..., None], dense_row, hash_row) + level_base[..., None]  # [N, L, 8]
     flat = table.reshape(n_levels * table_size, n_features)
+    vals = flat.index_select(0, rows.reshape(-1)).reshape(*rows.shape, n_features).unbind(2)  # 8 x [N, L, F]
+    is_one = corners == 1
     out = None
     for c in range(8):
-        d = torch.tensor([c & 1, (c >> 1) & 1, (c >> 2) & 1], device=device)
-        v = i0 + d  # [N, L, 3]
-        dense_row = (v * strides[None]).sum(-1)
-        h = v * primes
-        hash_row = (h[..., 0] ^ h[..., 1] ^ h[..., 2]) & (table_size - 1)
-        row = torch.where(dense, dense_row, hash_row) + level_base  # [N, L]
-        w = torch.where(d == 1, f, g)  # [N, L, 3]
-        w = w[..., 0] * w[..., 1] * w[..., 2]
-        term = w[..., None] * flat[row]  # [N, L, F]
+        w = torch.where(is_one[c], f, g)  # [N, L, 3]
+        w = w[..., 0] * (w[..., 1] * w[..., 2])
+        term = w[..., None] * vals[c]
         out = term if out is None else out + term
     return out.reshape(x.shape[0], n_levels * n_features)
