@@ -2,19 +2,22 @@
 
 The basis and its signs are tiny-cuda-nn's (``encodings/spherical_harmonics.h``, the
 polynomials of Sloan's "Stupid SH tricks", also 3D Gaussian Splatting's ``eval_sh`` on unit
-vectors), evaluated as polynomials in ``(x, y, z)`` exactly as written there (no
-renormalisation, so off the unit sphere the values are those polynomials)::
+vectors), evaluated as polynomials in ``(x, y, z)`` in the form written there (no
+renormalisation, so off the unit sphere the values are those polynomials). The constants are
+the closed forms (``1 / (2 sqrt(pi))``, ``sqrt(3) / (2 sqrt(pi))``, ...) correctly rounded to
+float64; tiny-cuda-nn's literals (float32 in its code) and 3DGS's differ from them by at most
+one float64 ulp::
 
     Y0  = 0.28209479177387814
-    Y1  = -0.48860251190291987 y          Y2  = 0.48860251190291987 z
-    Y3  = -0.48860251190291987 x
+    Y1  = -0.4886025119029199 y          Y2  = 0.4886025119029199 z
+    Y3  = -0.4886025119029199 x
     Y4  = 1.0925484305920792 xy           Y5  = -1.0925484305920792 yz
-    Y6  = 0.94617469575755997 z^2 - 0.31539156525251999
-    Y7  = -1.0925484305920792 xz          Y8  = 0.54627421529603959 (x^2 - y^2)
-    Y9  = 0.59004358992664352 y (-3x^2 + y^2)    Y10 = 2.8906114426405538 xyz
-    Y11 = 0.45704579946446572 y (1 - 5z^2)       Y12 = 0.3731763325901154 z (5z^2 - 3)
-    Y13 = 0.45704579946446572 x (1 - 5z^2)       Y14 = 1.4453057213202769 z (x^2 - y^2)
-    Y15 = 0.59004358992664352 x (-x^2 + 3y^2)
+    Y6  = 0.94617469575756 z^2 - 0.31539156525252
+    Y7  = -1.0925484305920792 xz          Y8  = 0.5462742152960396 (x^2 - y^2)
+    Y9  = 0.5900435899266435 y (-3x^2 + y^2)    Y10 = 2.8906114426405543 xyz
+    Y11 = 0.4570457994644657 y (1 - 5z^2)       Y12 = 0.3731763325901154 z (5z^2 - 3)
+    Y13 = 0.4570457994644657 x (1 - 5z^2)       Y14 = 1.4453057213202771 z (x^2 - y^2)
+    Y15 = 0.5900435899266435 x (-x^2 + 3y^2)
 
 ``out[p, k]`` for ``k < degree^2``. Everything is computed in float64 and rounded once. The
 backward sums ``g_k dY_k/d(x, y, z)`` (the exact partial derivatives of the polynomials above)
@@ -28,16 +31,16 @@ import warp as wp
 from .common import FLOAT_TYPES
 
 _C0 = wp.constant(wp.float64(0.28209479177387814))
-_C1 = wp.constant(wp.float64(0.48860251190291987))
+_C1 = wp.constant(wp.float64(0.4886025119029199))
 _C2A = wp.constant(wp.float64(1.0925484305920792))
-_C2B = wp.constant(wp.float64(0.94617469575755997))
-_C2C = wp.constant(wp.float64(0.31539156525251999))
-_C2D = wp.constant(wp.float64(0.54627421529603959))
-_C3A = wp.constant(wp.float64(0.59004358992664352))
-_C3B = wp.constant(wp.float64(2.8906114426405538))
-_C3C = wp.constant(wp.float64(0.45704579946446572))
+_C2B = wp.constant(wp.float64(0.94617469575756))
+_C2C = wp.constant(wp.float64(0.31539156525252))
+_C2D = wp.constant(wp.float64(0.5462742152960396))
+_C3A = wp.constant(wp.float64(0.5900435899266435))
+_C3B = wp.constant(wp.float64(2.8906114426405543))
+_C3C = wp.constant(wp.float64(0.4570457994644657))
 _C3D = wp.constant(wp.float64(0.3731763325901154))
-_C3E = wp.constant(wp.float64(1.4453057213202769))
+_C3E = wp.constant(wp.float64(1.4453057213202771))
 
 
 @wp.kernel(enable_backward=False)

@@ -42,14 +42,15 @@ def spherical_harmonics_encoding(dirs: Tensor, degree: int) -> Tensor:
 
         Y0 = 0.28209479177387814,
         Y1..3 = 0.4886025119029199 (-y, z, -x),
-        Y4..8 = 1.0925484305920792 xy, -1.0925484305920792 yz, 0.94617469575755997 z^2 - 0.31539156525251999,
-                -1.0925484305920792 xz, 0.54627421529603959 (x^2 - y^2),
-        Y9..15 = 0.59004358992664352 y (-3x^2 + y^2), 2.8906114426405538 xyz,
-                 0.45704579946446572 y (1 - 5z^2), 0.3731763325901154 z (5z^2 - 3),
-                 0.45704579946446572 x (1 - 5z^2), 1.4453057213202769 z (x^2 - y^2),
-                 0.59004358992664352 x (-x^2 + 3y^2)
+        Y4..8 = 1.0925484305920792 xy, -1.0925484305920792 yz, 0.94617469575756 z^2 - 0.31539156525252,
+                -1.0925484305920792 xz, 0.5462742152960396 (x^2 - y^2),
+        Y9..15 = 0.5900435899266435 y (-3x^2 + y^2), 2.8906114426405543 xyz,
+                 0.4570457994644657 y (1 - 5z^2), 0.3731763325901154 z (5z^2 - 3),
+                 0.4570457994644657 x (1 - 5z^2), 1.4453057213202771 z (x^2 - y^2),
+                 0.5900435899266435 x (-x^2 + 3y^2)
 
-    ``out[:, k] = Y_k(dirs)`` for ``k < degree**2``. The directions are not renormalised: pass
+    The constants are the closed forms (``1 / (2 sqrt(pi))``, ``sqrt(3) / (2 sqrt(pi))``, ...)
+    correctly rounded to float64. ``out[:, k] = Y_k(dirs)`` for ``k < degree**2``. The directions are not renormalised: pass
     unit vectors (off the sphere the values are these polynomials, and so are the
     gradients). Computed in float64 and rounded once (float32: within one float32 rounding
     of the float64 values).

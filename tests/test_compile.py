@@ -5,7 +5,7 @@ import pytest
 import torch
 
 import nerfkern as nk
-from nerfkern import _op, encoding, losses, pack, rendering, sampling, scan
+from nerfkern import _op, encoding, harmonics, hashgrid, losses, pack, rendering, sampling, scan
 from nerfkern.pack import empty_layout
 from nerfkern.testing import ragged_batch
 
@@ -63,6 +63,23 @@ def _cases():
             yield f"positional_encoding/{dtype}/D={dim}/no-input", pe.forward_op, (rq(xd), 2, False)
             yield f"positional_encoding_backward/{dtype}/D={dim}", pe.backward_op, (
                 xd, 4, True, torch.randn(9, dim * 9, dtype=dtype), [True])
+    hg = hashgrid._hash_grid_encoding
+    for dtype in (torch.float32, torch.float64):
+        x = torch.rand(11, 3, dtype=dtype) * 1.2 - 0.1
+        table = torch.randn(3, 64, 2, dtype=dtype)  # N = 2, 3 dense, 5 hashed
+        yield f"hash_grid_encoding/{dtype}", hg.forward_op, (rq(x), rq(table), 2, 1.6, True)
+        yield f"hash_grid_encoding/{dtype}/table-only", hg.forward_op, (x, rq(table), 2, 1.6, False)
+        for needs in ([True, True], [False, True], [True, False]):
+            yield f"hash_grid_encoding_backward/{dtype}/{needs}", hg.backward_op, (
+                x, table, 2, 1.6, True, torch.randn(11, 6, dtype=dtype), needs)
+    yield "hash_grid_encoding/F=3", hg.forward_op, (rq(torch.rand(5, 3)), rq(torch.randn(2, 8, 3)), 1, 1.0, True)
+    sh = harmonics._spherical_harmonics
+    for dtype in (torch.float32, torch.float64):
+        d = torch.nn.functional.normalize(torch.randn(7, 3, dtype=dtype), dim=-1)
+        for degree in (1, 4):
+            yield f"spherical_harmonics_encoding/{dtype}/{degree}", sh.forward_op, (rq(d), degree)
+            yield f"spherical_harmonics_encoding_backward/{dtype}/{degree}", sh.backward_op, (
+                d, degree, torch.randn(7, degree * degree, dtype=dtype), [True])
     empty = empty_layout(cpu)
     seq = torch.sort(torch.rand(12, dtype=torch.float64), -1).values
     vals = torch.rand(9, dtype=torch.float64)

@@ -70,6 +70,10 @@ def _calls():
         "distortion_loss packed_info": (nerfkern.distortion_loss, (b.sigmas, b.t_starts, b.t_ends), packed),
         "positional_encoding": (nerfkern.positional_encoding, (torch.rand(5, 3), 4), {}),
         "positional_encoding 2-D": (nerfkern.positional_encoding, (torch.rand(5, 2), 3), dict(include_input=False)),
+        "hash_grid_encoding": (nerfkern.hash_grid_encoding, (torch.rand(6, 3), torch.rand(3, 64, 2), 2, 1.6), {}),
+        "hash_grid_encoding atomic": (nerfkern.hash_grid_encoding, (torch.rand(6, 3), torch.rand(2, 16, 1), 4, 2.0),
+                                      dict(deterministic=False)),
+        "spherical_harmonics_encoding": (nerfkern.spherical_harmonics_encoding, (torch.rand(5, 3), 4), {}),
     }
 
 
@@ -159,6 +163,9 @@ SYNC_BUDGET = {
     "distortion_loss packed_info": 1,
     "positional_encoding": 0,
     "positional_encoding 2-D": 0,
+    "hash_grid_encoding": 0,
+    "hash_grid_encoding atomic": 0,
+    "spherical_harmonics_encoding": 0,
 }
 
 #: Syncs that remain with value checks off: the scans' ``indices`` form infers ``n_rays`` as
