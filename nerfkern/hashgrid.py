@@ -213,8 +213,8 @@ def hash_grid_encoding(x: Tensor, table: Tensor, base_resolution: int, per_level
     Example:
         >>> table = torch.arange(2 * 8 * 1, dtype=torch.float64).reshape(2, 8, 1)
         >>> x = torch.tensor([[0.5, 0.0, 1.0]], dtype=torch.float64)
-        >>> hash_grid_encoding(x, table, 1, 1.0)  # N_l = 1: dense 2x2x2 grid, rows 0..7
-        tensor([[4.5000, 12.5000]], dtype=torch.float64)
+        >>> hash_grid_encoding(x, table, 1, 1.0).tolist()  # N_l = 1: dense 2x2x2 grid, rows 0..7
+        [[4.5, 12.5]]
     """
     base_resolution, per_level_scale = _check_args(x, table, base_resolution, per_level_scale, deterministic)
     return _hash_grid_encoding(x.contiguous(), table.contiguous(), base_resolution, per_level_scale, deterministic)
