@@ -22,7 +22,7 @@ import platform
 import sys
 from datetime import date
 
-MODULES = ["bench_render", "bench_sampling", "bench_encoding", "bench_nerf"]
+MODULES = ["bench_render", "bench_sampling", "bench_encoding", "bench_hashgrid", "bench_nerf"]
 DEVICES = ["cpu", "cuda"]
 BEGIN, END = "<!-- bench:begin -->", "<!-- bench:end -->"
 PROG = "python -m nerfkern.bench"
@@ -99,6 +99,9 @@ def _target_value(target: str, res: dict):
     if target == "time vs torch.compile":
         best = _best_compile(res)
         return w["time"] / best if best else None
+    if target == "time vs best torch":  # the fastest of torch eager and every torch.compile entry
+        torch_times = [r["time"] for k, r in res.items() if k == "torch eager" or k.startswith("torch.compile")]
+        return w["time"] / min(torch_times) if torch_times else None
     if target == "memory vs torch eager":
         return w["memory"] / max(1, res["torch eager"]["memory"])
     raise ValueError(f"unknown target {target!r}")
@@ -182,7 +185,7 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="tiny sizes, one repetition (smoke test)")
     p.add_argument("--only", action="append", default=[], help="run modules whose name contains this (repeatable): "
-                   "render, sampling, encoding, nerf")
+                   "render, sampling, encoding, hashgrid, nerf")
     p.add_argument("--repeat", type=int, default=11, help="timed repetitions per implementation (median)")
     p.add_argument("--device", choices=DEVICES, default="cpu", help="where every case's inputs live (default: cpu)")
     p.add_argument("--write", metavar="FILE", help="replace the table between the bench markers in FILE")
