@@ -19,9 +19,9 @@ one float64 ulp::
     Y13 = 0.4570457994644657 x (1 - 5z^2)       Y14 = 1.4453057213202771 z (x^2 - y^2)
     Y15 = 0.5900435899266435 x (-x^2 + 3y^2)
 
-``out[p, k]`` for ``k < degree^2``. Everything is computed in float64 and rounded once. The
-backward sums ``g_k dY_k/d(x, y, z)`` (the exact partial derivatives of the polynomials above)
-in float64.
+``out[p, k]`` for ``k < degree^2``, computed in the array's type (float32 arithmetic for
+float32: a float64 evaluation measured 1.6x slower on the CPU). The backward sums
+``g_k dY_k/d(x, y, z)`` (the exact partial derivatives of the polynomials above) in that type.
 """
 
 from typing import Any
@@ -53,35 +53,39 @@ def spherical_harmonics_encoding_fwd_kernel(
 ):
     """Direction ``p``: ``dirs[3p : 3p+3]`` -> ``out[p d^2 : (p+1) d^2]``."""
     p = wp.tid() + ray_offset
-    x = wp.float64(dirs[3 * p])
-    y = wp.float64(dirs[3 * p + 1])
-    z = wp.float64(dirs[3 * p + 2])
+    x = dirs[3 * p]
+    y = dirs[3 * p + 1]
+    z = dirs[3 * p + 2]
     o = p * degree * degree
     out[o] = dirs.dtype(_C0)
     if degree > 1:
-        out[o + 1] = dirs.dtype(-_C1 * y)
-        out[o + 2] = dirs.dtype(_C1 * z)
-        out[o + 3] = dirs.dtype(-_C1 * x)
+        c1 = dirs.dtype(_C1)
+        out[o + 1] = -c1 * y
+        out[o + 2] = c1 * z
+        out[o + 3] = -c1 * x
     if degree > 2:
         xy = x * y
-        yz = y * z
-        xz = x * z
         x2 = x * x
         y2 = y * y
         z2 = z * z
-        out[o + 4] = dirs.dtype(_C2A * xy)
-        out[o + 5] = dirs.dtype(-_C2A * yz)
-        out[o + 6] = dirs.dtype(_C2B * z2 - _C2C)
-        out[o + 7] = dirs.dtype(-_C2A * xz)
-        out[o + 8] = dirs.dtype(_C2D * x2 - _C2D * y2)
+        c2a = dirs.dtype(_C2A)
+        c2d = dirs.dtype(_C2D)
+        out[o + 4] = c2a * xy
+        out[o + 5] = -c2a * (y * z)
+        out[o + 6] = dirs.dtype(_C2B) * z2 - dirs.dtype(_C2C)
+        out[o + 7] = -c2a * (x * z)
+        out[o + 8] = c2d * x2 - c2d * y2
         if degree > 3:
-            out[o + 9] = dirs.dtype(_C3A * y * (wp.float64(-3.0) * x2 + y2))
-            out[o + 10] = dirs.dtype(_C3B * xy * z)
-            out[o + 11] = dirs.dtype(_C3C * y * (wp.float64(1.0) - wp.float64(5.0) * z2))
-            out[o + 12] = dirs.dtype(_C3D * z * (wp.float64(5.0) * z2 - wp.float64(3.0)))
-            out[o + 13] = dirs.dtype(_C3C * x * (wp.float64(1.0) - wp.float64(5.0) * z2))
-            out[o + 14] = dirs.dtype(_C3E * z * (x2 - y2))
-            out[o + 15] = dirs.dtype(_C3A * x * (-x2 + wp.float64(3.0) * y2))
+            c3a = dirs.dtype(_C3A)
+            c3c = dirs.dtype(_C3C)
+            one_5z2 = dirs.dtype(1.0) - dirs.dtype(5.0) * z2
+            out[o + 9] = c3a * y * (dirs.dtype(-3.0) * x2 + y2)
+            out[o + 10] = dirs.dtype(_C3B) * xy * z
+            out[o + 11] = c3c * y * one_5z2
+            out[o + 12] = dirs.dtype(_C3D) * z * (dirs.dtype(5.0) * z2 - dirs.dtype(3.0))
+            out[o + 13] = c3c * x * one_5z2
+            out[o + 14] = dirs.dtype(_C3E) * z * (x2 - y2)
+            out[o + 15] = c3a * x * (-x2 + dirs.dtype(3.0) * y2)
 
 
 @wp.kernel(enable_backward=False)
@@ -95,48 +99,56 @@ def spherical_harmonics_encoding_bwd_kernel(
 ):
     """``grad_dirs[p] = sum_k grad_out[p, k] grad Y_k(dirs[p])``."""
     p = wp.tid() + ray_offset
-    x = wp.float64(dirs[3 * p])
-    y = wp.float64(dirs[3 * p + 1])
-    z = wp.float64(dirs[3 * p + 2])
+    x = dirs[3 * p]
+    y = dirs[3 * p + 1]
+    z = dirs[3 * p + 2]
     o = p * degree * degree
-    dx = wp.float64(0.0)
-    dy = wp.float64(0.0)
-    dz = wp.float64(0.0)
+    dx = dirs.dtype(0.0)
+    dy = dirs.dtype(0.0)
+    dz = dirs.dtype(0.0)
     if degree > 1:
-        dy -= _C1 * wp.float64(grad_out[o + 1])
-        dz += _C1 * wp.float64(grad_out[o + 2])
-        dx -= _C1 * wp.float64(grad_out[o + 3])
+        c1 = dirs.dtype(_C1)
+        dy = -c1 * grad_out[o + 1]
+        dz = c1 * grad_out[o + 2]
+        dx = -c1 * grad_out[o + 3]
     if degree > 2:
         x2 = x * x
         y2 = y * y
         z2 = z * z
-        g4 = wp.float64(grad_out[o + 4])
-        g5 = wp.float64(grad_out[o + 5])
-        g6 = wp.float64(grad_out[o + 6])
-        g7 = wp.float64(grad_out[o + 7])
-        g8 = wp.float64(grad_out[o + 8])
-        dx += _C2A * (g4 * y - g7 * z) + wp.float64(2.0) * _C2D * g8 * x
-        dy += _C2A * (g4 * x - g5 * z) - wp.float64(2.0) * _C2D * g8 * y
-        dz += -_C2A * (g5 * y + g7 * x) + wp.float64(2.0) * _C2B * g6 * z
+        g4 = grad_out[o + 4]
+        g5 = grad_out[o + 5]
+        g6 = grad_out[o + 6]
+        g7 = grad_out[o + 7]
+        g8 = grad_out[o + 8]
+        c2a = dirs.dtype(_C2A)
+        c2d2 = dirs.dtype(2.0) * dirs.dtype(_C2D)
+        dx += c2a * (g4 * y - g7 * z) + c2d2 * g8 * x
+        dy += c2a * (g4 * x - g5 * z) - c2d2 * g8 * y
+        dz += dirs.dtype(2.0) * dirs.dtype(_C2B) * g6 * z - c2a * (g5 * y + g7 * x)
         if degree > 3:
-            g9 = wp.float64(grad_out[o + 9])
-            g10 = wp.float64(grad_out[o + 10])
-            g11 = wp.float64(grad_out[o + 11])
-            g12 = wp.float64(grad_out[o + 12])
-            g13 = wp.float64(grad_out[o + 13])
-            g14 = wp.float64(grad_out[o + 14])
-            g15 = wp.float64(grad_out[o + 15])
-            three = wp.float64(3.0)
-            one_5z2 = wp.float64(1.0) - wp.float64(5.0) * z2
-            dx += (_C3A * (g9 * wp.float64(-6.0) * x * y + g15 * three * (y2 - x2)) + _C3B * g10 * y * z
-                   + _C3C * g13 * one_5z2 + wp.float64(2.0) * _C3E * g14 * x * z)
-            dy += (_C3A * (g9 * three * (y2 - x2) + g15 * wp.float64(6.0) * x * y) + _C3B * g10 * x * z
-                   + _C3C * g11 * one_5z2 - wp.float64(2.0) * _C3E * g14 * y * z)
-            dz += (_C3B * g10 * x * y - wp.float64(10.0) * _C3C * z * (g11 * y + g13 * x)
-                   + _C3D * g12 * (wp.float64(15.0) * z2 - three) + _C3E * g14 * (x2 - y2))
-    grad_dirs[3 * p] = dirs.dtype(dx)
-    grad_dirs[3 * p + 1] = dirs.dtype(dy)
-    grad_dirs[3 * p + 2] = dirs.dtype(dz)
+            g9 = grad_out[o + 9]
+            g10 = grad_out[o + 10]
+            g11 = grad_out[o + 11]
+            g12 = grad_out[o + 12]
+            g13 = grad_out[o + 13]
+            g14 = grad_out[o + 14]
+            g15 = grad_out[o + 15]
+            c3a = dirs.dtype(_C3A)
+            c3b = dirs.dtype(_C3B)
+            c3c = dirs.dtype(_C3C)
+            c3e2 = dirs.dtype(2.0) * dirs.dtype(_C3E)
+            three = dirs.dtype(3.0)
+            one_5z2 = dirs.dtype(1.0) - dirs.dtype(5.0) * z2
+            y2_x2 = y2 - x2
+            dx += (c3a * (dirs.dtype(-6.0) * g9 * x * y + three * g15 * y2_x2) + c3b * g10 * y * z
+                   + c3c * g13 * one_5z2 + c3e2 * g14 * x * z)
+            dy += (c3a * (three * g9 * y2_x2 + dirs.dtype(6.0) * g15 * x * y) + c3b * g10 * x * z
+                   + c3c * g11 * one_5z2 - c3e2 * g14 * y * z)
+            dz += (c3b * g10 * x * y - dirs.dtype(10.0) * c3c * z * (g11 * y + g13 * x)
+                   + dirs.dtype(_C3D) * g12 * (dirs.dtype(15.0) * z2 - three) + dirs.dtype(_C3E) * g14 * (x2 - y2))
+    grad_dirs[3 * p] = dx
+    grad_dirs[3 * p + 1] = dy
+    grad_dirs[3 * p + 2] = dz
 
 
 for _T in FLOAT_TYPES:

@@ -210,16 +210,16 @@ def hash_grid_encoding_fwd_kernel(
         w5 = x.dtype(v5)
         w6 = x.dtype(v6)
         w7 = x.dtype(v7)
-        q0 = base + r0 * n_features
-        q1 = base + r1 * n_features
-        q2 = base + r2 * n_features
-        q3 = base + r3 * n_features
-        q4 = base + r4 * n_features
-        q5 = base + r5 * n_features
-        q6 = base + r6 * n_features
-        q7 = base + r7 * n_features
         col = (p * n_levels + l) * n_features
         if n_features == 2:  # the common case, unrolled
+            q0 = base + 2 * r0
+            q1 = base + 2 * r1
+            q2 = base + 2 * r2
+            q3 = base + 2 * r3
+            q4 = base + 2 * r4
+            q5 = base + 2 * r5
+            q6 = base + 2 * r6
+            q7 = base + 2 * r7
             a0 = w0 * table[q0]
             a1 = w0 * table[q0 + 1]
             a0 += w1 * table[q1]
@@ -239,6 +239,14 @@ def hash_grid_encoding_fwd_kernel(
             out[col] = a0
             out[col + 1] = a1
         else:
+            q0 = base + r0 * n_features
+            q1 = base + r1 * n_features
+            q2 = base + r2 * n_features
+            q3 = base + r3 * n_features
+            q4 = base + r4 * n_features
+            q5 = base + r5 * n_features
+            q6 = base + r6 * n_features
+            q7 = base + r7 * n_features
             for f in range(n_features):
                 acc = w0 * table[q0 + f]
                 acc += w1 * table[q1 + f]

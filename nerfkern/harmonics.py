@@ -52,8 +52,10 @@ def spherical_harmonics_encoding(dirs: Tensor, degree: int) -> Tensor:
     The constants are the closed forms (``1 / (2 sqrt(pi))``, ``sqrt(3) / (2 sqrt(pi))``, ...)
     correctly rounded to float64. ``out[:, k] = Y_k(dirs)`` for ``k < degree**2``. The directions are not renormalised: pass
     unit vectors (off the sphere the values are these polynomials, and so are the
-    gradients). Computed in float64 and rounded once (float32: within one float32 rounding
-    of the float64 values).
+    gradients). Computed in the input's dtype: float32 results are within
+    ``2^-21 max(1, max_k |Y_k|)`` of the float64 values of the same inputs (measured 1.9e-7
+    on unit vectors), float32 gradients within ``2^-20 sum_k |g_k|`` on unit vectors
+    (measured 2.3e-7).
 
     Args:
         dirs: ``[N, 3]`` float32 or float64, cpu or cuda. Differentiable (first derivatives,
