@@ -26,6 +26,8 @@ CASES = {
     "volume_render forward", "volume_render forward+backward", "volume_render forward+backward, MLP work interleaved",
     "sample_pdf", "merge_sorted", "distortion_loss forward+backward", "positional_encoding forward",
     "positional_encoding forward+backward", "NeRF training step (demo preset)",
+    "hash_grid_encoding forward", "hash_grid_encoding forward+backward", "spherical_harmonics_encoding forward",
+    "spherical_harmonics_encoding forward+backward",
 }
 
 
