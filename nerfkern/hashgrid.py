@@ -187,10 +187,10 @@ def hash_grid_encoding(x: Tensor, table: Tensor, base_resolution: int, per_level
     ``deterministic=True`` every row sums its contributions in one fixed order, ascending
     point then corner, so the gradient is bitwise reproducible across runs and CPU thread
     counts: on the CPU each thread owns whole levels; on CUDA the ``8 N L`` row keys are
-    stably sorted and one thread sums each row (costs a sort of ``8 N L`` int32 keys and
-    ``~12 bytes`` of scratch per key). ``deterministic=False`` uses float atomics on CUDA
-    (order decided by the scheduler); on the CPU both settings run the deterministic
-    per-level kernel.
+    stably sorted and one thread sums each row (the cost: a stable sort of ``8 N L`` int32
+    keys, 16 bytes of scratch per key plus the sort's own, against one atomic add per
+    contribution). ``deterministic=False`` uses float atomics on CUDA (order decided by the
+    scheduler); on the CPU both settings run the deterministic per-level kernel.
 
     Numerics: positions and fractions in float64 (exact for float32 inputs), the eight
     weights rounded once to the table's dtype, sums in that dtype. float64 results match

@@ -78,6 +78,33 @@ def test_golden_constants_and_signs():
     assert_close(got, want, torch.float64)
 
 
+def _correctly_rounded_constants():
+    """The closed-form constants, computed in 40-digit decimal and rounded once to float64."""
+    from decimal import Decimal, getcontext
+
+    getcontext().prec = 40
+    sp = Decimal("3.141592653589793238462643383279502884197").sqrt()
+    r = lambda k, m: float(Decimal(k).sqrt() / (m * sp))  # noqa: E731  sqrt(k) / (m sqrt(pi))
+    return {"C0": r(1, 2), "C1": r(3, 2), "C2A": r(15, 2), "C2B": r(45, 4), "C2C": r(5, 4), "C2D": r(15, 4),
+            "C3A": r(70, 8), "C3B": r(105, 2), "C3C": r(42, 8), "C3D": r(7, 4), "C3E": r(105, 4)}
+
+
+def test_every_constant_is_the_correctly_rounded_closed_form():
+    """At (1, 1, 1) every Y_k is a constant times an exact small integer, so each constant is
+    checked to the last bit (3 sqrt(5) / (4 sqrt(pi)) = sqrt(45) / (4 sqrt(pi)))."""
+    c = _correctly_rounded_constants()
+    y = nerfkern.spherical_harmonics_encoding(torch.ones(1, 3, dtype=torch.float64), 4)[0].tolist()
+    want = [c["C0"], -c["C1"], c["C1"], -c["C1"], c["C2A"], -c["C2A"], c["C2B"] - c["C2C"], -c["C2A"], 0.0,
+            -2 * c["C3A"], c["C3B"], -4 * c["C3C"], 2 * c["C3D"], -4 * c["C3C"], 0.0, 2 * c["C3A"]]
+    assert y == want
+    d = torch.tensor([[0.0, 0.0, 2.0]], dtype=torch.float64)  # Y12 = C3D z (5 z^2 - 3) = 34 C3D, Y6 = 4 C2B - C2C
+    y = nerfkern.spherical_harmonics_encoding(d, 4)[0].tolist()
+    assert y[12] == 2 * c["C3D"] * 17 and y[6] == 4 * c["C2B"] - c["C2C"] and y[14] == 0.0
+    d = torch.tensor([[2.0, 0.0, 1.0]], dtype=torch.float64)  # Y14 = C3E z (x^2 - y^2) = 4 C3E
+    assert nerfkern.spherical_harmonics_encoding(d, 4)[0, 14].item() == 4 * c["C3E"]
+    assert nerfkern.spherical_harmonics_encoding(d, 4)[0, 8].item() == c["C2D"] * 4
+
+
 def test_matches_3dgs_eval_sh_on_unit_vectors():
     d = _dirs(500, seed=1)
     assert_close(nerfkern.spherical_harmonics_encoding(d, 4), _eval_sh_3dgs(d), torch.float64)
