@@ -24,7 +24,9 @@ give NaN weights):
 
 * ``hash_grid_encoding_fwd_kernel``: one thread per (level, block of points), level-major
   (thread ``t = l B + b``), so a chunk of consecutive threads works on one level's table at
-  a time (the CPU launch passes blocks of 64 points, CUDA blocks of one).
+  a time (the CPU launch passes blocks of 64 points, CUDA blocks of one). With
+  ``prefetch = D > 0`` (CPU only) it prefetches the rows of point ``p + D`` while working on
+  ``p``; the backward level kernel does the same for the gradient rows.
 * ``hash_grid_encoding_bwd_table_kernel``: one thread per level (even levels first, so that
   contiguous CPU chunks get alike work). It zeroes its level of
   ``grad_table`` and scatters every point's eight contributions in point order: each row's
@@ -130,6 +132,47 @@ def grid_rows(ix: int, iy: int, iz: int, dense: bool, s: int, mask: wp.uint32):
     return r0, r1, r2, r3, r4, r5, r6, r7
 
 
+@wp.func_native("""
+#if !defined(__CUDA_ARCH__)
+__builtin_prefetch(&a.data[i], 0, 1);
+#endif
+""")
+def prefetch_read(a: wp.array(dtype=Any), i: int):
+    """CPU: hint that ``a[i]`` will be read soon (``__builtin_prefetch``); CUDA: nothing."""
+    ...
+
+
+@wp.func_native("""
+#if !defined(__CUDA_ARCH__)
+__builtin_prefetch(&a.data[i], 1, 1);
+#endif
+""")
+def prefetch_write(a: wp.array(dtype=Any), i: int):
+    """CPU: hint that ``a[i]`` will be written soon; CUDA: nothing."""
+    ...
+
+
+@wp.func
+def grid_prefetch(x: wp.array(dtype=Any), a: wp.array(dtype=Any), q: int, res: int, dense: bool, s: int,
+                  mask: wp.uint32, base: int, n_features: int, write: bool):
+    """Prefetch the rows of the dx = 0 corners of point ``q`` (their dx = 1 neighbours mostly
+    share the cache line) in ``a`` (the table, or its gradient when ``write``)."""
+    ix, fx = grid_axis(x[3 * q], res)
+    iy, fy = grid_axis(x[3 * q + 1], res)
+    iz, fz = grid_axis(x[3 * q + 2], res)
+    r0, r1, r2, r3, r4, r5, r6, r7 = grid_rows(ix, iy, iz, dense, s, mask)
+    if write:
+        prefetch_write(a, base + r0 * n_features)
+        prefetch_write(a, base + r2 * n_features)
+        prefetch_write(a, base + r4 * n_features)
+        prefetch_write(a, base + r6 * n_features)
+    else:
+        prefetch_read(a, base + r0 * n_features)
+        prefetch_read(a, base + r2 * n_features)
+        prefetch_read(a, base + r4 * n_features)
+        prefetch_read(a, base + r6 * n_features)
+
+
 @wp.func
 def grid_row(ix: int, iy: int, iz: int, c: int, dense: bool, s: int, mask: wp.uint32):
     """Row of corner ``c`` alone (the definition, corner by corner)."""
@@ -180,6 +223,7 @@ def hash_grid_encoding_fwd_kernel(
     table_size: int,
     n_features: int,
     block: int,
+    prefetch: int,
     # outputs
     out: wp.array(dtype=Any),
 ):
@@ -197,6 +241,8 @@ def hash_grid_encoding_fwd_kernel(
     mask = wp.uint32(table_size - 1)
     base = l * table_size * n_features
     for p in range(b * block, wp.min((b + 1) * block, n_points)):
+        if prefetch > 0:
+            grid_prefetch(x, table, wp.min(p + prefetch, n_points - 1), res, dense, s, mask, base, n_features, False)
         ix, fx = grid_axis(x[3 * p], res)
         iy, fy = grid_axis(x[3 * p + 1], res)
         iz, fz = grid_axis(x[3 * p + 2], res)
@@ -272,6 +318,7 @@ def hash_grid_encoding_bwd_table_kernel(
     n_levels: int,
     table_size: int,
     n_features: int,
+    prefetch: int,
     # outputs
     grad_table: wp.array(dtype=Any),
 ):
@@ -286,6 +333,9 @@ def hash_grid_encoding_bwd_table_kernel(
     for i in range(table_size * n_features):
         grad_table[base + i] = grad_table.dtype(0.0)
     for p in range(n_points):
+        if prefetch > 0:
+            grid_prefetch(x, grad_table, wp.min(p + prefetch, n_points - 1), res, dense, s, mask, base, n_features,
+                          True)
         ix, fx = grid_axis(x[3 * p], res)
         iy, fy = grid_axis(x[3 * p + 1], res)
         iz, fz = grid_axis(x[3 * p + 2], res)

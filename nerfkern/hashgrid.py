@@ -77,8 +77,8 @@ def _table_grad(x: Tensor, grad_out: Tensor, res: Tensor, shape, deterministic: 
     if strategy == "levels":
         grad = empty_output(shape, x.dtype, x.device)  # each level thread zeroes its own level
         launch(K.hash_grid_encoding_bwd_table_kernel, n_levels,
-               [flat_x, flat_g, arr(res), n, n_levels, table_size, n_features, arr(grad.reshape(-1))],
-               x.device, 8 * n * n_levels)
+               [flat_x, flat_g, arr(res), n, n_levels, table_size, n_features, _prefetch(grad),
+                arr(grad.reshape(-1))], x.device, 8 * n * n_levels)
         return grad
     grad = torch.zeros(shape, dtype=x.dtype, device=x.device)
     if n == 0:
@@ -103,6 +103,16 @@ def _table_grad(x: Tensor, grad_out: Tensor, res: Tensor, shape, deterministic: 
 
 #: Points per forward thread on the CPU (one level each; CUDA runs one point per thread).
 _FWD_BLOCK = 64
+#: CPU kernels prefetch the rows of the point this many ahead when a level's table has at least
+#: PREFETCH_MIN_LEVEL_BYTES (it then no longer fits the caches; measured single-thread at
+#: 16384 points, L = 16: T = 2^19 forward 30 -> 16 ms, backward 51 -> 37 ms; T = 2^15 5 % slower).
+PREFETCH_DISTANCE = 8
+PREFETCH_MIN_LEVEL_BYTES = 1 << 20
+
+
+def _prefetch(table: Tensor) -> int:
+    level_bytes = table.shape[1] * table.shape[2] * table.element_size()
+    return PREFETCH_DISTANCE if table.device.type == "cpu" and level_bytes >= PREFETCH_MIN_LEVEL_BYTES else 0
 
 
 def _forward(x: Tensor, table: Tensor, base_resolution: int, per_level_scale: float, deterministic: bool) -> Tensor:
@@ -113,7 +123,7 @@ def _forward(x: Tensor, table: Tensor, base_resolution: int, per_level_scale: fl
     block = _FWD_BLOCK if x.device.type == "cpu" else 1
     launch(K.hash_grid_encoding_fwd_kernel, n_levels * ((n + block - 1) // block),
            [arr(x.reshape(-1)), arr(table.reshape(-1)), arr(res), n, n_levels, table_size, n_features, block,
-            arr(out.reshape(-1))], x.device, 4 * n * n_levels)
+            _prefetch(table), arr(out.reshape(-1))], x.device, 4 * n * n_levels)
     return out
 
 
