@@ -13,6 +13,13 @@ chunks), then the sample layout ``(packed_info, stride)``:
 ``ray_span`` clamps every segment into the sample buffer, so no input, however
 malformed, makes a kernel read or write out of bounds.
 
+Bounds-checked builds: with the environment variable ``NERFKERN_WARP_DEBUG=1`` set before
+this package is first imported (``pytest --warp-debug`` sets it), every kernel is built in
+Warp's debug mode (``wp.config.mode = "debug"``), in which, on the CPU, every array index is
+asserted and the first out-of-bounds one ends the process (SIGILL, after printing
+``Assertion failed: 'i >= -arr.shape[0] && i < arr.shape[0]'``). Debug builds are cached
+apart from release builds.
+
 Importing this package initialises Warp. On a machine without an NVIDIA driver Warp's
 native code prints "Warp CUDA warning: Could not find or load the NVIDIA CUDA driver" on
 every start; that one line is dropped (only when the driver library is indeed absent), and
@@ -65,6 +72,15 @@ def init_without_driver_warning(init=wp.init) -> None:
                 sys.stderr.write(kept)
                 sys.stderr.flush()
 
+
+#: True when the kernels are built bounds-checked (``NERFKERN_WARP_DEBUG=1``).
+WARP_DEBUG = os.environ.get("NERFKERN_WARP_DEBUG", "").strip().lower() in ("1", "true", "yes", "on")
+if WARP_DEBUG:
+    wp.config.mode = "debug"  # read when a module builds: no kernel of ours has built yet
+    # On x86-64 every CPU launch points one process-wide static at its stack tile storage; a
+    # debug build dereferences it again at kernel exit, so concurrent launches (the launcher's
+    # chunks on the OpenMP team) crash at random. These kernels use no tiles: static storage.
+    wp.config.enable_tiles_in_stack_memory = False
 
 wp.config.log_level = logging.WARNING
 if cuda_driver_present():
