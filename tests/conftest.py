@@ -16,7 +16,7 @@ collect_ignore = ["mutation"]
 #: tests, run with the kernels bounds-checked by ``pytest --warp-debug -m bounds``.
 BOUNDS_FILES = frozenset({
     "test_rendering.py", "test_scan.py", "test_sampling.py", "test_losses.py", "test_encoding.py",
-    "test_validation.py", "test_threads.py",
+    "test_hashgrid.py", "test_harmonics.py", "test_validation.py", "test_threads.py",
 })
 
 HAS_CUDA = torch.cuda.is_available()

@@ -59,6 +59,8 @@ FAMILY_TESTS: dict[str, list[str]] = {
     "sampling": ["tests/test_sampling.py"],
     "losses": ["tests/test_losses.py"],
     "encoding": ["tests/test_encoding.py", "tests/test_nerf_model.py"],
+    "hashgrid": ["tests/test_hashgrid.py", "tests/test_tcnn.py"],
+    "harmonics": ["tests/test_harmonics.py", "tests/test_tcnn.py"],
     "common": ["tests/test_rendering.py", "tests/test_scan.py", _VALIDATION, _THREADS],
 }
 
