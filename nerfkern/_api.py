@@ -28,6 +28,8 @@ OPS = {
     "merge_sorted": "sampling",
     "distortion_loss": "losses",
     "positional_encoding": "encoding",
+    "hash_grid_encoding": "hashgrid",
+    "spherical_harmonics_encoding": "harmonics",
     "ray_aabb_intersect": "grid",
     "traverse_grids": "grid",
     "OccGridEstimator": "estimators.occ_grid",
@@ -38,6 +40,7 @@ EXTRAS = {
     "RenderOutput": "_outputs",
     "set_value_checks": "_checks",
     "value_checks_enabled": "_checks",
+    "HashGridEncoding": "hashgrid",
     "RayIntervals": "data_specs",
     "RaySamples": "data_specs",
 }

@@ -77,9 +77,12 @@ def _check_packed_info_values(layout: Layout, checks: C.ValueChecks) -> None:
     checks.range("packed_info starts must be >= 0", starts)
     ends = starts + counts
     checks.require(ends.max() <= n_samples, f"packed_info segments must lie within the {n_samples} samples")
-    nonempty = counts > 0
-    s, e = starts[nonempty], ends[nonempty]
-    checks.all(s[1:] >= e[:-1], "packed_info segments must be in ray order and must not overlap")
+    # every non-empty segment starts at or after the end of every earlier non-empty one (no
+    # boolean-mask indexing: its data-dependent shape would sync a CUDA device)
+    empty = counts <= 0
+    reach = torch.cummax(torch.where(empty, torch.zeros_like(ends), ends), 0).values
+    before = torch.cat([reach.new_zeros(1), reach[:-1]])
+    checks.all(empty | (starts >= before), "packed_info segments must be in ray order and must not overlap")
     # ordered, disjoint and in range: the segments cover every sample iff the counts add up
     checks.fetch(counts.sum(), lambda total: setattr(layout, "covers_all", total == n_samples))
 
