@@ -53,6 +53,8 @@ def _number(kind, name: str, **bounds):
 #: The names of the training presets (the keys of ``nerfkern.nerf``'s ``PRESETS``, which the
 #: test suite checks against this list), here so that parsing imports no torch.
 PRESET_NAMES = ("demo", "tiny", "vanilla")
+#: The renderer's samplers (``nerfkern.nerf.config.SAMPLERS``, checked by the test suite).
+SAMPLER_NAMES = ("hierarchical", "occgrid")
 
 
 def _add_training_options(p: argparse.ArgumentParser, demo: bool) -> None:
@@ -64,6 +66,11 @@ def _add_training_options(p: argparse.ArgumentParser, demo: bool) -> None:
     p.add_argument("--name", help="run folder name (default: <preset>-<backend>-<timestamp>)")
     p.add_argument("--resume", action="store_true", help="continue the run --name from its checkpoint.pt")
     g = p.add_argument_group("overrides of the preset")
+    g.add_argument("--sampler", choices=SAMPLER_NAMES, default=None,
+                   help="hierarchical (default: coarse strata + importance samples) or occgrid (an occupancy grid "
+                        "over the scene box skips empty space; one network pass)")
+    g.add_argument("--grid-resolution", type=_number(int, "grid_resolution", ge=1),
+                   help="occupancy-grid voxels per axis (occgrid sampler; default 64)")
     g.add_argument("--steps", type=_number(int, "steps", ge=1), help="training steps")
     g.add_argument("--batch-rays", type=_number(int, "batch_rays", ge=1), help="rays per step")
     g.add_argument("--lr", type=_number(float, "lr", gt=0, finite=True), help="initial learning rate")
@@ -111,7 +118,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-_OVERRIDES = ["steps", "batch_rays", "lr", "lr_final", "n_coarse", "n_fine", "depth", "width", "distortion_weight",
+_OVERRIDES = ["sampler", "grid_resolution", "steps", "batch_rays", "lr", "lr_final", "n_coarse", "n_fine", "depth", "width", "distortion_weight",
               "opacity_weight", "seed", "threads", "max_train_seconds", "eval_views", "checkpoint_every", "downscale"]
 
 

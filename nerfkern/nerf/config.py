@@ -11,7 +11,10 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Dict, Optional, Tuple
 
-__all__ = ["TrainConfig", "PRESETS", "RUN_FIELDS", "make_config", "validate_config"]
+__all__ = ["TrainConfig", "PRESETS", "RUN_FIELDS", "SAMPLERS", "make_config", "validate_config"]
+
+#: The renderer's samplers (:data:`nerfkern.nerf.renderer.SAMPLERS`, here without torch).
+SAMPLERS = ("hierarchical", "occgrid")
 
 
 @dataclass
@@ -26,6 +29,14 @@ class TrainConfig:
     (the dataset's box, :attr:`BlenderDataset.aabb <nerfkern.nerf.data.BlenderDataset>`,
     when its transforms JSON records one), 6 numbers, or None (the dataset's near/far
     only); ``pdf_padding``.
+    Sampler: ``sampler`` ``"hierarchical"`` (coarse strata + ``sample_pdf``) or
+    ``"occgrid"`` (an occupancy grid over the scene box skips empty space, nerfacc-style: one
+    pass of the coarse network at the visible marched samples; ``n_coarse``/``n_fine``
+    and ``fine_network`` are then not used; see :mod:`nerfkern.nerf.renderer`), with
+    ``grid_resolution``, ``grid_levels``, ``grid_step_size`` (None: box diagonal / 256),
+    ``grid_early_stop_eps``, ``grid_alpha_thre``, ``grid_cone_angle``, and the training-time
+    refresh from the network's density every ``grid_update_every`` steps (all cells during
+    the first ``grid_warmup_steps``), threshold ``grid_occ_thre``, decay ``grid_ema_decay``.
     Optimisation: ``steps``, ``batch_rays``, ``lr`` -> ``lr_final`` (exponential), Adam
     ``adam_eps``, ``coarse_weight``, ``distortion_weight``, ``opacity_weight``.
     Run: ``seed``, ``threads`` (``torch.set_num_threads``), ``adaptive_threads`` (let a
@@ -52,6 +63,18 @@ class TrainConfig:
     n_fine: int = 24
     aabb: Optional[object] = "auto"
     pdf_padding: float = 1e-5
+    # sampler
+    sampler: str = "hierarchical"
+    grid_resolution: int = 64
+    grid_levels: int = 1
+    grid_step_size: Optional[float] = None
+    grid_early_stop_eps: float = 1e-4
+    grid_alpha_thre: float = 0.0
+    grid_cone_angle: float = 0.0
+    grid_update_every: int = 16
+    grid_warmup_steps: int = 256
+    grid_occ_thre: float = 0.01
+    grid_ema_decay: float = 0.95
     # optimisation
     steps: int = 2500
     batch_rays: int = 1024
@@ -164,6 +187,15 @@ def validate_config(cfg: TrainConfig) -> None:
         check_real(name, getattr(cfg, name), ge=0, finite=True)
     if cfg.max_train_seconds is not None:
         check_real("max_train_seconds", cfg.max_train_seconds, gt=0)
+    check_choice("sampler", cfg.sampler, SAMPLERS)
+    for name in ("grid_resolution", "grid_levels", "grid_update_every"):
+        check_int(name, getattr(cfg, name), ge=1)
+    check_int("grid_warmup_steps", cfg.grid_warmup_steps, ge=0)
+    if cfg.grid_step_size is not None:
+        check_real("grid_step_size", cfg.grid_step_size, gt=0, finite=True)
+    for name in ("grid_early_stop_eps", "grid_alpha_thre", "grid_occ_thre", "grid_ema_decay"):
+        check_real(name, getattr(cfg, name), ge=0, le=1)
+    check_real("grid_cone_angle", cfg.grid_cone_angle, ge=0, finite=True)
     if isinstance(cfg.aabb, str):
         if cfg.aabb != "auto":
             raise ValueError(f"aabb must be 'auto', None or 6 numbers, got {cfg.aabb!r}")

@@ -154,6 +154,26 @@ class NeRFMLP(nn.Module):
             return rgb.float(), sigma.float()
         return self._heads(gx, gd)
 
+    def density(self, x: Tensor) -> Tensor:
+        """``sigma [...]`` at points ``x [..., 3]``: the trunk and the density head of
+        :meth:`forward` only (no colour head, no directions), e.g. to update an occupancy grid
+        or to test visibility; equal to :meth:`forward`'s ``sigma``."""
+        if x.shape[-1] != self.in_dim:
+            raise ValueError(f"x must have shape [..., {self.in_dim}], got {list(x.shape)}")
+        gx = self._encode(x, self.pos_freqs)
+        if self.autocast_bf16 and x.device.type in ("cpu", "cuda") and x.dtype == torch.float32:
+            with torch.autocast(x.device.type, dtype=torch.bfloat16):
+                return self.density_from_features(self._trunk(gx.to(torch.bfloat16))).float()
+        return self.density_from_features(self._trunk(gx))
+
+    def _trunk(self, gx: Tensor) -> Tensor:
+        h = gx
+        for i, layer in enumerate(self.pts_linears):
+            h = F.relu(layer(h))
+            if i in self.skips:
+                h = torch.cat([gx, h], dim=-1)
+        return h
+
     def _heads(self, gx: Tensor, gd: Tensor) -> Tuple[Tensor, Tensor]:
         h = gx
         for i, layer in enumerate(self.pts_linears):

@@ -29,6 +29,20 @@ One ray ``r(t) = o + t d`` with the un-normalised directions of
    exact for the coarse points, so only the ``n_fine`` new points are evaluated and the
    coarse outputs are placed with ``merge_sorted``'s index (gradients flow to both).
 
+**Occupancy-grid sampler** (``sampler="occgrid"``, nerfacc's Instant-NGP-style sampling,
+replacing steps 2-6): an :class:`~nerfkern.OccGridEstimator` over the scene box
+(``grid_resolution`` voxels per axis, ``grid_levels`` levels) marches each ray (unit
+direction, Euclidean ``t``) through the occupied voxels inside its ``[near, far]`` in steps of
+``grid_step_size`` (default: the box diagonal / 256), evaluates the coarse network's density
+at the marched samples (``sigma_fn``, no gradient) and keeps the visible ones
+(transmittance ``>= early_stop_eps``, ``alpha >= alpha_thre``); one pass of the coarse
+network at the kept samples, then ``volume_render`` over the packed samples
+(``ray_indices``), with the same ``t`` = z-depth and ``sigma * |d|`` conventions. There is no
+fine pass (``n_coarse``, ``n_fine`` and a fine network are not used). The grid starts
+empty; training refreshes it from the coarse network's density with
+:meth:`NeRFRenderer.update_grid` (nerfacc's ``update_every_n_steps``), and it is saved in the
+renderer's ``state_dict``.
+
 The ops come from :func:`nerfkern.nerf.backend.ops`: ``backend="warp"`` uses
 :mod:`nerfkern` (``volume_render``, ``sample_pdf``, ``merge_sorted``, ``distortion_loss``,
 ``positional_encoding`` in the MLPs), ``backend="torch"`` the same-named twins in
@@ -39,18 +53,23 @@ The ops come from :func:`nerfkern.nerf.backend.ops`: ``backend="warp"`` uses
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, Optional, Sequence, Tuple
+from typing import Dict, Optional, Sequence, Tuple, Union
 
 import torch
 from torch import Tensor, nn
 
-from nerfkern._checks import check_bool, check_int, check_real
+from nerfkern._checks import check_bool, check_choice, check_int, check_real
 
 from . import backend as B
 from .bounds import RayBounds, check_aabb, full_bounds, ray_aabb
 from .model import NeRFMLP
 
-__all__ = ["RayOutputs", "PassResult", "RenderResult", "points_to_intervals", "stratified_samples", "NeRFRenderer"]
+__all__ = ["RayOutputs", "PassResult", "PackedPassResult", "RenderResult", "points_to_intervals", "stratified_samples",
+           "NeRFRenderer", "SAMPLERS"]
+
+#: The renderer's samplers: ``"hierarchical"`` (coarse strata + ``sample_pdf``, the default)
+#: and ``"occgrid"`` (an occupancy grid: empty space skipped, see the module docstring).
+SAMPLERS = ("hierarchical", "occgrid")
 
 
 def stratified_samples(near: Tensor, far: Tensor, n: int, perturb: bool,
@@ -112,25 +131,40 @@ class PassResult(RayOutputs):
 
 
 @dataclass(frozen=True)
+class PackedPassResult(RayOutputs):
+    """The occupancy-grid sampler's single pass over ``R`` rays with ``N`` packed samples in
+    all: the per-ray outputs of :class:`RayOutputs`, the sample weights ``weights [N]``,
+    ``ray_indices [N]`` (int64, sorted), the intervals ``t_starts [N]``, ``t_ends [N]``
+    (z-depths), and ``marched``: how many samples the grid gave before the visibility test
+    (the density was evaluated at each)."""
+
+    weights: Tensor
+    ray_indices: Tensor
+    t_starts: Tensor
+    t_ends: Tensor
+    marched: int
+
+
+@dataclass(frozen=True)
 class RenderResult:
     """What :meth:`NeRFRenderer.forward` returns.
 
     Attributes:
-        coarse: the coarse pass.
-        fine: the fine pass (None when ``n_fine == 0``).
+        coarse: the coarse pass (the :class:`PackedPassResult` of the occupancy-grid sampler).
+        fine: the fine pass (None when ``n_fine == 0`` or with the occupancy-grid sampler).
         bounds: the rays' sampling bounds (``bounds.hit``: the ray meets the box).
         distortion: ``[R]`` distortion loss of the final pass (measured in units of
             ``far - near`` of each ray), when asked for; else None.
         final: the pass whose colours are the result: ``fine`` if present, else ``coarse``.
     """
 
-    coarse: PassResult
+    coarse: Union[PassResult, PackedPassResult]
     fine: Optional[PassResult]
     bounds: RayBounds
     distortion: Optional[Tensor] = None
 
     @property
-    def final(self) -> PassResult:
+    def final(self) -> Union[PassResult, PackedPassResult]:
         return self.coarse if self.fine is None else self.fine
 
 
@@ -148,14 +182,22 @@ class NeRFRenderer(nn.Module):
             bounds per ray (:func:`~nerfkern.nerf.bounds.ray_aabb`); checked here, once.
         background: ``[3]`` colour composited behind every ray (``None``: black, no
             compositing). Default white.
-        backend: ``"warp"`` or ``"torch"``; also sets the networks' encoding backend.
+        backend: ``"warp"`` or ``"torch"``; also sets the networks' encoding backend (and
+            the occupancy grid's ops: :class:`nerfkern.OccGridEstimator` or its twin).
         pdf_padding: added to every coarse weight before ``sample_pdf``.
+        sampler: ``"hierarchical"`` (default) or ``"occgrid"`` (needs ``aabb``; see the
+            module docstring).
+        grid_resolution, grid_levels: the occupancy grid's voxels per axis and levels.
+        grid_step_size: its marching step in world units (None: the box diagonal / 256).
+        early_stop_eps, alpha_thre, cone_angle: :meth:`nerfkern.OccGridEstimator.sampling`'s.
     """
 
     def __init__(self, coarse: NeRFMLP, fine: Optional[NeRFMLP] = None, *, n_coarse: int = 64, n_fine: int = 128,
                  near: float = 2.0, far: float = 6.0, aabb: Optional[Sequence[float]] = None,
                  background: Optional[Sequence[float]] = (1.0, 1.0, 1.0), backend: str = "warp",
-                 pdf_padding: float = 1e-5) -> None:
+                 pdf_padding: float = 1e-5, sampler: str = "hierarchical", grid_resolution: int = 64,
+                 grid_levels: int = 1, grid_step_size: Optional[float] = None, early_stop_eps: float = 1e-4,
+                 alpha_thre: float = 0.0, cone_angle: float = 0.0) -> None:
         super().__init__()
         if not isinstance(coarse, NeRFMLP):
             raise TypeError(f"coarse must be a NeRFMLP, got {type(coarse).__name__}")
@@ -179,6 +221,20 @@ class NeRFRenderer(nn.Module):
             self.register_buffer("background", bg, persistent=False)
         else:
             self.background = None
+        self.sampler = check_choice("sampler", sampler, SAMPLERS)
+        self.estimator = None
+        if self.sampler == "occgrid":
+            if self.aabb is None:
+                raise ValueError("sampler='occgrid' needs a scene box (aabb): the occupancy grid covers it")
+            self.grid_resolution = check_int("grid_resolution", grid_resolution, ge=1)
+            self.grid_levels = check_int("grid_levels", grid_levels, ge=1)
+            if grid_step_size is None:
+                lo, hi = self.aabb[:3], self.aabb[3:]
+                grid_step_size = sum((b - a) ** 2 for a, b in zip(lo, hi)) ** 0.5 / 256
+            self.grid_step_size = check_real("grid_step_size", grid_step_size, gt=0, finite=True)
+            self.early_stop_eps = check_real("early_stop_eps", early_stop_eps, ge=0, le=1)
+            self.alpha_thre = check_real("alpha_thre", alpha_thre, ge=0, le=1)
+            self.cone_angle = check_real("cone_angle", cone_angle, ge=0, finite=True)
         self.set_backend(backend)
 
     @property
@@ -193,6 +249,40 @@ class NeRFRenderer(nn.Module):
         self.coarse.set_encoding_backend(backend)
         if self.fine is not None:
             self.fine.set_encoding_backend(backend)
+        if self.sampler == "occgrid":
+            self._set_estimator(backend)
+
+    def _set_estimator(self, backend: str) -> None:
+        """The occupancy grid on ``backend``'s ops (its state carried over on a switch)."""
+        if backend == "warp":
+            from nerfkern.estimators.occ_grid import OccGridEstimator
+        else:
+            from nerfkern.reference.estimators.occ_grid import OccGridEstimator
+        old = self.estimator
+        if old is not None and type(old) is OccGridEstimator:
+            return
+        est = OccGridEstimator(list(self.aabb), resolution=self.grid_resolution, levels=self.grid_levels)
+        if old is not None:
+            est = est.to(old.aabbs.device)
+            est.load_state_dict(old.state_dict())
+            est.train(old.training)
+        self.estimator = est
+
+    @torch.no_grad()
+    def update_grid(self, step: int, occ_thre: float = 0.01, ema_decay: float = 0.95, warmup_steps: int = 256,
+                    n: int = 16) -> None:
+        """Refresh the occupancy grid from the coarse network's density (occupancy = density x
+        ``grid_step_size``), every ``n`` steps: :meth:`nerfkern.OccGridEstimator.update_every_n_steps`
+        (call it every training step, in training mode). A no-op for the hierarchical sampler."""
+        if self.estimator is None:
+            return
+        step_size, net = self.grid_step_size, self.coarse
+
+        def occ_eval_fn(x: Tensor) -> Tensor:
+            return net.density(x)[..., None] * step_size
+
+        self.estimator.update_every_n_steps(step, occ_eval_fn, occ_thre=occ_thre, ema_decay=ema_decay,
+                                            warmup_steps=warmup_steps, n=n)
 
     # ------------------------------------------------------------------ bounds
     def _box(self, like: Tensor) -> Tensor:
@@ -273,6 +363,15 @@ class NeRFRenderer(nn.Module):
         if bounds is None:
             bounds = self.ray_bounds(rays_o, rays_d)
         near, far = bounds.near, bounds.far
+        if self.sampler == "occgrid":
+            packed = self._render_occgrid(rays_o, rays_d, near, far, perturb)
+            dist = None
+            if distortion:
+                ri = packed.ray_indices
+                span = (far - near).clamp_min(1e-12)[ri]
+                s0, s1 = (packed.t_starts - near[ri]) / span, (packed.t_ends - near[ri]) / span
+                dist = self.ops.distortion_loss(packed.weights, s0, s1, ray_indices=ri, n_rays=rays_o.shape[0])
+            return RenderResult(coarse=packed, fine=None, bounds=bounds, distortion=dist)
         coarse, fine = self._render(rays_o, rays_d, near, far, perturb, generator)
         dist = None
         if distortion:
@@ -280,6 +379,36 @@ class NeRFRenderer(nn.Module):
             s = (last.edges - near[:, None]) / (far - near).clamp_min(1e-12)[:, None]
             dist = self.ops.distortion_loss(last.weights, s[:, :-1].contiguous(), s[:, 1:].contiguous())
         return RenderResult(coarse=coarse, fine=fine, bounds=bounds, distortion=dist)
+
+    def _render_occgrid(self, rays_o: Tensor, rays_d: Tensor, near: Tensor, far: Tensor,
+                        perturb: bool) -> PackedPassResult:
+        """The occupancy-grid pass (module docstring): march, visibility test, one network pass."""
+        r = rays_o.shape[0]
+        dnorm = torch.linalg.vector_norm(rays_d, dim=-1)
+        d_unit = rays_d / dnorm.clamp_min(1e-12)[:, None]
+        net = self.coarse
+        marched = [0]
+
+        def sigma_fn(t_starts: Tensor, t_ends: Tensor, ray_indices: Tensor) -> Tensor:
+            marched[0] = t_starts.shape[0]
+            x = rays_o[ray_indices] + d_unit[ray_indices] * ((t_starts + t_ends) * 0.5)[:, None]
+            return net.density(x)
+
+        ri, ts, te = self.estimator.sampling(rays_o, d_unit, sigma_fn=sigma_fn, t_min=near * dnorm, t_max=far * dnorm,
+                                             render_step_size=self.grid_step_size, early_stop_eps=self.early_stop_eps,
+                                             alpha_thre=self.alpha_thre, stratified=perturb,
+                                             cone_angle=self.cone_angle)
+        if marched[0] == 0:  # sigma_fn not called: no visibility test (no samples, or both thresholds 0)
+            marched[0] = ts.shape[0]
+        dn = dnorm[ri]
+        x = rays_o[ri] + d_unit[ri] * ((ts + te) * 0.5)[:, None]
+        rgb, sigma = net(x, d_unit[ri])
+        ts, te = ts / dn, te / dn  # z-depths, as in the hierarchical passes
+        bg = None if self.background is None else self.background.to(rgb.dtype)
+        out = self.ops.volume_render(ts, te, (sigma * dn).contiguous(), rgb.contiguous(), ray_indices=ri, n_rays=r,
+                                     background=bg)
+        return PackedPassResult(rgb=out.colors, depth=out.depths[:, 0], acc=out.opacities[:, 0], weights=out.weights,
+                                ray_indices=ri, t_starts=ts, t_ends=te, marched=marched[0])
 
     def _background(self, r: int, like: Tensor) -> Tensor:
         if self.background is None:
@@ -299,6 +428,10 @@ class NeRFRenderer(nn.Module):
         rgb, depth, acc = [], [], []
         for start in range(0, rays_o.shape[0], chunk):
             o, d = rays_o[start:start + chunk], rays_d[start:start + chunk]
+            if self.sampler == "occgrid":  # a ray that misses the box gets no samples anyway
+                out = self.forward(o, d).final
+                rgb.append(out.rgb), depth.append(out.depth), acc.append(out.acc)
+                continue
             bounds = self.ray_bounds(o, d)
             idx = bounds.hit.nonzero()[:, 0]
             if idx.numel() == o.shape[0]:

@@ -57,7 +57,8 @@ __all__ = ["build_renderer", "training_loss", "Trainer", "TrainResult", "train"]
 
 
 def build_renderer(cfg: TrainConfig, near: float, far: float, aabb=None) -> NeRFRenderer:
-    """The networks and the hierarchical renderer of a configuration (seeded by the caller).
+    """The networks and the renderer of a configuration (seeded by the caller). With
+    ``sampler="occgrid"`` there is one network (no fine pass) and the box is required.
 
     ``aabb`` overrides ``cfg.aabb`` (pass the resolved box when ``cfg.aabb == "auto"``, for
     instance the dataset's); with neither, the renderer samples ``[near, far]``.
@@ -71,9 +72,16 @@ def build_renderer(cfg: TrainConfig, near: float, far: float, aabb=None) -> NeRF
                        autocast_bf16=cfg.autocast_bf16)
 
     coarse = net()
-    fine = net() if cfg.fine_network and cfg.n_fine > 0 else None
+    occgrid = cfg.sampler == "occgrid"
+    fine = net() if cfg.fine_network and cfg.n_fine > 0 and not occgrid else None
+    if occgrid and box is None:
+        raise ValueError("sampler='occgrid' needs a scene box: set aabb (6 numbers), or use a dataset whose "
+                         "transforms JSON records one with aabb='auto'")
     return NeRFRenderer(coarse, fine, n_coarse=cfg.n_coarse, n_fine=cfg.n_fine, near=near, far=far, aabb=box,
-                        backend=cfg.backend, pdf_padding=cfg.pdf_padding)
+                        backend=cfg.backend, pdf_padding=cfg.pdf_padding, sampler=cfg.sampler,
+                        grid_resolution=cfg.grid_resolution, grid_levels=cfg.grid_levels,
+                        grid_step_size=cfg.grid_step_size, early_stop_eps=cfg.grid_early_stop_eps,
+                        alpha_thre=cfg.grid_alpha_thre, cone_angle=cfg.grid_cone_angle)
 
 
 def training_loss(cfg: TrainConfig, out: RenderResult, target: Tensor) -> Tuple[Tensor, Tensor]:
@@ -176,6 +184,7 @@ class Trainer:
         self.history: List[dict] = []
         self.global_step = 0
         self.train_time = 0.0
+        self.samples_kept = self.samples_marched = self.rays_rendered = 0
         if ckpt is not None:
             self.renderer.load_state_dict(ckpt["renderer"])
             self.optimizer.load_state_dict(ckpt["optimizer"])
@@ -204,9 +213,16 @@ class Trainer:
         backward, Adam, scheduler). Returns the detached ``(loss, mse)``, unread."""
         cfg = self.cfg
         idx = torch.randint(0, self.rays_o.shape[0], (cfg.batch_rays,), generator=self.gen)
+        if self.renderer.sampler == "occgrid":  # nerfacc's examples: refresh the grid, then render
+            self.renderer.update_grid(self.global_step, occ_thre=cfg.grid_occ_thre, ema_decay=cfg.grid_ema_decay,
+                                      warmup_steps=cfg.grid_warmup_steps, n=cfg.grid_update_every)
         out = self.renderer(self.rays_o[idx], self.rays_d[idx], perturb=True, generator=self.gen,
                             distortion=cfg.distortion_weight > 0)
         loss, mse = training_loss(cfg, out, self.rgb[idx])
+        if self.renderer.sampler == "occgrid":  # sample counts are shapes: no host sync
+            self.samples_kept += out.final.t_starts.shape[0]
+            self.samples_marched += out.final.marched
+            self.rays_rendered += cfg.batch_rays
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
@@ -288,6 +304,9 @@ class Trainer:
                   "step_ms_mean": 1e3 * loop_time / max(steps_run, 1),
                   "step_ms_mean_after_first": 1e3 * (loop_time - (self.first_step_time or 0.0)) / max(steps_run - 1, 1),
                   "stopped_early": self.stopped_early, "steps": self.global_step, "threads": torch.get_num_threads()}
+        if self.rays_rendered:
+            timing["samples_per_ray_mean"] = self.samples_kept / self.rays_rendered
+            timing["marched_per_ray_mean"] = self.samples_marched / self.rays_rendered
         if governor is not None:
             timing["thread_governor"] = {"switches": governor.switches, "final_choice": governor.current,
                                          "median_step_ms": {str(t): governor.median_ms(t) for t in governor.options}}
