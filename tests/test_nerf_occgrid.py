@@ -78,6 +78,16 @@ def test_occgrid_checkpoint_resume_keeps_the_grid(scene, tmp_path):
     assert torch.equal(resumed.renderer.estimator.binaries, straight.renderer.estimator.binaries)
 
 
+def test_occgrid_without_a_configured_box_takes_the_datasets(scene, tmp_path):
+    import dataclasses
+
+    cfg = dataclasses.replace(make_config("tiny", steps=2, threads=1, **GRID), aabb=None)  # as the vanilla preset
+    trainer = Trainer(scene, cfg, out_dir=tmp_path, name="nobox", log=_quiet)
+    assert trainer.renderer.aabb == pytest.approx(trainer.train_ds.aabb)
+    trainer.run(progress=False)
+    assert trainer.global_step == 2
+
+
 def _renderer(sampler="occgrid", backend="warp", **kw):
     torch.manual_seed(0)
     net = NeRFMLP(depth=2, width=16, skips=(), pos_freqs=2, dir_freqs=1, density_activation="softplus")

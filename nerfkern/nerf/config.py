@@ -31,7 +31,8 @@ class TrainConfig:
     only); ``pdf_padding``.
     Sampler: ``sampler`` ``"hierarchical"`` (coarse strata + ``sample_pdf``) or
     ``"occgrid"`` (an occupancy grid over the scene box skips empty space, nerfacc-style: one
-    pass of the coarse network at the visible marched samples; ``n_coarse``/``n_fine``
+    pass of the coarse network at the visible marched samples; it needs a box: ``aabb``, or
+    the dataset's when ``aabb`` is None; ``n_coarse``/``n_fine``
     and ``fine_network`` are then not used; see :mod:`nerfkern.nerf.renderer`), with
     ``grid_resolution``, ``grid_levels``, ``grid_step_size`` (None: box diagonal / 256),
     ``grid_early_stop_eps``, ``grid_alpha_thre``, ``grid_cone_angle``, and the training-time

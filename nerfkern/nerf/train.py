@@ -176,6 +176,8 @@ class Trainer:
         self.train_ds = load_blender(self.data, "train", downscale=cfg.downscale)
         self.t_load = time.perf_counter() - t0
         aabb = self.train_ds.aabb if isinstance(cfg.aabb, str) else cfg.aabb
+        if aabb is None and cfg.sampler == "occgrid":  # the grid needs a box: the dataset's, if it records one
+            aabb = self.train_ds.aabb
         self.renderer = build_renderer(cfg, self.train_ds.near, self.train_ds.far, aabb)
         self.optimizer = torch.optim.Adam(list(self.renderer.parameters()), lr=cfg.lr, eps=cfg.adam_eps)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lambda s: _lr_at(cfg, s) / cfg.lr)
