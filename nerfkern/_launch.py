@@ -20,6 +20,7 @@ import ctypes
 import importlib
 import itertools
 import os
+import struct
 import sys
 import threading
 from concurrent.futures import ThreadPoolExecutor
@@ -180,12 +181,132 @@ def _convert(args: list):
     return values, types
 
 
+def _types_of(args: list) -> tuple:
+    """The Warp types of kernel arguments (``_convert``'s second result, without building views)."""
+    types = [int]
+    for a in args:
+        if isinstance(a, torch.Tensor):
+            element = _WP_ELEMENT[a.dtype]
+            key = (element, a.dim())
+            t = _array_types.get(key)
+            if t is None:
+                t = _array_types[key] = wp.array(dtype=element, ndim=a.dim())
+            types.append(t)
+        elif isinstance(a, (bool, int)):
+            types.append(int)
+        elif type(a) in (wp.float32, wp.float64):
+            types.append(type(a))
+        else:
+            raise TypeError(f"kernel arguments are tensors, ints or scalar(); got {type(a).__name__}")
+    return types
+
+
 def _overload(kernel, types: list):
     key = (kernel, tuple(id(t) if not isinstance(t, type) else t for t in types))
     k = _overloads.get(key)
     if k is None:
         k = _overloads[key] = kernel.get_overload(types) if kernel.is_generic else kernel
     return k
+
+
+# --------------------------------------------------------------------- direct CPU calls
+#
+# ``wp.launch`` re-checks and re-packs every argument on every call (15-25 us for a dozen
+# arguments, on top of building the array views). On the CPU a launch is one call of the
+# module's entry point ``fn(&bounds, &args)`` with ``args`` the kernel's argument struct.
+# ``_CpuEntry`` learns that struct's layout once per overload (from Warp's own recorded
+# launch) and packs it with :mod:`struct` in one call; the first launch of each overload
+# checks the packed bytes against the struct Warp itself builds and falls back to
+# ``wp.launch`` for good where they differ or where this Warp lacks the pieces.
+
+_SCALAR_CODES = {ctypes.c_int32: "i", ctypes.c_int64: "q", ctypes.c_float: "f", ctypes.c_double: "d",
+                 ctypes.c_uint32: "I", ctypes.c_uint64: "Q"}
+_cpu_entries: dict = {}
+
+
+class _CpuEntry:
+    """One kernel overload's CPU entry point and a packer for its argument struct.
+
+    ``pack(values)`` is generated once per overload: a flat ``struct.pack`` call that reads
+    each tensor's pointer, shape and strides (bytes) and writes Warp's array descriptor
+    (``data, grad, shape[4], strides[4], ndim, flags``) in place, constants folded in.
+    """
+
+    def __init__(self, k_overload) -> None:
+        from warp._src.context import Launch  # noqa: PLC0415 - private API, guarded by the caller
+
+        cmd = Launch(kernel=k_overload, device=wp.get_device("cpu"))
+        self.module_exec = cmd.module_exec  # keeps the compiled module loaded
+        self.fn = cmd.hooks.forward
+        self.bounds_type = type(cmd.params[0])
+        params = cmd.params[1:]
+        fields = [(f"a{i}", type(p)) for i, p in enumerate(params)]
+        self.struct_type = type("Args", (ctypes.Structure,), {"_fields_": fields})
+        fmt, pos, exprs = ["<"], 0, []
+        for i, (p, arg) in enumerate(zip(params, k_overload.adj.args)):
+            t = type(p)
+            off = getattr(self.struct_type, f"a{i}").offset
+            if off > pos:
+                fmt.append(f"{off - pos}x")
+            v = f"v[{i}]"
+            if t is _ARRAY_T:
+                ndim, max_dims = arg.type.ndim, len(p.shape)
+                size = wp.types.type_size_in_bytes(arg.type.dtype)
+                pad = f"{4 * (max_dims - ndim)}x" if max_dims > ndim else ""
+                fmt.append(f"Q8x{ndim}i{pad}{ndim}i{pad}H2x")
+                exprs.append(f"{v}.data_ptr()")
+                exprs.extend(f"{v}.shape[{d}]" for d in range(ndim))
+                exprs.extend(f"{v}.stride({d}) * {size}" for d in range(ndim))
+                exprs.append(str(ndim))
+                used = 16 + 8 * max_dims + 4
+            elif t in _SCALAR_CODES:
+                fmt.append(_SCALAR_CODES[t])
+                exprs.append(f"_num({v})")
+                used = ctypes.sizeof(t)
+            else:
+                raise TypeError(f"no direct packing for {t}")
+            if used < ctypes.sizeof(t):
+                fmt.append(f"{ctypes.sizeof(t) - used}x")
+            pos = off + ctypes.sizeof(t)
+        if ctypes.sizeof(self.struct_type) > pos:
+            fmt.append(f"{ctypes.sizeof(self.struct_type) - pos}x")
+        packer = struct.Struct("".join(fmt))
+        if packer.size != ctypes.sizeof(self.struct_type):
+            raise TypeError("argument struct layout not understood")
+        self.n_args = len(params)
+        scope = {"_pack": packer.pack, "_num": _num}
+        exec(f"def pack(v):\n    return _pack({', '.join(exprs)})\n", scope)  # noqa: S102 - generated from the layout above
+        self.pack = scope["pack"]
+        self.checked = False
+
+    def call(self, dim: int, values: list) -> None:
+        self.fn(ctypes.byref(self.bounds_type((dim,))), self.pack(values))
+
+    def check(self, values: list, wp_values: list) -> bool:
+        """Whether the packed bytes equal Warp's own struct for the same arguments."""
+        ref = [v if isinstance(v, (_ARRAY_T, int, float)) else v.value for v in wp_values]
+        ok = len(values) == self.n_args and self.pack(values) == bytes(self.struct_type(*ref))
+        self.checked = True
+        return ok
+
+
+def _num(v):
+    """A Python number for a scalar kernel argument (an int, or a Warp float scalar)."""
+    return v if isinstance(v, (int, float)) else v.value
+
+
+
+
+def _cpu_entry(k_overload):
+    """The direct entry of an overload, or None where it cannot be used (then ``wp.launch``)."""
+    e = _cpu_entries.get(k_overload, False)
+    if e is False:
+        try:
+            e = _CpuEntry(k_overload) if _ARRAY_T is not None and os.environ.get("NERFKERN_DIRECT", "1") != "0" else None
+        except Exception:  # noqa: BLE001 - any mismatch with this Warp's internals: use wp.launch
+            e = None
+        _cpu_entries[k_overload] = e
+    return e
 
 
 def per_sample_like(t: torch.Tensor, covers_all: bool) -> torch.Tensor:
@@ -199,6 +320,48 @@ def empty_layout(device: torch.device) -> torch.Tensor:
     return torch.empty((0, 2), dtype=torch.int64, device=device)
 
 
+def _run_chunks(run, n_chunks: int) -> None:
+    team = _get_team()
+    if team is not None:
+        team.run(run, n_chunks)
+        return
+    futures = [_get_pool().submit(run, k) for k in range(1, n_chunks)]
+    run(0)
+    for f in futures:
+        f.result()
+
+
+_Tensor = torch.Tensor
+_launchers: dict = {}
+
+
+def _cpu_launcher(kernel, args: list, offset: bool = True):
+    """``(overload, entry)`` for a CPU launch of ``kernel`` with ``args`` (after ``ray_offset``
+    when ``offset``), cached by the arguments' dtypes and dims."""
+    sig = (kernel, offset, *[(a.dtype, a.dim()) if isinstance(a, _Tensor) else type(a) for a in args])
+    hit = _launchers.get(sig)
+    if hit is None:
+        types = _types_of(args)
+        k_overload = _overload(kernel, types if offset else types[1:])
+        hit = _launchers[sig] = (k_overload, _cpu_entry(k_overload))
+    k_overload, entry = hit
+    if entry is not None and _cpu_entries.get(k_overload) is None:  # fell back since
+        hit = _launchers[sig] = (k_overload, None)
+    return hit
+
+
+def _cpu_call(k_overload, entry, dim: int, values: list) -> None:
+    """One CPU launch: the direct entry when it is known to agree with Warp, else ``wp.launch``."""
+    if entry is not None and entry.checked:
+        entry.call(dim, values)
+        return
+    wp_values, _ = _convert(values[1:])
+    wp_values[0] = values[0]
+    if entry is not None and not entry.check(values, wp_values):
+        _cpu_entries[k_overload] = None  # this Warp packs differently: wp.launch from now on
+    wp.launch(k_overload, dim=dim, inputs=wp_values, device="cpu")
+
+
 def launch(kernel, n_rays: int, args: list, device: torch.device, n_samples: int = 0) -> None:
     """Launch a per-ray kernel whose first parameter is ``ray_offset``.
 
@@ -208,32 +371,84 @@ def launch(kernel, n_rays: int, args: list, device: torch.device, n_samples: int
     """
     if n_rays <= 0:
         return
-    values, types = _convert(args)
-    k_overload = _overload(kernel, types)
     if device.type == "cuda":
+        values, types = _convert(args)
+        k_overload = _overload(kernel, types)
         wp_device = wp.device_from_torch(device)
         stream = wp.stream_from_torch(torch.cuda.current_stream(device))
         wp.launch(k_overload, dim=n_rays, inputs=values, device=wp_device, stream=stream)
         return
     if device.type != "cpu":
         raise ValueError(f"nerfkern runs on 'cpu' and 'cuda' tensors, got device {device}")
+    k_overload, entry = _cpu_launcher(kernel, args)
     n_chunks = min(torch.get_num_threads(), n_rays, max(1, n_samples // MIN_SAMPLES_PER_CHUNK))
     if n_chunks <= 1:
-        wp.launch(k_overload, dim=n_rays, inputs=values, device="cpu")
+        _cpu_call(k_overload, entry, n_rays, [0, *args])
         return
     bounds = [n_rays * k // n_chunks for k in range(n_chunks + 1)]
+    if entry is not None and not entry.checked:
+        _cpu_call(k_overload, entry, 0, [0, *args])  # check the packing once, launching nothing
+        entry = _cpu_entries[k_overload]
 
     def run(k: int) -> None:
-        wp.launch(k_overload, dim=bounds[k + 1] - bounds[k], inputs=[bounds[k], *values[1:]], device="cpu")
+        _cpu_call(k_overload, entry, bounds[k + 1] - bounds[k], [bounds[k], *args])
 
-    team = _get_team()
-    if team is not None:
-        team.run(run, n_chunks)
+    _run_chunks(run, n_chunks)
+
+
+def launch_elementwise(kernel, n: int, args: list, device: torch.device, work: int | None = None) -> None:
+    """Launch an element-wise kernel (no offset parameter, ``i = wp.tid()``) over ``n`` elements.
+
+    Every tensor in ``args`` has ``n`` rows; a split CPU launch gives each chunk the rows
+    ``[a, b)`` of every tensor (views, no copies), so the kernel indexes from 0 and Warp's
+    CPU code generator can vectorise it. ``work`` (default ``n``) decides the split like
+    ``launch``'s ``n_samples``.
+    """
+    if n <= 0:
         return
-    futures = [_get_pool().submit(run, k) for k in range(1, n_chunks)]
-    run(0)
-    for f in futures:
-        f.result()
+    if device.type == "cuda":
+        values, types = _convert(args)
+        k_overload = _overload(kernel, types[1:])
+        wp_device = wp.device_from_torch(device)
+        stream = wp.stream_from_torch(torch.cuda.current_stream(device))
+        wp.launch(k_overload, dim=n, inputs=values[1:], device=wp_device, stream=stream)
+        return
+    if device.type != "cpu":
+        raise ValueError(f"nerfkern runs on 'cpu' and 'cuda' tensors, got device {device}")
+    k_overload, entry = _cpu_launcher(kernel, args, offset=False)
+    work = n if work is None else work
+    n_chunks = min(torch.get_num_threads(), n, max(1, work // MIN_SAMPLES_PER_CHUNK))
+    if entry is not None and entry.checked:
+        if n_chunks <= 1:
+            entry.call(n, args)
+            return
+    elif n_chunks <= 1:
+        _elementwise_checked_call(k_overload, entry, n, args)
+        return
+    bounds = [n * k // n_chunks for k in range(n_chunks + 1)]
+
+    def run(k: int) -> None:
+        a, b = bounds[k], bounds[k + 1]
+        part = [x[a:b] if isinstance(x, torch.Tensor) else x for x in args]
+        _elementwise_checked_call(k_overload, _cpu_entries.get(k_overload), b - a, part)
+
+    if entry is not None and not entry.checked:
+        run(0)  # check the packing on the first chunk, then run the others in parallel
+        rest = list(range(1, n_chunks))
+        _run_chunks(lambda j: run(rest[j]), len(rest))
+        return
+    _run_chunks(run, n_chunks)
+
+
+def _elementwise_checked_call(k_overload, entry, n: int, args: list) -> None:
+    if entry is not None and entry.checked:
+        entry.call(n, args)
+        return
+    wp_values, _ = _convert(args)
+    wp_values = wp_values[1:]
+    if entry is not None and not entry.check(args, wp_values):
+        _cpu_entries[k_overload] = None
+    wp.launch(k_overload, dim=n, inputs=wp_values, device="cpu")
 
 
 #: CPU outputs at least this large get transparent huge pages (see :func:`empty_output`).

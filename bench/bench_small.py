@@ -1,0 +1,164 @@
+"""volume_render at NeRF-step sizes and large sizes: warp against plain torch eager, interleaved.
+
+    .venv/bin/python -m bench.bench_small                      # every size, every mode
+    .venv/bin/python -m bench.bench_small --sizes 1024x48 --modes fb --reps 300
+    .venv/bin/python -m bench.bench_small --extra scratch.cand  # add the variants of a module
+
+Every variant runs in this one process, interleaved (one call of each variant per round, the
+order rotated every round), and the table reports the median over the rounds, in ms, with the
+ratio to torch eager. Modes:
+
+* ``fwd``: forward alone under ``torch.no_grad()``;
+* ``fb``: forward + backward with fixed random cotangents on colours, opacities, depths and
+  weights (all four in the loss);
+* ``step``: ``fb`` timed inside a training-like iteration: before each render call, three
+  Linear+ReLU layers run over ``[n_samples, width]`` activations allocated afresh (only the
+  render call is timed).
+
+``--extra MODULE`` imports ``MODULE.VARIANTS`` (name -> function with ``volume_render``'s
+signature) and adds them to the comparison.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import statistics
+import time
+
+import torch
+
+import nerfkern
+import nerfkern.reference as reference
+from nerfkern.testing import ragged_batch
+
+SIZES = {
+    "256x64": ("batched", 256, 64),
+    "1024x48": ("batched", 1024, 48),
+    "1024x8-48p": ("packed", 1024, (8, 48)),
+    "4096x192": ("batched", 4096, 192),
+    "65536x24-72p": ("packed", 65536, (24, 72)),
+}
+SMALL = ("256x64", "1024x48", "1024x8-48p")
+
+
+def inputs(kind, n_rays, n_samples, seed=0):
+    if kind == "batched":
+        b = ragged_batch([n_samples] * n_rays, dtype=torch.float32, seed=seed, sigma_max=8.0)
+        ts, te, s, rgb = b.batched()
+        layout = {}
+    else:
+        lo, hi = n_samples
+        counts = torch.randint(lo, hi + 1, (n_rays,), generator=torch.Generator().manual_seed(seed)).tolist()
+        b = ragged_batch(counts, dtype=torch.float32, seed=seed, sigma_max=8.0)
+        ts, te, s, rgb = b.t_starts, b.t_ends, b.sigmas, b.rgbs
+        layout = {"packed_info": b.packed_info}
+    return (ts.contiguous(), te.contiguous(), s.contiguous().requires_grad_(), rgb.contiguous().requires_grad_(),
+            layout, b.n_samples)
+
+
+def make_runner(fn, args, layout, mode, cots):
+    ts, te, s, rgb = args
+    if mode == "fwd":
+        def run():
+            with torch.no_grad():
+                fn(ts, te, s, rgb, **layout)
+        return run
+
+    def run():
+        out = fn(ts, te, s, rgb, **layout)
+        torch.autograd.backward(list(out), cots)
+        s.grad = None
+        rgb.grad = None
+    return run
+
+
+class TorchWork:
+    """Three Linear+ReLU layers over fresh ``[n, width]`` activations (no grad)."""
+
+    def __init__(self, n, width):
+        g = torch.Generator().manual_seed(1)
+        self.x = torch.randn(n, width, generator=g)
+        self.layers = [torch.nn.Linear(width, width) for _ in range(3)]
+
+    def __call__(self):
+        with torch.no_grad():
+            h = self.x
+            for lin in self.layers:
+                h = torch.relu(lin(h))
+        return h
+
+
+def bench_size(name, variants, modes, reps, seed=0):
+    kind, n_rays, n_samples = SIZES[name]
+    ts, te, s, rgb, layout, n = inputs(kind, n_rays, n_samples, seed)
+    ref = reference.volume_render(ts, te, s, rgb, **layout)
+    g = torch.Generator().manual_seed(seed + 7)
+    cots = [torch.randn(o.shape, generator=g, dtype=o.dtype) for o in ref]
+    if reps is None:
+        reps = max(15, min(400, int(3e7 / max(n, 1))))
+    rows = []
+    for mode in modes:
+        work = TorchWork(n, 64 if n <= 1_000_000 else 16) if mode == "step" else None
+        runners = {v: make_runner(f, (ts, te, s, rgb), layout, "fwd" if mode == "fwd" else "fb", cots)
+                   for v, f in variants.items()}
+        for r in runners.values():  # warm-up
+            for _ in range(3):
+                if work is not None:
+                    work()
+                r()
+        times = {v: [] for v in runners}
+        names = list(runners)
+        for k in range(reps):
+            order = names[k % len(names):] + names[: k % len(names)]
+            for v in order:
+                if work is not None:
+                    work()
+                t0 = time.perf_counter()
+                runners[v]()
+                times[v].append(time.perf_counter() - t0)
+        med = {v: statistics.median(t) * 1e3 for v, t in times.items()}
+        rows.append((name, mode, n, reps, med))
+    return rows
+
+
+def print_header(variants):
+    print(f"{'size':>13} {'mode':>4} {'samples':>8} " + " ".join(f"{v:>14}" for v in variants))
+
+
+def print_rows(rows, variants):
+    base = "torch eager"
+    for name, mode, n, reps, med in rows:
+        cells = []
+        for v in variants:
+            ratio = med[v] / med[base] if base in med else float("nan")
+            cells.append(f"{med[v]:8.3f} {ratio:4.2f}x" if v != base else f"{med[v]:8.3f} ms   ")
+        print(f"{name:>13} {mode:>4} {n:>8} " + " ".join(f"{c:>14}" for c in cells), flush=True)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--sizes", nargs="*", default=list(SIZES))
+    p.add_argument("--modes", nargs="*", default=["fwd", "fb", "step"])
+    p.add_argument("--reps", type=int, default=None, help="rounds per size and mode (default: by size)")
+    p.add_argument("--extra", nargs="*", default=[], help="modules with a VARIANTS dict to add")
+    p.add_argument("--no-warp", action="store_true", help="leave out the installed nerfkern.volume_render")
+    p.add_argument("--threads", type=int, default=None)
+    a = p.parse_args(argv)
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    variants = {"torch eager": reference.volume_render}
+    if not a.no_warp:
+        variants["warp"] = nerfkern.volume_render
+    for m in a.extra:
+        variants.update(importlib.import_module(m).VARIANTS)
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; median ms over interleaved rounds, "
+          f"ratio = time / torch eager")
+    print_header(variants)
+    for name in a.sizes:
+        rows = bench_size(name, variants, a.modes, a.reps)
+        print_rows(rows, variants)
+
+
+if __name__ == "__main__":
+    main()
