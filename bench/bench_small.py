@@ -11,6 +11,9 @@ ratio to torch eager. Modes:
 * ``fwd``: forward alone under ``torch.no_grad()``;
 * ``fb``: forward + backward with fixed random cotangents on colours, opacities, depths and
   weights (all four in the loss);
+``--clock cpu`` times with this thread's CPU time instead of wall time: on a loaded machine it
+leaves out the time other processes hold the core (use it with ``--threads 1``).
+
 * ``step``: ``fb`` timed inside a training-like iteration: before each render call, three
   Linear+ReLU layers run over ``[n_samples, width]`` activations allocated afresh (only the
   render call is timed).
@@ -89,7 +92,7 @@ class TorchWork:
         return h
 
 
-def bench_size(name, variants, modes, reps, seed=0):
+def bench_size(name, variants, modes, reps, seed=0, clock=time.perf_counter, stat=statistics.median):
     kind, n_rays, n_samples = SIZES[name]
     ts, te, s, rgb, layout, n = inputs(kind, n_rays, n_samples, seed)
     ref = reference.volume_render(ts, te, s, rgb, **layout)
@@ -114,10 +117,10 @@ def bench_size(name, variants, modes, reps, seed=0):
             for v in order:
                 if work is not None:
                     work()
-                t0 = time.perf_counter()
+                t0 = clock()
                 runners[v]()
-                times[v].append(time.perf_counter() - t0)
-        med = {v: statistics.median(t) * 1e3 for v, t in times.items()}
+                times[v].append(clock() - t0)
+        med = {v: stat(t) * 1e3 for v, t in times.items()}
         rows.append((name, mode, n, reps, med))
     return rows
 
@@ -144,6 +147,11 @@ def main(argv=None):
     p.add_argument("--extra", nargs="*", default=[], help="modules with a VARIANTS dict to add")
     p.add_argument("--no-warp", action="store_true", help="leave out the installed nerfkern.volume_render")
     p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--stat", choices=["median", "min"], default="median",
+                   help="statistic over the rounds (min: the least disturbed round)")
+    p.add_argument("--clock", choices=["wall", "cpu"], default="wall",
+                   help="wall: perf_counter; cpu: this thread's CPU time (robust on a loaded machine, "
+                        "meaningful with --threads 1 only)")
     a = p.parse_args(argv)
     if a.threads:
         torch.set_num_threads(a.threads)
@@ -152,11 +160,13 @@ def main(argv=None):
         variants["warp"] = nerfkern.volume_render
     for m in a.extra:
         variants.update(importlib.import_module(m).VARIANTS)
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; median ms over interleaved rounds, "
-          f"ratio = time / torch eager")
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {a.clock} clock; {a.stat} ms over "
+          f"interleaved rounds, ratio = time / torch eager")
     print_header(variants)
     for name in a.sizes:
-        rows = bench_size(name, variants, a.modes, a.reps)
+        clock = time.perf_counter if a.clock == "wall" else time.thread_time
+        stat = statistics.median if a.stat == "median" else min
+        rows = bench_size(name, variants, a.modes, a.reps, clock=clock, stat=stat)
         print_rows(rows, variants)
 
 

@@ -9,94 +9,162 @@ FLOAT_TYPES = (wp.float32, wp.float64)
 
 @wp.func
 def ray_span(packed_info: wp.array2d(dtype=wp.int64), stride: int, ray: int, n: int):
-    """Return ``(start, end)`` of ray ``ray``'s samples, clamped into ``[0, n]``."""
+    """Return ``(start, end)`` of ray ``ray``'s samples, clamped into ``[0, n]``.
+
+    ``0 <= start <= end`` holds by construction (outer ``max``), so the compiler can drop
+    Warp's negative-index wrap from array accesses at ``start + k``.
+    """
     start = int(0)
     end = int(0)
+    n0 = wp.max(n, 0)
     if stride > 0:
-        start = wp.min(ray * stride, n)
-        end = wp.min(start + stride, n)
+        start = wp.max(wp.min(ray * stride, n0), 0)
+        end = wp.max(wp.min(start + stride, n0), start)
     else:
-        n64 = wp.int64(n)
+        n64 = wp.int64(n0)
         s = wp.clamp(packed_info[ray, 0], wp.int64(0), n64)
         c = wp.clamp(packed_info[ray, 1], wp.int64(0), n64 - s)
-        start = int(s)
-        end = int(s + c)
+        start = wp.max(int(s), 0)
+        end = wp.max(int(s + c), start)
+    return start, end
+
+
+@wp.func
+def ray_span_flat(packed_info: wp.array(dtype=wp.int64), stride: int, ray: int, n: int):
+    """:func:`ray_span` for ``packed_info`` flattened to ``[2 * n_rays]`` (row ``r`` at ``2r, 2r+1``).
+
+    Kernels whose arrays are all 1-D get Warp's contiguous CPU specialization (array strides
+    known at compile time); the flattened layout keeps ``packed_info`` 1-D. (A separate name:
+    Warp does not tell overloads apart by array dimension.)
+    """
+    start = int(0)
+    end = int(0)
+    n0 = wp.max(n, 0)
+    if stride > 0:
+        start = wp.max(wp.min(ray * stride, n0), 0)
+        end = wp.max(wp.min(start + stride, n0), start)
+    else:
+        n64 = wp.int64(n0)
+        s = wp.clamp(packed_info[2 * ray], wp.int64(0), n64)
+        c = wp.clamp(packed_info[2 * ray + 1], wp.int64(0), n64 - s)
+        start = wp.max(int(s), 0)
+        end = wp.max(int(s + c), start)
     return start, end
 
 
 @wp.func
 def optical_depth(t_start: Any, t_end: Any, sigma: Any):
-    """``tau = sigma * (t_end - t_start)``, defined as 0 for an empty interval.
+    """``tau = sigma * (t_end - t_start)``, defined as 0 for an empty interval (a select, no branch).
 
     The convention ``0 * sigma = 0`` keeps ``sigma = inf`` on a zero-length interval finite.
     """
     delta = t_end - t_start
-    tau = type(sigma)(0.0)
-    if delta > type(sigma)(0.0):
-        tau = sigma * delta
-    return tau
+    zero = type(sigma)(0.0)
+    return wp.where(delta > zero, sigma * delta, zero)
 
 
-# ``transmit(tau) -> (exp(-tau), 1 - exp(-tau))``, both to about 2 ulps with one transcendental.
-# ``1 - exp(-tau)`` cancels for small tau, so below ln(2)/2 both come from the Taylor series of
-# ``expm1(-tau)`` (truncation below 1/10 ulp: through tau^8 for float32, tau^13 for float64);
-# above it ``1 - exp(-tau)`` loses nothing. Where ``exp(-tau)`` would be subnormal it is 0
-# (subnormal arithmetic is ~100x slower on CPUs). One overload per float type.
+# ``transmit(tau) -> (exp(-tau), 1 - exp(-tau))``, both to about 1 ulp, branch-free (one thread
+# per sample vectorises on the CPU; measured 1.1 ns per float32 sample against ~4 ns for
+# ``wp.exp``, a scalar libm call). With ``x = -tau``:
+#
+#   n = round(x / ln 2),  r = x - n ln 2 in [-ln2/2, ln2/2]   (Cody-Waite: ln 2 in two parts,
+#                                                               ``n * LN2_HI`` exact)
+#   e = expm1(r) = r + r^2 Q(r)                               (polynomial, no cancellation)
+#   exp(-tau) = 2^n (1 + e),   1 - exp(-tau) = -e if n == 0 else 1 - exp(-tau)
+#
+# so ``alpha = 1 - exp(-tau)`` keeps its relative accuracy for tiny tau (n == 0 for
+# tau <= ln2/2: alpha = -expm1(-tau) exactly as the series gives it), and for n <= -1 the
+# subtraction ``1 - 2^n (1 + e)`` >= 0.29 loses nothing. ``2^n`` is built exactly from integer
+# shifts and squarings (Warp has no ldexp/bit casts). Where ``exp(-tau)`` would be subnormal
+# (tau >= -log of the smallest normal float) it is 0 and alpha is 1 (subnormal arithmetic
+# is ~100x slower on CPUs); tau = inf gives (0, 1). float32: Q of degree 4, a minimax fit
+# (relative error of expm1 1.3e-8 on the interval; measured max 1.4e-7 relative on alpha,
+# 1 ulp on exp(-tau), over 2.2M tau in [0, 100]); float64: the Taylor series of Q through
+# r^11 (truncation 1.2e-17; measured 1.5e-16 on alpha, 2e-16 on exp(-tau)).
+
+
+@wp.func
+def pow2_neg(m: int, one: wp.float32):
+    """``2^-m`` exactly for ``0 <= m < 128``: ``2^-(m & 15)`` from an integer shift, then
+    ``2^-16(m >> 4)`` as ``(2^-(m >> 4))^16`` by four squarings (every step a normal float)."""
+    lo = wp.float32(1 << (16 - (m & 15))) * wp.float32(1.52587890625e-05)
+    hi = wp.float32(1 << (7 - (m >> 4))) * wp.float32(0.0078125)
+    hi = hi * hi
+    hi = hi * hi
+    hi = hi * hi
+    hi = hi * hi
+    return lo * hi
+
+
+@wp.func
+def pow2_neg(m: int, one: wp.float64):
+    """``2^-m`` exactly for ``0 <= m < 1024`` (float64): ``2^-(m & 31)`` from an integer shift,
+    then ``2^-32(m >> 5)`` as ``(2^-(m >> 5))^32`` by five squarings (>= 2^-992, normal)."""
+    lo = wp.float64(wp.int64(1) << wp.int64(32 - (m & 31))) * wp.float64(2.3283064365386963e-10)
+    hi = wp.float64(wp.int64(1) << wp.int64(31 - (m >> 5))) * wp.float64(4.656612873077393e-10)
+    hi = hi * hi
+    hi = hi * hi
+    hi = hi * hi
+    hi = hi * hi
+    hi = hi * hi
+    return lo * hi
 
 
 @wp.func
 def transmit(tau: wp.float32):
-    if tau < wp.float32(0.34657359):
-        x = -tau
-        p = wp.float32(2.48015873015873e-05) * x + wp.float32(0.0001984126984126984)
-        p = p * x + wp.float32(0.001388888888888889)
-        p = p * x + wp.float32(0.008333333333333333)
-        p = p * x + wp.float32(0.041666666666666664)
-        p = p * x + wp.float32(0.16666666666666666)
-        p = p * x + wp.float32(0.5)
-        p = p * x + wp.float32(1.0)
-        em1 = p * x
-        return wp.float32(1.0) + em1, -em1
-    if tau < wp.float32(87.33654):  # -log(smallest normal float32)
-        u = wp.exp(-tau)
-        return u, wp.float32(1.0) - u
-    return wp.float32(0.0), wp.float32(1.0)
+    one = wp.float32(1.0)
+    x = wp.max(-tau, wp.float32(-88.0))  # also keeps int(n) defined for tau = inf
+    fn = wp.floor(x * wp.float32(1.4426950408889634) + wp.float32(0.5))
+    r = (x - fn * wp.float32(0.693359375)) - fn * wp.float32(-2.12194440e-4)
+    q = wp.float32(0.0013882516552705295) * r + wp.float32(0.00836654738353838)
+    q = q * r + wp.float32(0.04166720071867519)
+    q = q * r + wp.float32(0.16666543422372238)
+    q = q * r + wp.float32(0.4999999814957794)
+    em1 = r + (r * r) * q
+    m = -int(fn)
+    u = (one + em1) * pow2_neg(m, one)
+    alpha = wp.where(m == 0, -em1, one - u)
+    big = tau >= wp.float32(87.33654)  # -log(smallest normal float32)
+    return wp.where(big, wp.float32(0.0), u), wp.where(big, one, alpha)
 
 
 @wp.func
 def transmit(tau: wp.float64):
-    if tau < wp.float64(0.34657359027997264):
-        x = -tau
-        p = wp.float64(1.6059043836821613e-10) * x + wp.float64(2.08767569878681e-09)
-        p = p * x + wp.float64(2.505210838544172e-08)
-        p = p * x + wp.float64(2.755731922398589e-07)
-        p = p * x + wp.float64(2.7557319223985893e-06)
-        p = p * x + wp.float64(2.48015873015873e-05)
-        p = p * x + wp.float64(0.0001984126984126984)
-        p = p * x + wp.float64(0.001388888888888889)
-        p = p * x + wp.float64(0.008333333333333333)
-        p = p * x + wp.float64(0.041666666666666664)
-        p = p * x + wp.float64(0.16666666666666666)
-        p = p * x + wp.float64(0.5)
-        p = p * x + wp.float64(1.0)
-        em1 = p * x
-        return wp.float64(1.0) + em1, -em1
-    if tau < wp.float64(708.3964185322641):  # -log(smallest normal float64)
-        u = wp.exp(-tau)
-        return u, wp.float64(1.0) - u
-    return wp.float64(0.0), wp.float64(1.0)
+    one = wp.float64(1.0)
+    x = wp.max(-tau, wp.float64(-709.0))
+    fn = wp.floor(x * wp.float64(1.4426950408889634) + wp.float64(0.5))
+    r = (x - fn * wp.float64(0.6931471803691238)) - fn * wp.float64(1.9082149292705877e-10)
+    q = wp.float64(1.6059043836821613e-10) * r + wp.float64(2.08767569878681e-09)
+    q = q * r + wp.float64(2.505210838544172e-08)
+    q = q * r + wp.float64(2.755731922398589e-07)
+    q = q * r + wp.float64(2.7557319223985893e-06)
+    q = q * r + wp.float64(2.48015873015873e-05)
+    q = q * r + wp.float64(0.0001984126984126984)
+    q = q * r + wp.float64(0.001388888888888889)
+    q = q * r + wp.float64(0.008333333333333333)
+    q = q * r + wp.float64(0.041666666666666664)
+    q = q * r + wp.float64(0.16666666666666666)
+    q = q * r + wp.float64(0.5)
+    em1 = r + (r * r) * q
+    m = -int(fn)
+    u = (one + em1) * pow2_neg(m, one)
+    alpha = wp.where(m == 0, -em1, one - u)
+    big = tau >= wp.float64(708.3964185322641)  # -log(smallest normal float64)
+    return wp.where(big, wp.float64(0.0), u), wp.where(big, one, alpha)
 
 
 @wp.func
-def flush(x: wp.float32):
-    """``x`` with subnormal magnitudes replaced by 0 (keeps long scans off the slow path)."""
-    if wp.abs(x) < wp.float32(1.1754943508222875e-38):
-        return wp.float32(0.0)
-    return x
+def smallest_normal(x: wp.float32):
+    """The smallest normal float of ``x``'s type (transmittance below it counts as 0)."""
+    return wp.float32(1.1754943508222875e-38)
 
 
 @wp.func
-def flush(x: wp.float64):
-    if wp.abs(x) < wp.float64(2.2250738585072014e-308):
-        return wp.float64(0.0)
-    return x
+def smallest_normal(x: wp.float64):
+    return wp.float64(2.2250738585072014e-308)
+
+
+@wp.func
+def flush(x: Any):
+    """``x`` with subnormal magnitudes replaced by 0 (a select; keeps long scans off the slow path)."""
+    return wp.where(wp.abs(x) < smallest_normal(x), type(x)(0.0), x)

@@ -8,91 +8,122 @@ Notation for one ray with samples ``i = 0..n-1``::
     w_i     = T_i * alpha_i
     C = sum_i w_i c_i,  O = sum_i w_i,  D = sum_i w_i m_i,  m_i = (t_start_i + t_end_i) / 2
 
-Early termination: sample ``i`` contributes iff ``T_i >= early_stop_eps``; the forward
-kernel records how many samples each ray used, and the backward kernel reuses that count,
-so both apply the same rule by construction. A ray also stops once ``T`` is exactly 0
-(transmittance below the smallest normal float is flushed to 0): every later weight and
-gradient is then exactly 0 anyway.
+``volume_render`` runs in two passes each way. An element-wise kernel (one thread per
+sample, no ray structure: Warp's CPU code generator vectorises it) computes
+``(alpha_i, exp(-tau_i))`` with the branch-free :func:`~.common.transmit`; a per-ray kernel
+then scans them (a multiply per sample on the transmittance chain, no transcendental).
+
+Early termination: sample ``i`` contributes iff ``T_i >= early_stop_eps`` and ``T_i`` is at
+least the smallest normal float (a transmittance below it counts as 0: every later weight
+and gradient is then exactly 0 anyway). The forward kernel records how many samples each
+ray used, and the backward kernel reuses that count, so both apply the same rule by
+construction.
+
+Colours are Warp 3-vectors (``wp.types.vector(3, T)`` arrays of ``[N]``, the launcher's
+``arr(t, vec=3)`` view of a ``[N, 3]`` tensor), and the per-ray kernels take ``packed_info``
+flattened to ``[2 * n_rays]``: every array is then 1-D, which gives them Warp's contiguous
+CPU specialization (array strides known at compile time).
 """
 
 from typing import Any
 
 import warp as wp
 
-from .common import FLOAT_TYPES, flush, optical_depth, ray_span, transmit
+from .common import FLOAT_TYPES, flush, optical_depth, ray_span, ray_span_flat, smallest_normal, transmit
+
+
+@wp.kernel(enable_backward=False)
+def volume_render_transmit_kernel(
+    t_starts: wp.array(dtype=Any),
+    t_ends: wp.array(dtype=Any),
+    sigmas: wp.array(dtype=Any),
+    # outputs
+    alphas: wp.array(dtype=Any),
+    decays: wp.array(dtype=Any),
+):
+    """Element-wise: ``alphas[i] = 1 - exp(-tau_i)``, ``decays[i] = exp(-tau_i)``.
+
+    One thread per sample, indexed from 0 (no offset: the launcher passes each chunk's
+    rows as views), which keeps the loop Warp generates vectorisable on the CPU.
+    """
+    i = wp.tid()
+    u, a = transmit(optical_depth(t_starts[i], t_ends[i], sigmas[i]))
+    alphas[i] = a
+    decays[i] = u
 
 
 @wp.kernel(enable_backward=False)
 def volume_render_fwd_kernel(
     ray_offset: int,
-    packed_info: wp.array2d(dtype=wp.int64),
+    packed_info: wp.array(dtype=wp.int64),
     stride: int,
     t_starts: wp.array(dtype=Any),
     t_ends: wp.array(dtype=Any),
-    sigmas: wp.array(dtype=Any),
-    rgbs: wp.array2d(dtype=Any),
+    rgbs: wp.array(dtype=Any),
+    alphas: wp.array(dtype=Any),
+    decays: wp.array(dtype=Any),
     early_stop_eps: Any,
     # outputs
-    colors: wp.array2d(dtype=Any),
+    colors: wp.array(dtype=Any),
     opacities: wp.array(dtype=Any),
     depths: wp.array(dtype=Any),
     weights: wp.array(dtype=Any),
     n_used: wp.array(dtype=wp.int32),
 ):
+    """Per ray: the transmittance scan over ``(alphas, decays)`` from the transmit kernel.
+
+    ``weights`` may be the same array as ``alphas`` (each sample's alpha is read before its
+    weight is written, by the same thread).
+    """
     ray = wp.tid() + ray_offset
-    start, end = ray_span(packed_info, stride, ray, sigmas.shape[0])
-    zero = sigmas.dtype(0.0)
-    trans = sigmas.dtype(1.0)
-    acc_r = zero
-    acc_g = zero
-    acc_b = zero
+    start, end = ray_span_flat(packed_info, stride, ray, weights.shape[0])
+    zero = weights.dtype(0.0)
+    trans = weights.dtype(1.0)
+    acc_c = colors.dtype()
     acc_o = zero
     acc_d = zero
+    stop = wp.max(early_stop_eps, smallest_normal(zero))
     i = start
-    while i < end:
-        if trans < early_stop_eps or trans == zero:
+    while i < end:  # while loops (not range) keep i provably >= 0: no index wrap in the loop
+        if trans < stop:
             break
-        ts = t_starts[i]
-        te = t_ends[i]
-        u, alpha = transmit(optical_depth(ts, te, sigmas[i]))
-        w = trans * alpha
+        w = trans * alphas[i]
         weights[i] = w
-        acc_r += w * rgbs[i, 0]
-        acc_g += w * rgbs[i, 1]
-        acc_b += w * rgbs[i, 2]
+        acc_c += w * rgbs[i]
         acc_o += w
-        acc_d += w * (ts + te) * sigmas.dtype(0.5)
-        trans = flush(trans * u)
+        acc_d += w * (t_starts[i] + t_ends[i])
+        trans = trans * decays[i]  # no flush on the chain: the next test stops below normal
         i += 1
     n_used[ray] = i - start
-    for k in range(i, end):
-        weights[k] = zero
-    colors[ray, 0] = acc_r
-    colors[ray, 1] = acc_g
-    colors[ray, 2] = acc_b
+    while i < end:
+        weights[i] = zero
+        i += 1
+    colors[ray] = acc_c
     opacities[ray] = acc_o
-    depths[ray] = acc_d
+    depths[ray] = acc_d * weights.dtype(0.5)
 
 
 @wp.kernel(enable_backward=False)
 def volume_render_bwd_kernel(
     ray_offset: int,
-    packed_info: wp.array2d(dtype=wp.int64),
+    packed_info: wp.array(dtype=wp.int64),
     stride: int,
     t_starts: wp.array(dtype=Any),
     t_ends: wp.array(dtype=Any),
     sigmas: wp.array(dtype=Any),
-    rgbs: wp.array2d(dtype=Any),
+    rgbs: wp.array(dtype=Any),
+    alphas: wp.array(dtype=Any),
     n_used: wp.array(dtype=wp.int32),
-    grad_colors: wp.array2d(dtype=Any),
+    grad_colors: wp.array(dtype=Any),
     grad_opacities: wp.array(dtype=Any),
     grad_depths: wp.array(dtype=Any),
     grad_weights: wp.array(dtype=Any),
     has_grad_weights: int,
     need_t_grad: int,
     # outputs
+    decays: wp.array(dtype=Any),
     grad_sigmas: wp.array(dtype=Any),
-    grad_rgbs: wp.array2d(dtype=Any),
+    grad_rgbs: wp.array(dtype=Any),
     grad_t_starts: wp.array(dtype=Any),
     grad_t_ends: wp.array(dtype=Any),
 ):
@@ -104,65 +135,58 @@ def volume_render_bwd_kernel(
         dL/dtau_i = q_i T_{i+1} - sum_{k>i} q_k w_k,   dL/dsigma_i = delta_i dL/dtau_i
         dL/dc_i   = gC w_i
 
-    The forward sweep recomputes ``T_i, w_i`` and parks ``(q_i T_{i+1}, q_i w_i, w_i)`` in
-    ``grad_rgbs`` and ``delta_i`` in ``grad_sigmas``; the reverse sweep sums the suffix
-    exactly (no ``total - prefix`` cancellation) and overwrites them with the gradients.
-    No division by ``1 - alpha`` anywhere, so alpha == 1 is exact.
+    ``(alphas, decays)`` come from the transmit kernel on the same inputs (bitwise the
+    forward's values). The forward sweep recomputes ``T_i, w_i``, writes ``dL/dc_i`` and parks
+    ``q_i T_{i+1}`` in ``grad_sigmas`` and ``q_i w_i`` in ``decays`` (overwritten: scratch);
+    the reverse sweep sums the suffix exactly (no ``total - prefix`` cancellation) and
+    overwrites ``grad_sigmas`` with the gradient. No division by ``1 - alpha`` anywhere, so
+    alpha == 1 is exact. ``alphas`` may be the same array as ``grad_sigmas``.
     """
     ray = wp.tid() + ray_offset
-    start, end = ray_span(packed_info, stride, ray, sigmas.shape[0])
+    start, end = ray_span_flat(packed_info, stride, ray, sigmas.shape[0])
     used_end = start + wp.clamp(n_used[ray], 0, end - start)
     zero = sigmas.dtype(0.0)
     half = sigmas.dtype(0.5)
-    g_r = grad_colors[ray, 0]
-    g_g = grad_colors[ray, 1]
-    g_b = grad_colors[ray, 2]
+    g_c = grad_colors[ray]
     g_o = grad_opacities[ray]
-    g_d = grad_depths[ray]
+    g_d = grad_depths[ray] * half
     trans = sigmas.dtype(1.0)
-    for i in range(start, used_end):
-        ts = t_starts[i]
-        te = t_ends[i]
-        u, alpha = transmit(optical_depth(ts, te, sigmas[i]))
-        w = trans * alpha
-        trans = flush(trans * u)
-        q = g_r * rgbs[i, 0] + g_g * rgbs[i, 1] + g_b * rgbs[i, 2] + g_o + g_d * (ts + te) * half
+    i = start
+    while i < used_end:
+        w = trans * alphas[i]
+        trans = trans * decays[i]  # below the smallest normal only after the last used sample
+        q = wp.dot(g_c, rgbs[i]) + g_o + g_d * (t_starts[i] + t_ends[i])
         if has_grad_weights != 0:
             q += grad_weights[i]
-        grad_rgbs[i, 0] = q * trans
-        grad_rgbs[i, 1] = q * w
-        grad_rgbs[i, 2] = w
-        delta = te - ts
-        if delta <= zero:
-            delta = zero
-        grad_sigmas[i] = delta
+        grad_sigmas[i] = q * flush(trans)
+        decays[i] = q * w
+        grad_rgbs[i] = g_c * w
+        if need_t_grad != 0:
+            grad_t_starts[i] = g_d * w
+        i += 1
     suffix = zero
     i = used_end - 1
     while i >= start:
-        w = grad_rgbs[i, 2]
-        g_tau = grad_rgbs[i, 0] - suffix
-        suffix += grad_rgbs[i, 1]
-        delta = grad_sigmas[i]
-        grad_sigmas[i] = delta * g_tau
-        grad_rgbs[i, 0] = g_r * w
-        grad_rgbs[i, 1] = g_g * w
-        grad_rgbs[i, 2] = g_b * w
+        g_tau = grad_sigmas[i] - suffix
+        suffix += decays[i]
+        delta = t_ends[i] - t_starts[i]
+        pos = delta > zero
+        grad_sigmas[i] = wp.where(pos, delta * g_tau, zero)
         if need_t_grad != 0:
-            g_delta = zero
-            if delta > zero:
-                g_delta = sigmas[i] * g_tau
-            g_mid = g_d * w * half
+            g_delta = wp.where(pos, sigmas[i] * g_tau, zero)
+            g_mid = grad_t_starts[i]
             grad_t_starts[i] = g_mid - g_delta
             grad_t_ends[i] = g_mid + g_delta
         i -= 1
-    for k in range(used_end, end):
-        grad_sigmas[k] = zero
-        grad_rgbs[k, 0] = zero
-        grad_rgbs[k, 1] = zero
-        grad_rgbs[k, 2] = zero
+    g_zero = type(g_c)()
+    i = used_end
+    while i < end:
+        grad_sigmas[i] = zero
+        grad_rgbs[i] = g_zero
         if need_t_grad != 0:
-            grad_t_starts[k] = zero
-            grad_t_ends[k] = zero
+            grad_t_starts[i] = zero
+            grad_t_ends[i] = zero
+        i += 1
 
 
 @wp.kernel(enable_backward=False)
@@ -222,16 +246,18 @@ def accumulate_along_rays_bwd_kernel(
 for _T in FLOAT_TYPES:
     _a = wp.array(dtype=_T)
     _a2 = wp.array2d(dtype=_T)
+    _v3 = wp.array(dtype=wp.types.vector(3, _T))
+    wp.overload(volume_render_transmit_kernel, {"t_starts": _a, "t_ends": _a, "sigmas": _a, "alphas": _a, "decays": _a})
     wp.overload(
         volume_render_fwd_kernel,
-        {"t_starts": _a, "t_ends": _a, "sigmas": _a, "rgbs": _a2, "early_stop_eps": _T,
-         "colors": _a2, "opacities": _a, "depths": _a, "weights": _a},
+        {"t_starts": _a, "t_ends": _a, "rgbs": _v3, "alphas": _a, "decays": _a, "early_stop_eps": _T,
+         "colors": _v3, "opacities": _a, "depths": _a, "weights": _a},
     )
     wp.overload(
         volume_render_bwd_kernel,
-        {"t_starts": _a, "t_ends": _a, "sigmas": _a, "rgbs": _a2, "grad_colors": _a2,
-         "grad_opacities": _a, "grad_depths": _a, "grad_weights": _a, "grad_sigmas": _a,
-         "grad_rgbs": _a2, "grad_t_starts": _a, "grad_t_ends": _a},
+        {"t_starts": _a, "t_ends": _a, "sigmas": _a, "rgbs": _v3, "alphas": _a, "grad_colors": _v3,
+         "grad_opacities": _a, "grad_depths": _a, "grad_weights": _a, "decays": _a, "grad_sigmas": _a,
+         "grad_rgbs": _v3, "grad_t_starts": _a, "grad_t_ends": _a},
     )
     wp.overload(accumulate_along_rays_fwd_kernel, {"weights": _a, "values": _a2, "out": _a2})
     wp.overload(

@@ -122,13 +122,33 @@ def scalar(value: float, dtype: torch.dtype):
     return _WP_SCALAR[dtype](value)
 
 
-def arr(t: torch.Tensor) -> torch.Tensor:
+class VecArray:
+    """A tensor ``[..., n]`` passed to a kernel as an array of Warp vectors ``vector(n, T)``
+    (one dim fewer); made by ``arr(t, vec=n)``."""
+
+    __slots__ = ("t", "n")
+
+    def __init__(self, t: torch.Tensor, n: int) -> None:
+        if t.dim() < 2 or t.shape[-1] != n:
+            raise ValueError(f"a vec={n} kernel array needs a tensor [..., {n}], got {list(t.shape)}")
+        if t.stride(-1) != 1 and t.numel() > 0:
+            raise ValueError("a vector kernel array needs a unit stride in its last dim")
+        self.t = t
+        self.n = n
+
+    def __getitem__(self, rows) -> "VecArray":
+        return VecArray(self.t[rows], self.n)
+
+
+def arr(t: torch.Tensor, vec: int | None = None):
     """Mark a contiguous tensor as a kernel array argument (``launch`` converts it).
 
     1-D tensors become ``wp.array``, 2-D ``wp.array2d``; the element type follows the dtype.
+    With ``vec=n``, a tensor ``[N, n]`` becomes a 1-D array of ``N`` Warp vectors
+    ``wp.types.vector(n, T)`` (shape ``[N]``, byte stride ``n * itemsize``).
     The conversion never touches ``t.grad``.
     """
-    return t
+    return t if vec is None else VecArray(t, vec)
 
 
 def _find_array_descriptor():
@@ -157,12 +177,31 @@ def _descriptor(a: torch.Tensor, element):
     return desc
 
 
+def _array_type(element, ndim: int):
+    key = (element, ndim)
+    t = _array_types.get(key)
+    if t is None:
+        t = _array_types[key] = wp.array(dtype=element, ndim=ndim)
+    return t
+
+
+def _vec_element(a: VecArray):
+    return wp.types.vector(a.n, _WP_ELEMENT[a.t.dtype])
+
+
 def _convert(args: list):
     """Kernel argument values (ctypes views of tensors) and the matching Warp types (to pick
     the overload without inference)."""
     values, types = [0], [int]
     for a in args:
-        if isinstance(a, torch.Tensor):
+        if isinstance(a, VecArray):
+            t = a.t
+            size = t.element_size()
+            desc = _ARRAY_T(t.data_ptr(), 0, t.dim() - 1, t.shape[:-1], [s * size for s in t.stride()[:-1]])
+            desc._ref = t
+            values.append(desc)
+            types.append(_array_type(_vec_element(a), t.dim() - 1))
+        elif isinstance(a, torch.Tensor):
             element = _WP_ELEMENT[a.dtype]
             key = (element, a.dim())
             t = _array_types.get(key)
@@ -185,13 +224,10 @@ def _types_of(args: list) -> tuple:
     """The Warp types of kernel arguments (``_convert``'s second result, without building views)."""
     types = [int]
     for a in args:
-        if isinstance(a, torch.Tensor):
-            element = _WP_ELEMENT[a.dtype]
-            key = (element, a.dim())
-            t = _array_types.get(key)
-            if t is None:
-                t = _array_types[key] = wp.array(dtype=element, ndim=a.dim())
-            types.append(t)
+        if isinstance(a, VecArray):
+            types.append(_array_type(_vec_element(a), a.t.dim() - 1))
+        elif isinstance(a, torch.Tensor):
+            types.append(_array_type(_WP_ELEMENT[a.dtype], a.dim()))
         elif isinstance(a, (bool, int)):
             types.append(int)
         elif type(a) in (wp.float32, wp.float64):
@@ -251,7 +287,11 @@ class _CpuEntry:
             v = f"v[{i}]"
             if t is _ARRAY_T:
                 ndim, max_dims = arg.type.ndim, len(p.shape)
-                size = wp.types.type_size_in_bytes(arg.type.dtype)
+                dtype = arg.type.dtype
+                if wp.types.type_is_vector(dtype):  # passed as VecArray: strides of the tensor's outer dims
+                    v = f"{v}.t"
+                    dtype = dtype._wp_scalar_type_
+                size = wp.types.type_size_in_bytes(dtype)
                 pad = f"{4 * (max_dims - ndim)}x" if max_dims > ndim else ""
                 fmt.append(f"Q8x{ndim}i{pad}{ndim}i{pad}H2x")
                 exprs.append(f"{v}.data_ptr()")
@@ -338,7 +378,8 @@ _launchers: dict = {}
 def _cpu_launcher(kernel, args: list, offset: bool = True):
     """``(overload, entry)`` for a CPU launch of ``kernel`` with ``args`` (after ``ray_offset``
     when ``offset``), cached by the arguments' dtypes and dims."""
-    sig = (kernel, offset, *[(a.dtype, a.dim()) if isinstance(a, _Tensor) else type(a) for a in args])
+    sig = (kernel, offset, *[(a.dtype, a.dim()) if isinstance(a, _Tensor) else
+                             (a.t.dtype, a.t.dim(), a.n) if isinstance(a, VecArray) else type(a) for a in args])
     hit = _launchers.get(sig)
     if hit is None:
         types = _types_of(args)
@@ -429,7 +470,7 @@ def launch_elementwise(kernel, n: int, args: list, device: torch.device, work: i
 
     def run(k: int) -> None:
         a, b = bounds[k], bounds[k + 1]
-        part = [x[a:b] if isinstance(x, torch.Tensor) else x for x in args]
+        part = [x[a:b] if isinstance(x, (torch.Tensor, VecArray)) else x for x in args]
         _elementwise_checked_call(k_overload, _cpu_entries.get(k_overload), b - a, part)
 
     if entry is not None and not entry.checked:

@@ -19,7 +19,7 @@ import torch
 from torch import Tensor
 
 from nerfkern import _validate as V
-from nerfkern._launch import arr, launch, per_sample_like, scalar
+from nerfkern._launch import arr, launch, launch_elementwise, per_sample_like, scalar
 from nerfkern._outputs import RenderOutput
 from nerfkern.kernels import render as K
 from nerfkern.scan import _scan_fwd
@@ -45,6 +45,29 @@ def _n_rays(x: Tensor, packed_info: Tensor, stride: int) -> int:
 # --------------------------------------------------------------------------- fused op
 
 
+#: Work-size divisors for the launcher's split decision (samples per "unit" of the
+#: launcher's MIN_SAMPLES_PER_CHUNK, which was sized for ~12 ns per sample): the
+#: transmit pass and the per-ray scans cost far less per sample.
+_TRANSMIT_COST, _SCAN_COST = 8, 3
+
+
+def _transmit(t_starts: Tensor, t_ends: Tensor, sigmas: Tensor, out: Tensor, covers_all: bool):
+    """``(alphas, decays)`` of every sample from the element-wise transmit kernel.
+
+    ``alphas`` is written into ``out`` (a per-sample output the per-ray kernel then
+    overwrites sample by sample) when every sample belongs to a ray; with gaps, ``out``
+    must keep its zeros there, so both go to a temporary.
+    """
+    n = sigmas.shape[0]
+    if covers_all:
+        alphas, decays = out, torch.empty_like(sigmas)
+    else:
+        alphas, decays = torch.empty((2, n), dtype=sigmas.dtype, device=sigmas.device).unbind(0)
+    launch_elementwise(K.volume_render_transmit_kernel, n, [arr(t_starts), arr(t_ends), arr(sigmas), arr(alphas),
+                                                              arr(decays)], sigmas.device, n // _TRANSMIT_COST)
+    return alphas, decays
+
+
 @torch.library.custom_op("nerfkern::volume_render_fwd", mutates_args=())
 def _volume_render_fwd(
     t_starts: Tensor, t_ends: Tensor, sigmas: Tensor, rgbs: Tensor, packed_info: Tensor, stride: int,
@@ -56,11 +79,13 @@ def _volume_render_fwd(
     depths = sigmas.new_empty((n_rays,))
     weights = per_sample_like(sigmas, covers_all)
     n_used = torch.empty((n_rays,), dtype=torch.int32, device=sigmas.device)
+    alphas, decays = _transmit(t_starts, t_ends, sigmas, weights, covers_all)
     launch(
         K.volume_render_fwd_kernel, n_rays,
-        [arr(packed_info), stride, arr(t_starts), arr(t_ends), arr(sigmas), arr(rgbs),
-         scalar(early_stop_eps, sigmas.dtype), arr(colors), arr(opacities), arr(depths), arr(weights), arr(n_used)],
-        sigmas.device, sigmas.shape[0],
+        [arr(packed_info.view(-1)), stride, arr(t_starts), arr(t_ends), arr(rgbs, vec=3), arr(alphas), arr(decays),
+         scalar(early_stop_eps, sigmas.dtype), arr(colors, vec=3), arr(opacities), arr(depths), arr(weights),
+         arr(n_used)],
+        sigmas.device, sigmas.shape[0] // _SCAN_COST,
     )
     return colors, opacities, depths, weights, n_used
 
@@ -85,13 +110,14 @@ def _volume_render_bwd(
     t_like = sigmas if need_t_grad else sigmas.new_empty((0,))
     grad_t_starts = per_sample_like(t_like, covers_all)
     grad_t_ends = per_sample_like(t_like, covers_all)
+    alphas, decays = _transmit(t_starts, t_ends, sigmas, grad_sigmas, covers_all)
     launch(
         K.volume_render_bwd_kernel, n_rays,
-        [arr(packed_info), stride, arr(t_starts), arr(t_ends), arr(sigmas), arr(rgbs), arr(n_used),
-         arr(grad_colors), arr(grad_opacities), arr(grad_depths), arr(grad_weights),
+        [arr(packed_info.view(-1)), stride, arr(t_starts), arr(t_ends), arr(sigmas), arr(rgbs, vec=3), arr(alphas),
+         arr(n_used), arr(grad_colors, vec=3), arr(grad_opacities), arr(grad_depths), arr(grad_weights),
          int(grad_weights.shape[0] == sigmas.shape[0] and sigmas.shape[0] > 0), int(need_t_grad),
-         arr(grad_sigmas), arr(grad_rgbs), arr(grad_t_starts), arr(grad_t_ends)],
-        sigmas.device, sigmas.shape[0],
+         arr(decays), arr(grad_sigmas), arr(grad_rgbs, vec=3), arr(grad_t_starts), arr(grad_t_ends)],
+        sigmas.device, sigmas.shape[0] // _SCAN_COST,
     )
     return grad_sigmas, grad_rgbs, grad_t_starts, grad_t_ends
 
