@@ -147,6 +147,8 @@ def main(argv=None):
     p.add_argument("--extra", nargs="*", default=[], help="modules with a VARIANTS dict to add")
     p.add_argument("--no-warp", action="store_true", help="leave out the installed nerfkern.volume_render")
     p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--tune-malloc", action="store_true",
+                   help="keep freed blocks in glibc's heap (nerfkern.nerf.train.tune_allocator, as the CLI does)")
     p.add_argument("--stat", choices=["median", "min"], default="median",
                    help="statistic over the rounds (min: the least disturbed round)")
     p.add_argument("--clock", choices=["wall", "cpu"], default="wall",
@@ -155,6 +157,10 @@ def main(argv=None):
     a = p.parse_args(argv)
     if a.threads:
         torch.set_num_threads(a.threads)
+    if a.tune_malloc:
+        from nerfkern.nerf.train import tune_allocator
+
+        print("tune_allocator:", tune_allocator())
     variants = {"torch eager": reference.volume_render}
     if not a.no_warp:
         variants["warp"] = nerfkern.volume_render

@@ -63,9 +63,9 @@ def optical_depth(t_start: Any, t_end: Any, sigma: Any):
     return wp.where(delta > zero, sigma * delta, zero)
 
 
-# ``transmit(tau) -> (exp(-tau), 1 - exp(-tau))``, both to about 1 ulp, branch-free (one thread
-# per sample vectorises on the CPU; measured 1.1 ns per float32 sample against ~4 ns for
-# ``wp.exp``, a scalar libm call). With ``x = -tau``:
+# ``transmit(tau) -> (exp(-tau), 1 - exp(-tau))``, both to about 1 ulp, branch-free and without
+# a libm call (``wp.exp`` is a scalar call on the CPU; plain arithmetic in a one-thread-per-sample
+# kernel vectorises). With ``x = -tau``:
 #
 #   n = round(x / ln 2),  r = x - n ln 2 in [-ln2/2, ln2/2]   (Cody-Waite: ln 2 in two parts,
 #                                                               ``n * LN2_HI`` exact)

@@ -22,9 +22,13 @@ wrapper passes ``anchor_every = 16`` for float32 (error <= 2e-11 before the fina
 rounding: float32 results are correctly rounded or one ulp off) and 3 for float64
 (error <= 2e-15).
 
-Two kernel pairs on flat arrays: a generic one (any ``D``) and one for ``D == 3`` (points
-and directions, the NeRF case) that interleaves the three independent recurrences and
-stores the output row in order: measured 1.5-2x faster on the CPU.
+One kernel pair for every ``D``, on flat arrays. Thread ``t`` owns three consecutive
+elements ``e = 3t, 3t+1, 3t+2`` of the flattened input (point ``e // D``, coordinate
+``e % D``) and runs their three independent recurrences interleaved, one frequency at a
+time; for ``D == 3`` that is one point per thread with its output row stored in order.
+Past the last element a lane aliases the previous one (it computes the same value and
+stores it to the same place). The frequencies run in blocks of ``anchor_every``: an exact
+anchor, then branch-free doublings.
 
 The backward recomputes the same values with the same code (bitwise identical to the
 forward) and sums, in float64,
@@ -87,17 +91,11 @@ def double_angle(s: wp.float64, c: wp.float64):
 
 
 @wp.func
-def next_octave(y: wp.float64, s: wp.float64, c: wp.float64, anchor: bool):
-    """``(sin(pi y), cos(pi y))`` for the next octave ``y``: exactly reduced at an anchor,
-    else doubled from the previous octave's ``(s, c)``."""
-    if anchor:
-        s1, c1 = sin_cos_pi(y)
-        return s1, c1
-    s2, c2 = double_angle(s, c)
-    return s2, c2
-
-
-# ------------------------------------------------------------------ generic D, flat arrays
+def element_column(e: int, dim: int, row_len: int, base: int):
+    """Output column of flat input element ``e`` (point ``e // dim``, coordinate ``e % dim``)
+    at frequency 0: ``p * row_len + base + d``."""
+    p = e // dim
+    return p * row_len + base + (e - p * dim)
 
 
 @wp.kernel(enable_backward=False)
@@ -111,31 +109,57 @@ def positional_encoding_fwd_kernel(
     # outputs
     out: wp.array(dtype=Any),
 ):
-    """Point ``p``: ``x[p*dim : (p+1)*dim]`` -> ``out[p*out_dim : (p+1)*out_dim]`` (row-major)."""
-    p = wp.tid() + ray_offset
+    """Thread ``t``: flat elements ``3t .. 3t+2`` of ``x`` (``[n_points * dim]``) into their
+    columns of ``out`` (``[n_points * dim * (2L + inc)]``, row-major); launched over
+    ``ceil(n_points * dim / 3)`` threads."""
+    t = wp.tid() + ray_offset
+    total = x.shape[0]
+    e0 = 3 * t
+    e1 = wp.where(e0 + 1 < total, e0 + 1, e0)
+    e2 = wp.where(e0 + 2 < total, e0 + 2, e1)
     base = 0
     if include_input != 0:
         base = dim
-    row = p * (base + 2 * num_freqs * dim)
-    for d in range(dim):
-        v = x[p * dim + d]
-        if include_input != 0:
-            out[row + d] = v
-        a = wp.float64(v)
-        s = wp.float64(0.0)
-        c = wp.float64(1.0)
-        left = int(0)
-        col = row + base + d
-        for k in range(num_freqs):
-            anchor = left == 0
-            s, c = next_octave(a, s, c, anchor)
-            if anchor:
-                left = anchor_every
-            left -= 1
-            out[col] = x.dtype(s)
-            out[col + dim] = x.dtype(c)
-            col += 2 * dim
-            a = a * wp.float64(2.0)
+    row_len = base + 2 * num_freqs * dim
+    col0 = element_column(e0, dim, row_len, base)
+    col1 = element_column(e1, dim, row_len, base)
+    col2 = element_column(e2, dim, row_len, base)
+    v0 = x[e0]
+    v1 = x[e1]
+    v2 = x[e2]
+    if include_input != 0:
+        out[col0 - base] = v0
+        out[col1 - base] = v1
+        out[col2 - base] = v2
+    a0 = wp.float64(v0)
+    a1 = wp.float64(v1)
+    a2 = wp.float64(v2)
+    step = 2 * dim
+    k = int(0)
+    while k < num_freqs:
+        s0, c0 = sin_cos_pi(a0)
+        s1, c1 = sin_cos_pi(a1)
+        s2, c2 = sin_cos_pi(a2)
+        block_end = wp.min(k + anchor_every, num_freqs)
+        while True:
+            out[col0] = x.dtype(s0)
+            out[col1] = x.dtype(s1)
+            out[col2] = x.dtype(s2)
+            out[col0 + dim] = x.dtype(c0)
+            out[col1 + dim] = x.dtype(c1)
+            out[col2 + dim] = x.dtype(c2)
+            col0 += step
+            col1 += step
+            col2 += step
+            a0 = a0 * wp.float64(2.0)
+            a1 = a1 * wp.float64(2.0)
+            a2 = a2 * wp.float64(2.0)
+            k += 1
+            if k >= block_end:
+                break
+            s0, c0 = double_angle(s0, c0)
+            s1, c1 = double_angle(s1, c1)
+            s2, c2 = double_angle(s2, c2)
 
 
 @wp.kernel(enable_backward=False)
@@ -150,148 +174,64 @@ def positional_encoding_bwd_kernel(
     # outputs
     grad_x: wp.array(dtype=Any),
 ):
-    p = wp.tid() + ray_offset
+    """The forward's recurrences (bitwise the same values) folded into ``dL/dx`` of the
+    thread's three elements."""
+    t = wp.tid() + ray_offset
+    total = x.shape[0]
+    e0 = 3 * t
+    e1 = wp.where(e0 + 1 < total, e0 + 1, e0)
+    e2 = wp.where(e0 + 2 < total, e0 + 2, e1)
     base = 0
     if include_input != 0:
         base = dim
-    row = p * (base + 2 * num_freqs * dim)
-    for d in range(dim):
-        a = wp.float64(x[p * dim + d])
-        scale = wp.float64(1.0)
-        s = wp.float64(0.0)
-        c = wp.float64(1.0)
-        acc = wp.float64(0.0)
-        left = int(0)
-        col = row + base + d
-        for k in range(num_freqs):
-            anchor = left == 0
-            s, c = next_octave(a, s, c, anchor)
-            if anchor:
-                left = anchor_every
-            left -= 1
-            acc += scale * (wp.float64(grad_out[col]) * c - wp.float64(grad_out[col + dim]) * s)
-            col += 2 * dim
-            a = a * wp.float64(2.0)
-            scale = scale * wp.float64(2.0)
-        g = acc * _PI
-        if include_input != 0:
-            g += wp.float64(grad_out[row + d])
-        grad_x[p * dim + d] = x.dtype(g)
-
-
-# ------------------------------------------------------------------ D == 3, flat arrays
-
-
-@wp.kernel(enable_backward=False)
-def positional_encoding3_fwd_kernel(
-    ray_offset: int,
-    x: wp.array(dtype=Any),
-    num_freqs: int,
-    include_input: int,
-    anchor_every: int,
-    # outputs
-    out: wp.array(dtype=Any),
-):
-    """The generic kernel for ``dim = 3``, with the three recurrences interleaved."""
-    p = wp.tid() + ray_offset
-    v0 = x[3 * p]
-    v1 = x[3 * p + 1]
-    v2 = x[3 * p + 2]
-    row = 3 * p * (2 * num_freqs + include_input)
-    if include_input != 0:
-        out[row] = v0
-        out[row + 1] = v1
-        out[row + 2] = v2
-        row += 3
-    a0 = wp.float64(v0)
-    a1 = wp.float64(v1)
-    a2 = wp.float64(v2)
-    s0 = wp.float64(0.0)
-    c0 = wp.float64(1.0)
-    s1 = wp.float64(0.0)
-    c1 = wp.float64(1.0)
-    s2 = wp.float64(0.0)
-    c2 = wp.float64(1.0)
-    left = int(0)
-    for k in range(num_freqs):
-        anchor = left == 0
-        s0, c0 = next_octave(a0, s0, c0, anchor)
-        s1, c1 = next_octave(a1, s1, c1, anchor)
-        s2, c2 = next_octave(a2, s2, c2, anchor)
-        if anchor:
-            left = anchor_every
-        left -= 1
-        col = row + 6 * k
-        out[col] = x.dtype(s0)
-        out[col + 1] = x.dtype(s1)
-        out[col + 2] = x.dtype(s2)
-        out[col + 3] = x.dtype(c0)
-        out[col + 4] = x.dtype(c1)
-        out[col + 5] = x.dtype(c2)
-        a0 = a0 * wp.float64(2.0)
-        a1 = a1 * wp.float64(2.0)
-        a2 = a2 * wp.float64(2.0)
-
-
-@wp.kernel(enable_backward=False)
-def positional_encoding3_bwd_kernel(
-    ray_offset: int,
-    x: wp.array(dtype=Any),
-    grad_out: wp.array(dtype=Any),
-    num_freqs: int,
-    include_input: int,
-    anchor_every: int,
-    # outputs
-    grad_x: wp.array(dtype=Any),
-):
-    p = wp.tid() + ray_offset
-    row = 3 * p * (2 * num_freqs + include_input)
+    row_len = base + 2 * num_freqs * dim
+    col0 = element_column(e0, dim, row_len, base)
+    col1 = element_column(e1, dim, row_len, base)
+    col2 = element_column(e2, dim, row_len, base)
+    a0 = wp.float64(x[e0])
+    a1 = wp.float64(x[e1])
+    a2 = wp.float64(x[e2])
     g0 = wp.float64(0.0)
     g1 = wp.float64(0.0)
     g2 = wp.float64(0.0)
     if include_input != 0:
-        g0 = wp.float64(grad_out[row])
-        g1 = wp.float64(grad_out[row + 1])
-        g2 = wp.float64(grad_out[row + 2])
-        row += 3
-    a0 = wp.float64(x[3 * p])
-    a1 = wp.float64(x[3 * p + 1])
-    a2 = wp.float64(x[3 * p + 2])
-    s0 = wp.float64(0.0)
-    c0 = wp.float64(1.0)
-    s1 = wp.float64(0.0)
-    c1 = wp.float64(1.0)
-    s2 = wp.float64(0.0)
-    c2 = wp.float64(1.0)
+        g0 = wp.float64(grad_out[col0 - base])
+        g1 = wp.float64(grad_out[col1 - base])
+        g2 = wp.float64(grad_out[col2 - base])
     acc0 = wp.float64(0.0)
     acc1 = wp.float64(0.0)
     acc2 = wp.float64(0.0)
     scale = wp.float64(1.0)
-    left = int(0)
-    for k in range(num_freqs):
-        anchor = left == 0
-        s0, c0 = next_octave(a0, s0, c0, anchor)
-        s1, c1 = next_octave(a1, s1, c1, anchor)
-        s2, c2 = next_octave(a2, s2, c2, anchor)
-        if anchor:
-            left = anchor_every
-        left -= 1
-        col = row + 6 * k
-        acc0 += scale * (wp.float64(grad_out[col]) * c0 - wp.float64(grad_out[col + 3]) * s0)
-        acc1 += scale * (wp.float64(grad_out[col + 1]) * c1 - wp.float64(grad_out[col + 4]) * s1)
-        acc2 += scale * (wp.float64(grad_out[col + 2]) * c2 - wp.float64(grad_out[col + 5]) * s2)
-        a0 = a0 * wp.float64(2.0)
-        a1 = a1 * wp.float64(2.0)
-        a2 = a2 * wp.float64(2.0)
-        scale = scale * wp.float64(2.0)
-    grad_x[3 * p] = x.dtype(g0 + _PI * acc0)
-    grad_x[3 * p + 1] = x.dtype(g1 + _PI * acc1)
-    grad_x[3 * p + 2] = x.dtype(g2 + _PI * acc2)
+    step = 2 * dim
+    k = int(0)
+    while k < num_freqs:
+        s0, c0 = sin_cos_pi(a0)
+        s1, c1 = sin_cos_pi(a1)
+        s2, c2 = sin_cos_pi(a2)
+        block_end = wp.min(k + anchor_every, num_freqs)
+        while True:
+            acc0 += scale * (wp.float64(grad_out[col0]) * c0 - wp.float64(grad_out[col0 + dim]) * s0)
+            acc1 += scale * (wp.float64(grad_out[col1]) * c1 - wp.float64(grad_out[col1 + dim]) * s1)
+            acc2 += scale * (wp.float64(grad_out[col2]) * c2 - wp.float64(grad_out[col2 + dim]) * s2)
+            col0 += step
+            col1 += step
+            col2 += step
+            a0 = a0 * wp.float64(2.0)
+            a1 = a1 * wp.float64(2.0)
+            a2 = a2 * wp.float64(2.0)
+            scale = scale * wp.float64(2.0)
+            k += 1
+            if k >= block_end:
+                break
+            s0, c0 = double_angle(s0, c0)
+            s1, c1 = double_angle(s1, c1)
+            s2, c2 = double_angle(s2, c2)
+    grad_x[e0] = x.dtype(g0 + _PI * acc0)
+    grad_x[e1] = x.dtype(g1 + _PI * acc1)
+    grad_x[e2] = x.dtype(g2 + _PI * acc2)
 
 
 for _T in FLOAT_TYPES:
     _a = wp.array(dtype=_T)
     wp.overload(positional_encoding_fwd_kernel, {"x": _a, "out": _a})
     wp.overload(positional_encoding_bwd_kernel, {"x": _a, "grad_out": _a, "grad_x": _a})
-    wp.overload(positional_encoding3_fwd_kernel, {"x": _a, "out": _a})
-    wp.overload(positional_encoding3_bwd_kernel, {"x": _a, "grad_out": _a, "grad_x": _a})

@@ -34,28 +34,22 @@ def _work(n_points: int, dim: int, num_freqs: int) -> int:
 _ANCHOR_EVERY = {torch.float32: 16, torch.float64: 3}
 
 
+def _threads(n: int, dim: int) -> int:
+    # the kernels run three flat input elements per thread
+    return (n * dim + 2) // 3
+
+
 def _launch_fwd(x: Tensor, out: Tensor, num_freqs: int, include_input: bool) -> None:
     n, dim = x.shape
-    anchor = _ANCHOR_EVERY[x.dtype]
-    flat_x, flat_out = x.reshape(-1), out.reshape(-1)
-    if dim == 3:
-        args = [arr(flat_x), num_freqs, int(include_input), anchor, arr(flat_out)]
-        launch(K.positional_encoding3_fwd_kernel, n, args, x.device, _work(n, dim, num_freqs))
-    else:
-        args = [arr(flat_x), dim, num_freqs, int(include_input), anchor, arr(flat_out)]
-        launch(K.positional_encoding_fwd_kernel, n, args, x.device, _work(n, dim, num_freqs))
+    args = [arr(x.reshape(-1)), dim, num_freqs, int(include_input), _ANCHOR_EVERY[x.dtype], arr(out.reshape(-1))]
+    launch(K.positional_encoding_fwd_kernel, _threads(n, dim), args, x.device, _work(n, dim, num_freqs))
 
 
 def _launch_bwd(x: Tensor, grad_out: Tensor, grad_x: Tensor, num_freqs: int, include_input: bool) -> None:
     n, dim = x.shape
-    anchor = _ANCHOR_EVERY[x.dtype]
-    flat = [arr(x.reshape(-1)), arr(grad_out.reshape(-1))]
-    if dim == 3:
-        args = [*flat, num_freqs, int(include_input), anchor, arr(grad_x.reshape(-1))]
-        launch(K.positional_encoding3_bwd_kernel, n, args, x.device, _work(n, dim, num_freqs))
-    else:
-        args = [*flat, dim, num_freqs, int(include_input), anchor, arr(grad_x.reshape(-1))]
-        launch(K.positional_encoding_bwd_kernel, n, args, x.device, _work(n, dim, num_freqs))
+    args = [arr(x.reshape(-1)), arr(grad_out.reshape(-1)), dim, num_freqs, int(include_input), _ANCHOR_EVERY[x.dtype],
+            arr(grad_x.reshape(-1))]
+    launch(K.positional_encoding_bwd_kernel, _threads(n, dim), args, x.device, _work(n, dim, num_freqs))
 
 
 @torch.library.custom_op("nerfkern::positional_encoding_fwd", mutates_args=())

@@ -45,9 +45,8 @@ def _n_rays(x: Tensor, packed_info: Tensor, stride: int) -> int:
 # --------------------------------------------------------------------------- fused op
 
 
-#: Work-size divisors for the launcher's split decision (samples per "unit" of the
-#: launcher's MIN_SAMPLES_PER_CHUNK, which was sized for ~12 ns per sample): the
-#: transmit pass and the per-ray scans cost far less per sample.
+#: Work-size divisors for the launcher's split decision: samples per unit of work counted
+#: against the launcher's MIN_SAMPLES_PER_CHUNK (see bench/README.md for the measurements).
 _TRANSMIT_COST, _SCAN_COST = 8, 3
 
 
