@@ -26,7 +26,9 @@ def _inputs(kind: str, n_rays: int, n_samples, seed: int = 0):
 
 
 def cases(quick: bool = False) -> list:
-    sizes = [("batched", 4096, 64), ("batched", 4096, 192), ("packed", 65536, (24, 72))]
+    # NeRF-step sizes (a CPU training step renders 256-1024 rays), then the large cases
+    sizes = [("batched", 256, 64), ("batched", 1024, 48), ("packed", 1024, (8, 48)),
+             ("batched", 4096, 64), ("batched", 4096, 192), ("packed", 65536, (24, 72))]
     if quick:
         sizes = [("batched", 16, 8), ("packed", 32, (0, 9))]
     out = []
@@ -59,6 +61,8 @@ def cases(quick: bool = False) -> list:
         }
         if large:
             case["targets"] = {"time vs torch eager": 0.5, "time vs torch.compile": 0.8, "memory vs torch eager": 0.25}
+        elif not quick and n_rays <= 1024:
+            case["targets"] = {"time vs torch eager": 1.0}
         out.append(case)
     return out
 

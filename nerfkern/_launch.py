@@ -278,7 +278,7 @@ class _CpuEntry:
         params = cmd.params[1:]
         fields = [(f"a{i}", type(p)) for i, p in enumerate(params)]
         self.struct_type = type("Args", (ctypes.Structure,), {"_fields_": fields})
-        fmt, pos, exprs = ["<"], 0, []
+        fmt, pos, exprs, row_exprs = ["<"], 0, [], []
         for i, (p, arg) in enumerate(zip(params, k_overload.adj.args)):
             t = type(p)
             off = getattr(self.struct_type, f"a{i}").offset
@@ -294,14 +294,16 @@ class _CpuEntry:
                 size = wp.types.type_size_in_bytes(dtype)
                 pad = f"{4 * (max_dims - ndim)}x" if max_dims > ndim else ""
                 fmt.append(f"Q8x{ndim}i{pad}{ndim}i{pad}H2x")
-                exprs.append(f"{v}.data_ptr()")
-                exprs.extend(f"{v}.shape[{d}]" for d in range(ndim))
-                exprs.extend(f"{v}.stride({d}) * {size}" for d in range(ndim))
-                exprs.append(str(ndim))
+                shape = [f"{v}.shape[{d}]" for d in range(ndim)]
+                strides = [f"{v}.stride({d}) * {size}" for d in range(ndim)]
+                exprs += [f"{v}.data_ptr()", *shape, *strides, str(ndim)]
+                # rows [a, a + n) of the array: a view, as the element-wise launches split them
+                row_exprs += [f"{v}.data_ptr() + a * {strides[0]}", "n", *shape[1:], *strides, str(ndim)]
                 used = 16 + 8 * max_dims + 4
             elif t in _SCALAR_CODES:
                 fmt.append(_SCALAR_CODES[t])
                 exprs.append(f"_num({v})")
+                row_exprs.append(f"_num({v})")
                 used = ctypes.sizeof(t)
             else:
                 raise TypeError(f"no direct packing for {t}")
@@ -315,12 +317,26 @@ class _CpuEntry:
             raise TypeError("argument struct layout not understood")
         self.n_args = len(params)
         scope = {"_pack": packer.pack, "_num": _num}
-        exec(f"def pack(v):\n    return _pack({', '.join(exprs)})\n", scope)  # noqa: S102 - generated from the layout above
+        exec(f"def pack(v):\n    return _pack({', '.join(exprs)})\n"  # noqa: S102 - generated from the layout above
+             f"def pack_rows(v, a, n):\n    return _pack({', '.join(row_exprs)})\n", scope)
         self.pack = scope["pack"]
+        self.pack_rows = scope["pack_rows"]
         self.checked = False
 
     def call(self, dim: int, values: list) -> None:
         self.fn(ctypes.byref(self.bounds_type((dim,))), self.pack(values))
+
+    def run_parallel(self, packed: list) -> None:
+        """Run prepared ``(dim, packed args)`` launches in parallel, one per chunk (the
+        callback on each thread only makes the call)."""
+        fn, byref = self.fn, ctypes.byref
+        calls = [(self.bounds_type((dim,)), buf) for dim, buf in packed]
+
+        def run(k: int) -> None:
+            b, buf = calls[k]
+            fn(byref(b), buf)
+
+        _run_chunks(run, len(calls))
 
     def check(self, values: list, wp_values: list) -> bool:
         """Whether the packed bytes equal Warp's own struct for the same arguments."""
@@ -430,6 +446,9 @@ def launch(kernel, n_rays: int, args: list, device: torch.device, n_samples: int
     if entry is not None and not entry.checked:
         _cpu_call(k_overload, entry, 0, [0, *args])  # check the packing once, launching nothing
         entry = _cpu_entries[k_overload]
+    if entry is not None:
+        entry.run_parallel([(bounds[k + 1] - bounds[k], entry.pack([bounds[k], *args])) for k in range(n_chunks)])
+        return
 
     def run(k: int) -> None:
         _cpu_call(k_overload, entry, bounds[k + 1] - bounds[k], [bounds[k], *args])
@@ -467,6 +486,10 @@ def launch_elementwise(kernel, n: int, args: list, device: torch.device, work: i
         _elementwise_checked_call(k_overload, entry, n, args)
         return
     bounds = [n * k // n_chunks for k in range(n_chunks + 1)]
+    if entry is not None and entry.checked:
+        entry.run_parallel([(bounds[k + 1] - bounds[k], entry.pack_rows(args, bounds[k], bounds[k + 1] - bounds[k]))
+                            for k in range(n_chunks)])
+        return
 
     def run(k: int) -> None:
         a, b = bounds[k], bounds[k + 1]

@@ -47,7 +47,7 @@ def _n_rays(x: Tensor, packed_info: Tensor, stride: int) -> int:
 
 #: Work-size divisors for the launcher's split decision: samples per unit of work counted
 #: against the launcher's MIN_SAMPLES_PER_CHUNK (see bench/README.md for the measurements).
-_TRANSMIT_COST, _SCAN_COST = 8, 3
+_TRANSMIT_COST, _SCAN_COST, _SCAN_BWD_COST = 10, 4, 2
 
 
 def _transmit(t_starts: Tensor, t_ends: Tensor, sigmas: Tensor, out: Tensor, covers_all: bool):
@@ -116,7 +116,7 @@ def _volume_render_bwd(
          arr(n_used), arr(grad_colors, vec=3), arr(grad_opacities), arr(grad_depths), arr(grad_weights),
          int(grad_weights.shape[0] == sigmas.shape[0] and sigmas.shape[0] > 0), int(need_t_grad),
          arr(decays), arr(grad_sigmas), arr(grad_rgbs, vec=3), arr(grad_t_starts), arr(grad_t_ends)],
-        sigmas.device, sigmas.shape[0] // _SCAN_COST,
+        sigmas.device, sigmas.shape[0] // _SCAN_BWD_COST,
     )
     return grad_sigmas, grad_rgbs, grad_t_starts, grad_t_ends
 
