@@ -19,14 +19,23 @@ leaves out the time other processes hold the core (use it with ``--threads 1``).
   render call is timed).
 
 ``--extra MODULE`` imports ``MODULE.VARIANTS`` (name -> function with ``volume_render``'s
-signature) and adds them to the comparison.
+signature) and adds them to the comparison. ``--baseline REV`` adds "warp REV": the fused op
+as it was at git revision ``REV`` of this checkout (its ``kernels/render.py``,
+``kernels/common.py``, ``nerfkern/_launch.py`` and the fused op's section of
+``nerfkern/rendering.py``, rebuilt in a temporary directory under other op names), for
+before/after figures from one process; it understands the layout of those files up to
+this module's own revision.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 
 import torch
@@ -139,6 +148,36 @@ def print_rows(rows, variants):
         print(f"{name:>13} {mode:>4} {n:>8} " + " ".join(f"{c:>14}" for c in cells), flush=True)
 
 
+def baseline_variant(rev: str):
+    """``volume_render`` as of git revision ``rev`` (see the module docstring)."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+    def show(path):
+        return subprocess.run(["git", "-C", root, "show", f"{rev}:{path}"], check=True, capture_output=True,
+                              text=True).stdout
+
+    tag = "".join(c for c in rev if c.isalnum())[:12]
+    d = tempfile.mkdtemp(prefix="nerfkern_baseline_")
+    names = {m: f"nk_{tag}_{m}" for m in ("common", "render", "launch", "op")}
+    with open(os.path.join(d, names["common"] + ".py"), "w") as f:
+        f.write(show("kernels/common.py"))
+    with open(os.path.join(d, names["render"] + ".py"), "w") as f:
+        f.write(show("kernels/render.py").replace("from .common import", f"from {names['common']} import"))
+    with open(os.path.join(d, names["launch"] + ".py"), "w") as f:
+        f.write(show("nerfkern/_launch.py"))
+    src = show("nerfkern/rendering.py")
+    body = src[src.index("def _n_rays"):src.index("def volume_render_quadrature")]
+    body = body.replace('"nerfkern::', f'"nk{tag}::')
+    head = ("from __future__ import annotations\nfrom typing import Optional, Tuple\nimport torch\n"
+            "from torch import Tensor\nfrom nerfkern import _validate as V\n"
+            f"from {names['launch']} import arr, launch, per_sample_like, scalar\n"
+            f"from nerfkern._outputs import RenderOutput\nimport {names['render']} as K\n\n")
+    with open(os.path.join(d, names["op"] + ".py"), "w") as f:
+        f.write(head + body)
+    sys.path.insert(0, d)
+    return importlib.import_module(names["op"]).volume_render
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sizes", nargs="*", default=list(SIZES))
@@ -146,6 +185,8 @@ def main(argv=None):
     p.add_argument("--reps", type=int, default=None, help="rounds per size and mode (default: by size)")
     p.add_argument("--extra", nargs="*", default=[], help="modules with a VARIANTS dict to add")
     p.add_argument("--no-warp", action="store_true", help="leave out the installed nerfkern.volume_render")
+    p.add_argument("--baseline", nargs="*", default=[], metavar="REV",
+                   help="add the fused op as of these git revisions (e.g. ba998db, the code before issue 7)")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--tune-malloc", action="store_true",
                    help="keep freed blocks in glibc's heap (nerfkern.nerf.train.tune_allocator, as the CLI does)")
@@ -166,6 +207,8 @@ def main(argv=None):
         variants["warp"] = nerfkern.volume_render
     for m in a.extra:
         variants.update(importlib.import_module(m).VARIANTS)
+    for rev in a.baseline:
+        variants[f"warp {rev}"] = baseline_variant(rev)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {a.clock} clock; {a.stat} ms over "
           f"interleaved rounds, ratio = time / torch eager")
     print_header(variants)
