@@ -70,6 +70,22 @@ def inputs(kind, n_rays, n_samples, seed=0):
 
 
 def make_runner(fn, args, layout, mode, cots):
+    run = _make_runner(fn, args, layout, mode, cots)
+    if not getattr(fn, "split_all", False):
+        return run
+    from nerfkern import _launch
+
+    def split_run():
+        old, _launch.MIN_SAMPLES_PER_CHUNK = _launch.MIN_SAMPLES_PER_CHUNK, 1
+        try:
+            run()
+        finally:
+            _launch.MIN_SAMPLES_PER_CHUNK = old
+
+    return split_run
+
+
+def _make_runner(fn, args, layout, mode, cots):
     ts, te, s, rgb = args
     if mode == "fwd":
         def run():
@@ -148,6 +164,17 @@ def print_rows(rows, variants):
         print(f"{name:>13} {mode:>4} {n:>8} " + " ".join(f"{c:>14}" for c in cells), flush=True)
 
 
+def always_split(fn):
+    """``fn`` marked to run (forward and backward) with every CPU launch split over torch's
+    threads (``MIN_SAMPLES_PER_CHUNK = 1``; see ``make_runner``)."""
+
+    def run(*args, **kwargs):
+        return fn(*args, **kwargs)
+
+    run.split_all = True
+    return run
+
+
 def baseline_variant(rev: str):
     """``volume_render`` as of git revision ``rev`` (see the module docstring)."""
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -185,6 +212,9 @@ def main(argv=None):
     p.add_argument("--reps", type=int, default=None, help="rounds per size and mode (default: by size)")
     p.add_argument("--extra", nargs="*", default=[], help="modules with a VARIANTS dict to add")
     p.add_argument("--no-warp", action="store_true", help="leave out the installed nerfkern.volume_render")
+    p.add_argument("--split", action="store_true",
+                   help="add 'warp split': every launch split over the threads (MIN_SAMPLES_PER_CHUNK = 1), to "
+                        "check the split thresholds on a quiet machine")
     p.add_argument("--baseline", nargs="*", default=[], metavar="REV",
                    help="add the fused op as of these git revisions (e.g. ba998db, the code before issue 7)")
     p.add_argument("--threads", type=int, default=None)
@@ -207,6 +237,8 @@ def main(argv=None):
         variants["warp"] = nerfkern.volume_render
     for m in a.extra:
         variants.update(importlib.import_module(m).VARIANTS)
+    if a.split:
+        variants["warp split"] = always_split(nerfkern.volume_render)
     for rev in a.baseline:
         variants[f"warp {rev}"] = baseline_variant(rev)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {a.clock} clock; {a.stat} ms over "
