@@ -81,7 +81,7 @@ def _volume_render_fwd(
     alphas, decays = _transmit(t_starts, t_ends, sigmas, weights, covers_all)
     launch(
         K.volume_render_fwd_kernel, n_rays,
-        [arr(packed_info.view(-1)), stride, arr(t_starts), arr(t_ends), arr(rgbs, vec=3), arr(alphas), arr(decays),
+        [arr(packed_info.reshape(-1)), stride, arr(t_starts), arr(t_ends), arr(rgbs, vec=3), arr(alphas), arr(decays),
          scalar(early_stop_eps, sigmas.dtype), arr(colors, vec=3), arr(opacities), arr(depths), arr(weights),
          arr(n_used)],
         sigmas.device, sigmas.shape[0] // _SCAN_COST,
@@ -112,7 +112,7 @@ def _volume_render_bwd(
     alphas, decays = _transmit(t_starts, t_ends, sigmas, grad_sigmas, covers_all)
     launch(
         K.volume_render_bwd_kernel, n_rays,
-        [arr(packed_info.view(-1)), stride, arr(t_starts), arr(t_ends), arr(sigmas), arr(rgbs, vec=3), arr(alphas),
+        [arr(packed_info.reshape(-1)), stride, arr(t_starts), arr(t_ends), arr(sigmas), arr(rgbs, vec=3), arr(alphas),
          arr(n_used), arr(grad_colors, vec=3), arr(grad_opacities), arr(grad_depths), arr(grad_weights),
          int(grad_weights.shape[0] == sigmas.shape[0] and sigmas.shape[0] > 0), int(need_t_grad),
          arr(decays), arr(grad_sigmas), arr(grad_rgbs, vec=3), arr(grad_t_starts), arr(grad_t_ends)],
