@@ -247,8 +247,8 @@ def _overload(kernel, types: list):
 
 # --------------------------------------------------------------------- direct CPU calls
 #
-# ``wp.launch`` re-checks and re-packs every argument on every call (15-25 us for a dozen
-# arguments, on top of building the array views). On the CPU a launch is one call of the
+# ``wp.launch`` re-checks and re-packs every argument on every call, on top of building the
+# array views (bench/README.md has the costs). On the CPU a launch is one call of the
 # module's entry point ``fn(&bounds, &args)`` with ``args`` the kernel's argument struct.
 # ``_CpuEntry`` learns that struct's layout once per overload (from Warp's own recorded
 # launch) and packs it with :mod:`struct` in one call; the first launch of each overload
@@ -349,8 +349,6 @@ class _CpuEntry:
 def _num(v):
     """A Python number for a scalar kernel argument (an int, or a Warp float scalar)."""
     return v if isinstance(v, (int, float)) else v.value
-
-
 
 
 def _cpu_entry(k_overload):
