@@ -77,7 +77,8 @@ def optical_depth(t_start: Any, t_end: Any, sigma: Any):
 # subtraction ``1 - 2^n (1 + e)`` >= 0.29 loses nothing. ``2^n`` is built exactly from integer
 # shifts and squarings (Warp has no ldexp/bit casts). Where ``exp(-tau)`` would be subnormal
 # (tau >= -log of the smallest normal float) it is 0 and alpha is 1 (subnormal arithmetic
-# is ~100x slower on CPUs); tau = inf gives (0, 1). float32: Q of degree 4, a minimax fit
+# is ~100x slower on CPUs; those lanes compute exp(0) and are replaced); tau = inf or NaN
+# gives (0, 1). float32: Q of degree 4, a minimax fit
 # (relative error of expm1 1.3e-8 on the interval; measured max 1.4e-7 relative on alpha,
 # 1 ulp on exp(-tau), over 2.2M tau in [0, 100]); float64: the Taylor series of Q through
 # r^11 (truncation 1.2e-17; measured 1.5e-16 on alpha, 2e-16 on exp(-tau)).
@@ -113,7 +114,8 @@ def pow2_neg(m: int, one: wp.float64):
 @wp.func
 def transmit(tau: wp.float32):
     one = wp.float32(1.0)
-    x = wp.max(-tau, wp.float32(-88.0))  # also keeps int(n) defined for tau = inf
+    normal = tau < wp.float32(87.33654)  # -log(smallest normal float32); False for NaN
+    x = wp.where(normal, -tau, wp.float32(0.0))  # the other lanes compute exp(0): no subnormals, int(n) defined
     fn = wp.floor(x * wp.float32(1.4426950408889634) + wp.float32(0.5))
     r = (x - fn * wp.float32(0.693359375)) - fn * wp.float32(-2.12194440e-4)
     q = wp.float32(0.0013882516552705295) * r + wp.float32(0.00836654738353838)
@@ -124,14 +126,14 @@ def transmit(tau: wp.float32):
     m = -int(fn)
     u = (one + em1) * pow2_neg(m, one)
     alpha = wp.where(m == 0, -em1, one - u)
-    big = tau >= wp.float32(87.33654)  # -log(smallest normal float32)
-    return wp.where(big, wp.float32(0.0), u), wp.where(big, one, alpha)
+    return wp.where(normal, u, wp.float32(0.0)), wp.where(normal, alpha, one)
 
 
 @wp.func
 def transmit(tau: wp.float64):
     one = wp.float64(1.0)
-    x = wp.max(-tau, wp.float64(-709.0))
+    normal = tau < wp.float64(708.3964185322641)  # -log(smallest normal float64); False for NaN
+    x = wp.where(normal, -tau, wp.float64(0.0))
     fn = wp.floor(x * wp.float64(1.4426950408889634) + wp.float64(0.5))
     r = (x - fn * wp.float64(0.6931471803691238)) - fn * wp.float64(1.9082149292705877e-10)
     q = wp.float64(1.6059043836821613e-10) * r + wp.float64(2.08767569878681e-09)
@@ -149,8 +151,7 @@ def transmit(tau: wp.float64):
     m = -int(fn)
     u = (one + em1) * pow2_neg(m, one)
     alpha = wp.where(m == 0, -em1, one - u)
-    big = tau >= wp.float64(708.3964185322641)  # -log(smallest normal float64)
-    return wp.where(big, wp.float64(0.0), u), wp.where(big, one, alpha)
+    return wp.where(normal, u, wp.float64(0.0)), wp.where(normal, alpha, one)
 
 
 @wp.func
