@@ -22,6 +22,7 @@ import ctypes
 import importlib
 import itertools
 import os
+import struct
 import sys
 import threading
 from concurrent.futures import ThreadPoolExecutor
@@ -125,13 +126,33 @@ def scalar(value: float, dtype: torch.dtype):
     return _WP_SCALAR[dtype](value)
 
 
-def arr(t: torch.Tensor) -> torch.Tensor:
+class VecArray:
+    """A tensor ``[..., n]`` passed to a kernel as an array of Warp vectors ``vector(n, T)``
+    (one dim fewer); made by ``arr(t, vec=n)``."""
+
+    __slots__ = ("t", "n")
+
+    def __init__(self, t: torch.Tensor, n: int) -> None:
+        if t.dim() < 2 or t.shape[-1] != n:
+            raise ValueError(f"a vec={n} kernel array needs a tensor [..., {n}], got {list(t.shape)}")
+        if t.stride(-1) != 1 and t.numel() > 0:
+            raise ValueError("a vector kernel array needs a unit stride in its last dim")
+        self.t = t
+        self.n = n
+
+    def __getitem__(self, rows) -> "VecArray":
+        return VecArray(self.t[rows], self.n)
+
+
+def arr(t: torch.Tensor, vec: int | None = None):
     """Mark a contiguous tensor as a kernel array argument (``launch`` converts it).
 
     1-D tensors become ``wp.array``, 2-D ``wp.array2d``; the element type follows the dtype.
+    With ``vec=n``, a tensor ``[N, n]`` becomes a 1-D array of ``N`` Warp vectors
+    ``wp.types.vector(n, T)`` (shape ``[N]``, byte stride ``n * itemsize``).
     The conversion never touches ``t.grad``.
     """
-    return t
+    return t if vec is None else VecArray(t, vec)
 
 
 def _find_array_descriptor():
@@ -160,12 +181,31 @@ def _descriptor(a: torch.Tensor, element):
     return desc
 
 
+def _array_type(element, ndim: int):
+    key = (element, ndim)
+    t = _array_types.get(key)
+    if t is None:
+        t = _array_types[key] = wp.array(dtype=element, ndim=ndim)
+    return t
+
+
+def _vec_element(a: VecArray):
+    return wp.types.vector(a.n, _WP_ELEMENT[a.t.dtype])
+
+
 def _convert(args: list):
     """Kernel argument values (ctypes views of tensors) and the matching Warp types (to pick
     the overload without inference)."""
     values, types = [0], [int]
     for a in args:
-        if isinstance(a, torch.Tensor):
+        if isinstance(a, VecArray):
+            t = a.t
+            size = t.element_size()
+            desc = _ARRAY_T(t.data_ptr(), 0, t.dim() - 1, t.shape[:-1], [s * size for s in t.stride()[:-1]])
+            desc._ref = t
+            values.append(desc)
+            types.append(_array_type(_vec_element(a), t.dim() - 1))
+        elif isinstance(a, torch.Tensor):
             element = _WP_ELEMENT[a.dtype]
             key = (element, a.dim())
             t = _array_types.get(key)
@@ -182,6 +222,23 @@ def _convert(args: list):
         else:
             raise TypeError(f"kernel arguments are tensors, ints or scalar(); got {type(a).__name__}")
     return values, types
+
+
+def _types_of(args: list) -> tuple:
+    """The Warp types of kernel arguments (``_convert``'s second result, without building views)."""
+    types = [int]
+    for a in args:
+        if isinstance(a, VecArray):
+            types.append(_array_type(_vec_element(a), a.t.dim() - 1))
+        elif isinstance(a, torch.Tensor):
+            types.append(_array_type(_WP_ELEMENT[a.dtype], a.dim()))
+        elif isinstance(a, (bool, int)):
+            types.append(int)
+        elif type(a) in (wp.float32, wp.float64):
+            types.append(type(a))
+        else:
+            raise TypeError(f"kernel arguments are tensors, ints or scalar(); got {type(a).__name__}")
+    return types
 
 
 def _overload(kernel, types: list):
@@ -207,6 +264,124 @@ def fake_mode():
 
 def in_fake_mode() -> bool:
     return getattr(_local, "fake", False)
+
+
+# --------------------------------------------------------------------- direct CPU calls
+#
+# ``wp.launch`` re-checks and re-packs every argument on every call, on top of building the
+# array views (bench/README.md has the costs). On the CPU a launch is one call of the
+# module's entry point ``fn(&bounds, &args)`` with ``args`` the kernel's argument struct.
+# ``_CpuEntry`` learns that struct's layout once per overload (from Warp's own recorded
+# launch) and packs it with :mod:`struct` in one call; the first launch of each overload
+# checks the packed bytes against the struct Warp itself builds and falls back to
+# ``wp.launch`` for good where they differ or where this Warp lacks the pieces.
+
+_SCALAR_CODES = {ctypes.c_int32: "i", ctypes.c_int64: "q", ctypes.c_float: "f", ctypes.c_double: "d",
+                 ctypes.c_uint32: "I", ctypes.c_uint64: "Q"}
+_cpu_entries: dict = {}
+
+
+class _CpuEntry:
+    """One kernel overload's CPU entry point and a packer for its argument struct.
+
+    ``pack(values)`` is generated once per overload: a flat ``struct.pack`` call that reads
+    each tensor's pointer, shape and strides (bytes) and writes Warp's array descriptor
+    (``data, grad, shape[4], strides[4], ndim, flags``) in place, constants folded in.
+    """
+
+    def __init__(self, k_overload) -> None:
+        from warp._src.context import Launch  # noqa: PLC0415 - private API, guarded by the caller
+
+        cmd = Launch(kernel=k_overload, device=wp.get_device("cpu"))
+        self.module_exec = cmd.module_exec  # keeps the compiled module loaded
+        self.fn = cmd.hooks.forward
+        self.bounds_type = type(cmd.params[0])
+        params = cmd.params[1:]
+        fields = [(f"a{i}", type(p)) for i, p in enumerate(params)]
+        self.struct_type = type("Args", (ctypes.Structure,), {"_fields_": fields})
+        fmt, pos, exprs, row_exprs = ["<"], 0, [], []
+        for i, (p, arg) in enumerate(zip(params, k_overload.adj.args)):
+            t = type(p)
+            off = getattr(self.struct_type, f"a{i}").offset
+            if off > pos:
+                fmt.append(f"{off - pos}x")
+            v = f"v[{i}]"
+            if t is _ARRAY_T:
+                ndim, max_dims = arg.type.ndim, len(p.shape)
+                dtype = arg.type.dtype
+                if wp.types.type_is_vector(dtype):  # passed as VecArray: strides of the tensor's outer dims
+                    v = f"{v}.t"
+                    dtype = dtype._wp_scalar_type_
+                size = wp.types.type_size_in_bytes(dtype)
+                pad = f"{4 * (max_dims - ndim)}x" if max_dims > ndim else ""
+                fmt.append(f"Q8x{ndim}i{pad}{ndim}i{pad}H2x")
+                shape = [f"{v}.shape[{d}]" for d in range(ndim)]
+                strides = [f"{v}.stride({d}) * {size}" for d in range(ndim)]
+                exprs += [f"{v}.data_ptr()", *shape, *strides, str(ndim)]
+                # rows [a, a + n) of the array: a view, as the element-wise launches split them
+                row_exprs += [f"{v}.data_ptr() + a * {strides[0]}", "n", *shape[1:], *strides, str(ndim)]
+                used = 16 + 8 * max_dims + 4
+            elif t in _SCALAR_CODES:
+                fmt.append(_SCALAR_CODES[t])
+                exprs.append(f"_num({v})")
+                row_exprs.append(f"_num({v})")
+                used = ctypes.sizeof(t)
+            else:
+                raise TypeError(f"no direct packing for {t}")
+            if used < ctypes.sizeof(t):
+                fmt.append(f"{ctypes.sizeof(t) - used}x")
+            pos = off + ctypes.sizeof(t)
+        if ctypes.sizeof(self.struct_type) > pos:
+            fmt.append(f"{ctypes.sizeof(self.struct_type) - pos}x")
+        packer = struct.Struct("".join(fmt))
+        if packer.size != ctypes.sizeof(self.struct_type):
+            raise TypeError("argument struct layout not understood")
+        self.n_args = len(params)
+        scope = {"_pack": packer.pack, "_num": _num}
+        exec(f"def pack(v):\n    return _pack({', '.join(exprs)})\n"  # noqa: S102 - generated from the layout above
+             f"def pack_rows(v, a, n):\n    return _pack({', '.join(row_exprs)})\n", scope)
+        self.pack = scope["pack"]
+        self.pack_rows = scope["pack_rows"]
+        self.checked = False
+
+    def call(self, dim: int, values: list) -> None:
+        self.fn(ctypes.byref(self.bounds_type((dim,))), self.pack(values))
+
+    def run_parallel(self, packed: list) -> None:
+        """Run prepared ``(dim, packed args)`` launches in parallel, one per chunk (the
+        callback on each thread only makes the call)."""
+        fn, byref = self.fn, ctypes.byref
+        calls = [(self.bounds_type((dim,)), buf) for dim, buf in packed]
+
+        def run(k: int) -> None:
+            b, buf = calls[k]
+            fn(byref(b), buf)
+
+        _run_chunks(run, len(calls))
+
+    def check(self, values: list, wp_values: list) -> bool:
+        """Whether the packed bytes equal Warp's own struct for the same arguments."""
+        ref = [v if isinstance(v, (_ARRAY_T, int, float)) else v.value for v in wp_values]
+        ok = len(values) == self.n_args and self.pack(values) == bytes(self.struct_type(*ref))
+        self.checked = True
+        return ok
+
+
+def _num(v):
+    """A Python number for a scalar kernel argument (an int, or a Warp float scalar)."""
+    return v if isinstance(v, (int, float)) else v.value
+
+
+def _cpu_entry(k_overload):
+    """The direct entry of an overload, or None where it cannot be used (then ``wp.launch``)."""
+    e = _cpu_entries.get(k_overload, False)
+    if e is False:
+        try:
+            e = _CpuEntry(k_overload) if _ARRAY_T is not None and os.environ.get("NERFKERN_DIRECT", "1") != "0" else None
+        except Exception:  # noqa: BLE001 - any mismatch with this Warp's internals: use wp.launch
+            e = None
+        _cpu_entries[k_overload] = e
+    return e
 
 
 def per_sample_like(t: torch.Tensor, covers_all: bool) -> torch.Tensor:
@@ -291,6 +466,64 @@ def _launch_cuda(kernel, n_rays: int, values: list, index: int) -> None:
     wp.launch(kernel, dim=n_rays, inputs=values, device=stream.device, stream=stream)
 
 
+def _plan(device: torch.device, n_rays: int, n_samples: int) -> LaunchPlan:
+    cuda = device.type == "cuda"
+    return launch_plan(device.type, device.index, n_rays, n_samples,
+                       num_threads=1 if cuda else torch.get_num_threads(),
+                       current_cuda_device=torch.cuda.current_device() if cuda else 0)
+
+
+def _cuda(k_overload, dim: int, values: list, plan: LaunchPlan) -> None:
+    if plan.switch_device:
+        with torch.cuda.device(plan.device_index):
+            _launch_cuda(k_overload, dim, values, plan.device_index)
+    else:
+        _launch_cuda(k_overload, dim, values, plan.device_index)
+
+
+def _run_chunks(run, n_chunks: int) -> None:
+    team = _get_team()
+    if team is not None:
+        team.run(run, n_chunks)
+        return
+    futures = [_get_pool().submit(run, k) for k in range(1, n_chunks)]
+    run(0)
+    for f in futures:
+        f.result()
+
+
+_Tensor = torch.Tensor
+_launchers: dict = {}
+
+
+def _cpu_launcher(kernel, args: list, offset: bool = True):
+    """``(overload, entry)`` for a CPU launch of ``kernel`` with ``args`` (after ``ray_offset``
+    when ``offset``), cached by the arguments' dtypes and dims."""
+    sig = (kernel, offset, *[(a.dtype, a.dim()) if isinstance(a, _Tensor) else
+                             (a.t.dtype, a.t.dim(), a.n) if isinstance(a, VecArray) else type(a) for a in args])
+    hit = _launchers.get(sig)
+    if hit is None:
+        types = _types_of(args)
+        k_overload = _overload(kernel, types if offset else types[1:])
+        hit = _launchers[sig] = (k_overload, _cpu_entry(k_overload))
+    k_overload, entry = hit
+    if entry is not None and _cpu_entries.get(k_overload) is None:  # fell back since
+        hit = _launchers[sig] = (k_overload, None)
+    return hit
+
+
+def _cpu_call(k_overload, entry, dim: int, values: list) -> None:
+    """One CPU launch: the direct entry when it is known to agree with Warp, else ``wp.launch``."""
+    if entry is not None and entry.checked:
+        entry.call(dim, values)
+        return
+    wp_values, _ = _convert(values[1:])
+    wp_values[0] = values[0]
+    if entry is not None and not entry.check(values, wp_values):
+        _cpu_entries[k_overload] = None  # this Warp packs differently: wp.launch from now on
+    wp.launch(k_overload, dim=dim, inputs=wp_values, device="cpu")
+
+
 def launch(kernel, n_rays: int, args: list, device: torch.device, n_samples: int = 0) -> None:
     """Launch a per-ray kernel whose first parameter is ``ray_offset``.
 
@@ -300,35 +533,76 @@ def launch(kernel, n_rays: int, args: list, device: torch.device, n_samples: int
     """
     if n_rays <= 0 or in_fake_mode():
         return
-    cuda = device.type == "cuda"
-    plan = launch_plan(device.type, device.index, n_rays, n_samples,
-                       num_threads=1 if cuda else torch.get_num_threads(),
-                       current_cuda_device=torch.cuda.current_device() if cuda else 0)
-    values, types = _convert(args)
-    k_overload = _overload(kernel, types)
+    plan = _plan(device, n_rays, n_samples)
     if plan.path == "cuda":
-        if plan.switch_device:
-            with torch.cuda.device(plan.device_index):
-                _launch_cuda(k_overload, n_rays, values, plan.device_index)
-        else:
-            _launch_cuda(k_overload, n_rays, values, plan.device_index)
+        values, types = _convert(args)
+        _cuda(_overload(kernel, types), n_rays, values, plan)
         return
+    k_overload, entry = _cpu_launcher(kernel, args)
     if plan.path == "cpu":
-        wp.launch(k_overload, dim=n_rays, inputs=values, device="cpu")
+        _cpu_call(k_overload, entry, n_rays, [0, *args])
         return
     bounds, n_chunks = plan.bounds, plan.n_chunks
+    if entry is not None and not entry.checked:
+        _cpu_call(k_overload, entry, 0, [0, *args])  # check the packing once, launching nothing
+        entry = _cpu_entries[k_overload]
+    if entry is not None:
+        entry.run_parallel([(bounds[k + 1] - bounds[k], entry.pack([bounds[k], *args])) for k in range(n_chunks)])
+        return
 
     def run(k: int) -> None:
-        wp.launch(k_overload, dim=bounds[k + 1] - bounds[k], inputs=[bounds[k], *values[1:]], device="cpu")
+        _cpu_call(k_overload, entry, bounds[k + 1] - bounds[k], [bounds[k], *args])
 
-    team = _get_team()
-    if team is not None:
-        team.run(run, n_chunks)
+    _run_chunks(run, n_chunks)
+
+
+def launch_elementwise(kernel, n: int, args: list, device: torch.device, work: int | None = None) -> None:
+    """Launch an element-wise kernel (no offset parameter, ``i = wp.tid()``) over ``n`` elements.
+
+    Every tensor in ``args`` has ``n`` rows; a split CPU launch gives each chunk the rows
+    ``[a, b)`` of every tensor (views, no copies), so the kernel indexes from 0 and Warp's
+    CPU code generator can vectorise it. ``work`` (default ``n``) decides the split like
+    ``launch``'s ``n_samples``.
+    """
+    if n <= 0 or in_fake_mode():
         return
-    futures = [_get_pool().submit(run, k) for k in range(1, n_chunks)]
-    run(0)
-    for f in futures:
-        f.result()
+    plan = _plan(device, n, n if work is None else work)
+    if plan.path == "cuda":
+        values, types = _convert(args)
+        _cuda(_overload(kernel, types[1:]), n, values[1:], plan)
+        return
+    k_overload, entry = _cpu_launcher(kernel, args, offset=False)
+    if plan.path == "cpu":
+        _elementwise_checked_call(k_overload, entry, n, args)
+        return
+    bounds, n_chunks = plan.bounds, plan.n_chunks
+    if entry is not None and entry.checked:
+        entry.run_parallel([(bounds[k + 1] - bounds[k], entry.pack_rows(args, bounds[k], bounds[k + 1] - bounds[k]))
+                            for k in range(n_chunks)])
+        return
+
+    def run(k: int) -> None:
+        a, b = bounds[k], bounds[k + 1]
+        part = [x[a:b] if isinstance(x, (torch.Tensor, VecArray)) else x for x in args]
+        _elementwise_checked_call(k_overload, _cpu_entries.get(k_overload), b - a, part)
+
+    if entry is not None and not entry.checked:
+        run(0)  # check the packing on the first chunk, then run the others in parallel
+        rest = list(range(1, n_chunks))
+        _run_chunks(lambda j: run(rest[j]), len(rest))
+        return
+    _run_chunks(run, n_chunks)
+
+
+def _elementwise_checked_call(k_overload, entry, n: int, args: list) -> None:
+    if entry is not None and entry.checked:
+        entry.call(n, args)
+        return
+    wp_values, _ = _convert(args)
+    wp_values = wp_values[1:]
+    if entry is not None and not entry.check(args, wp_values):
+        _cpu_entries[k_overload] = None
+    wp.launch(k_overload, dim=n, inputs=wp_values, device="cpu")
 
 
 #: CPU outputs at least this large get transparent huge pages (see :func:`empty_output`).

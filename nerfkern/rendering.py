@@ -19,7 +19,7 @@ import torch
 from torch import Tensor
 
 from nerfkern import _checks as C
-from nerfkern._launch import arr, launch, per_sample_like, scalar
+from nerfkern._launch import arr, launch, launch_elementwise, per_sample_like, scalar
 from nerfkern._op import KernelOp
 from nerfkern._outputs import RenderOutput
 from nerfkern.kernels import render as K
@@ -43,6 +43,28 @@ __all__ = [
 # --------------------------------------------------------------------------- fused op
 
 
+#: Work-size divisors for the launcher's split decision: samples per unit of work counted
+#: against the launcher's MIN_SAMPLES_PER_CHUNK (see bench/README.md for the measurements).
+_TRANSMIT_COST, _SCAN_COST, _SCAN_BWD_COST = 10, 4, 2
+
+
+def _transmit(t_starts: Tensor, t_ends: Tensor, sigmas: Tensor, out: Tensor, covers_all: bool):
+    """``(alphas, decays)`` of every sample from the element-wise transmit kernel.
+
+    ``alphas`` is written into ``out`` (a per-sample output the per-ray kernel then
+    overwrites sample by sample) when every sample belongs to a ray; with gaps, ``out``
+    must keep its zeros there, so both go to a temporary.
+    """
+    n = sigmas.shape[0]
+    if covers_all:
+        alphas, decays = out, torch.empty_like(sigmas)
+    else:
+        alphas, decays = torch.empty((2, n), dtype=sigmas.dtype, device=sigmas.device).unbind(0)
+    launch_elementwise(K.volume_render_transmit_kernel, n, [arr(t_starts), arr(t_ends), arr(sigmas), arr(alphas),
+                                                              arr(decays)], sigmas.device, n // _TRANSMIT_COST)
+    return alphas, decays
+
+
 def _volume_render_forward(t_starts: Tensor, t_ends: Tensor, sigmas: Tensor, rgbs: Tensor, packed_info: Tensor,
                            stride: int, covers_all: bool, early_stop_eps: float
                            ) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
@@ -52,11 +74,13 @@ def _volume_render_forward(t_starts: Tensor, t_ends: Tensor, sigmas: Tensor, rgb
     depths = sigmas.new_empty((n_rays,))
     weights = per_sample_like(sigmas, covers_all)
     n_used = torch.empty((n_rays,), dtype=torch.int32, device=sigmas.device)
+    alphas, decays = _transmit(t_starts, t_ends, sigmas, weights, covers_all)
     launch(
         K.volume_render_fwd_kernel, n_rays,
-        [arr(packed_info), stride, arr(t_starts), arr(t_ends), arr(sigmas), arr(rgbs),
-         scalar(early_stop_eps, sigmas.dtype), arr(colors), arr(opacities), arr(depths), arr(weights), arr(n_used)],
-        sigmas.device, sigmas.shape[0],
+        [arr(packed_info.reshape(-1)), stride, arr(t_starts), arr(t_ends), arr(rgbs, vec=3), arr(alphas), arr(decays),
+         scalar(early_stop_eps, sigmas.dtype), arr(colors, vec=3), arr(opacities), arr(depths), arr(weights),
+         arr(n_used)],
+        sigmas.device, sigmas.shape[0] // _SCAN_COST,
     )
     return colors, opacities, depths, weights, n_used
 
@@ -71,13 +95,14 @@ def _volume_render_backward(saved, grads, needs) -> dict:
     grad_t_starts = per_sample_like(t_like, covers_all)
     grad_t_ends = per_sample_like(t_like, covers_all)
     g_w = grads.weights
+    alphas, decays = _transmit(saved.t_starts, saved.t_ends, sigmas, grad_sigmas, covers_all)
     launch(
         K.volume_render_bwd_kernel, saved.n_used.shape[0],
-        [arr(saved.packed_info), saved.stride, arr(saved.t_starts), arr(saved.t_ends), arr(sigmas), arr(saved.rgbs),
-         arr(saved.n_used), arr(grads.colors), arr(grads.opacities), arr(grads.depths), arr(g_w),
-         int(g_w.shape[0] == sigmas.shape[0] and sigmas.shape[0] > 0), int(need_t),
-         arr(grad_sigmas), arr(grad_rgbs), arr(grad_t_starts), arr(grad_t_ends)],
-        sigmas.device, sigmas.shape[0],
+        [arr(saved.packed_info.reshape(-1)), saved.stride, arr(saved.t_starts), arr(saved.t_ends), arr(sigmas),
+         arr(saved.rgbs, vec=3), arr(alphas), arr(saved.n_used), arr(grads.colors, vec=3), arr(grads.opacities),
+         arr(grads.depths), arr(g_w), int(g_w.shape[0] == sigmas.shape[0] and sigmas.shape[0] > 0), int(need_t),
+         arr(decays), arr(grad_sigmas), arr(grad_rgbs, vec=3), arr(grad_t_starts), arr(grad_t_ends)],
+        sigmas.device, sigmas.shape[0] // _SCAN_BWD_COST,
     )
     out = {"sigmas": grad_sigmas, "rgbs": grad_rgbs}
     if need_t:
