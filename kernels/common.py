@@ -77,7 +77,7 @@ def optical_depth(t_start: Any, t_end: Any, sigma: Any):
 # subtraction ``1 - 2^n (1 + e)`` >= 0.29 loses nothing. ``2^n`` is built exactly from integer
 # shifts and squarings (Warp has no ldexp/bit casts). Where ``exp(-tau)`` would be subnormal
 # (tau >= -log of the smallest normal float) it is 0 and alpha is 1 (subnormal arithmetic
-# is ~100x slower on CPUs; those lanes compute exp(0) and are replaced); tau = inf or NaN
+# is slow on CPUs; those lanes compute exp(0) and are replaced); tau = inf or NaN
 # gives (0, 1). float32: Q of degree 4, a minimax fit
 # (relative error of expm1 1.3e-8 on the interval; measured max 1.4e-7 relative on alpha,
 # 1 ulp on exp(-tau), over 2.2M tau in [0, 100]); float64: the Taylor series of Q through

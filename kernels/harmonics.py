@@ -20,7 +20,7 @@ one float64 ulp::
     Y15 = 0.5900435899266435 x (-x^2 + 3y^2)
 
 ``out[p, k]`` for ``k < degree^2``, computed in the array's type (float32 arithmetic for
-float32: a float64 evaluation measured 1.6x slower on the CPU). The backward sums
+float32, which is faster on the CPU than a float64 evaluation). The backward sums
 ``g_k dY_k/d(x, y, z)`` (the exact partial derivatives of the polynomials above) in that type.
 """
 

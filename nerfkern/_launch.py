@@ -10,8 +10,8 @@ every thread count.
 The chunks run on torch's own OpenMP team when torch uses GNU OpenMP (its Linux builds):
 ``GOMP_parallel`` with a callback that launches one chunk per team thread. After each
 parallel region, libgomp's idle workers spin-wait for a while; a separate thread pool of
-ours would fight them for the cores (measured: ``volume_render`` forward at 4096 x 192,
-7.8 ms from a pool against 4.6 ms on the OpenMP team, 3.7 ms of which is the kernel).
+ours would fight them for the cores (bench/README.md, *Measurements behind implementation
+choices*, has the figures behind this and the other choices here).
 Elsewhere (no libgomp in the process, or ``NERFKERN_OPENMP=0``) a thread pool runs them.
 """
 
@@ -34,7 +34,7 @@ import warp as wp
 import nerfkern.kernels  # noqa: F401  (initialises Warp quietly)
 
 #: Split a CPU launch only when each chunk gets at least this many samples (waking the
-#: OpenMP team costs tens of microseconds: measured no gain at 24576 samples, 1.6x at 196608).
+#: OpenMP team has a fixed cost that smaller chunks do not repay).
 MIN_SAMPLES_PER_CHUNK = 16384
 
 _WP_SCALAR = {torch.float32: wp.float32, torch.float64: wp.float64}
@@ -171,8 +171,8 @@ _ARRAY_T = _find_array_descriptor()
 
 
 def _descriptor(a: torch.Tensor, element):
-    """A ctypes view of a tensor for a kernel argument (no gradient): built directly, ~1 us,
-    where ``wp.from_torch(..., return_ctype=True)`` takes ~3 us of checks we do not need."""
+    """A ctypes view of a tensor for a kernel argument (no gradient), built directly: the
+    same descriptor as ``wp.from_torch(..., return_ctype=True)`` without its checks."""
     if _ARRAY_T is None:  # pragma: no cover - depends on the Warp version
         return wp.from_torch(a, dtype=element, requires_grad=False, return_ctype=True)
     size = a.element_size()
@@ -630,10 +630,9 @@ def _get_madvise():
 def empty_output(shape, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
     """``torch.empty`` for a kernel output; large CPU buffers are advised to use huge pages.
 
-    A fresh multi-MiB tensor is page-faulted 4 KiB at a time on its first write (measured
-    ~5 GB/s here); ``madvise(MADV_HUGEPAGE)`` on the 2 MiB-aligned interior of the buffer,
-    before anything touches it, cut that by 2-3x (100 MiB first write: 40 -> 22 ms and
-    27 -> 9 ms in two runs; merge_sorted at 65536 x 192: 70 -> 45 ms). Only a
+    A fresh multi-MiB tensor is page-faulted 4 KiB at a time on its first write;
+    ``madvise(MADV_HUGEPAGE)`` on the 2 MiB-aligned interior of the buffer, before anything
+    touches it, lets the kernel fault it in 2 MiB pages instead. Only a
     hint on this tensor's own pages: a no-op where transparent huge pages are off, on other
     platforms, or with ``NERFKERN_HUGEPAGES=0``.
     """

@@ -26,7 +26,7 @@ def encoding_dim(in_dim: int, num_freqs: int, include_input: bool = True) -> int
 
 def _work(n_points: int, dim: int, num_freqs: int) -> int:
     # the launcher splits a CPU launch above MIN_SAMPLES_PER_CHUNK "samples" per chunk; one
-    # coordinate-frequency pair costs about as much as one compositing sample (measured)
+    # coordinate-frequency pair costs about as much as one compositing sample (bench/README.md)
     return n_points * dim * max(num_freqs, 1)
 
 

@@ -104,8 +104,7 @@ def _table_grad(x: Tensor, grad_out: Tensor, res: Tensor, shape, deterministic: 
 #: Points per forward thread on the CPU (one level each; CUDA runs one point per thread).
 _FWD_BLOCK = 64
 #: CPU kernels prefetch the rows of the point this many ahead when a level's table has at least
-#: PREFETCH_MIN_LEVEL_BYTES (it then no longer fits the caches; measured single-thread at
-#: 16384 points, L = 16: T = 2^19 forward 30 -> 16 ms, backward 51 -> 37 ms; T = 2^15 5 % slower).
+#: PREFETCH_MIN_LEVEL_BYTES (it then no longer fits the caches; figures in bench/README.md).
 PREFETCH_DISTANCE = 8
 PREFETCH_MIN_LEVEL_BYTES = 1 << 20
 
