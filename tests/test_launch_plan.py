@@ -8,6 +8,8 @@ when that device is not torch's current one.
 
 from __future__ import annotations
 
+import contextlib
+
 import pytest
 import torch
 from hypothesis import given
@@ -18,6 +20,7 @@ from nerfkern import _launch
 from nerfkern import _checks as V
 from nerfkern import reference
 from nerfkern._launch import LaunchPlan, launch_plan
+from nerfkern.kernels import render as KR
 from nerfkern.kernels import scan as K
 from nerfkern.testing import ragged_batch
 
@@ -190,6 +193,37 @@ def test_launch_rejects_other_devices_before_launching(monkeypatch):
         _launch.launch(K.scan_fwd_kernel, 1, [_launch.arr(torch.empty((0, 2), dtype=torch.int64)), 3, x, 0, 0, x],
                        torch.device("meta"), 3)
     assert calls == []
+
+
+@pytest.mark.parametrize("index, current, guarded", [(None, 0, False), (0, 0, False), (1, 0, True), (0, 1, True)])
+def test_cuda_inputs_never_reach_the_cpu_machinery(monkeypatch, index, current, guarded):
+    """Both launchers, given a CUDA device (faked: CPU tensors, torch's CUDA calls stubbed),
+    launch once through the CUDA path on the input's device, inside a device guard exactly
+    when that is not torch's current device, and never call the CPU machinery (direct entry
+    points, chunking, the OpenMP team, the thread pool) however large the work."""
+    launched, guards = [], []
+
+    def boom(*args, **kwargs):
+        raise AssertionError("CPU machinery called for a CUDA input")
+
+    @contextlib.contextmanager
+    def guard(i):
+        guards.append(i)
+        yield
+
+    monkeypatch.setattr(_launch, "_launch_cuda", lambda k, dim, values, i: launched.append((dim, i, len(values))))
+    monkeypatch.setattr(torch.cuda, "current_device", lambda: current)
+    monkeypatch.setattr(torch.cuda, "device", guard)
+    for name in ("_cpu_launcher", "_cpu_call", "_run_chunks", "_get_team", "_get_pool", "_elementwise_checked_call"):
+        monkeypatch.setattr(_launch, name, boom)
+    dev = torch.device("cuda") if index is None else torch.device("cuda", index)
+    x = torch.zeros(8, dtype=torch.float32)
+    empty = _launch.arr(torch.empty((0, 2), dtype=torch.int64))
+    _launch.launch(K.scan_fwd_kernel, 2, [empty, 4, x, 0, 0, x], dev, 10**9)
+    _launch.launch_elementwise(KR.volume_render_transmit_kernel, 8, [x, x, x, x, x], dev, 10**9)
+    want = current if index is None else index
+    assert launched == [(2, want, 7), (8, want, 5)]
+    assert guards == ([want, want] if guarded else [])
 
 
 # ---------------------------------------------------------------- on a GPU (skipped here)
