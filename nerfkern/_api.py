@@ -31,6 +31,11 @@ OPS = {
     "ray_aabb_intersect": "grid",
     "traverse_grids": "grid",
     "OccGridEstimator": "estimators.occ_grid",
+    "importance_sampling": "pdf",
+    "searchsorted_segments": "pdf",
+    "pdf_loss": "pdf",
+    "interlevel_loss": "pdf",
+    "PropNetEstimator": "estimators.prop_net",
 }
 
 #: other public names of ``nerfkern`` -> their modules (no twins)

@@ -80,6 +80,10 @@ def searchsorted(sorted_sequence: Tensor, values: Tensor, side: str = "left", pa
     Returns:
         int64 indices shaped like ``values``. Not differentiable.
 
+    Given :class:`~nerfkern.RayIntervals` / :class:`~nerfkern.RaySamples` instead of tensors
+    (``searchsorted(sorted_sequence, values)``), this is nerfacc's search and returns
+    nerfacc's clamped ``(ids_left, ids_right)``: see :func:`nerfkern.searchsorted_segments`.
+
     Example:
         >>> seq = torch.tensor([[1.0, 2.0, 2.0, 3.0], [0.0, 0.5, 1.0, 1.5]])
         >>> v = torch.tensor([[2.0, 0.0, 4.0], [0.5, 0.7, 2.0]])
@@ -91,6 +95,14 @@ def searchsorted(sorted_sequence: Tensor, values: Tensor, side: str = "left", pa
         ...              packed_info=torch.tensor([[0, 2], [2, 3]]), values_packed_info=torch.tensor([[0, 1], [1, 2]]))
         tensor([1, 2, 3])
     """
+    from nerfkern.data_specs import RayIntervals, RaySamples
+
+    if isinstance(sorted_sequence, (RayIntervals, RaySamples)):
+        if side != "left" or packed_info is not None or values_packed_info is not None:
+            raise ValueError("searchsorted on RayIntervals/RaySamples (nerfacc's form) takes no side or packed_info")
+        from nerfkern.pdf import searchsorted_segments
+
+        return searchsorted_segments(sorted_sequence, values)
     C.check_floats(sorted_sequence=sorted_sequence, values=values)
     C.check_choice("side", side, ("left", "right"))
     if packed_info is None and sorted_sequence.dim() < 1:

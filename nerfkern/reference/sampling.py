@@ -31,6 +31,12 @@ def searchsorted(sorted_sequence: Tensor, values: Tensor, side: str = "left", pa
     Packed rows are padded with ``+inf`` and the result clamped to the ray's count, which
     gives the ray-relative index of the unpadded row for every value (``inf`` and NaN included).
     """
+    from nerfkern.data_specs import RayIntervals, RaySamples
+
+    if isinstance(sorted_sequence, (RayIntervals, RaySamples)):
+        from nerfkern.reference.pdf import searchsorted_segments
+
+        return searchsorted_segments(sorted_sequence, values)
     if packed_info is None and values_packed_info is None:
         return torch.searchsorted(sorted_sequence, values, side=side)
     seq_rows, counts, _ = _rows(sorted_sequence, packed_info, float("inf"))

@@ -1,5 +1,6 @@
 """Reference twins of the estimators: the same classes on the reference ops (no Warp)."""
 
 from nerfkern.reference.estimators.occ_grid import OccGridEstimator
+from nerfkern.reference.estimators.prop_net import PropNetEstimator
 
-__all__ = ["OccGridEstimator"]
+__all__ = ["OccGridEstimator", "PropNetEstimator"]
