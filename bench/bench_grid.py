@@ -20,7 +20,7 @@ nerfacc's Instant-NGP example).
 
 Torch runs at the default thread count and at one thread (under contention from other jobs
 its two-thread runs can be several times slower). Target: at most a quarter of the best
-torch time at 65536 rays. ``python -m bench.bench_grid``
+torch time at 65536 rays. ``python -m nerfkern.bench.bench_grid``
 runs the cases alone, interleaved, and also prints samples per second.
 """
 
@@ -66,7 +66,7 @@ def torch_uniform_march(rays_o, rays_d, binaries, aabb, step_size: float, chunk:
     voxel indices."""
     _, rx, ry, rz = binaries.shape
     lo, hi = aabb[0, :3], aabb[0, 3:]
-    scale = torch.tensor([rx, ry, rz], dtype=rays_o.dtype) / (hi - lo)
+    scale = torch.tensor([rx, ry, rz], dtype=rays_o.dtype, device=rays_o.device) / (hi - lo)
     flat = binaries[0].reshape(-1)
     out_r, out_t = [], []
     for s in range(0, rays_o.shape[0], chunk):
@@ -79,7 +79,7 @@ def torch_uniform_march(rays_o, rays_d, binaries, aabb, step_size: float, chunk:
         k0 = torch.where(hit, torch.floor(t_min / step_size), 0)
         n_steps = torch.where(hit, torch.ceil(t_max / step_size) - k0, 0)
         n_max = int(n_steps.max()) if n_steps.numel() else 0
-        k = k0[:, None] + torch.arange(n_max, dtype=o.dtype)
+        k = k0[:, None] + torch.arange(n_max, dtype=o.dtype, device=o.device)
         t_mid = (k + 0.5) * step_size
         keep = (t_mid >= t_min[:, None]) & (t_mid < t_max[:, None])
         cell = None
@@ -114,12 +114,12 @@ def torch_uniform_sampling(rays_o, rays_d, binaries, aabb, step_size: float, sig
     return ray_indices[vis], t_starts[vis], t_ends[vis]
 
 
-def cases(quick: bool = False) -> list:
+def cases(quick: bool = False, device: str = "cpu") -> list:
     res = 16 if quick else 128
     step = 2 * math.sqrt(3) / (64 if quick else 1024)
     out = []
     for n_rays, with_twin in ((64, True),) if quick else ((65536, False), (2048, True)):
-        rays_o, rays_d, binaries, aabbs = scene(n_rays, res)
+        rays_o, rays_d, binaries, aabbs = (t.to(device) for t in scene(n_rays, res))
         _, samples, _ = nerfkern.traverse_grids(rays_o, rays_d, binaries, aabbs, step_size=step)
         n_samples = samples.vals.shape[0]
         size = f"{n_rays} rays, {res}^3 grid {binaries.float().mean().item():.0%} occupied, {n_samples / 1e6:.2f}M samples"
@@ -133,9 +133,9 @@ def cases(quick: bool = False) -> list:
         def uniform(rays_o=rays_o, rays_d=rays_d, binaries=binaries, aabbs=aabbs):
             return torch_uniform_march(rays_o, rays_d, binaries, aabbs, step)
 
-        est = nerfkern.OccGridEstimator(aabbs[0], resolution=res)
+        est = nerfkern.OccGridEstimator(aabbs[0].cpu(), resolution=res).to(device)
         est.binaries = binaries.clone()
-        est_ref = reference.OccGridEstimator(aabbs[0], resolution=res)
+        est_ref = reference.OccGridEstimator(aabbs[0].cpu(), resolution=res).to(device)
         est_ref.binaries = binaries.clone()
         sigma_fn = _sigma_fn(rays_o, rays_d)
         kept = est.sampling(rays_o, rays_d, sigma_fn=sigma_fn, render_step_size=step)[0].shape[0]
@@ -173,23 +173,28 @@ def main(argv=None) -> int:
     launcher's) thread count; ``--quick`` the tiny sizes."""
     import argparse
 
-    p = argparse.ArgumentParser(prog="python -m bench.bench_grid", description=main.__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m nerfkern.bench.bench_grid", description=main.__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--repeat", type=int, default=3)
+    p.add_argument("--device", default="cpu")
     args = p.parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     print(f"torch threads: {torch.get_num_threads()}")
-    for case in cases(args.quick):
+    from .measure import synchronize
+
+    for case in cases(args.quick, args.device):
         repeat = 1 if args.quick else min(args.repeat, case.get("repeat", args.repeat))
         print(f"\n{case['name']}  [{case['size']}]")
         wall = {label: [] for label in case["fns"]}
         cpu = {label: [] for label in case["fns"]}
         for _ in range(repeat + 1):  # the first round warms up
             for label, fn in case["fns"].items():
+                synchronize(args.device)
                 t0, c0 = time.perf_counter(), time.process_time()
                 fn()
+                synchronize(args.device)
                 wall[label].append(time.perf_counter() - t0)
                 cpu[label].append(time.process_time() - c0)
         best = {label: min(v[1:] or v) for label, v in wall.items()}
