@@ -21,25 +21,25 @@ def draw_jitter(n_rays: int, stratified: bool, generator: Optional[torch.Generat
     return torch.rand((n_rays,), generator=generator, dtype=dtype, device=device)
 
 
-def packed_outputs(counts: Tensor) -> Tuple[Tensor, Tensor, int, int]:
-    """``(samples_info, edges_info, n_samples, n_edges)`` for ``counts[r]`` samples per ray:
-    ray ``r`` gets ``counts[r]`` samples and ``counts[r] + 1`` edges (none when the count is
-    0), packed in ray order. One host sync (the totals)."""
+def packed_outputs(counts: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+    """``(samples_info, edges_info, totals)`` for ``counts[r]`` samples per ray: ray ``r`` gets
+    ``counts[r]`` samples and ``counts[r] + 1`` edges (none when the count is 0), packed in ray
+    order; ``totals`` = int64 ``[n_samples, n_edges]`` (still on the device: read it once)."""
     counts = counts.to(torch.int64)
     edge_counts = torch.where(counts > 0, counts + 1, torch.zeros_like(counts))
-    s_starts = torch.cumsum(counts, 0) - counts
-    e_starts = torch.cumsum(edge_counts, 0) - edge_counts
-    n_samples = int(counts.sum()) if counts.numel() else 0
-    n_edges = int(edge_counts.sum()) if counts.numel() else 0
-    return torch.stack([s_starts, counts], -1), torch.stack([e_starts, edge_counts], -1), n_samples, n_edges
+    s_ends, e_ends = torch.cumsum(counts, 0), torch.cumsum(edge_counts, 0)
+    totals = torch.stack([s_ends[-1], e_ends[-1]]) if counts.numel() else counts.new_zeros(2)
+    return (torch.stack([s_ends - counts, counts], -1), torch.stack([e_ends - edge_counts, edge_counts], -1), totals)
 
 
 def packed_fields(info: Tensor, total: int, edges: bool):
-    """``ray_indices`` (and for edges ``is_left``, ``is_right``) of a packed output layout."""
-    n_rays = info.shape[0]
-    ray_indices = torch.repeat_interleave(torch.arange(n_rays, device=info.device), info[:, 1], output_size=total)
+    """``ray_indices`` (and for edges ``is_left``, ``is_right``) of a packed output layout in
+    ray order (a search of each position among the rays' ends: no host sync)."""
+    ends = info[:, 0] + info[:, 1]
+    pos = torch.arange(total, device=info.device)
+    ray_indices = torch.searchsorted(ends, pos, right=True)
     if not edges:
         return ray_indices
-    pos = torch.arange(total, device=info.device) - info[ray_indices, 0]
+    rel = pos - info[ray_indices, 0]
     counts = info[ray_indices, 1]
-    return ray_indices, pos < counts - 1, pos > 0
+    return ray_indices, rel < counts - 1, rel > 0

@@ -133,6 +133,10 @@ def importance_sampling(intervals: RayIntervals, cdfs: Tensor, n_intervals_per_r
             raise ValueError(f"n_intervals_per_ray has {counts.shape[0]} entries but intervals has {layout.n_rays} rays")
         C.check_device("n_intervals_per_ray", counts, vals.device, "intervals.vals")
         checks.range("n_intervals_per_ray must be >= 0", counts)
+        s_info, e_info, totals = packed_outputs(counts)
+        sizes: list = []
+        checks.fetch(totals[0], sizes.append)  # the output sizes: read with the checks, in one transfer
+        checks.fetch(totals[1], sizes.append)
     else:
         n = C.check_int("n_intervals_per_ray", n_intervals_per_ray, ge=1)
     info = None if layout.stride > 0 else layout.packed_info
@@ -143,7 +147,7 @@ def importance_sampling(intervals: RayIntervals, cdfs: Tensor, n_intervals_per_r
     flat_vals = vals.detach().contiguous().reshape(-1)
     flat_cdfs = cdfs.detach().contiguous().reshape(-1)
     if packed:
-        s_info, e_info, n_s, n_e = packed_outputs(counts)
+        n_s, n_e = (int(sizes[0]), int(sizes[1])) if sizes else totals.tolist()
         samples, edges = _importance_sampling(flat_vals, flat_cdfs, layout.packed_info, layout.stride, s_info, 0,
                                               e_info, 0, n_s, n_e, bias, stratified, layout.n_rays)
         ray_s = packed_fields(s_info, n_s, edges=False)

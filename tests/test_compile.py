@@ -5,7 +5,7 @@ import pytest
 import torch
 
 import nerfkern as nk
-from nerfkern import _op, encoding, grid, harmonics, hashgrid, losses, pack, rendering, sampling, scan
+from nerfkern import _op, encoding, grid, harmonics, hashgrid, losses, pack, pdf, rendering, sampling, scan
 from nerfkern.pack import empty_layout
 from nerfkern.testing import ragged_batch
 
@@ -103,6 +103,40 @@ def _cases():
     _, ia, ib = ms(a_, b_)
     yield "merge_sorted_backward", ms.backward_op, (ia, ib, g(3, 9), [True, True])
     yield from _grid_cases()
+    yield from _pdf_cases()
+
+
+def _pdf_cases():
+    gen = torch.Generator().manual_seed(6)
+    rq = lambda x: x.clone().requires_grad_()  # noqa: E731
+    vals = torch.sort(torch.rand(4, 6, generator=gen, dtype=torch.float64), -1).values
+    cdfs = torch.sort(torch.rand(4, 6, generator=gen, dtype=torch.float64), -1).values
+    info = torch.tensor([[0, 6], [6, 0], [6, 12], [18, 6]])
+    empty = torch.empty((0, 2), dtype=torch.int64)
+    bias = torch.rand(4, generator=gen, dtype=torch.float64)
+    op = pdf._importance_sampling.forward_op
+    flat_v, flat_c = vals.reshape(-1), cdfs.reshape(-1)
+    yield "importance_sampling/batched", op, (flat_v, flat_c, empty, 6, empty, 5, empty, 6, 20, 24, bias[:0], False, 4)
+    s_info = torch.tensor([[0, 3], [3, 0], [3, 1], [4, 5]])
+    e_info = torch.tensor([[0, 4], [4, 0], [4, 2], [6, 6]])
+    yield "importance_sampling/packed/f32", op, (flat_v.float(), flat_c.float(), info, 0, s_info, 0, e_info, 0, 9, 12,
+                                                 bias.float(), True, 4)
+    ss = pdf._segment_searchsorted.forward_op
+    q = torch.rand(4, 5, generator=gen, dtype=torch.float64)
+    yield "segment_searchsorted/batched", ss, (flat_v, empty, 6, q.reshape(-1), empty, 5, True, True, 4)
+    yield "segment_searchsorted/packed", ss, (flat_v, info, 0, q.reshape(-1), s_info, 0, False, False, 4)
+    pl = pdf._pdf_loss
+    qs, qe = vals[:, :-1].reshape(-1), vals[:, 1:].reshape(-1)
+    w = (cdfs[:, 1:] - cdfs[:, :-1]).reshape(-1)
+    key_c = torch.sort(torch.rand(24, generator=gen, dtype=torch.float64), -1).values
+    yield "pdf_loss/batched", pl.forward_op, (qs, qe, rq(w), empty, 5, flat_v, rq(flat_c), empty, 6, 1e-7, False, True, 4)
+    q_info = torch.tensor([[0, 5], [5, 0], [5, 10], [15, 5]])
+    yield "pdf_loss/packed/nerfstudio", pl.forward_op, (qs, qe, rq(w), q_info, 0, flat_v, rq(key_c), info, 0, 1e-7,
+                                                         True, True, 4)
+    for needs in ([True, True], [True, False], [False, True]):
+        yield f"pdf_loss_backward/{needs}", pl.backward_op, (qs, qe, w, q_info, flat_v, key_c, info, 0, 0, 1e-7, False,
+                                                             True, 4, torch.randn(20, generator=gen,
+                                                                                  dtype=torch.float64), needs)
 
 
 def _grid_cases():

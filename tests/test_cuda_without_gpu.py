@@ -106,11 +106,46 @@ def _grid_calls():
     }
 
 
+def _is(vals, cdfs, n, packed_info=None):
+    return nerfkern.importance_sampling(nerfkern.RayIntervals(vals, packed_info), cdfs, n)
+
+
+def _ss(key, query, key_info=None, query_info=None):
+    return nerfkern.searchsorted_segments(nerfkern.RayIntervals(key, key_info), nerfkern.RaySamples(query, query_info))
+
+
+def _prop_sampling(near):
+    est = nerfkern.PropNetEstimator()
+    return est.sampling([lambda t0, t1: (t0 + t1) * 2.0], [6], 5, 4, near, 3.0, "uniform")
+
+
+def _pdf_calls():
+    g = torch.Generator().manual_seed(3)
+    vals = torch.sort(torch.rand(4, 7, generator=g), -1).values
+    cdfs = torch.sort(torch.rand(4, 7, generator=g), -1).values
+    info = torch.tensor([[0, 7], [7, 7], [14, 0], [21, 7]])
+    q = torch.rand(4, 5, generator=g)
+    w = torch.rand(4, 6, generator=g)
+    return {
+        "importance_sampling": (_is, (vals, cdfs, 8), {}),
+        "importance_sampling packed": (_is, (vals.reshape(-1), cdfs.reshape(-1), torch.tensor([3, 0, 2, 5]), info), {}),
+        "searchsorted_segments": (_ss, (vals, q), {}),
+        "searchsorted_segments packed": (_ss, (vals.reshape(-1), q.reshape(-1)[:12], info,
+                                                torch.tensor([[0, 3], [3, 0], [3, 4], [7, 5]])), {}),
+        "pdf_loss": (nerfkern.pdf_loss, (vals[:, :-1], vals[:, 1:], w, vals, cdfs), {}),
+        "pdf_loss packed": (nerfkern.pdf_loss, (vals[:, :-1].reshape(-1), vals[:, 1:].reshape(-1), w.reshape(-1),
+                                                vals.reshape(-1), cdfs.reshape(-1),
+                                                torch.tensor([[0, 6], [6, 6], [12, 6], [18, 6]]), info), {}),
+        "interlevel_loss": (lambda a, b, c, d: nerfkern.interlevel_loss([a, b], [c, d]), (w, w, vals, vals), {}),
+        "PropNetEstimator sampling": (_prop_sampling, (torch.tensor(0.5),), {}),
+    }
+
+
 _base_calls = _calls
 
 
 def _calls():  # noqa: F811  (the op calls above and the grid ops')
-    return {**_base_calls(), **_grid_calls()}
+    return {**_base_calls(), **_grid_calls(), **_pdf_calls()}
 
 
 CALLS = sorted(_calls())
@@ -171,6 +206,9 @@ def test_fake_implementations_allocate_on_the_input_cuda_device(name):
 #: transfer (``nerfkern._checks.ValueChecks``); ``exclusive_prod`` with ``indices`` also
 #: infers ``n_rays`` (a second read). The grid ops read their output sizes (one more read
 #: per march and compaction); ``OccGridEstimator.sampling`` also reads ``occs.mean()``.
+#: ``importance_sampling`` with per-ray counts reads its output sizes with its checks (one
+#: transfer; with checks off, one read); ``PropNetEstimator.sampling`` runs one
+#: ``importance_sampling`` per level (one transfer each).
 SYNC_BUDGET = {
     "volume_render batched": 1,
     "volume_render packed_info": 1,
@@ -207,6 +245,14 @@ SYNC_BUDGET = {
     "traverse_grids": 2,
     "traverse_grids over_allocate": 2,
     "OccGridEstimator sampling": 5,
+    "importance_sampling": 1,
+    "importance_sampling packed": 1,
+    "searchsorted_segments": 1,
+    "searchsorted_segments packed": 1,
+    "pdf_loss": 1,
+    "pdf_loss packed": 1,
+    "interlevel_loss": 1,
+    "PropNetEstimator sampling": 3,
 }
 
 #: Syncs that remain with value checks off: the scans' ``indices`` form infers ``n_rays`` as
@@ -214,7 +260,7 @@ SYNC_BUDGET = {
 #: outputs from a counting pass (one read per march or compaction), and the estimator reads
 #: ``occs.mean()`` for its alpha threshold (nerfacc's ``min(alpha_thre, occs.mean())``).
 UNCHECKED_SYNCS = {"exclusive_prod": 1, "traverse_grids": 1, "traverse_grids over_allocate": 1,
-                   "OccGridEstimator sampling": 3}
+                   "OccGridEstimator sampling": 3, "importance_sampling packed": 1}
 
 _READS = {"item", "tolist", "cpu", "numpy", "__bool__", "__int__", "__float__", "__index__"}
 _DATA_SHAPED = {"aten.nonzero.default", "aten.masked_select.default", "aten.unique_consecutive.default",

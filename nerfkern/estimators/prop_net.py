@@ -70,7 +70,8 @@ class PropNetEstimator(AbstractEstimator):
         (``[n_rays, prop_samples[i]]``) and take the new CDF ``1 - [trans, 0]``. The final
         importance sampling gives the returned intervals. With ``requires_grad`` the proposal
         networks run with gradients and each level's ``(intervals, cdfs)`` is cached for
-        :meth:`compute_loss`.
+        :meth:`compute_loss`. Samples are on the estimator's device in the default dtype, or in
+        ``near_plane``'s dtype and device when it is a float tensor (nerfkern extension).
 
         Returns:
             ``(t_starts, t_ends)``, each ``[n_rays, num_samples]``.
@@ -96,10 +97,12 @@ class PropNetEstimator(AbstractEstimator):
         if sampling_type == "lindisp" and not isinstance(near_plane, Tensor) and not near_plane > 0:
             raise ValueError(f"near_plane must be > 0 for sampling_type='lindisp', got {near_plane}")
         importance_sampling, transmittance, _ = self._ops()
-        dtype = near_plane.dtype if isinstance(near_plane, Tensor) and near_plane.is_floating_point() else None
-        dtype = dtype or torch.get_default_dtype()
-        cdfs = torch.cat([torch.zeros((n_rays, 1), dtype=dtype, device=self.device),
-                          torch.ones((n_rays, 1), dtype=dtype, device=self.device)], dim=-1)
+        # the uniform start: in near_plane's dtype and device when it is a float tensor
+        plane_t = isinstance(near_plane, Tensor) and near_plane.is_floating_point()
+        dtype = near_plane.dtype if plane_t else torch.get_default_dtype()
+        device = near_plane.device if plane_t else self.device
+        cdfs = torch.cat([torch.zeros((n_rays, 1), dtype=dtype, device=device),
+                          torch.ones((n_rays, 1), dtype=dtype, device=device)], dim=-1)
         intervals = RayIntervals(vals=cdfs)
         for i, (level_fn, level_samples) in enumerate(zip(prop_sigma_fns, prop_samples)):
             intervals, _ = importance_sampling(intervals, cdfs, level_samples, stratified)

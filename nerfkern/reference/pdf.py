@@ -18,6 +18,8 @@ from nerfkern.reference._segments import Rows, packed_info_of
 
 __all__ = ["importance_sampling", "searchsorted_segments", "pdf_loss", "interlevel_loss"]
 
+_Spec = Union[RayIntervals, RaySamples]
+
 
 def _spec_rows(spec, fill: float, n_rays: Optional[int] = None):
     """``(rows [n_rays, width], counts [n_rays], Rows or None, lead shape or None)``."""
@@ -94,7 +96,8 @@ def importance_sampling(intervals: RayIntervals, cdfs: Tensor, n_intervals_per_r
     if not packed:
         out_lead = lead if lead is not None else (n_rays,)
         return (RayIntervals(vals=e.reshape(*out_lead, width + 1)), RaySamples(vals=s.reshape(*out_lead, width)))
-    s_info, e_info, n_s, n_e = packed_outputs(n_per)
+    s_info, e_info, totals = packed_outputs(n_per)
+    n_s, n_e = totals.tolist()
     pos = torch.arange(width + 1, device=device)
     samples = s[pos[None, :width] < n_per[:, None]]
     edges = e[(pos[None, :] <= n_per[:, None]) & (n_per[:, None] > 0)]
@@ -104,7 +107,7 @@ def importance_sampling(intervals: RayIntervals, cdfs: Tensor, n_intervals_per_r
 
 
 @torch.no_grad()
-def searchsorted_segments(sorted_sequence, values) -> Tuple[Tensor, Tensor]:
+def searchsorted_segments(sorted_sequence: _Spec, values: _Spec) -> Tuple[Tensor, Tensor]:
     """Twin of :func:`nerfkern.searchsorted_segments`: ``torch.searchsorted(right=True)`` over
     each ray's first ``count - 1`` keys, ``ids_left = max(p - 1, 0)``, ``ids_right = p``."""
     k_rows, counts, _, _, k_info = _spec_rows(sorted_sequence, float("inf"))

@@ -62,6 +62,7 @@ FAMILY_TESTS: dict[str, list[str]] = {
     "hashgrid": ["tests/test_hashgrid.py", "tests/test_tcnn.py"],
     "harmonics": ["tests/test_harmonics.py", "tests/test_tcnn.py"],
     "grid": ["tests/test_grid.py", "tests/test_occ_grid.py"],
+    "pdf": ["tests/test_pdf.py"],
     "common": ["tests/test_rendering.py", "tests/test_scan.py", _VALIDATION, _THREADS],
 }
 
