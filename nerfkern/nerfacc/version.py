@@ -1,0 +1,3 @@
+"""The nerfacc release whose API :mod:`nerfkern.nerfacc` mirrors."""
+
+__version__ = "0.5.3"
