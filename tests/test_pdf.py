@@ -310,6 +310,30 @@ def test_nerfacc_pdf_loss_equals_lossfun_outer():
     assert_close(loss, want)
 
 
+def test_nerfacc_pdf_loss_vs_lossfun_outer_corner():
+    """nerfacc 0.5.3's test_pdf_loss data on the CPU generator: _pdf_loss equals nerfstudio's
+    _lossfun_outer wherever the query interval ends at or after the key's first edge; before
+    it, _pdf_loss has no key mass (w_outer = 0, loss = w^2 / (w + eps)), nerfstudio counts the
+    key's first interval."""
+    from nerfkern.nerfacc.estimators.prop_net import _pdf_loss
+    from nerfkern.reference.pdf import _lossfun_outer
+
+    torch.manual_seed(42)
+    vals = torch.sort(torch.rand((5, 101)), -1)[0]
+    torch.rand((5, 100))  # nerfacc's sample masks (unused by the batched intervals)
+    cdfs = torch.sort(torch.rand_like(vals), -1)[0]
+    key, _ = nk.importance_sampling(RayIntervals(vals), cdfs, 10)
+    key_cdfs = torch.sort(torch.rand_like(key.vals), -1)[0]
+    w = cdfs[:, 1:] - cdfs[:, :-1]
+    loss = _pdf_loss(RayIntervals(vals), cdfs, key, key_cdfs)
+    ns = _lossfun_outer(vals, w, key.vals, key_cdfs[:, 1:] - key_cdfs[:, :-1], 1e-7)
+    before = vals[:, 1:] < key.vals[:, :1]
+    assert before.any()  # the corner is in this data
+    assert torch.allclose(loss[~before], ns[~before], atol=1e-6)
+    assert torch.allclose(loss[before], w[before] ** 2 / (w[before] + 1e-7), atol=1e-7)
+    assert (ns[before] < loss[before]).any()
+
+
 @pytest.mark.parametrize("trailing", [False, True])
 def test_interlevel_loss_matches_nerfstudio(device, dtype, trailing):
     g = torch.Generator().manual_seed(7)
