@@ -10,7 +10,7 @@ settings.register_profile("thorough", max_examples=1000, deadline=None, suppress
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 #: tests/mutation/ holds the mutation runner (tests/mutation/run.py), not tests.
-collect_ignore = ["mutation"]
+collect_ignore = ["mutation", "nerfacc_examples"]
 
 #: The test files marked ``bounds``: the kernel, malformed-layout, bad-input and property
 #: tests, run with the kernels bounds-checked by ``pytest --warp-debug -m bounds``.
