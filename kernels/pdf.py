@@ -10,7 +10,8 @@ packed, see the package docstring); ``ray_span`` clamps every segment into its b
   edges: midpoints between consecutive samples, the outer two reflected and clamped to the
   ray's ``[t_min, t_max]``. O(edges + samples) per ray.
 * ``segment_searchsorted_kernel``: nerfacc's clamped ``(ids_left, ids_right)`` search.
-* ``pdf_loss_fwd_kernel`` / ``pdf_loss_bwd_kernel``: Mip-NeRF 360's outer-measure loss
+* ``pdf_loss_fwd_kernel`` / ``pdf_loss_bwd_kernel`` (the searches walk from the previous
+  interval's answer: O(intervals + edges) per ray for sorted queries): Mip-NeRF 360's outer-measure loss
   ``max(w - w_outer, 0)^2 / (w + eps)`` per query interval, with the outer measure
   ``w_outer = C[ids_right] - C[ids_left]`` of the key CDF; the backward scatters the key
   gradient into the ray's own key edges (one thread per ray: deterministic).
@@ -159,11 +160,25 @@ def segment_searchsorted_kernel(
 
 
 @wp.func
-def outer_ids(key: wp.array(dtype=Any), kb: int, last: int, q_start: Any, q_end: Any, nerfstudio: int):
-    """``(ids_left, ids_right)`` of one query interval in a non-empty key span ``[kb, last]``;
-    nerfstudio's form keeps ``ids_right >= kb + 1`` (its ``idx_hi + 1``)."""
-    lo = wp.max(upper_bound(key, kb, last, q_start) - 1, kb)
-    hi = upper_bound(key, kb, last, q_end)
+def walk_upper_bound(key: wp.array(dtype=Any), kb: int, last: int, p_in: int, v: Any):
+    """``upper_bound(key, kb, last, v)`` found by walking from a previous answer ``p_in``
+    (exact for a sorted key whatever ``p_in`` in ``[kb, last]``; amortised O(1) per value
+    when the values are sorted, as the query edges are)."""
+    p = p_in
+    while p > kb and key[p - 1] > v:
+        p -= 1
+    while p < last and not (key[p] > v):
+        p += 1
+    return p
+
+
+@wp.func
+def outer_ids(key: wp.array(dtype=Any), kb: int, last: int, p_lo: int, p_hi: int, nerfstudio: int):
+    """``(ids_left, ids_right)`` of one query interval in a non-empty key span ``[kb, last]``
+    from the upper bounds of its start and end; nerfstudio's form keeps ``ids_right >=
+    kb + 1`` (its ``idx_hi + 1``)."""
+    lo = wp.max(p_lo - 1, kb)
+    hi = p_hi
     if nerfstudio != 0:
         hi = wp.max(hi, wp.min(kb + 1, last))
     return lo, hi
@@ -193,11 +208,15 @@ def pdf_loss_fwd_kernel(
     q0, q1 = ray_span(query_info, query_stride, ray, n)
     kb, ke = ray_span(key_info, key_stride, ray, wp.min(key.shape[0], key_cdfs.shape[0]))
     zero = weights.dtype(0.0)
+    p_lo = kb
+    p_hi = kb
     for i in range(q0, q1):
         w = weights[i]
         w_outer = zero
         if ke > kb:
-            lo, hi = outer_ids(key, kb, ke - 1, q_starts[i], q_ends[i], nerfstudio)
+            p_lo = walk_upper_bound(key, kb, ke - 1, p_lo, q_starts[i])
+            p_hi = walk_upper_bound(key, kb, ke - 1, p_hi, q_ends[i])
+            lo, hi = outer_ids(key, kb, ke - 1, p_lo, p_hi, nerfstudio)
             w_outer = key_cdfs[hi] - key_cdfs[lo]
         d = wp.max(w - w_outer, zero)
         loss[i] = d * d / (w + eps)
@@ -238,13 +257,17 @@ def pdf_loss_bwd_kernel(
     kb, ke = ray_span(key_info, key_stride, ray, n_key)
     zero = weights.dtype(0.0)
     two = weights.dtype(2.0)
+    p_lo = kb
+    p_hi = kb
     for i in range(q0, q1):
         w = weights[i]
         w_outer = zero
         lo = int(0)
         hi = int(0)
         if ke > kb:
-            lo, hi = outer_ids(key, kb, ke - 1, q_starts[i], q_ends[i], nerfstudio)
+            p_lo = walk_upper_bound(key, kb, ke - 1, p_lo, q_starts[i])
+            p_hi = walk_upper_bound(key, kb, ke - 1, p_hi, q_ends[i])
+            lo, hi = outer_ids(key, kb, ke - 1, p_lo, p_hi, nerfstudio)
             w_outer = key_cdfs[hi] - key_cdfs[lo]
         d = wp.max(w - w_outer, zero)
         q = w + eps
