@@ -22,7 +22,7 @@ import platform
 import sys
 from datetime import date
 
-MODULES = ["bench_render", "bench_sampling", "bench_encoding", "bench_hashgrid", "bench_nerf"]
+MODULES = ["bench_render", "bench_sampling", "bench_encoding", "bench_hashgrid", "bench_grid", "bench_prop", "bench_nerf"]
 DEVICES = ["cpu", "cuda"]
 BEGIN, END = "<!-- bench:begin -->", "<!-- bench:end -->"
 PROG = "python -m nerfkern.bench"
@@ -47,7 +47,8 @@ def run(quick: bool = False, only=(), repeat: int = 11, device: str = "cpu") -> 
     """Measure every case; returns ``(rows, copy bandwidth in bytes/s)``.
 
     A row is its case (``name``, ``size``, ``fns``, optional ``bytes``, ``targets``,
-    ``interleave``) plus ``results``: implementation label -> ``{"time": s, "memory": bytes}``.
+    ``interleave``, ``repeat``: at most that many rounds, for a slow baseline) plus ``results``:
+    implementation label -> ``{"time": s, "memory": bytes}``.
     A case's ``interleave`` callable runs, untimed, before every call of each implementation.
     """
     from .measure import copy_bandwidth, peak_memory, time_interleaved
@@ -56,7 +57,8 @@ def run(quick: bool = False, only=(), repeat: int = 11, device: str = "cpu") -> 
     rows = []
     for case in collect(quick, list(only), device):
         before = case.get("interleave")
-        times = time_interleaved(case["fns"], repeat=1 if quick else repeat, warmup=1 if quick else 2, device=device,
+        reps = 1 if quick else min(repeat, case.get("repeat", repeat))  # a case may ask for fewer (slow baselines)
+        times = time_interleaved(case["fns"], repeat=reps, warmup=1 if reps == 1 else 2, device=device,
                                  before=before)
         res = {}
         for label, fn in case["fns"].items():
@@ -99,8 +101,8 @@ def _target_value(target: str, res: dict):
     if target == "time vs torch.compile":
         best = _best_compile(res)
         return w["time"] / best if best else None
-    if target == "time vs best torch":  # the fastest of torch eager and every torch.compile entry
-        torch_times = [r["time"] for k, r in res.items() if k == "torch eager" or k.startswith("torch.compile")]
+    if target == "time vs best torch":  # the fastest torch implementation (eager, compiled, hand-written)
+        torch_times = [r["time"] for k, r in res.items() if k.startswith("torch")]
         return w["time"] / min(torch_times) if torch_times else None
     if target == "memory vs torch eager":
         return w["memory"] / max(1, res["torch eager"]["memory"])

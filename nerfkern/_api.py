@@ -30,6 +30,14 @@ OPS = {
     "positional_encoding": "encoding",
     "hash_grid_encoding": "hashgrid",
     "spherical_harmonics_encoding": "harmonics",
+    "ray_aabb_intersect": "grid",
+    "traverse_grids": "grid",
+    "OccGridEstimator": "estimators.occ_grid",
+    "importance_sampling": "pdf",
+    "searchsorted_segments": "pdf",
+    "pdf_loss": "pdf",
+    "interlevel_loss": "pdf",
+    "PropNetEstimator": "estimators.prop_net",
 }
 
 #: other public names of ``nerfkern`` -> their modules (no twins)
@@ -38,4 +46,6 @@ EXTRAS = {
     "set_value_checks": "_checks",
     "value_checks_enabled": "_checks",
     "HashGridEncoding": "hashgrid",
+    "RayIntervals": "data_specs",
+    "RaySamples": "data_specs",
 }

@@ -10,13 +10,14 @@ settings.register_profile("thorough", max_examples=1000, deadline=None, suppress
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 #: tests/mutation/ holds the mutation runner (tests/mutation/run.py), not tests.
-collect_ignore = ["mutation"]
+collect_ignore = ["mutation", "nerfacc_examples"]
 
 #: The test files marked ``bounds``: the kernel, malformed-layout, bad-input and property
 #: tests, run with the kernels bounds-checked by ``pytest --warp-debug -m bounds``.
 BOUNDS_FILES = frozenset({
     "test_rendering.py", "test_scan.py", "test_sampling.py", "test_losses.py", "test_encoding.py",
-    "test_hashgrid.py", "test_harmonics.py", "test_validation.py", "test_threads.py",
+    "test_hashgrid.py", "test_harmonics.py", "test_validation.py", "test_threads.py", "test_grid.py",
+    "test_occ_grid.py", "test_pdf.py",
 })
 
 HAS_CUDA = torch.cuda.is_available()

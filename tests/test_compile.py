@@ -5,7 +5,7 @@ import pytest
 import torch
 
 import nerfkern as nk
-from nerfkern import _op, encoding, harmonics, hashgrid, losses, pack, rendering, sampling, scan
+from nerfkern import _op, encoding, grid, harmonics, hashgrid, losses, pack, pdf, rendering, sampling, scan
 from nerfkern.pack import empty_layout
 from nerfkern.testing import ragged_batch
 
@@ -102,6 +102,81 @@ def _cases():
     yield "merge_sorted/empty", ms.forward_op, (a_[:, :0], rq(b_))
     _, ia, ib = ms(a_, b_)
     yield "merge_sorted_backward", ms.backward_op, (ia, ib, g(3, 9), [True, True])
+    yield from _grid_cases()
+    yield from _pdf_cases()
+
+
+def _pdf_cases():
+    gen = torch.Generator().manual_seed(6)
+    rq = lambda x: x.clone().requires_grad_()  # noqa: E731
+    vals = torch.sort(torch.rand(4, 6, generator=gen, dtype=torch.float64), -1).values
+    cdfs = torch.sort(torch.rand(4, 6, generator=gen, dtype=torch.float64), -1).values
+    info = torch.tensor([[0, 6], [6, 0], [6, 12], [18, 6]])
+    empty = torch.empty((0, 2), dtype=torch.int64)
+    bias = torch.rand(4, generator=gen, dtype=torch.float64)
+    op = pdf._importance_sampling.forward_op
+    flat_v, flat_c = vals.reshape(-1), cdfs.reshape(-1)
+    yield "importance_sampling/batched", op, (flat_v, flat_c, empty, 6, empty, 5, empty, 6, 20, 24, bias[:0], False, 4)
+    s_info = torch.tensor([[0, 3], [3, 0], [3, 1], [4, 5]])
+    e_info = torch.tensor([[0, 4], [4, 0], [4, 2], [6, 6]])
+    yield "importance_sampling/packed/f32", op, (flat_v.float(), flat_c.float(), info, 0, s_info, 0, e_info, 0, 9, 12,
+                                                 bias.float(), True, 4)
+    ss = pdf._segment_searchsorted.forward_op
+    q = torch.rand(4, 5, generator=gen, dtype=torch.float64)
+    yield "segment_searchsorted/batched", ss, (flat_v, empty, 6, q.reshape(-1), empty, 5, True, True, 4)
+    yield "segment_searchsorted/packed", ss, (flat_v, info, 0, q.reshape(-1), s_info, 0, False, False, 4)
+    pl = pdf._pdf_loss
+    qs, qe = vals[:, :-1].reshape(-1), vals[:, 1:].reshape(-1)
+    w = (cdfs[:, 1:] - cdfs[:, :-1]).reshape(-1)
+    key_c = torch.sort(torch.rand(24, generator=gen, dtype=torch.float64), -1).values
+    yield "pdf_loss/batched", pl.forward_op, (qs, qe, rq(w), empty, 5, flat_v, rq(flat_c), empty, 6, 1e-7, False, True, 4)
+    q_info = torch.tensor([[0, 5], [5, 0], [5, 10], [15, 5]])
+    yield "pdf_loss/packed/nerfstudio", pl.forward_op, (qs, qe, rq(w), q_info, 0, flat_v, rq(key_c), info, 0, 1e-7,
+                                                         True, True, 4)
+    for needs in ([True, True], [True, False], [False, True]):
+        yield f"pdf_loss_backward/{needs}", pl.backward_op, (qs, qe, w, q_info, flat_v, key_c, info, 0, 0, 1e-7, False,
+                                                             True, 4, torch.randn(20, generator=gen,
+                                                                                  dtype=torch.float64), needs)
+
+
+def _grid_cases():
+    gen = torch.Generator().manual_seed(5)
+    o = torch.randn(9, 3, generator=gen)
+    d = torch.nn.functional.normalize(torch.randn(9, 3, generator=gen), dim=-1)
+    base = torch.tensor([-1.0, -1.0, -1.0, 1.0, 1.0, 1.0])
+    aabbs = torch.stack([base * 2**i for i in range(2)])
+    bins = torch.rand(2, 4, 5, 6, generator=gen) > 0.4
+    inf = float("inf")
+    yield "ray_aabb_intersect", grid._ray_aabb.forward_op, (o, d, aabbs, -inf, inf, inf)
+    yield "ray_aabb_intersect/planes/f64", grid._ray_aabb.forward_op, (o.double(), d.double(), aabbs.double(), 0.5,
+                                                                       2.0, -1.0)
+    yield "grid_intersections", grid._grid_intersections.forward_op, (o, d, aabbs)
+    t_sorted, t_indices, hits = grid._grid_intersections(o, d, aabbs)
+    near, far = torch.zeros(9), torch.full((9,), inf)
+    no_mask, mask = torch.empty(0, dtype=torch.bool), torch.arange(9) % 3 != 0
+    common = (o, d, no_mask, bins, aabbs, t_sorted, t_indices, hits, near, far)
+    yield "traverse_grids_count", grid._traverse_count.forward_op, (*common, 0.05, 0.0, -1)
+    yield "traverse_grids_count/voxels/mask/limit", grid._traverse_count.forward_op, (o, d, mask, *common[3:], 0.0,
+                                                                                      0.1, 3)
+    ec, sc, _, res_f, res_i = grid._traverse_count(*common, 0.05, 0.0, -1)
+    e_end, s_end = ec.cumsum(0), sc.cumsum(0)
+    yield "traverse_grids_fill", grid._traverse_fill.forward_op, (*common, 0.05, 0.0, -1, e_end - ec, ec, s_end - sc,
+                                                                  sc, res_f, res_i, int(e_end[-1]), int(s_end[-1]),
+                                                                  False)
+    yield "traverse_grids_samples", grid._traverse_samples.forward_op, (*common, 0.05, 0.0, -1, s_end - sc, sc, res_f,
+                                                                        res_i, int(s_end[-1]))
+    ec0, sc0, _, rf0, ri0 = grid._traverse_count(*common, 0.0, 0.0, -1)
+    yield "traverse_grids_samples/voxels", grid._traverse_samples.forward_op, (*common, 0.0, 0.0, -1, sc0.cumsum(0) - sc0,
+                                                                               sc0, rf0, ri0, int(sc0.sum()))
+    ri, t0, t1, pinfo = grid.march_intervals(o, d, bins, aabbs, near, torch.full((9,), 10.0), 0.05, 0.0)
+    keep = torch.rand(t0.shape[0], generator=gen) > 0.3
+    yield "count_kept", grid._count_kept.forward_op, (keep, pinfo)
+    kept = grid._count_kept(keep, pinfo)
+    yield "compact_samples", grid._compact.forward_op, (keep, pinfo, kept.cumsum(0) - kept, t0, t1, int(kept.sum()))
+    caps = mask.long() * 4
+    yield "traverse_grids_fill/over_allocate", grid._traverse_fill.forward_op, (
+        o, d, mask, *common[3:], 0.05, 0.0, 4, caps.cumsum(0) * 2 - caps * 2, caps * 2, caps.cumsum(0) - caps, caps,
+        torch.empty(0, 5), torch.empty(0, 4, dtype=torch.int32), int(caps.sum()) * 2, int(caps.sum()), True)
 
 CASES = list(_cases())
 
