@@ -174,20 +174,6 @@ def grid_prefetch(x: wp.array(dtype=Any), a: wp.array(dtype=Any), q: int, res: i
 
 
 @wp.func
-def grid_row(ix: int, iy: int, iz: int, c: int, dense: bool, s: int, mask: wp.uint32):
-    """Row of corner ``c`` alone (the definition, corner by corner)."""
-    vx = ix + (c & 1)
-    vy = iy + ((c >> 1) & 1)
-    vz = iz + ((c >> 2) & 1)
-    row = int(0)
-    if dense:
-        row = vx + vy * s + vz * s * s
-    else:
-        row = int((wp.uint32(vx) ^ (wp.uint32(vy) * _PRIME_Y) ^ (wp.uint32(vz) * _PRIME_Z)) & mask)
-    return row
-
-
-@wp.func
 def grid_weight(fx: wp.float64, fy: wp.float64, fz: wp.float64, c: int):
     """Trilinear weight of corner ``c`` in float64: ``wx * (wy * wz)``."""
     wx = wp.where((c & 1) == 1, fx, wp.float64(1.0) - fx)

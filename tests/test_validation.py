@@ -146,3 +146,53 @@ def test_value_checks_can_be_disabled(b):
         nk.set_value_checks(previous)
     with pytest.raises(ValueError):
         _vr(b, sigmas=bad)
+
+
+# ------------------------------------------------------------------ the per-ray sorted check
+
+
+def _sorted_check(x, packed_info=None, plus=None):
+    from nerfkern._checks import ValueChecks
+    from nerfkern.pack import check_sorted
+
+    checks = ValueChecks()
+    check_sorted(checks, "x", x, packed_info, plus)
+    checks.run()
+
+
+@pytest.mark.parametrize("bad_rays, nan", [((0,), False), ((2,), False), ((3,), False), ((1, 3), False),
+                                           ((2,), True), ((3,), True)])
+@pytest.mark.parametrize("packed", [False, True])
+def test_sorted_check_names_the_first_unsorted_ray(bad_rays, nan, packed):
+    """Swapped neighbours (or a NaN first sample) in ``bad_rays``: the message names the first."""
+    x = torch.arange(16, dtype=torch.float64).reshape(4, 4)
+    for r in bad_rays:
+        if nan:
+            x[r, 0] = float("nan")
+        else:
+            x[r, 1:3] = x[r, 1:3].flip(0)
+    info = torch.tensor([[0, 4], [4, 4], [8, 4], [12, 4]]) if packed else None
+    with pytest.raises(ValueError, match=rf"x must be sorted .* ray {bad_rays[0]} is not$"):
+        _sorted_check(x.reshape(-1) if packed else x, info)
+
+
+@pytest.mark.parametrize("packed", [False, True])
+def test_sorted_check_of_a_sum_checks_its_first_pair(packed):
+    """``x + plus`` unsorted only between the first two samples (``x`` itself is sorted)."""
+    x = torch.tensor([[0.0, 1.0, 2.0], [0.0, 1.0, 2.0]])
+    plus = torch.tensor([[0.0, 0.0, 0.0], [5.0, 0.0, 0.0]])
+    info = torch.tensor([[0, 3], [3, 3]]) if packed else None
+    args = (x.reshape(-1), info, plus.reshape(-1)) if packed else (x, None, plus)
+    with pytest.raises(ValueError, match="ray 1 is not"):
+        _sorted_check(*args)
+    _sorted_check(*(a.flip(-1) if i == 2 and a is not None else a for i, a in enumerate(args)))  # [0,0,5]: sorted sums
+
+
+def test_sorted_check_of_trailing_one_sample_rays_reads_nothing_past_them():
+    """Rays of one sample, the last one at the end of the buffer (a read of ``x[start + 1]``
+    there is out of bounds: the bounds-checked run catches it)."""
+    x = torch.tensor([0.0, 3.0, 1.0, 2.0])
+    info = torch.tensor([[0, 1], [1, 1], [2, 1], [3, 1]])
+    _sorted_check(x, info, x.clone())
+    _sorted_check(x[:, None], None, x[:, None].clone())
+
