@@ -50,11 +50,20 @@ def _number(kind, name: str, **bounds):
     return parse
 
 
+def _samples_list(text: str):
+    """``--proposal-samples``: comma-separated ints >= 1 (a tuple)."""
+    parse = _number(int, "proposal_samples", ge=1)
+    parts = text.split(",")
+    if not text or any(not p.strip() for p in parts):
+        raise argparse.ArgumentTypeError(f"expected comma-separated sample counts, got {text!r}")
+    return tuple(parse(p.strip()) for p in parts)
+
+
 #: The names of the training presets (the keys of ``nerfkern.nerf``'s ``PRESETS``, which the
 #: test suite checks against this list), here so that parsing imports no torch.
 PRESET_NAMES = ("demo", "tiny", "vanilla")
 #: The renderer's samplers (``nerfkern.nerf.config.SAMPLERS``, checked by the test suite).
-SAMPLER_NAMES = ("hierarchical", "occgrid")
+SAMPLER_NAMES = ("hierarchical", "occgrid", "proposal")
 
 
 def _add_training_options(p: argparse.ArgumentParser, demo: bool) -> None:
@@ -68,9 +77,15 @@ def _add_training_options(p: argparse.ArgumentParser, demo: bool) -> None:
     g = p.add_argument_group("overrides of the preset")
     g.add_argument("--sampler", choices=SAMPLER_NAMES, default=None,
                    help="hierarchical (default: coarse strata + importance samples) or occgrid (an occupancy grid "
-                        "over the scene box skips empty space; one network pass)")
+                        "over the scene box skips empty space; one network pass) or proposal (small proposal density "
+                        "networks place the samples of one network pass, nerfacto-style)")
     g.add_argument("--grid-resolution", type=_number(int, "grid_resolution", ge=1),
                    help="occupancy-grid voxels per axis (occgrid sampler; default 64)")
+    g.add_argument("--proposal-samples", type=_samples_list, metavar="N[,N]",
+                   help="proposal sampler: intervals per ray at each proposal level, one density network per entry "
+                        "(default 64)")
+    g.add_argument("--proposal-nerf-samples", type=_number(int, "proposal_nerf_samples", ge=1),
+                   help="proposal sampler: intervals per ray of the radiance network's pass (default 32)")
     g.add_argument("--steps", type=_number(int, "steps", ge=1), help="training steps")
     g.add_argument("--batch-rays", type=_number(int, "batch_rays", ge=1), help="rays per step")
     g.add_argument("--lr", type=_number(float, "lr", gt=0, finite=True), help="initial learning rate")
@@ -118,7 +133,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-_OVERRIDES = ["sampler", "grid_resolution", "steps", "batch_rays", "lr", "lr_final", "n_coarse", "n_fine", "depth", "width", "distortion_weight",
+_OVERRIDES = ["sampler", "grid_resolution", "proposal_samples", "proposal_nerf_samples", "steps", "batch_rays", "lr", "lr_final", "n_coarse", "n_fine", "depth", "width", "distortion_weight",
               "opacity_weight", "seed", "threads", "max_train_seconds", "eval_views", "checkpoint_every", "downscale"]
 
 

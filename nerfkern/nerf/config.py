@@ -14,7 +14,7 @@ from typing import Dict, Optional, Tuple
 __all__ = ["TrainConfig", "PRESETS", "RUN_FIELDS", "SAMPLERS", "make_config", "validate_config"]
 
 #: The renderer's samplers (:data:`nerfkern.nerf.renderer.SAMPLERS`, here without torch).
-SAMPLERS = ("hierarchical", "occgrid")
+SAMPLERS = ("hierarchical", "occgrid", "proposal")
 
 
 @dataclass
@@ -38,6 +38,15 @@ class TrainConfig:
     ``grid_early_stop_eps``, ``grid_alpha_thre``, ``grid_cone_angle``, and the training-time
     refresh from the network's density every ``grid_update_every`` steps (all cells during
     the first ``grid_warmup_steps``), threshold ``grid_occ_thre``, decay ``grid_ema_decay``.
+    Or ``"proposal"`` (Mip-NeRF 360 / nerfacto: proposal density networks place the samples of
+    one pass of the coarse network, in ``[near, far]`` or the box's per-ray bounds;
+    ``n_coarse``/``n_fine``/``fine_network`` not used; :mod:`nerfkern.nerf.proposal`): one
+    :class:`~nerfkern.nerf.proposal.DensityMLP` (``proposal_depth`` x ``proposal_width``,
+    ``proposal_pos_freqs``) per entry of ``proposal_samples`` (intervals per ray at each
+    level), ``proposal_nerf_samples`` final intervals per ray, ``proposal_sampling_type``
+    ``"uniform"`` or ``"lindisp"``; the interlevel loss, weight ``proposal_loss_weight``, on the
+    steps of nerfacc's ``get_proposal_requires_grad_fn(proposal_update_target,
+    proposal_update_steps)``.
     Optimisation: ``steps``, ``batch_rays``, ``lr`` -> ``lr_final`` (exponential), Adam
     ``adam_eps``, ``coarse_weight``, ``distortion_weight``, ``opacity_weight``.
     Run: ``seed``, ``threads`` (``torch.set_num_threads``), ``adaptive_threads`` (let a
@@ -76,6 +85,15 @@ class TrainConfig:
     grid_warmup_steps: int = 256
     grid_occ_thre: float = 0.01
     grid_ema_decay: float = 0.95
+    proposal_samples: Tuple[int, ...] = (64,)
+    proposal_nerf_samples: int = 32
+    proposal_depth: int = 2
+    proposal_width: int = 32
+    proposal_pos_freqs: int = 5
+    proposal_sampling_type: str = "uniform"
+    proposal_loss_weight: float = 1.0
+    proposal_update_target: float = 5.0
+    proposal_update_steps: int = 1000
     # optimisation
     steps: int = 2500
     batch_rays: int = 1024
@@ -100,6 +118,7 @@ class TrainConfig:
         """The fields as JSON-ready values (tuples as lists)."""
         d = dataclasses.asdict(self)
         d["skips"] = list(self.skips)
+        d["proposal_samples"] = list(self.proposal_samples)
         d["aabb"] = self.aabb if self.aabb is None or isinstance(self.aabb, str) else list(self.aabb)
         return d
 
@@ -113,6 +132,8 @@ class TrainConfig:
         d = dict(d)
         if "skips" in d:
             d["skips"] = tuple(d["skips"])
+        if "proposal_samples" in d:
+            d["proposal_samples"] = tuple(d["proposal_samples"])
         if d.get("aabb") is not None and not isinstance(d["aabb"], str):
             d["aabb"] = tuple(d["aabb"])
         return cls(**d)
@@ -197,8 +218,28 @@ def validate_config(cfg: TrainConfig) -> None:
     for name in ("grid_early_stop_eps", "grid_alpha_thre", "grid_occ_thre", "grid_ema_decay"):
         check_real(name, getattr(cfg, name), ge=0, le=1)
     check_real("grid_cone_angle", cfg.grid_cone_angle, ge=0, finite=True)
+    _validate_proposal(cfg)
     if isinstance(cfg.aabb, str):
         if cfg.aabb != "auto":
             raise ValueError(f"aabb must be 'auto', None or 6 numbers, got {cfg.aabb!r}")
     elif cfg.aabb is not None:
         check_aabb("aabb", cfg.aabb)
+
+
+def _validate_proposal(cfg: TrainConfig) -> None:
+    """The proposal sampler's fields (checked whatever the sampler, like the grid's)."""
+    from nerfkern._checks import check_choice, check_int, check_real
+
+    ps = cfg.proposal_samples
+    if isinstance(ps, (str, bytes)) or not isinstance(ps, (tuple, list)):
+        raise TypeError(f"proposal_samples must be a sequence of ints, got {type(ps).__name__}")
+    if len(ps) == 0:
+        raise ValueError("proposal_samples must hold one sample count per proposal network (>= 1), got []")
+    for k, n in enumerate(ps):
+        check_int(f"proposal_samples[{k}]", n, ge=1)
+    for name in ("proposal_nerf_samples", "proposal_depth", "proposal_width", "proposal_update_steps"):
+        check_int(name, getattr(cfg, name), ge=1)
+    check_int("proposal_pos_freqs", cfg.proposal_pos_freqs, ge=0)
+    check_choice("proposal_sampling_type", cfg.proposal_sampling_type, ("uniform", "lindisp"))
+    for name in ("proposal_loss_weight", "proposal_update_target"):
+        check_real(name, getattr(cfg, name), ge=0, finite=True)

@@ -43,6 +43,16 @@ empty; training refreshes it from the coarse network's density with
 :meth:`NeRFRenderer.update_grid` (nerfacc's ``update_every_n_steps``), and it is saved in the
 renderer's ``state_dict``.
 
+**Proposal sampler** (``sampler="proposal"``, Mip-NeRF 360 / nerfacto, replacing steps 2-6):
+a :class:`~nerfkern.nerf.proposal.ProposalSampler` (one or more small density networks and
+a :class:`~nerfkern.PropNetEstimator`) importance-samples each ray's ``[near, far]`` level by
+level and places ``num_samples`` contiguous intervals; one pass of the coarse network at
+their midpoints, then ``volume_render`` (same ``t`` = z-depth and ``sigma * |d|``
+conventions; no fine pass, ``n_coarse``/``n_fine`` and a fine network are not used). With
+``proposal_grad=True`` (training, on nerfacc's schedule) the proposal networks run with
+gradients and :attr:`RenderResult.interlevel` holds the interlevel loss of the pass's
+weights, which trains them. The proposal networks are in the renderer's ``state_dict``.
+
 The ops come from :func:`nerfkern.nerf.backend.ops`: ``backend="warp"`` uses
 :mod:`nerfkern` (``volume_render``, ``sample_pdf``, ``merge_sorted``, ``distortion_loss``,
 ``positional_encoding`` in the MLPs), ``backend="torch"`` the same-named twins in
@@ -68,8 +78,9 @@ __all__ = ["RayOutputs", "PassResult", "PackedPassResult", "RenderResult", "poin
            "NeRFRenderer", "SAMPLERS"]
 
 #: The renderer's samplers: ``"hierarchical"`` (coarse strata + ``sample_pdf``, the default)
-#: and ``"occgrid"`` (an occupancy grid: empty space skipped, see the module docstring).
-SAMPLERS = ("hierarchical", "occgrid")
+#: ``"occgrid"`` (an occupancy grid: empty space skipped) and ``"proposal"`` (proposal density
+#: networks, see the module docstring).
+SAMPLERS = ("hierarchical", "occgrid", "proposal")
 
 
 def stratified_samples(near: Tensor, far: Tensor, n: int, perturb: bool,
@@ -156,12 +167,15 @@ class RenderResult:
         distortion: ``[R]`` distortion loss of the final pass (measured in units of
             ``far - near`` of each ray), when asked for; else None.
         final: the pass whose colours are the result: ``fine`` if present, else ``coarse``.
+        interlevel: the proposal sampler's interlevel loss (0-d) when rendered with
+            ``proposal_grad=True``; else None.
     """
 
     coarse: Union[PassResult, PackedPassResult]
     fine: Optional[PassResult]
     bounds: RayBounds
     distortion: Optional[Tensor] = None
+    interlevel: Optional[Tensor] = None
 
     @property
     def final(self) -> Union[PassResult, PackedPassResult]:
@@ -190,6 +204,8 @@ class NeRFRenderer(nn.Module):
         grid_resolution, grid_levels: the occupancy grid's voxels per axis and levels.
         grid_step_size: its marching step in world units (None: the box diagonal / 256).
         early_stop_eps, alpha_thre, cone_angle: :meth:`nerfkern.OccGridEstimator.sampling`'s.
+        proposal: the :class:`~nerfkern.nerf.proposal.ProposalSampler` of ``sampler="proposal"``
+            (required then, with ``fine=None``; its backend is switched with the renderer's).
     """
 
     def __init__(self, coarse: NeRFMLP, fine: Optional[NeRFMLP] = None, *, n_coarse: int = 64, n_fine: int = 128,
@@ -197,7 +213,7 @@ class NeRFRenderer(nn.Module):
                  background: Optional[Sequence[float]] = (1.0, 1.0, 1.0), backend: str = "warp",
                  pdf_padding: float = 1e-5, sampler: str = "hierarchical", grid_resolution: int = 64,
                  grid_levels: int = 1, grid_step_size: Optional[float] = None, early_stop_eps: float = 1e-4,
-                 alpha_thre: float = 0.0, cone_angle: float = 0.0) -> None:
+                 alpha_thre: float = 0.0, cone_angle: float = 0.0, proposal=None) -> None:
         super().__init__()
         if not isinstance(coarse, NeRFMLP):
             raise TypeError(f"coarse must be a NeRFMLP, got {type(coarse).__name__}")
@@ -235,7 +251,22 @@ class NeRFRenderer(nn.Module):
             self.early_stop_eps = check_real("early_stop_eps", early_stop_eps, ge=0, le=1)
             self.alpha_thre = check_real("alpha_thre", alpha_thre, ge=0, le=1)
             self.cone_angle = check_real("cone_angle", cone_angle, ge=0, finite=True)
+        self.proposal = None
+        if self.sampler == "proposal":
+            self._init_proposal(proposal)
+        elif proposal is not None:
+            raise ValueError(f"proposal is only used by sampler='proposal', got sampler={self.sampler!r}")
         self.set_backend(backend)
+
+    def _init_proposal(self, proposal) -> None:
+        from .proposal import ProposalSampler, proposal_bounds_check
+
+        if not isinstance(proposal, ProposalSampler):
+            raise TypeError(f"sampler='proposal' needs proposal: a ProposalSampler, got {type(proposal).__name__}")
+        if self.fine is not None:
+            raise ValueError("sampler='proposal' renders one pass of the coarse network: fine must be None")
+        proposal_bounds_check(proposal.sampling_type, self.near)
+        self.proposal = proposal
 
     @property
     def shared(self) -> bool:
@@ -251,6 +282,8 @@ class NeRFRenderer(nn.Module):
             self.fine.set_encoding_backend(backend)
         if self.sampler == "occgrid":
             self._set_estimator(backend)
+        if self.proposal is not None:
+            self.proposal.set_backend(backend)
 
     def _set_estimator(self, backend: str) -> None:
         """The occupancy grid on ``backend``'s ops (its state carried over on a switch)."""
@@ -339,7 +372,7 @@ class NeRFRenderer(nn.Module):
 
     def forward(self, rays_o: Tensor, rays_d: Tensor, *, perturb: bool = False,
                 generator: Optional[torch.Generator] = None, distortion: bool = False,
-                bounds: Optional[RayBounds] = None) -> RenderResult:
+                bounds: Optional[RayBounds] = None, proposal_grad: bool = False) -> RenderResult:
         """Render rays ``rays_o, rays_d [R, 3]`` (``rays_d`` un-normalised, ``t`` = z-depth).
 
         Every ray is rendered; a ray that misses the box has an empty interval and gets the
@@ -352,14 +385,17 @@ class NeRFRenderer(nn.Module):
             generator: ``torch.Generator`` for the jitter.
             distortion: also compute the per-ray distortion loss of the final pass.
             bounds: the rays' :meth:`ray_bounds`, if the caller has them already.
+            proposal_grad: (proposal sampler) run the proposal networks with gradients and
+                return the interlevel loss in ``.interlevel``.
 
         Returns:
             :class:`RenderResult` (``.coarse``, ``.fine``, ``.final``, ``.bounds``,
-            ``.distortion``).
+            ``.distortion``, ``.interlevel``).
         """
         _check_rays(rays_o, rays_d)
         check_bool("perturb", perturb)
         check_bool("distortion", distortion)
+        check_bool("proposal_grad", proposal_grad)
         if bounds is None:
             bounds = self.ray_bounds(rays_o, rays_d)
         near, far = bounds.near, bounds.far
@@ -372,13 +408,34 @@ class NeRFRenderer(nn.Module):
                 s0, s1 = (packed.t_starts - near[ri]) / span, (packed.t_ends - near[ri]) / span
                 dist = self.ops.distortion_loss(packed.weights, s0, s1, ray_indices=ri, n_rays=rays_o.shape[0])
             return RenderResult(coarse=packed, fine=None, bounds=bounds, distortion=dist)
-        coarse, fine = self._render(rays_o, rays_d, near, far, perturb, generator)
+        interlevel = None
+        if self.sampler == "proposal":
+            coarse, fine = self._render_proposal(rays_o, rays_d, near, far, perturb, proposal_grad), None
+            if proposal_grad:
+                interlevel = self.proposal.loss(coarse.weights)
+        else:
+            coarse, fine = self._render(rays_o, rays_d, near, far, perturb, generator)
         dist = None
         if distortion:
             last = coarse if fine is None else fine
             s = (last.edges - near[:, None]) / (far - near).clamp_min(1e-12)[:, None]
             dist = self.ops.distortion_loss(last.weights, s[:, :-1].contiguous(), s[:, 1:].contiguous())
-        return RenderResult(coarse=coarse, fine=fine, bounds=bounds, distortion=dist)
+        return RenderResult(coarse=coarse, fine=fine, bounds=bounds, distortion=dist, interlevel=interlevel)
+
+    def _render_proposal(self, rays_o: Tensor, rays_d: Tensor, near: Tensor, far: Tensor, perturb: bool,
+                         requires_grad: bool) -> PassResult:
+        """The proposal sampler's pass (module docstring): proposal levels, one network pass."""
+        edges = self.proposal.sample(rays_o, rays_d, near, far, stratified=perturb, requires_grad=requires_grad)
+        edges = edges.to(rays_o.dtype)
+        ts, te = edges[:, :-1], edges[:, 1:]
+        t = (ts + te) * 0.5
+        dnorm = torch.linalg.vector_norm(rays_d, dim=-1, keepdim=True)
+        dirs = rays_d[:, None, :]
+        rgb, sigma = self.coarse(rays_o[:, None, :] + t[..., None] * dirs, dirs)
+        bg = None if self.background is None else self.background.to(rgb.dtype)
+        out = self.ops.volume_render(ts, te, (sigma * dnorm).contiguous(), rgb.contiguous(), background=bg)
+        return PassResult(rgb=out.colors, depth=out.depths[:, 0], acc=out.opacities[:, 0], weights=out.weights, t=t,
+                          edges=edges, t_starts=ts, t_ends=te)
 
     def _render_occgrid(self, rays_o: Tensor, rays_d: Tensor, near: Tensor, far: Tensor,
                         perturb: bool) -> PackedPassResult:

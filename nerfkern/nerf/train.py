@@ -73,7 +73,7 @@ def build_renderer(cfg: TrainConfig, near: float, far: float, aabb=None) -> NeRF
 
     coarse = net()
     occgrid = cfg.sampler == "occgrid"
-    fine = net() if cfg.fine_network and cfg.n_fine > 0 and not occgrid else None
+    fine = net() if cfg.fine_network and cfg.n_fine > 0 and cfg.sampler == "hierarchical" else None
     if occgrid and box is None:
         raise ValueError("sampler='occgrid' needs a scene box: set aabb (6 numbers), or use a dataset whose "
                          "transforms JSON records one with aabb='auto'")
@@ -81,13 +81,25 @@ def build_renderer(cfg: TrainConfig, near: float, far: float, aabb=None) -> NeRF
                         backend=cfg.backend, pdf_padding=cfg.pdf_padding, sampler=cfg.sampler,
                         grid_resolution=cfg.grid_resolution, grid_levels=cfg.grid_levels,
                         grid_step_size=cfg.grid_step_size, early_stop_eps=cfg.grid_early_stop_eps,
-                        alpha_thre=cfg.grid_alpha_thre, cone_angle=cfg.grid_cone_angle)
+                        alpha_thre=cfg.grid_alpha_thre, cone_angle=cfg.grid_cone_angle,
+                        proposal=_proposal(cfg) if cfg.sampler == "proposal" else None)
+
+
+def _proposal(cfg: TrainConfig):
+    """The proposal sampler of ``cfg`` (``sampler="proposal"``): one density network per level."""
+    from .proposal import DensityMLP, ProposalSampler
+
+    nets = [DensityMLP(depth=cfg.proposal_depth, width=cfg.proposal_width, pos_freqs=cfg.proposal_pos_freqs,
+                       encoding_backend=cfg.backend) for _ in cfg.proposal_samples]
+    return ProposalSampler(nets, cfg.proposal_samples, cfg.proposal_nerf_samples,
+                           sampling_type=cfg.proposal_sampling_type, backend=cfg.backend)
 
 
 def training_loss(cfg: TrainConfig, out: RenderResult, target: Tensor) -> Tuple[Tensor, Tensor]:
     """``(loss, mse)`` of one batch: ``mse = MSE(final pass, target)`` and ``loss = mse``
     ``+ coarse_weight * MSE(coarse)`` (with a fine pass) ``+ distortion_weight *
-    mean(distortion) + opacity_weight * mean(final opacity)`` (the terms whose weight is > 0)."""
+    mean(distortion) + opacity_weight * mean(final opacity)`` (the terms whose weight is > 0)
+    ``+ proposal_loss_weight * interlevel`` (proposal sampler, on its update steps)."""
     mse = torch.mean((out.final.rgb - target) ** 2)
     loss = mse
     if out.fine is not None and cfg.coarse_weight > 0:
@@ -96,6 +108,8 @@ def training_loss(cfg: TrainConfig, out: RenderResult, target: Tensor) -> Tuple[
         loss = loss + cfg.distortion_weight * out.distortion.mean()
     if cfg.opacity_weight > 0:
         loss = loss + cfg.opacity_weight * out.final.acc.mean()
+    if out.interlevel is not None and cfg.proposal_loss_weight > 0:
+        loss = loss + cfg.proposal_loss_weight * out.interlevel
     return loss, mse
 
 
@@ -197,6 +211,12 @@ class Trainer:
             random.setstate(ckpt["rng"]["python"])
             self.global_step, self.history, self.train_time = ckpt["step"], ckpt["history"], ckpt.get("train_time", 0.0)
             log(f"resumed {run_dir} at step {self.global_step}")
+        self.proposal_grad_fn = None
+        if cfg.sampler == "proposal":  # nerfacc's schedule, continued on resume
+            from .proposal import proposal_requires_grad_fn
+
+            self.proposal_grad_fn = proposal_requires_grad_fn(cfg.proposal_update_target, cfg.proposal_update_steps,
+                                                              self.global_step)
         write_json(run_dir / "config.json", cfg.to_dict())
         self.n_params = count_parameters(self.renderer)
         self.governor: Optional[ThreadGovernor] = None
@@ -218,12 +238,16 @@ class Trainer:
         if self.renderer.sampler == "occgrid":  # nerfacc's examples: refresh the grid, then render
             self.renderer.update_grid(self.global_step, occ_thre=cfg.grid_occ_thre, ema_decay=cfg.grid_ema_decay,
                                       warmup_steps=cfg.grid_warmup_steps, n=cfg.grid_update_every)
+        prop_grad = self.proposal_grad_fn is not None and self.proposal_grad_fn(self.global_step)
         out = self.renderer(self.rays_o[idx], self.rays_d[idx], perturb=True, generator=self.gen,
-                            distortion=cfg.distortion_weight > 0)
+                            distortion=cfg.distortion_weight > 0, proposal_grad=prop_grad)
         loss, mse = training_loss(cfg, out, self.rgb[idx])
         if self.renderer.sampler == "occgrid":  # sample counts are shapes: no host sync
             self.samples_kept += out.final.t_starts.shape[0]
             self.samples_marched += out.final.marched
+            self.rays_rendered += cfg.batch_rays
+        elif self.renderer.sampler == "proposal":
+            self.samples_kept += out.final.t_starts.numel()
             self.rays_rendered += cfg.batch_rays
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -308,7 +332,10 @@ class Trainer:
                   "stopped_early": self.stopped_early, "steps": self.global_step, "threads": torch.get_num_threads()}
         if self.rays_rendered:
             timing["samples_per_ray_mean"] = self.samples_kept / self.rays_rendered
-            timing["marched_per_ray_mean"] = self.samples_marched / self.rays_rendered
+            if cfg.sampler == "proposal":  # the proposal networks' density evaluations per ray
+                timing["proposal_samples_per_ray"] = sum(cfg.proposal_samples)
+            else:
+                timing["marched_per_ray_mean"] = self.samples_marched / self.rays_rendered
         if governor is not None:
             timing["thread_governor"] = {"switches": governor.switches, "final_choice": governor.current,
                                          "median_step_ms": {str(t): governor.median_ms(t) for t in governor.options}}
