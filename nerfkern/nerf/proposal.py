@@ -141,8 +141,14 @@ class ProposalSampler(nn.Module):
         dnorm = torch.linalg.vector_norm(rays_d, dim=-1, keepdim=True)
         near, far = near[:, None], far[:, None]
 
+        span = far - near
+        scale = dnorm * span  # uniform: dt/ds = far - near, so sigma_s = sigma |d| (far - near)
+
         def level_fn(net: DensityMLP):
             def sigma_fn(s_starts: Tensor, s_ends: Tensor) -> Tensor:
+                if self.sampling_type == "uniform":
+                    t_mid = near + (s_starts + s_ends) * (0.5 * span)
+                    return net(rays_o[:, None, :] + t_mid[..., None] * rays_d[:, None, :]) * scale
                 t_starts, t_ends = self.s_to_t(s_starts, near, far), self.s_to_t(s_ends, near, far)
                 x = rays_o[:, None, :] + ((t_starts + t_ends) * 0.5)[..., None] * rays_d[:, None, :]
                 tau = net(x) * dnorm * (t_ends - t_starts)  # the interval's optical depth
