@@ -133,8 +133,9 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-_OVERRIDES = ["sampler", "grid_resolution", "proposal_samples", "proposal_nerf_samples", "steps", "batch_rays", "lr", "lr_final", "n_coarse", "n_fine", "depth", "width", "distortion_weight",
+_OVERRIDES = ["sampler", "grid_resolution", "steps", "batch_rays", "lr", "lr_final", "n_coarse", "n_fine", "depth", "width", "distortion_weight",
               "opacity_weight", "seed", "threads", "max_train_seconds", "eval_views", "checkpoint_every", "downscale"]
+_OVERRIDES += ["proposal_samples", "proposal_nerf_samples"]  # the proposal sampler's
 
 
 def _check_options(args, parser: argparse.ArgumentParser) -> None:
