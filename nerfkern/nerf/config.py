@@ -38,15 +38,6 @@ class TrainConfig:
     ``grid_early_stop_eps``, ``grid_alpha_thre``, ``grid_cone_angle``, and the training-time
     refresh from the network's density every ``grid_update_every`` steps (all cells during
     the first ``grid_warmup_steps``), threshold ``grid_occ_thre``, decay ``grid_ema_decay``.
-    Or ``"proposal"`` (Mip-NeRF 360 / nerfacto: proposal density networks place the samples of
-    one pass of the coarse network, in ``[near, far]`` or the box's per-ray bounds;
-    ``n_coarse``/``n_fine``/``fine_network`` not used; :mod:`nerfkern.nerf.proposal`): one
-    :class:`~nerfkern.nerf.proposal.DensityMLP` (``proposal_depth`` x ``proposal_width``,
-    ``proposal_pos_freqs``) per entry of ``proposal_samples`` (intervals per ray at each
-    level), ``proposal_nerf_samples`` final intervals per ray, ``proposal_sampling_type``
-    ``"uniform"`` or ``"lindisp"``; the interlevel loss, weight ``proposal_loss_weight``, on the
-    steps of nerfacc's ``get_proposal_requires_grad_fn(proposal_update_target,
-    proposal_update_steps)``.
     Optimisation: ``steps``, ``batch_rays``, ``lr`` -> ``lr_final`` (exponential), Adam
     ``adam_eps``, ``coarse_weight``, ``distortion_weight``, ``opacity_weight``.
     Run: ``seed``, ``threads`` (``torch.set_num_threads``), ``adaptive_threads`` (let a
@@ -54,6 +45,16 @@ class TrainConfig:
     faster), ``max_train_seconds`` (stop training when exceeded; None: no limit),
     ``log_every``, ``checkpoint_every`` (0: only at the end), ``eval_chunk`` rays per chunk
     at evaluation, ``eval_views`` (None: the whole test split), ``downscale`` of the images.
+
+    Proposal sampler (``sampler="proposal"``: Mip-NeRF 360 / nerfacto; proposal density
+    networks place the samples of one pass of the coarse network, in ``[near, far]`` or the
+    box's per-ray bounds; ``n_coarse``/``n_fine``/``fine_network`` not used;
+    :mod:`nerfkern.nerf.proposal`): one :class:`~nerfkern.nerf.proposal.DensityMLP`
+    (``proposal_depth`` x ``proposal_width``, ``proposal_pos_freqs``) per entry of
+    ``proposal_samples`` (intervals per ray at each level), ``proposal_nerf_samples`` final
+    intervals per ray, ``proposal_sampling_type`` ``"uniform"`` or ``"lindisp"``; the
+    interlevel loss, weight ``proposal_loss_weight``, on the steps of nerfacc's
+    ``get_proposal_requires_grad_fn(proposal_update_target, proposal_update_steps)``.
     """
 
     preset: str = "demo"
@@ -118,8 +119,8 @@ class TrainConfig:
         """The fields as JSON-ready values (tuples as lists)."""
         d = dataclasses.asdict(self)
         d["skips"] = list(self.skips)
-        d["proposal_samples"] = list(self.proposal_samples)
         d["aabb"] = self.aabb if self.aabb is None or isinstance(self.aabb, str) else list(self.aabb)
+        d["proposal_samples"] = list(self.proposal_samples)
         return d
 
     @classmethod
@@ -132,10 +133,10 @@ class TrainConfig:
         d = dict(d)
         if "skips" in d:
             d["skips"] = tuple(d["skips"])
-        if "proposal_samples" in d:
-            d["proposal_samples"] = tuple(d["proposal_samples"])
         if d.get("aabb") is not None and not isinstance(d["aabb"], str):
             d["aabb"] = tuple(d["aabb"])
+        if "proposal_samples" in d:
+            d["proposal_samples"] = tuple(d["proposal_samples"])
         return cls(**d)
 
 
