@@ -88,14 +88,14 @@ def calc_dt(t: Any, cone_angle: Any, step_size: Any):
 
 @wp.func
 def binade_top(t: Any):
-    """``2**(e + 1)`` for ``t`` in ``[2**e, 2**(e + 1))`` (``t > 0``, normal), exactly."""
-    two = type(t)(2.0)
-    p = wp.pow(two, wp.floor(wp.log2(t)))
+    """For ``t > 0`` in ``[2**e, 2**(e + 1))``: a power of two that is never above
+    ``2**(e + 1)``, and equal to it unless ``log2(t)`` rounds below ``e`` (then smaller).
+    Its caller, ``march_to``, doubles it until it exceeds ``t``, which makes it exactly
+    ``2**(e + 1)`` either way."""
+    p = wp.pow(type(t)(2.0), wp.floor(wp.log2(t)))
     while p > t:
         p = p * type(t)(0.5)
-    while p * two <= t:
-        p = p * two
-    return p * two
+    return p * type(t)(2.0)
 
 
 @wp.func
@@ -129,7 +129,7 @@ def march_to(t: Any, dt: Any, target: Any, max_steps: wp.int64):
         if n < max_steps and t > zero and target - t > type(t)(16.0) * dt and t + h < target:
             if top == zero:
                 top = binade_top(t)
-            while top <= t:
+            while top <= t:  # (this also completes binade_top where log2 rounds down)
                 top = top * two
             b = t + dt  # one more plain step, inside the binade: from b on, delta is constant
             if b > t and b < top:

@@ -567,6 +567,27 @@ def test_steps_limit_over_allocate_and_mask():
     assert torch.equal(masked[1].packed_info[mask, 1], counts[mask])
 
 
+def test_steps_limit_zero_or_negative_is_no_limit():
+    """``traverse_steps_limit <= 0`` means no limit, as None does, in each way of marching
+    (uniform steps, whose count pass counts runs of steps at once; growing steps; one
+    interval per voxel): the same outputs, bitwise, as nerfacc's march with that limit."""
+    o, d = _rays(30, 14, torch.float64)
+    b, a = _grid(2, 8, 15), _levels(2)
+    for step, cone in ((0.02, 0.0), (0.02, 0.1), (0.0, 0.0)):
+        full = nerfkern.traverse_grids(o, d, b, a, step_size=step, cone_angle=cone)
+        assert full[1].vals.numel() > 50
+        for limit in (0, -3):
+            kw = dict(step_size=step, cone_angle=cone, traverse_steps_limit=limit)
+            got = nerfkern.traverse_grids(o, d, b, a, **kw)
+            _assert_equal_outputs(got, full)
+            _assert_equal_outputs(got, reference.traverse_grids(o, d, b, a, **kw))
+        iv, _, term = full
+        for r, (edges, _, t_end) in enumerate(O.march_all(o[:8], d[:8], b, a, step_size=step, cone_angle=cone,
+                                                          limit=0)):
+            assert _ray_edges(iv, r)[0].tolist() == [float(e[0]) for e in O.without_zero_length(edges)], r
+            assert term[r].item() == float(t_end), r
+
+
 def test_precomputed_intersections():
     """t_sorted/t_indices/hits from ray_aabb_intersect and a sort (nerfacc's test-time form,
     unsorted [t_min, t_max] with indices [0, 1] for one grid) give the same march."""
@@ -729,7 +750,7 @@ MALFORMED = [
     dict(rays_o=float("nan")), dict(rays_d=float("nan")), dict(rays_d=0.0), dict(rays_o=float("inf")),
     dict(aabbs="flip"), dict(aabbs="flat"), dict(near=-float("inf")), dict(near=float("nan")), dict(far=-1.0),
     dict(far=float("nan")), dict(t_indices=-7), dict(t_indices=99), dict(t_sorted=float("nan")),
-    dict(step=1e-30), dict(cone=1e30), dict(origin_far=1e30),
+    dict(step=1e-30), dict(step=1e-30, cone=1e-9), dict(cone=1e30), dict(origin_far=1e30),
 ]
 
 
@@ -799,6 +820,32 @@ def test_malformed_input_with_value_checks_off_stays_in_bounds(bad):
         set_value_checks(previous)
 
 
+def test_a_step_below_float_resolution_inside_an_occupied_voxel_ends_the_ray():
+    """float32, step 1.5e-6 through an occupied voxel that spans t = 32: below 32 each step
+    rounds to one ulp (2**-19), at 32 it is below half an ulp (2**-18), so ``t + dt == t``
+    and the ray ends there (nerfacc's loop would not end). Counted and filled alike
+    (uniform steps: counted as a run; growing steps: one by one), equal to the twin."""
+    o = torch.tensor([[-31.9999, 0.5, 0.5], [-31.9999, 0.25, 0.75]])
+    d = torch.tensor([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    b, a = torch.ones(1, 2, 2, 2, dtype=torch.bool), torch.tensor([[0.0, 0.0, 0.0, 1.0, 1.0, 1.0]])
+    near = torch.tensor([31.99, 31.99])
+    for cone in (0.0, 1e-9):
+        for limit in (None, 20):
+            kw = dict(near_planes=near, step_size=1.5e-6, cone_angle=cone, traverse_steps_limit=limit)
+            iv, s, term = got = nerfkern.traverse_grids(o, d, b, a, **kw)
+            _assert_equal_outputs(got, reference.traverse_grids(o, d, b, a, **kw))
+            want = 20 if limit else 52
+            assert s.packed_info[:, 1].tolist() == [want, want], (cone, limit)
+            for r in range(2):
+                t0, t1 = _intervals(iv, r)
+                assert bool(((t1 - t0).double() == 2.0**-19).all()) and bool((t0[1:] == t1[:-1]).all())
+                assert term[r].item() == t1[-1].item() and (t1[-1].item() == 32.0) == (limit is None)
+            if limit is None:
+                ri, t0, t1, info = nerfkern.grid.march_intervals(o, d, b, a, near, torch.full((2,), math.inf), 1.5e-6,
+                                                                 cone)
+                assert torch.equal(t0, iv.vals[iv.is_left]) and torch.equal(t1, iv.vals[iv.is_right])
+
+
 @pytest.mark.parametrize("step, cone", [(0.03, 0.0), (0.0, 0.0), (0.01, 0.2)])
 def test_march_intervals_is_traverse_grids_as_intervals(dtype, step, cone):
     o, d = _rays(50, 32, dtype, kind="aimed")
@@ -822,6 +869,119 @@ def test_march_intervals_is_traverse_grids_as_intervals(dtype, step, cone):
         for got_c in (nerfkern.grid.compact_samples(keep, info, ri, t0, t1),
                       reference.grid.compact_samples(keep, info, ri, t0, t1)):
             assert all(torch.equal(x, y) for x, y in zip(got_c, want))
+
+
+def _march_kernel(mode, o, d, b, a, step, near, caps, n_buf, sentinel=-7, cone=0.0, limit=-1):
+    """One launch of ``traverse_grids_kernel`` in ``mode`` with every output pre-filled
+    (``sentinel``, False), ``caps`` samples (twice as many edges) per ray from ``r * caps``:
+    the outputs as the kernel left them."""
+    n = o.shape[0]
+    t_sorted, t_indices, hits = nerfkern.grid._grid_intersections(o, d, a)
+    i64 = dict(dtype=torch.int64)
+    sample_starts, sample_caps = torch.arange(n, **i64) * caps, torch.full((n,), caps, **i64)
+    outs = dict(edge_counts=torch.full((n,), sentinel, **i64), sample_counts=torch.full((n,), sentinel, **i64),
+                termination=torch.full((n,), sentinel, dtype=o.dtype),
+                edge_vals=torch.full((2 * n_buf,), sentinel, dtype=o.dtype),
+                edge_rays=torch.full((2 * n_buf,), sentinel, **i64), is_left=torch.zeros(2 * n_buf, dtype=torch.bool),
+                is_right=torch.zeros(2 * n_buf, dtype=torch.bool),
+                sample_vals=torch.full((n_buf,), sentinel, dtype=o.dtype),
+                sample_rays=torch.full((n_buf,), sentinel, **i64), is_valid=torch.zeros(n_buf, dtype=torch.bool))
+    args = nerfkern.grid._march_args(o, d, torch.empty((0,), dtype=torch.bool), b, a, t_sorted, t_indices, hits,
+                                     near, torch.full((n,), math.inf, dtype=o.dtype), step, cone, limit, mode)
+    args += [_launch.arr(x) for x in (2 * sample_starts, 2 * sample_caps, sample_starts, sample_caps)]
+    args += [0, _launch.arr(o.new_empty((0, 5))), _launch.arr(torch.empty((0, 4), dtype=torch.int32))]
+    args += [_launch.arr(x) for x in outs.values()]
+    _launch.launch(nerfkern.kernels.grid.traverse_grids_kernel, n, args, o.device, 64 * n)
+    return outs
+
+
+def test_march_kernel_modes_write_only_their_outputs():
+    """The march kernel's passes, launched directly: the count pass (mode 0) and the single pass
+    (mode 2) write every ray's edge and sample counts and termination plane; the fill passes
+    (modes 1 and 3, whose count outputs ``traverse_grids`` passes as empty arrays) never
+    write them. Without grids (no boxes, or no cells: the public ops refuse both, the kernel
+    must still stay in bounds) every ray has no samples and ends at its near plane, and the
+    fill passes write nothing at all, even where they are given room."""
+    o, d = _rays(6, 36, torch.float64, kind="aimed")
+    near = torch.linspace(0.0, 0.5, 6, dtype=torch.float64)
+    b, a = torch.ones(1, 2, 2, 2, dtype=torch.bool), _levels(1)
+    counts = _march_kernel(0, o, d, b, a, 0.25, near, 16, 96)
+    assert bool((counts["sample_counts"] > 0).all())
+    for mode in (1, 2, 3):
+        got = _march_kernel(mode, o, d, b, a, 0.25, near, 16, 96)
+        for name in ("edge_counts", "sample_counts", "termination"):
+            if mode == 2:
+                assert torch.equal(got[name], counts[name]), (mode, name)
+            else:
+                assert bool((got[name] == -7).all()), (mode, name)
+        assert bool((got["sample_vals"] != -7).any()), mode  # (it did fill)
+    for b, a in ((torch.ones(1, 2, 2, 2, dtype=torch.bool), a[:0]), (torch.ones(0, 2, 2, 2, dtype=torch.bool), a[:0]),
+                 (torch.ones(0, 2, 2, 2, dtype=torch.bool), a)):
+        for mode in (0, 1, 2, 3):
+            got = _march_kernel(mode, o, d, b, a, 0.25, near, 16, 96)
+            if mode in (0, 2):
+                assert got["edge_counts"].tolist() == [0] * 6 and got["sample_counts"].tolist() == [0] * 6, mode
+                assert torch.equal(got["termination"], near), mode
+            else:
+                for name in ("edge_counts", "sample_counts", "termination"):
+                    assert bool((got[name] == -7).all()), (mode, name)
+            for name in ("edge_vals", "edge_rays", "sample_vals", "sample_rays"):
+                assert bool((got[name] == -7).all()), (mode, name)
+            for name in ("is_left", "is_right", "is_valid"):
+                assert not bool(got[name].any()), (mode, name)
+
+
+@pytest.mark.parametrize("cone", [0.0, 0.1])
+def test_sampler_fill_pass_honours_the_steps_limit(cone):
+    """The march kernel's mode 3 (``march_intervals``' fill pass, which writes ``(start, end)``
+    pairs) caps a ray's samples at ``steps_limit > 0`` and has no cap for ``<= 0``, as the
+    other passes: its pairs are ``traverse_grids``' intervals with that limit, and nothing
+    is written after a ray's last one."""
+    o, d = _rays(6, 36, torch.float64, kind="aimed")
+    near = torch.linspace(0.0, 0.5, 6, dtype=torch.float64)
+    b, a = _grid(1, 4, 37, p=0.7), _levels(1)
+    full = nerfkern.traverse_grids(o, d, b, a, near_planes=near, step_size=0.1, cone_angle=cone)[1].packed_info[:, 1]
+    assert int(full.max()) > 4 and int(full.max()) <= 32
+    for limit in (0, -1, 4):
+        iv, _, _ = nerfkern.traverse_grids(o, d, b, a, near_planes=near, step_size=0.1, cone_angle=cone,
+                                           traverse_steps_limit=limit)
+        got = _march_kernel(3, o, d, b, a, 0.1, near, 32, 6 * 32, cone=cone, limit=limit)
+        for r in range(6):
+            t0, t1 = _intervals(iv, r)
+            c = t0.numel()
+            assert c == (min(int(full[r]), limit) if limit > 0 else int(full[r])), (limit, r)
+            assert torch.equal(got["edge_vals"][32 * r:32 * r + c], t0), (limit, r)
+            assert torch.equal(got["sample_vals"][32 * r:32 * r + c], t1), (limit, r)
+            assert bool((got["sample_vals"][32 * r + c:32 * (r + 1)] == -7).all()), (limit, r)
+
+
+def test_compact_samples_kernel_drops_entries_outside_its_buffers():
+    """``compact_samples_kernel`` writes ray ``r``'s kept samples at ``out_starts[r]``,
+    ``out_starts[r] + 1``, ... and drops those that fall outside the outputs, before the
+    start (negative positions: Warp would take ``x[-1]`` as the last entry) or past the
+    end; nothing else is written. Hand-computed layout."""
+    packed_info = torch.tensor([[0, 3], [3, 2], [5, 2], [7, 1]], dtype=torch.int64)
+    mask = torch.tensor([True, True, True, True, False, True, True, True])
+    t0 = torch.arange(8, dtype=torch.float64) * 10.0
+    t1 = t0 + 1.0
+    out_starts = torch.tensor([-2, 1, 4, -1], dtype=torch.int64)
+    ray_indices = torch.full((6,), -7, dtype=torch.int64)
+    starts, ends = torch.full((6,), -7.0, dtype=torch.float64), torch.full((6,), -7.0, dtype=torch.float64)
+    _launch.launch(nerfkern.kernels.grid.compact_samples_kernel, 4,
+                   [_launch.arr(x) for x in (packed_info, mask, t0, t1, out_starts, ray_indices, starts, ends)],
+                   torch.device("cpu"), 8)
+    # ray 0 keeps samples 0, 1, 2 at -2, -1, 0; ray 1 keeps 3 at 1; ray 2 keeps 5, 6 at 4, 5;
+    # ray 3 keeps 7 at -1: only positions 0..5 exist
+    assert ray_indices.tolist() == [0, 1, -7, -7, 2, 2]
+    assert starts.tolist() == [20.0, 30.0, -7.0, -7.0, 50.0, 60.0]
+    assert ends.tolist() == [21.0, 31.0, -7.0, -7.0, 51.0, 61.0]
+    out_starts = torch.tensor([0, 3, 4, 6], dtype=torch.int64)  # the last one just past the end
+    ray_indices.fill_(-7)
+    starts.fill_(-7.0)
+    _launch.launch(nerfkern.kernels.grid.compact_samples_kernel, 4,
+                   [_launch.arr(x) for x in (packed_info, mask, t0, t1, out_starts, ray_indices, starts, ends)],
+                   torch.device("cpu"), 8)
+    assert ray_indices.tolist() == [0, 0, 0, 1, 2, 2] and starts.tolist() == [0.0, 10.0, 20.0, 30.0, 50.0, 60.0]
 
 
 def test_docstring_examples_run():
