@@ -96,7 +96,17 @@ def test_other_devices_are_rejected(device_type):
 # ------------------------------------------------------------ launch() follows the plan
 
 
+def _direct_entries(monkeypatch, on: bool) -> None:
+    """Fresh launcher caches, with the CPU direct entry points on or off (``wp.launch`` only)."""
+    monkeypatch.setenv("NERFKERN_DIRECT", "1" if on else "0")
+    monkeypatch.setattr(_launch, "_launchers", {})
+    monkeypatch.setattr(_launch, "_cpu_entries", {})
+
+
 def _spy_launches(monkeypatch):
+    """Record every ``wp.launch`` as ``(dim, ray_offset, device)``; CPU launches are forced
+    through ``wp.launch`` (no direct entry points) so that each one is seen."""
+    _direct_entries(monkeypatch, False)
     calls = []
     real = _launch.wp.launch
 
@@ -125,6 +135,52 @@ def test_cpu_launch_runs_the_planned_chunks(monkeypatch, threads):
     else:
         assert calls == [(7, 0, "cpu")]
     torch.testing.assert_close(out, reference.exclusive_sum(b.sigmas, b.packed_info), rtol=0, atol=1e-15)
+
+
+def _direct_path_calls():
+    b = ragged_batch([40, 0, 90, 20, 70, 1, 30], dtype=torch.float32, seed=3)
+    ts, te, s, rgb = ragged_batch([24] * 6, dtype=torch.float64, seed=4).batched()
+    x = torch.rand(50, 3, dtype=torch.float32, generator=torch.Generator().manual_seed(5))
+    yield "volume_render packed", lambda: _render_vjp(b.t_starts, b.t_ends, b.sigmas, b.rgbs, b.packed_info)
+    yield "volume_render batched", lambda: _render_vjp(ts, te, s, rgb, None)
+    yield "exclusive_sum", lambda: (nerfkern.exclusive_sum(b.sigmas, b.packed_info),)
+    yield "positional_encoding", lambda: (nerfkern.positional_encoding(x, 5),)
+    yield "sample_pdf", lambda: (nerfkern.sample_pdf(torch.cat([ts, te[:, -1:]], 1), s, 9),)
+
+
+def _render_vjp(ts, te, s, rgb, packed_info):
+    ts, te, s, rgb = (v.detach().requires_grad_() for v in (ts, te, s, rgb))
+    kw = {} if packed_info is None else {"packed_info": packed_info}
+    outs = nerfkern.volume_render(ts, te, s, rgb, **kw)
+    g = torch.Generator().manual_seed(0)
+    cot = [torch.randn(o.shape, generator=g, dtype=o.dtype) for o in outs]
+    grads = torch.autograd.grad(outs, (ts, te, s, rgb), cot)
+    return (*outs, *grads)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_direct_cpu_entry_points_match_wp_launch_bitwise(monkeypatch, threads):
+    """The launcher's direct CPU calls (its own argument-struct packer) give the same bits as
+    ``wp.launch``, unsplit and split into chunks (``MIN_SAMPLES_PER_CHUNK = 1``)."""
+    monkeypatch.setattr(_launch, "MIN_SAMPLES_PER_CHUNK", 1)
+    old = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        results = {}
+        for on in (False, True):
+            _direct_entries(monkeypatch, on)
+            results[on] = {name: call() for name, call in _direct_path_calls()}
+            entries = [e for e in _launch._cpu_entries.values() if e is not None]
+            if on:  # every launch went through a checked direct entry
+                assert entries and all(e.checked for e in entries)
+                assert all(e is not None for e in _launch._cpu_entries.values())
+            else:
+                assert entries == []
+    finally:
+        torch.set_num_threads(old)
+    for name in results[False]:
+        for a, b in zip(results[False][name], results[True][name]):
+            assert torch.equal(a, b), name
 
 
 def test_launch_rejects_other_devices_before_launching(monkeypatch):
