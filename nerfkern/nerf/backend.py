@@ -3,7 +3,9 @@
 ``ops("warp")`` holds the ops of :mod:`nerfkern`, ``ops("torch")`` the same-named,
 same-signature twins of :mod:`nerfkern.reference` (which import no Warp). The renderer takes
 its ``volume_render``, ``sample_pdf``, ``merge_sorted`` and ``distortion_loss`` from here,
-and the MLP its ``positional_encoding``, so both always run on the same backend.
+the MLP its ``positional_encoding`` and the Instant-NGP field (:mod:`nerfkern.nerf.ngp`) its
+``hash_grid_encoding`` and ``spherical_harmonics_encoding``, so all always run on the same
+backend.
 """
 
 from __future__ import annotations
@@ -19,7 +21,8 @@ __all__ = ["BACKENDS", "OPS", "check_backend", "ops"]
 #: Backend names: ``"warp"`` (:mod:`nerfkern`) and ``"torch"`` (:mod:`nerfkern.reference`).
 BACKENDS = ("warp", "torch")
 #: The ops the NeRF system uses.
-OPS = ("volume_render", "sample_pdf", "merge_sorted", "distortion_loss", "positional_encoding")
+OPS = ("volume_render", "sample_pdf", "merge_sorted", "distortion_loss", "positional_encoding", "hash_grid_encoding",
+       "spherical_harmonics_encoding")
 _MODULES = {"warp": "nerfkern", "torch": "nerfkern.reference"}
 
 

@@ -1,0 +1,174 @@
+"""The Instant-NGP radiance field (Müller et al. 2022) on nerfkern's encodings.
+
+Architecture (the paper's NeRF network; the defaults are the ``ngp`` preset's sizes)::
+
+    u      = (x - aabb_min) / (aabb_max - aabb_min)                 the scene box -> [0, 1]^3
+    e(x)   = hash_grid_encoding(u, table [L, T, F], N_0, b)          L * F values
+    h      = W_d2 relu(W_d1 e(x))                                    density MLP: one hidden layer
+                                                                     of ``width``, 16 outputs
+    sigma  = trunc_exp(h_0 + density_bias) * [u in [0, 1]^3]         density >= 0 (0 outside the box)
+    s(d)   = spherical_harmonics_encoding(d / |d|, sh_degree)        16 values at degree 4
+    c      = sigmoid(W_c3 relu(W_c2 relu(W_c1 [h, s(d)])))           colour MLP: two hidden layers
+                                                                     of ``width``
+
+All linear layers have no bias (tiny-cuda-nn's fully fused MLPs have none). The colour
+network reads all 16 outputs of the density network (the first is the raw log-density), as
+in Instant-NGP. The level resolutions are ``N_l = floor(N_0 b^l)`` with
+``b = exp(ln(N_max / N_0) / (L - 1))`` (:class:`~nerfkern.HashGridEncoding`); the table is
+initialised uniform in ``[-1e-4, 1e-4]``, the linear layers as torch's ``nn.Linear``.
+
+:func:`trunc_exp` is Instant-NGP's "truncated exponential" (also nerfacc's and torch-ngp's):
+``exp(x)`` forward, ``grad * exp(clamp(x, -15, 15))`` backward, so one large raw density
+cannot blow up the gradient.
+
+As in :class:`~nerfkern.nerf.model.NeRFMLP`, the product ``W_c1 [h, s(d)]`` is evaluated as
+``W_c1[:, :16] h + W_c1[:, 16:] s(d)``, so directions ``[..., 1, 3]`` broadcast over the
+samples are encoded once per ray. The encodings come from :func:`nerfkern.nerf.backend.ops`:
+``"warp"`` runs :func:`nerfkern.hash_grid_encoding` and
+:func:`nerfkern.spherical_harmonics_encoding`, ``"torch"`` their twins in
+:mod:`nerfkern.reference` (same parameters, same function).
+"""
+
+from __future__ import annotations
+
+from typing import Sequence, Tuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from nerfkern._checks import check_bool, check_int, check_real
+from nerfkern.hashgrid import HashGridEncoding
+
+from . import backend as B
+from .bounds import check_aabb
+
+__all__ = ["NGPField", "trunc_exp", "TRUNC_EXP_CLAMP"]
+
+#: ``trunc_exp``'s backward evaluates ``exp`` at ``x`` clamped to ``[-TRUNC_EXP_CLAMP, TRUNC_EXP_CLAMP]``.
+TRUNC_EXP_CLAMP = 15.0
+
+
+class _TruncExp(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x: Tensor) -> Tensor:
+        ctx.save_for_backward(x)
+        return torch.exp(x)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> Tensor:
+        (x,) = ctx.saved_tensors
+        return grad * torch.exp(x.clamp(-TRUNC_EXP_CLAMP, TRUNC_EXP_CLAMP))
+
+
+def trunc_exp(x: Tensor) -> Tensor:
+    """Truncated exponential: ``exp(x)``; its gradient is ``exp(clamp(x, -15, 15))``
+    (Instant-NGP's density activation). First derivatives only."""
+    return _TruncExp.apply(x)
+
+
+class NGPField(nn.Module):
+    """Instant-NGP's radiance field ``(x, d) -> (rgb, sigma)``; the module docstring gives the
+    network.
+
+    Args:
+        aabb: the scene box ``(xmin, ymin, zmin, xmax, ymax, zmax)`` the hash grid covers.
+        n_levels, n_features_per_level, log2_hashmap_size, base_resolution, max_resolution:
+            the hash grid's ``L``, ``F``, ``log2 T``, ``N_0`` and ``N_max``
+            (:class:`nerfkern.HashGridEncoding`).
+        width: hidden width of both MLPs (64).
+        sh_degree: bands of the direction encoding, 1..4 (4: 16 values).
+        density_bias: added to the raw log-density before ``trunc_exp`` (-1, as nerfacc's
+            Instant-NGP field: the initial density is about ``e^-1``).
+        encoding_backend: ``"warp"`` or ``"torch"`` (:func:`nerfkern.nerf.backend.ops`).
+        autocast_bf16: run the linear layers under bfloat16 autocast (float32 inputs on
+            cpu/cuda); the encodings and the outputs stay float32.
+
+    Shapes: :meth:`forward` takes ``x [..., 3]`` and ``d [..., 3]`` whose leading dims
+    broadcast against ``x``'s; it returns ``rgb [..., 3]`` in ``(0, 1)`` and ``sigma [...]``
+    ``>= 0`` over ``x``'s leading dims. :meth:`density` gives the same ``sigma`` without the
+    colour network. Directions are normalised inside.
+    """
+
+    #: outputs of the density network (the first is the raw log-density)
+    GEO_DIM = 16
+
+    def __init__(self, aabb: Sequence[float], *, n_levels: int = 16, n_features_per_level: int = 2,
+                 log2_hashmap_size: int = 17, base_resolution: int = 16, max_resolution: float = 512,
+                 width: int = 64, sh_degree: int = 4, density_bias: float = -1.0, encoding_backend: str = "warp",
+                 autocast_bf16: bool = False) -> None:
+        super().__init__()
+        self.aabb = check_aabb("aabb", aabb)
+        self.encoding = HashGridEncoding(n_levels, n_features_per_level, log2_hashmap_size, base_resolution,
+                                         max_resolution=max_resolution)
+        self.width = check_int("width", width, ge=1)
+        self.sh_degree = check_int("sh_degree", sh_degree, ge=1, le=4)
+        self.density_bias = check_real("density_bias", density_bias, finite=True)
+        self.autocast_bf16 = check_bool("autocast_bf16", autocast_bf16)
+        lo, hi = self.aabb[:3], self.aabb[3:]
+        self.register_buffer("box_min", torch.tensor(lo, dtype=torch.float32), persistent=False)
+        self.register_buffer("box_size", torch.tensor([b - a for a, b in zip(lo, hi)], dtype=torch.float32),
+                             persistent=False)
+        enc_dim = self.encoding.n_output_dims
+        self.density_mlp = nn.Sequential(nn.Linear(enc_dim, self.width, bias=False), nn.ReLU(),
+                                         nn.Linear(self.width, self.GEO_DIM, bias=False))
+        self.color_in = nn.Linear(self.GEO_DIM + self.sh_degree**2, self.width, bias=False)
+        self.color_mlp = nn.Sequential(nn.Linear(self.width, self.width, bias=False), nn.ReLU(),
+                                       nn.Linear(self.width, 3, bias=False))
+        self.set_encoding_backend(encoding_backend)
+
+    def set_encoding_backend(self, backend: str) -> None:
+        """Switch both encodings between ``"warp"`` and ``"torch"`` (same values;
+        :func:`nerfkern.nerf.backend.ops`)."""
+        self._ops = B.ops(backend, name="encoding_backend")
+        self.encoding_backend = self.encoding.backend = backend
+
+    def extra_repr(self) -> str:
+        return (f"aabb={self.aabb}, width={self.width}, sh_degree={self.sh_degree}, "
+                f"density_bias={self.density_bias}, encoding={self.encoding_backend}")
+
+    # ------------------------------------------------------------------ pieces
+    def _autocast(self, x: Tensor) -> bool:
+        return self.autocast_bf16 and x.device.type in ("cpu", "cuda") and x.dtype == torch.float32
+
+    def _geo(self, x: Tensor) -> Tuple[Tensor, Tensor]:
+        """``(h [..., 16], sigma [...])`` at points ``x [..., 3]``."""
+        if x.shape[-1] != 3:
+            raise ValueError(f"x must have shape [..., 3], got {list(x.shape)}")
+        lead = x.shape[:-1]
+        u = ((x - self.box_min.to(x.dtype)) / self.box_size.to(x.dtype)).reshape(-1, 3)
+        enc = self.encoding
+        e = self._ops.hash_grid_encoding(u.contiguous(), enc.table, enc.base_resolution, enc.per_level_scale)
+        if self._autocast(x):
+            with torch.autocast(x.device.type, dtype=torch.bfloat16):
+                h = self.density_mlp(e.to(torch.bfloat16)).float()
+        else:
+            h = self.density_mlp(e)
+        inside = ((u >= 0) & (u <= 1)).all(dim=-1)
+        sigma = trunc_exp(h[:, 0] + self.density_bias) * inside.to(h.dtype)
+        return h.reshape(*lead, self.GEO_DIM), sigma.reshape(lead)
+
+    def density(self, x: Tensor) -> Tensor:
+        """``sigma [...]`` at points ``x [..., 3]`` (the density network only; equal to
+        :meth:`forward`'s ``sigma``), e.g. to update an occupancy grid."""
+        return self._geo(x)[1]
+
+    def forward(self, x: Tensor, d: Tensor) -> Tuple[Tensor, Tensor]:
+        """``rgb [..., 3]`` and ``sigma [...]`` at points ``x [..., 3]`` seen along ``d``."""
+        if d.shape[-1] != 3:
+            raise ValueError(f"d must have shape [..., 3], got {list(d.shape)}")
+        h, sigma = self._geo(x)
+        d_unit = d / torch.linalg.vector_norm(d, dim=-1, keepdim=True).clamp_min(1e-12)
+        s = self._ops.spherical_harmonics_encoding(d_unit.reshape(-1, 3).contiguous(), self.sh_degree)
+        s = s.reshape(*d.shape[:-1], self.sh_degree**2)
+        w = self.color_in.weight
+        if self._autocast(x):
+            with torch.autocast(x.device.type, dtype=torch.bfloat16):
+                rgb = self._color(h.to(torch.bfloat16), s.to(torch.bfloat16), w)
+            return rgb.float(), sigma
+        return self._color(h, s, w), sigma
+
+    def _color(self, h: Tensor, s: Tensor, w: Tensor) -> Tensor:
+        # W [h, s(d)] == W_h h + W_s s(d), the direction term once per direction given
+        hidden = F.relu(F.linear(h, w[:, :self.GEO_DIM]) + F.linear(s, w[:, self.GEO_DIM:]))
+        return torch.sigmoid(self.color_mlp(hidden))

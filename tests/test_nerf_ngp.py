@@ -1,0 +1,200 @@
+"""The Instant-NGP field (nerfkern.nerf.ngp): shapes, backend twins, gradients, trunc_exp."""
+
+import math
+
+import pytest
+import torch
+
+import nerfkern
+import nerfkern.reference as reference
+from nerfkern.nerf.model import count_parameters
+from nerfkern.nerf.ngp import TRUNC_EXP_CLAMP, NGPField, trunc_exp
+
+BOX = (-1.0, -0.5, -1.5, 1.0, 1.5, 0.5)
+
+
+def _field(**kw):
+    torch.manual_seed(kw.pop("seed", 0))
+    args = dict(n_levels=4, n_features_per_level=2, log2_hashmap_size=10, base_resolution=4, max_resolution=32,
+                width=16)
+    args.update(kw)
+    return NGPField(BOX, **args)
+
+
+def _points(n, seed=0, dtype=torch.float32, margin=0.0):
+    g = torch.Generator().manual_seed(seed)
+    lo, hi = torch.tensor(BOX[:3], dtype=dtype), torch.tensor(BOX[3:], dtype=dtype)
+    u = torch.rand(n, 3, generator=g, dtype=dtype) * (1 + 2 * margin) - margin
+    return lo + u * (hi - lo)
+
+
+def test_architecture_and_parameter_count():
+    f = NGPField(BOX)  # the defaults: 16 levels, F = 2, T = 2^17, N_0 = 16, N_max = 512, width 64, SH degree 4
+    assert f.encoding.table.shape == (16, 2**17, 2)
+    assert f.encoding.resolutions[0] == 16 and f.encoding.resolutions[-1] == 512
+    assert [m.in_features for m in f.density_mlp if isinstance(m, torch.nn.Linear)] == [32, 64]
+    assert f.density_mlp[-1].out_features == 16
+    assert f.color_in.in_features == 16 + 16 and f.color_in.out_features == 64
+    assert [m.out_features for m in f.color_mlp if isinstance(m, torch.nn.Linear)] == [64, 3]
+    assert all(m.bias is None for m in f.modules() if isinstance(m, torch.nn.Linear))
+    mlp = 32 * 64 + 64 * 16 + 32 * 64 + 64 * 64 + 64 * 3
+    assert count_parameters(f) == 16 * 2**17 * 2 + mlp
+    assert float(f.encoding.table.detach().abs().max()) <= 1e-4  # Instant-NGP's uniform +-1e-4
+
+
+def test_shapes_ranges_broadcast_and_density():
+    f = _field()
+    x = _points(6 * 5).reshape(6, 5, 3)
+    d = torch.randn(6, 1, 3)
+    rgb, sigma = f(x, d)
+    assert rgb.shape == (6, 5, 3) and sigma.shape == (6, 5)
+    assert bool((rgb > 0).all() and (rgb < 1).all() and (sigma > 0).all())
+    rgb2, sigma2 = f(x, d.expand(6, 5, 3) * 2.5)  # per-sample directions, not unit length
+    assert torch.allclose(rgb, rgb2, atol=1e-6) and torch.equal(sigma, sigma2)
+    assert torch.equal(f.density(x), sigma)
+    # the initial table is ~0, so the density starts near exp(density_bias)
+    assert torch.allclose(sigma, torch.full_like(sigma, math.exp(-1.0)), rtol=0.05)
+
+
+def test_density_is_zero_outside_the_box():
+    f = _field()
+    x = _points(400, margin=0.3)
+    lo, hi = torch.tensor(BOX[:3]), torch.tensor(BOX[3:])
+    inside = ((x >= lo) & (x <= hi)).all(-1)
+    assert 0 < int(inside.sum()) < 400
+    sigma = f.density(x)
+    assert bool((sigma[~inside] == 0).all()) and bool((sigma[inside] > 0).all())
+
+
+def test_forward_is_the_documented_network():
+    """The field equals the module docstring's formula written out with the reference twins."""
+    f = _field(density_bias=-0.5).double()
+    with torch.no_grad():
+        f.encoding.table.uniform_(-1, 1)
+    x, d = _points(50, dtype=torch.float64), torch.randn(50, 3, dtype=torch.float64)
+    rgb, sigma = f(x, d)
+    lo, hi = torch.tensor(BOX[:3], dtype=torch.float64), torch.tensor(BOX[3:], dtype=torch.float64)
+    enc = f.encoding
+    e = reference.hash_grid_encoding((x - lo) / (hi - lo), enc.table, enc.base_resolution, enc.per_level_scale)
+    w1, w2 = f.density_mlp[0].weight, f.density_mlp[2].weight
+    h = torch.relu(e @ w1.T) @ w2.T
+    s = reference.spherical_harmonics_encoding(d / d.norm(dim=-1, keepdim=True), 4)
+    c = torch.relu(torch.cat([h, s], -1) @ f.color_in.weight.T)
+    c = torch.sigmoid(torch.relu(c @ f.color_mlp[0].weight.T) @ f.color_mlp[2].weight.T)
+    assert torch.allclose(sigma, torch.exp(h[:, 0] - 0.5), rtol=1e-12, atol=0)
+    assert torch.allclose(rgb, c, rtol=1e-12, atol=1e-14)
+
+
+def test_backend_twins_agree_outputs_and_gradients():
+    f = _field().double()
+    with torch.no_grad():
+        f.encoding.table.uniform_(-1, 1)  # features of order 1, so every layer matters
+    x = _points(8 * 7, seed=1, dtype=torch.float64).reshape(8, 7, 3)
+    d = torch.randn(8, 1, 3, dtype=torch.float64)
+    out = {}
+    for backend in ("warp", "torch"):
+        f.set_encoding_backend(backend)
+        assert f.encoding_backend == backend
+        rgb, sigma = f(x, d)
+        loss = (rgb * torch.linspace(0.1, 1, 3, dtype=torch.float64)).sum() + (sigma * sigma).sum()
+        out[backend] = (rgb, sigma, torch.autograd.grad(loss, list(f.parameters())))
+    (rgb_w, sig_w, g_w), (rgb_t, sig_t, g_t) = out["warp"], out["torch"]
+    assert torch.allclose(rgb_w, rgb_t, rtol=1e-12, atol=1e-14)
+    assert torch.allclose(sig_w, sig_t, rtol=1e-12, atol=1e-14)
+    for a, b in zip(g_w, g_t):
+        assert torch.allclose(a, b, rtol=1e-10, atol=1e-12)
+
+
+def test_backends_use_the_switched_ops():
+    f = _field()
+    assert f._ops.hash_grid_encoding is nerfkern.hash_grid_encoding
+    assert f._ops.spherical_harmonics_encoding is nerfkern.spherical_harmonics_encoding
+    f.set_encoding_backend("torch")
+    assert f._ops.hash_grid_encoding is reference.hash_grid_encoding
+    assert f._ops.spherical_harmonics_encoding is reference.spherical_harmonics_encoding
+
+
+def test_gradients_reach_the_table_rows_the_points_touch_and_every_layer():
+    f = _field()
+    x = _points(64, seed=2)
+    rgb, sigma = f(x, torch.randn(64, 3))
+    (rgb.sum() + sigma.sum()).backward()
+    for name, p in f.named_parameters():
+        assert p.grad is not None and bool(p.grad.abs().sum() > 0), name
+    g = f.encoding.table.grad  # [L, T, F]: 64 points touch at most 8 * 64 rows per level
+    touched = (g != 0).any(-1).sum(-1)
+    assert bool((touched > 0).all()) and bool((touched <= 8 * 64).all())
+    assert int(touched.sum()) < g.shape[0] * g.shape[1]
+
+
+def test_training_steps_fit_a_target():
+    """A few Adam steps on the table and the MLPs move the field toward a target colour and density."""
+    f = _field()
+    opt = torch.optim.Adam(f.parameters(), lr=1e-2, betas=(0.9, 0.99), eps=1e-15)
+    x, d = _points(256, seed=3), torch.randn(256, 3)
+    target = torch.tensor([0.9, 0.2, 0.4])
+
+    def loss_fn():
+        rgb, sigma = f(x, d)
+        return ((rgb - target) ** 2).mean() + ((sigma - 3.0) ** 2).mean()
+
+    first = float(loss_fn())
+    for _ in range(60):
+        opt.zero_grad()
+        loss = loss_fn()
+        loss.backward()
+        opt.step()
+    assert float(loss_fn()) < 0.1 * first
+
+
+def test_trunc_exp_forward_and_clamped_backward():
+    x = torch.tensor([-40.0, -15.0, -3.0, 0.0, 2.5, 15.0, 20.0, 80.0], dtype=torch.float64, requires_grad=True)
+    y = trunc_exp(x)
+    assert torch.equal(y, torch.exp(x.detach()))  # forward: plain exp (inf at 80 stays inf)
+    g = torch.linspace(0.5, 2.0, 8, dtype=torch.float64)
+    (grad,) = torch.autograd.grad(y, x, g)
+    assert TRUNC_EXP_CLAMP == 15.0
+    assert torch.equal(grad, g * torch.exp(x.detach().clamp(-15.0, 15.0)))
+    assert bool(torch.isfinite(grad).all())
+    assert grad[-1] == g[-1] * math.exp(15.0) and grad[0] == g[0] * math.exp(-15.0)
+    # inside the clamp it is exp, derivatives included
+    xs = torch.linspace(-4, 4, 9, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(trunc_exp, (xs,))
+
+
+def test_bf16_autocast_is_close():
+    f = _field()
+    with torch.no_grad():
+        f.encoding.table.uniform_(-0.5, 0.5)
+    x, d = _points(128, seed=4), torch.randn(128, 3)
+    rgb, sigma = f(x, d)
+    f.autocast_bf16 = True
+    rgb16, sigma16 = f(x, d)
+    assert rgb16.dtype == torch.float32 and sigma16.dtype == torch.float32
+    assert (rgb16 - rgb).abs().max() < 0.05 and ((sigma16 - sigma).abs() / sigma).max() < 0.1
+
+
+def test_validation():
+    with pytest.raises(ValueError, match="aabb"):
+        NGPField((0, 0, 0, 1, 1))
+    with pytest.raises(ValueError, match="aabb"):
+        NGPField((0, 0, 0, 1, -1, 1))
+    with pytest.raises(ValueError, match="width must be >= 1"):
+        NGPField(BOX, width=0)
+    with pytest.raises(ValueError, match="sh_degree"):
+        NGPField(BOX, sh_degree=5)
+    with pytest.raises(TypeError, match="log2_hashmap_size"):
+        NGPField(BOX, log2_hashmap_size=12.0)
+    with pytest.raises(ValueError, match="density_bias"):
+        NGPField(BOX, density_bias=float("nan"))
+    with pytest.raises(ValueError, match="encoding_backend"):
+        NGPField(BOX, encoding_backend="jax")
+    with pytest.raises(TypeError, match="autocast_bf16"):
+        NGPField(BOX, autocast_bf16=1)
+    f = _field()
+    with pytest.raises(ValueError, match=r"x must have shape \[\.\.\., 3\]"):
+        f(torch.rand(4, 2), torch.rand(4, 3))
+    with pytest.raises(ValueError, match=r"d must have shape \[\.\.\., 3\]"):
+        f(torch.rand(4, 3), torch.rand(4, 2))
+    with pytest.raises(ValueError, match=r"x must have shape"):
+        f.density(torch.rand(4))
