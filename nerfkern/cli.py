@@ -52,14 +52,15 @@ def _number(kind, name: str, **bounds):
 
 #: The names of the training presets (the keys of ``nerfkern.nerf``'s ``PRESETS``, which the
 #: test suite checks against this list), here so that parsing imports no torch.
-PRESET_NAMES = ("demo", "tiny", "vanilla")
+PRESET_NAMES = ("demo", "ngp", "tiny", "vanilla")
 #: The renderer's samplers (``nerfkern.nerf.config.SAMPLERS``, checked by the test suite).
 SAMPLER_NAMES = ("hierarchical", "occgrid")
 
 
 def _add_training_options(p: argparse.ArgumentParser, demo: bool) -> None:
     p.add_argument("--preset", choices=PRESET_NAMES, default="demo",
-                   help="configuration preset (default: demo, sized for a laptop CPU; vanilla: the paper's, for a GPU)")
+                   help="configuration preset (default: demo, sized for a laptop CPU; ngp: Instant-NGP's hash grid and "
+                        "occupancy grid, for a CPU; vanilla: the paper's, for a GPU)")
     p.add_argument("--backend", choices=["warp", "torch"], default="warp",
                    help="nerfkern's Warp ops (default) or their pure-torch reference twins, in the same pipeline")
     p.add_argument("--out", default="runs", help="parent folder of the run folder (default: ./runs)")

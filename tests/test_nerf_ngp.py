@@ -1,5 +1,6 @@
 """The Instant-NGP field (nerfkern.nerf.ngp): shapes, backend twins, gradients, trunc_exp."""
 
+import dataclasses
 import math
 
 import pytest
@@ -138,13 +139,13 @@ def test_training_steps_fit_a_target():
         rgb, sigma = f(x, d)
         return ((rgb - target) ** 2).mean() + ((sigma - 3.0) ** 2).mean()
 
-    first = float(loss_fn())
+    first = float(loss_fn().detach())
     for _ in range(60):
         opt.zero_grad()
         loss = loss_fn()
         loss.backward()
         opt.step()
-    assert float(loss_fn()) < 0.1 * first
+    assert float(loss_fn().detach()) < 0.1 * first
 
 
 def test_trunc_exp_forward_and_clamped_backward():
@@ -198,3 +199,162 @@ def test_validation():
         f(torch.rand(4, 3), torch.rand(4, 2))
     with pytest.raises(ValueError, match=r"x must have shape"):
         f.density(torch.rand(4))
+
+
+# ------------------------------------------------------------------ the ngp preset
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    from nerfkern.nerf.scene import make_scene
+
+    return make_scene(tmp_path_factory.mktemp("scene"), n_train=8, n_val=1, n_test=2, size=20, supersample=1)
+
+
+def _quiet(*_):
+    pass
+
+
+#: the ngp preset shrunk for tests: a small table and grid, few rays, fixed threads
+SMALL = dict(hash_levels=4, hash_log2_size=12, hash_base_resolution=4, hash_max_resolution=32, width=16,
+             grid_resolution=16, grid_update_every=4, grid_warmup_steps=8, batch_rays=128, threads=1,
+             adaptive_threads=False, max_train_seconds=None, eval_views=1, log_every=1, lr_warmup_steps=4)
+
+
+def test_ngp_preset_is_instant_ngp(scene, tmp_path):
+    from nerfkern.nerf.config import PRESETS, TrainConfig, make_config
+    from nerfkern.nerf.train import Trainer
+
+    cfg = make_config("ngp")
+    assert "ngp" in PRESETS and cfg.preset == "ngp"
+    assert (cfg.field, cfg.sampler, cfg.adam_betas, cfg.adam_eps, cfg.lr) == ("ngp", "occgrid", (0.9, 0.99), 1e-15, 1e-2)
+    assert cfg.lr_final < cfg.lr and cfg.grid_early_stop_eps > 0 and cfg.aabb == "auto"
+    assert (cfg.hash_levels, cfg.hash_features, cfg.sh_degree, cfg.width) == (16, 2, 4, 64)
+    assert cfg.hash_log2_size <= 17
+    assert TrainConfig.from_dict(cfg.to_dict()) == cfg  # the betas survive the JSON round trip as a tuple
+    # the other presets keep torch's Adam defaults and the NeRF MLP
+    for name in ("demo", "tiny", "vanilla"):
+        other = make_config(name)
+        assert (other.field, other.adam_betas, other.adam_fused, other.lr_warmup_steps) == ("nerf", (0.9, 0.999),
+                                                                                         False, 0)
+    trainer = Trainer(scene, make_config("ngp", **SMALL), out_dir=tmp_path, name="setup", log=_quiet)
+    r = trainer.renderer
+    assert isinstance(r.coarse, NGPField) and r.fine is None and r.sampler == "occgrid"
+    assert r.coarse.aabb == r.aabb == trainer.train_ds.aabb  # the hash grid covers the dataset's box
+    assert r.coarse.encoding.table.shape == (4, 2**12, 2) and r.coarse.autocast_bf16
+    assert tuple(r.background.tolist()) == (1.0, 1.0, 1.0)  # the scene's images are composited on white
+    group = trainer.optimizer.param_groups[0]
+    assert group["betas"] == (0.9, 0.99) and group["eps"] == 1e-15 and group["fused"]
+    assert group["lr"] == pytest.approx(1e-2 * 0.01)  # the warm-up starts at 1%
+
+
+def test_lr_warmup_then_exponential_decay():
+    from nerfkern.nerf.config import make_config
+    from nerfkern.nerf.train import _lr_at
+
+    cfg = make_config("ngp", steps=100, lr=1e-2, lr_final=1e-3, lr_warmup_steps=10)
+    decay = [1e-2 * 0.1 ** (s / 100) for s in range(101)]
+    assert _lr_at(cfg, 0) == pytest.approx(0.01 * decay[0])
+    assert _lr_at(cfg, 5) == pytest.approx((0.01 + 0.99 * 0.5) * decay[5])
+    assert [_lr_at(cfg, s) for s in range(10, 101)] == pytest.approx(decay[10:])
+    demo = make_config("demo")  # no warm-up: the schedule is exactly the exponential one
+    assert [_lr_at(demo, s) for s in (0, 7, demo.steps)] == [demo.lr * (demo.lr_final / demo.lr) ** (s / demo.steps)
+                                                            for s in (0, 7, demo.steps)]
+
+
+@pytest.mark.parametrize("backend", ["warp", "torch"])
+def test_ngp_short_training(scene, tmp_path, backend):
+    from nerfkern.nerf.config import make_config
+    from nerfkern.nerf.train import train
+
+    cfg = make_config("ngp", backend=backend, steps=60, **SMALL)
+    res = train(scene, cfg, out_dir=tmp_path, name="run", progress=False, log=_quiet)
+    losses = [h["loss"] for h in res.history]
+    assert len(losses) == 60
+    assert sum(losses[-5:]) < 0.6 * sum(losses[:5]), (losses[:5], losses[-5:])
+    est = res.renderer.estimator
+    occupied = float(est.binaries.float().mean())
+    assert 0.0 < occupied < 1.0  # the grid was refreshed from the density: some cells empty, some not
+    t = res.metrics["timing"]
+    assert 0 < t["samples_per_ray_mean"] <= t["marched_per_ray_mean"]
+    assert res.metrics["config"]["field"] == "ngp" and 5.0 < res.metrics["psnr_mean"] < 60.0
+    assert (tmp_path / "run" / "test" / "r_0.png").is_file()
+
+
+def test_ngp_backends_train_alike(scene, tmp_path):
+    from nerfkern.nerf.config import make_config
+    from nerfkern.nerf.train import train
+
+    runs = []
+    for backend in ("warp", "torch"):
+        cfg = make_config("ngp", backend=backend, steps=6, **{**SMALL, "autocast_bf16": False})
+        res = train(scene, cfg, out_dir=tmp_path, name=backend, progress=False, evaluate_after=False, log=_quiet)
+        runs.append([h["loss"] for h in res.history])
+    assert runs[0] == pytest.approx(runs[1], rel=1e-3)
+
+
+def test_ngp_resume_round_trip(scene, tmp_path):
+    from nerfkern.nerf.config import make_config
+    from nerfkern.nerf.train import train
+
+    cfg = make_config("ngp", steps=12, **{**SMALL, "autocast_bf16": False})
+    straight = train(scene, cfg, out_dir=tmp_path, name="straight", progress=False, evaluate_after=False, log=_quiet)
+    train(scene, cfg, out_dir=tmp_path, name="resumed", progress=False, evaluate_after=False, stop_at=6, log=_quiet)
+    resumed = train(scene, cfg, out_dir=tmp_path, name="resumed", resume=True, progress=False, evaluate_after=False,
+                    log=_quiet)
+    assert [h["loss"] for h in resumed.history] == pytest.approx([h["loss"] for h in straight.history], rel=1e-4)
+    assert torch.equal(resumed.renderer.estimator.binaries, straight.renderer.estimator.binaries)
+
+
+def test_ngp_config_validation(scene, tmp_path):
+    from nerfkern.nerf.config import make_config, validate_config
+    from nerfkern.nerf.train import Trainer, build_renderer
+
+    for kw, exc, match in [
+        (dict(field="mlp"), ValueError, "field must be one of"),
+        (dict(hash_levels=0), ValueError, "hash_levels must be >= 1"),
+        (dict(hash_features=1.5), TypeError, "hash_features must be an int"),
+        (dict(hash_log2_size=31), ValueError, "hash_log2_size must be >= 0 and <= 30, got 31"),
+        (dict(hash_base_resolution=0), ValueError, "hash_base_resolution must be >= 1"),
+        (dict(hash_max_resolution=8.0), ValueError, "hash_max_resolution must be >= 16"),
+        (dict(sh_degree=5), ValueError, "sh_degree must be >= 1 and <= 4, got 5"),
+        (dict(density_bias=float("inf")), ValueError, "density_bias must be finite"),
+        (dict(adam_betas=0.9), TypeError, "adam_betas must be 2 numbers"),
+        (dict(adam_betas=(0.9,)), TypeError, "adam_betas must be 2 numbers"),
+        (dict(adam_betas=(0.9, 1.0)), ValueError, r"adam_betas\[1\] must be >= 0 and < 1, got 1.0"),
+        (dict(adam_fused=1), TypeError, "adam_fused must be a bool"),
+        (dict(lr_warmup_steps=-1), ValueError, "lr_warmup_steps must be >= 0"),
+    ]:
+        with pytest.raises(exc, match=match):
+            make_config("ngp", **kw)
+    with pytest.raises(ValueError, match="field='ngp' needs a scene box"):  # no box given and none from a dataset
+        build_renderer(make_config("ngp", sampler="hierarchical"), 2.0, 6.0, None)
+    # aabb=None (set directly: make_config ignores None overrides): the dataset's box, as for the occupancy grid
+    cfg = dataclasses.replace(make_config("ngp", sampler="hierarchical", **SMALL), aabb=None)
+    validate_config(cfg)
+    trainer = Trainer(scene, cfg, out_dir=tmp_path, name="nobox", log=_quiet)
+    assert trainer.renderer.coarse.aabb == trainer.train_ds.aabb
+
+
+def test_ngp_field_under_the_hierarchical_sampler(scene, tmp_path):
+    """The field is a drop-in for NeRFMLP: the hierarchical sampler renders with it too."""
+    from nerfkern.nerf.config import make_config
+    from nerfkern.nerf.train import train
+
+    cfg = make_config("ngp", sampler="hierarchical", n_coarse=8, n_fine=8, steps=40,
+                      **{k: v for k, v in SMALL.items() if not k.startswith("grid")})
+    res = train(scene, cfg, out_dir=tmp_path, name="hier", progress=False, log=_quiet)
+    assert isinstance(res.renderer.coarse, NGPField) and res.renderer.estimator is None
+    losses = [h["loss"] for h in res.history]
+    assert sum(losses[-5:]) < 0.7 * sum(losses[:5]), (losses[:5], losses[-5:])
+
+
+def test_cli_runs_the_ngp_preset(scene, tmp_path, capsys):
+    from nerfkern import cli
+
+    assert "ngp" in cli.PRESET_NAMES
+    rc = cli.main(["demo", "--data", str(scene), "--preset", "ngp", "--steps", "3", "--batch-rays", "64",
+                   "--eval-views", "1", "--threads", "1", "--out", str(tmp_path), "--name", "ngp", "--no-progress"])
+    out = capsys.readouterr().out
+    assert rc == 0 and "training ngp" in out and "test PSNR" in out
+    assert (tmp_path / "ngp" / "metrics.json").is_file()

@@ -11,10 +11,13 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Dict, Optional, Tuple
 
-__all__ = ["TrainConfig", "PRESETS", "RUN_FIELDS", "SAMPLERS", "make_config", "validate_config"]
+__all__ = ["TrainConfig", "PRESETS", "RUN_FIELDS", "SAMPLERS", "FIELDS", "make_config", "validate_config"]
 
 #: The renderer's samplers (:data:`nerfkern.nerf.renderer.SAMPLERS`, here without torch).
 SAMPLERS = ("hierarchical", "occgrid")
+#: The radiance fields: ``"nerf"`` (:class:`~nerfkern.nerf.model.NeRFMLP`) and ``"ngp"``
+#: (:class:`~nerfkern.nerf.ngp.NGPField`).
+FIELDS = ("nerf", "ngp")
 
 
 @dataclass
@@ -25,6 +28,13 @@ class TrainConfig:
     ``density_activation`` of both networks (see :class:`~nerfkern.nerf.model.NeRFMLP`);
     ``fine_network=False`` shares one network between the passes; ``autocast_bf16`` runs
     the MLPs' linear layers in bfloat16.
+    Field: ``field`` ``"nerf"`` (:class:`~nerfkern.nerf.model.NeRFMLP`, the fields above) or
+    ``"ngp"`` (:class:`~nerfkern.nerf.ngp.NGPField` over the scene box, which it needs, as
+    the occupancy grid does: ``aabb``, or the dataset's when ``aabb`` is None; hash
+    grid of ``hash_levels`` levels of ``2**hash_log2_size`` rows of ``hash_features``
+    features, resolutions ``hash_base_resolution`` to ``hash_max_resolution``, ``sh_degree``
+    direction bands, hidden ``width``, ``density_bias``; ``depth``, ``skips``, ``pos_freqs``,
+    ``dir_freqs``, ``color_width`` and ``density_activation`` are then not used).
     Rendering: ``n_coarse``, ``n_fine`` samples per ray; ``aabb`` scene box: ``"auto"``
     (the dataset's box, :attr:`BlenderDataset.aabb <nerfkern.nerf.data.BlenderDataset>`,
     when its transforms JSON records one), 6 numbers, or None (the dataset's near/far
@@ -38,8 +48,10 @@ class TrainConfig:
     ``grid_early_stop_eps``, ``grid_alpha_thre``, ``grid_cone_angle``, and the training-time
     refresh from the network's density every ``grid_update_every`` steps (all cells during
     the first ``grid_warmup_steps``), threshold ``grid_occ_thre``, decay ``grid_ema_decay``.
-    Optimisation: ``steps``, ``batch_rays``, ``lr`` -> ``lr_final`` (exponential), Adam
-    ``adam_eps``, ``coarse_weight``, ``distortion_weight``, ``opacity_weight``.
+    Optimisation: ``steps``, ``batch_rays``, ``lr`` -> ``lr_final`` (exponential, after a
+    linear warm-up from ``lr / 100`` over ``lr_warmup_steps``), Adam
+    ``adam_eps``, ``adam_betas``, ``adam_fused`` (torch's fused Adam kernel: one pass over every
+    parameter, for large hash tables), ``coarse_weight``, ``distortion_weight``, ``opacity_weight``.
     Run: ``seed``, ``threads`` (``torch.set_num_threads``), ``adaptive_threads`` (let a
     :class:`~nerfkern.nerf.runtime.ThreadGovernor` drop to one thread while that is
     faster), ``max_train_seconds`` (stop training when exceeded; None: no limit),
@@ -59,6 +71,15 @@ class TrainConfig:
     density_activation: str = "softplus"
     fine_network: bool = False
     autocast_bf16: bool = True
+    # field
+    field: str = "nerf"
+    hash_levels: int = 16
+    hash_features: int = 2
+    hash_log2_size: int = 17
+    hash_base_resolution: int = 16
+    hash_max_resolution: float = 512.0
+    sh_degree: int = 4
+    density_bias: float = -1.0
     # rendering
     n_coarse: int = 24
     n_fine: int = 24
@@ -82,6 +103,9 @@ class TrainConfig:
     lr: float = 5e-3
     lr_final: float = 5e-4
     adam_eps: float = 1e-8
+    adam_betas: Tuple[float, float] = (0.9, 0.999)
+    adam_fused: bool = False
+    lr_warmup_steps: int = 0
     coarse_weight: float = 0.1
     distortion_weight: float = 0.0
     opacity_weight: float = 0.0
@@ -100,6 +124,7 @@ class TrainConfig:
         """The fields as JSON-ready values (tuples as lists)."""
         d = dataclasses.asdict(self)
         d["skips"] = list(self.skips)
+        d["adam_betas"] = list(self.adam_betas)
         d["aabb"] = self.aabb if self.aabb is None or isinstance(self.aabb, str) else list(self.aabb)
         return d
 
@@ -113,6 +138,8 @@ class TrainConfig:
         d = dict(d)
         if "skips" in d:
             d["skips"] = tuple(d["skips"])
+        if "adam_betas" in d:
+            d["adam_betas"] = tuple(d["adam_betas"])
         if d.get("aabb") is not None and not isinstance(d["aabb"], str):
             d["aabb"] = tuple(d["aabb"])
         return cls(**d)
@@ -132,6 +159,15 @@ PRESETS: Dict[str, dict] = {
                     checkpoint_every=10_000, eval_chunk=16384),
     # Unit tests and smoke runs: 2x32 networks, 8 + 8 samples, 100 steps of 256 rays (fp32,
     # fixed threads: reproducible).
+    # Instant-NGP (Müller et al. 2022), sized for 2 CPU cores and the built-in scene: a hash
+    # grid over the scene box (16 levels, F = 2, T = 2^17 rows per level, resolutions 16 to
+    # 512), degree-4 spherical harmonics of the direction, a 1 x 64 density and a 2 x 64
+    # colour MLP (no biases), trunc_exp density; the occupancy grid (refreshed from the
+    # density every 16 steps) with early ray termination, on white; Adam betas (0.9, 0.99),
+    # eps 1e-15, lr 1e-2 decayed exponentially.
+    "ngp": dict(field="ngp", sampler="occgrid", width=64, autocast_bf16=True, grid_step_size=0.025,
+                grid_ema_decay=0.8, adam_betas=(0.9, 0.99), adam_eps=1e-15, adam_fused=True, lr=1e-2, lr_final=1e-3,
+                lr_warmup_steps=100, steps=1500, batch_rays=1024, max_train_seconds=240.0),
     "tiny": dict(depth=2, width=32, skips=(), pos_freqs=4, dir_freqs=2, fine_network=True, autocast_bf16=False,
                  n_coarse=8, n_fine=8, steps=100, batch_rays=256, lr=1e-2, lr_final=1e-3, coarse_weight=1.0,
                  adaptive_threads=False, max_train_seconds=None, log_every=5, eval_chunk=4096),
@@ -169,7 +205,7 @@ def validate_config(cfg: TrainConfig) -> None:
     for name in ("depth", "width", "steps", "batch_rays", "log_every", "eval_chunk", "downscale"):
         check_int(name, getattr(cfg, name), ge=1)
     check_int("n_coarse", cfg.n_coarse, ge=2)
-    for name in ("n_fine", "pos_freqs", "dir_freqs", "checkpoint_every", "seed"):
+    for name in ("n_fine", "pos_freqs", "dir_freqs", "checkpoint_every", "seed", "lr_warmup_steps"):
         check_int(name, getattr(cfg, name), ge=0)
     for name in ("threads", "eval_views", "color_width"):
         if getattr(cfg, name) is not None:
@@ -180,7 +216,20 @@ def validate_config(cfg: TrainConfig) -> None:
         check_int(f"skips[{k}]", s, ge=0)
     check_backend(cfg.backend)
     check_choice("density_activation", cfg.density_activation, DENSITY_ACTIVATIONS)
-    for name in ("fine_network", "autocast_bf16", "adaptive_threads"):
+    check_choice("field", cfg.field, FIELDS)
+    check_int("hash_levels", cfg.hash_levels, ge=1)
+    check_int("hash_features", cfg.hash_features, ge=1)
+    check_int("hash_log2_size", cfg.hash_log2_size, ge=0, le=30)
+    check_int("hash_base_resolution", cfg.hash_base_resolution, ge=1)
+    check_real("hash_max_resolution", cfg.hash_max_resolution, ge=cfg.hash_base_resolution, finite=True)
+    check_int("sh_degree", cfg.sh_degree, ge=1, le=4)
+    check_real("density_bias", cfg.density_bias, finite=True)
+    if isinstance(cfg.adam_betas, (str, bytes)) or not isinstance(cfg.adam_betas, (tuple, list)) \
+            or len(cfg.adam_betas) != 2:
+        raise TypeError(f"adam_betas must be 2 numbers, got {cfg.adam_betas!r}")
+    for k, b in enumerate(cfg.adam_betas):
+        check_real(f"adam_betas[{k}]", b, ge=0, lt=1)
+    for name in ("fine_network", "autocast_bf16", "adaptive_threads", "adam_fused"):
         check_bool(name, getattr(cfg, name))
     for name in ("lr", "lr_final", "adam_eps"):
         check_real(name, getattr(cfg, name), gt=0, finite=True)

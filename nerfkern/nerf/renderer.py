@@ -63,6 +63,7 @@ from nerfkern._checks import check_bool, check_choice, check_int, check_real
 from . import backend as B
 from .bounds import RayBounds, check_aabb, full_bounds, ray_aabb
 from .model import NeRFMLP
+from .ngp import NGPField
 
 __all__ = ["RayOutputs", "PassResult", "PackedPassResult", "RenderResult", "points_to_intervals", "stratified_samples",
            "NeRFRenderer", "SAMPLERS"]
@@ -172,7 +173,9 @@ class NeRFRenderer(nn.Module):
     """Hierarchical (coarse-to-fine) NeRF renderer; see the module docstring for the algorithm.
 
     Args:
-        coarse: the coarse :class:`~nerfkern.nerf.model.NeRFMLP`.
+        coarse: the coarse :class:`~nerfkern.nerf.model.NeRFMLP` (or an Instant-NGP
+            :class:`~nerfkern.nerf.ngp.NGPField`: any field with ``forward(x, d)``,
+            ``density(x)`` and ``set_encoding_backend``).
         fine: the fine network; ``None`` makes ``coarse`` serve both passes (its coarse
             outputs are then reused among the merged samples).
         n_coarse: coarse samples per ray (>= 2).
@@ -199,10 +202,10 @@ class NeRFRenderer(nn.Module):
                  grid_levels: int = 1, grid_step_size: Optional[float] = None, early_stop_eps: float = 1e-4,
                  alpha_thre: float = 0.0, cone_angle: float = 0.0) -> None:
         super().__init__()
-        if not isinstance(coarse, NeRFMLP):
-            raise TypeError(f"coarse must be a NeRFMLP, got {type(coarse).__name__}")
-        if fine is not None and not isinstance(fine, NeRFMLP):
-            raise TypeError(f"fine must be a NeRFMLP or None, got {type(fine).__name__}")
+        if not isinstance(coarse, (NeRFMLP, NGPField)):
+            raise TypeError(f"coarse must be a NeRFMLP or an NGPField, got {type(coarse).__name__}")
+        if fine is not None and not isinstance(fine, (NeRFMLP, NGPField)):
+            raise TypeError(f"fine must be a NeRFMLP, an NGPField or None, got {type(fine).__name__}")
         self.coarse = coarse
         self.fine = fine
         self.n_coarse = check_int("n_coarse", n_coarse, ge=2)

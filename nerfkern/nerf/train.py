@@ -17,7 +17,7 @@ of :meth:`Trainer.step`, with logging, checkpoints and the time limit) and
 :meth:`Trainer.finish` (final checkpoint, history, curve, evaluation, metrics).
 
 Training: Adam, learning rate decayed exponentially from ``lr`` to ``lr_final`` over
-``steps``; each step a batch of ``batch_rays`` rays drawn uniformly (with replacement) from
+``steps`` (times a linear warm-up from 1% to 100% over the first ``lr_warmup_steps``); each step a batch of ``batch_rays`` rays drawn uniformly (with replacement) from
 all training pixels whose ray meets the scene box (chosen once at setup; the others render
 as pure background whatever the networks do, so they add a constant to the loss and
 nothing to its gradient); loss ``coarse_weight * MSE(coarse) + MSE(fine)`` plus the
@@ -50,6 +50,7 @@ from .evaluate import evaluate
 from .io import save_torch, write_json
 from .metrics import mse_to_psnr
 from .model import NeRFMLP, count_parameters
+from .ngp import NGPField
 from .renderer import NeRFRenderer, RenderResult
 from .runtime import ThreadGovernor
 
@@ -64,8 +65,17 @@ def build_renderer(cfg: TrainConfig, near: float, far: float, aabb=None) -> NeRF
     instance the dataset's); with neither, the renderer samples ``[near, far]``.
     """
     box = aabb if aabb is not None else (None if isinstance(cfg.aabb, str) else cfg.aabb)
+    if cfg.field == "ngp" and box is None:
+        raise ValueError("field='ngp' needs a scene box: set aabb (6 numbers), or use a dataset whose "
+                         "transforms JSON records one with aabb='auto'")
 
     def net():
+        if cfg.field == "ngp":
+            return NGPField(box, n_levels=cfg.hash_levels, n_features_per_level=cfg.hash_features,
+                            log2_hashmap_size=cfg.hash_log2_size, base_resolution=cfg.hash_base_resolution,
+                            max_resolution=cfg.hash_max_resolution, width=cfg.width, sh_degree=cfg.sh_degree,
+                            density_bias=cfg.density_bias, encoding_backend=cfg.backend,
+                            autocast_bf16=cfg.autocast_bf16)
         return NeRFMLP(depth=cfg.depth, width=cfg.width, skips=cfg.skips, pos_freqs=cfg.pos_freqs,
                        dir_freqs=cfg.dir_freqs, color_width=cfg.color_width,
                        density_activation=cfg.density_activation, encoding_backend=cfg.backend,
@@ -100,7 +110,10 @@ def training_loss(cfg: TrainConfig, out: RenderResult, target: Tensor) -> Tuple[
 
 
 def _lr_at(cfg: TrainConfig, step: int) -> float:
-    return cfg.lr * (cfg.lr_final / cfg.lr) ** (min(step, cfg.steps) / cfg.steps)
+    lr = cfg.lr * (cfg.lr_final / cfg.lr) ** (min(step, cfg.steps) / cfg.steps)
+    if step < cfg.lr_warmup_steps:  # linear warm-up from 1% (nerfacc's Instant-NGP example)
+        lr *= 0.01 + 0.99 * step / cfg.lr_warmup_steps
+    return lr
 
 
 def _rng_state() -> dict:
@@ -176,10 +189,11 @@ class Trainer:
         self.train_ds = load_blender(self.data, "train", downscale=cfg.downscale)
         self.t_load = time.perf_counter() - t0
         aabb = self.train_ds.aabb if isinstance(cfg.aabb, str) else cfg.aabb
-        if aabb is None and cfg.sampler == "occgrid":  # the grid needs a box: the dataset's, if it records one
+        if aabb is None and (cfg.sampler == "occgrid" or cfg.field == "ngp"):  # these need a box: the dataset's
             aabb = self.train_ds.aabb
         self.renderer = build_renderer(cfg, self.train_ds.near, self.train_ds.far, aabb)
-        self.optimizer = torch.optim.Adam(list(self.renderer.parameters()), lr=cfg.lr, eps=cfg.adam_eps)
+        self.optimizer = torch.optim.Adam(list(self.renderer.parameters()), lr=cfg.lr, eps=cfg.adam_eps,
+                                          betas=tuple(cfg.adam_betas), fused=cfg.adam_fused or None)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lambda s: _lr_at(cfg, s) / cfg.lr)
         self.rays_o, self.rays_d, self.rgb = _training_rays(self.train_ds, self.renderer)
         self.gen = torch.Generator().manual_seed(cfg.seed)
