@@ -1,7 +1,7 @@
 """The ``nerfkern`` command: ``train``, ``demo`` and ``bench``.
 
     nerfkern demo [--backend warp|torch] [...]        built-in scene (made if missing), train, evaluate
-    nerfkern train --data DIR [--preset demo|vanilla|tiny] [--backend warp|torch] [...]
+    nerfkern train --data DIR [--preset demo|ngp|vanilla|tiny] [--backend warp|torch] [...]
     nerfkern bench [--quick] [--only NAME] [--device cpu|cuda] [...]   the benchmark suite (python -m nerfkern.bench)
 
 ``python -m nerfkern ...`` is the same command. Building the parser, ``--help`` and argument

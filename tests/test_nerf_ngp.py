@@ -358,3 +358,22 @@ def test_cli_runs_the_ngp_preset(scene, tmp_path, capsys):
     out = capsys.readouterr().out
     assert rc == 0 and "training ngp" in out and "test PSNR" in out
     assert (tmp_path / "ngp" / "metrics.json").is_file()
+
+
+def test_thread_governor_first_probe():
+    from nerfkern.nerf.runtime import ThreadGovernor
+
+    old = torch.get_num_threads()
+    try:
+        for first, want in ((None, [100]), (10, [10, 110])):  # steps (1-based) where a 1-thread probe starts
+            gov = ThreadGovernor(2, first_probe=first)
+            used = []
+            for _ in range(130):  # equal speeds: the governor stays at 2 threads, probing on schedule
+                used.append(gov.before_step())
+                gov.after_step(0.01)
+            probes = [k + 1 for k, t in enumerate(used) if t == 1 and used[k - 1] == 2]
+            assert probes == want and used.count(1) == 2 * len(want)
+        with pytest.raises(ValueError, match="first_probe must be >= 1"):
+            ThreadGovernor(2, first_probe=0)
+    finally:
+        torch.set_num_threads(old)

@@ -54,7 +54,8 @@ class TrainConfig:
     parameter, for large hash tables), ``coarse_weight``, ``distortion_weight``, ``opacity_weight``.
     Run: ``seed``, ``threads`` (``torch.set_num_threads``), ``adaptive_threads`` (let a
     :class:`~nerfkern.nerf.runtime.ThreadGovernor` drop to one thread while that is
-    faster), ``max_train_seconds`` (stop training when exceeded; None: no limit),
+    faster; ``thread_first_probe``: the step of its first trial of the other thread count,
+    None: its default, step 100), ``max_train_seconds`` (stop training when exceeded; None: no limit),
     ``log_every``, ``checkpoint_every`` (0: only at the end), ``eval_chunk`` rays per chunk
     at evaluation, ``eval_views`` (None: the whole test split), ``downscale`` of the images.
     """
@@ -113,6 +114,7 @@ class TrainConfig:
     seed: int = 0
     threads: Optional[int] = 2
     adaptive_threads: bool = True
+    thread_first_probe: Optional[int] = None
     max_train_seconds: Optional[float] = 240.0
     log_every: int = 10
     checkpoint_every: int = 0
@@ -160,14 +162,17 @@ PRESETS: Dict[str, dict] = {
     # Unit tests and smoke runs: 2x32 networks, 8 + 8 samples, 100 steps of 256 rays (fp32,
     # fixed threads: reproducible).
     # Instant-NGP (Müller et al. 2022), sized for 2 CPU cores and the built-in scene: a hash
-    # grid over the scene box (16 levels, F = 2, T = 2^17 rows per level, resolutions 16 to
+    # grid over the scene box (16 levels, F = 2, T = 2^16 rows per level, resolutions 16 to
     # 512), degree-4 spherical harmonics of the direction, a 1 x 64 density and a 2 x 64
-    # colour MLP (no biases), trunc_exp density; the occupancy grid (refreshed from the
-    # density every 16 steps) with early ray termination, on white; Adam betas (0.9, 0.99),
-    # eps 1e-15, lr 1e-2 decayed exponentially.
-    "ngp": dict(field="ngp", sampler="occgrid", width=64, autocast_bf16=True, grid_step_size=0.025,
-                grid_ema_decay=0.8, adam_betas=(0.9, 0.99), adam_eps=1e-15, adam_fused=True, lr=1e-2, lr_final=1e-3,
-                lr_warmup_steps=100, steps=1500, batch_rays=1024, max_train_seconds=240.0),
+    # colour MLP (no biases, bf16 autocast), trunc_exp density; the occupancy grid (64^3 over
+    # the box, marching step 0.025, refreshed from the density every 16 steps, EMA decay 0.8)
+    # with early ray termination (transmittance < 1e-4), on white; Adam betas (0.9, 0.99),
+    # eps 1e-15 (fused), lr 1e-2 after a 100-step linear warm-up, decayed to 1e-3; 1000 steps
+    # of 1024 rays; the thread governor tries one thread at step 10 already.
+    "ngp": dict(field="ngp", sampler="occgrid", hash_log2_size=16, width=64, autocast_bf16=True,
+                grid_step_size=0.025, grid_ema_decay=0.8, adam_betas=(0.9, 0.99), adam_eps=1e-15, adam_fused=True,
+                lr=1e-2, lr_final=1e-3, lr_warmup_steps=100, steps=1000, batch_rays=1024, thread_first_probe=10,
+                max_train_seconds=240.0),
     "tiny": dict(depth=2, width=32, skips=(), pos_freqs=4, dir_freqs=2, fine_network=True, autocast_bf16=False,
                  n_coarse=8, n_fine=8, steps=100, batch_rays=256, lr=1e-2, lr_final=1e-3, coarse_weight=1.0,
                  adaptive_threads=False, max_train_seconds=None, log_every=5, eval_chunk=4096),
@@ -175,7 +180,7 @@ PRESETS: Dict[str, dict] = {
 
 #: Fields that a resumed run takes from the caller's configuration (the rest: from the checkpoint).
 RUN_FIELDS = ("steps", "backend", "threads", "adaptive_threads", "max_train_seconds", "log_every", "checkpoint_every",
-              "eval_chunk", "eval_views")
+              "eval_chunk", "eval_views", "thread_first_probe")
 
 
 def make_config(preset: str = "demo", **overrides) -> TrainConfig:
@@ -207,7 +212,7 @@ def validate_config(cfg: TrainConfig) -> None:
     check_int("n_coarse", cfg.n_coarse, ge=2)
     for name in ("n_fine", "pos_freqs", "dir_freqs", "checkpoint_every", "seed", "lr_warmup_steps"):
         check_int(name, getattr(cfg, name), ge=0)
-    for name in ("threads", "eval_views", "color_width"):
+    for name in ("threads", "eval_views", "color_width", "thread_first_probe"):
         if getattr(cfg, name) is not None:
             check_int(name, getattr(cfg, name), ge=1)
     if isinstance(cfg.skips, (str, bytes)) or not isinstance(cfg.skips, (tuple, list)):

@@ -38,17 +38,20 @@ class ThreadGovernor:
     When another process occupies a core, torch's OpenMP threads spin against it and one
     thread can be faster than two. The governor keeps the median of the last ``window``
     step times of each choice, re-times the other choice for two steps every
-    ``probe_every`` steps (sooner after three steps in a row slower than twice the current
+    ``probe_every`` steps (the first time after ``first_probe`` steps, default
+    ``probe_every``; sooner after three steps in a row slower than twice the current
     median) and uses the faster. Results do not depend on the thread count beyond
     floating-point summation order.
 
     Use: ``before_step()`` (sets the thread count), run the step, ``after_step(seconds)``.
     """
 
-    def __init__(self, threads: int, probe_every: int = 100, window: int = 3) -> None:
+    def __init__(self, threads: int, probe_every: int = 100, window: int = 3,
+                 first_probe: Optional[int] = None) -> None:
         threads = check_int("threads", threads, ge=1)
         self.options = [threads, 1] if threads > 1 else [threads]
         self.probe_every = check_int("probe_every", probe_every, ge=1)
+        self.first_probe = self.probe_every if first_probe is None else check_int("first_probe", first_probe, ge=1)
         self.window = check_int("window", window, ge=1)
         self.times: Dict[int, List[float]] = {t: [] for t in self.options}
         self.current = self.options[0]
@@ -68,8 +71,9 @@ class ThreadGovernor:
         """Pick (and apply with ``torch.set_num_threads``) the thread count of the next step."""
         self._step += 1
         other = [t for t in self.options if t != self.current]
+        every = self.first_probe if self._last_probe == 0 else self.probe_every
         if other and self._probe_left == 0 and self._step > 3 and (
-                self._step - self._last_probe >= self.probe_every or self._slow >= 3):
+                self._step - self._last_probe >= every or self._slow >= 3):
             self._probe_left, self._last_probe, self._slow = 2, self._step, 0
         use = other[0] if other and self._probe_left > 0 else self.current
         if self._probe_left > 0:

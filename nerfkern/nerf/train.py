@@ -219,9 +219,13 @@ class Trainer:
         log(f"run folder: {run_dir}")
         if isinstance(cfg.aabb, str) and ds.aabb is None:
             log(f"{self.data / 'transforms_train.json'} records no scene box (aabb): sampling [near, far]")
+        field = ("" if cfg.field == "nerf" else
+                 f"hash grid {cfg.hash_levels} x 2^{cfg.hash_log2_size} x {cfg.hash_features}, ")
+        sampling = (f"{cfg.n_coarse}+{cfg.n_fine} samples" if self.renderer.estimator is None else
+                    f"occupancy grid {cfg.grid_resolution}^3, step {self.renderer.grid_step_size:.3g}")
         log(f"training {cfg.preset} on {self.data}: {len(ds)} views {ds.width}x{ds.height}, "
-            f"{self.rays_o.shape[0]} rays in the scene box, {self.n_params} parameters, backend={cfg.backend}, "
-            f"{cfg.n_coarse}+{cfg.n_fine} samples, {cfg.steps} steps x {cfg.batch_rays} rays")
+            f"{self.rays_o.shape[0]} rays in the scene box, {field}{self.n_params} parameters, backend={cfg.backend}, "
+            f"{sampling}, {cfg.steps} steps x {cfg.batch_rays} rays")
 
     # ------------------------------------------------------------------ step
     def step(self) -> Tuple[Tensor, Tensor]:
@@ -265,7 +269,8 @@ class Trainer:
             bar = tqdm(total=cfg.steps, initial=self.global_step, desc="train", dynamic_ncols=True, leave=True)
         loop_start = time.perf_counter()
         self.renderer.train()
-        self.governor = ThreadGovernor(torch.get_num_threads()) if cfg.adaptive_threads else None
+        self.governor = (ThreadGovernor(torch.get_num_threads(), first_probe=cfg.thread_first_probe)
+                         if cfg.adaptive_threads else None)
         end = cfg.steps if stop_at is None else min(cfg.steps, int(stop_at))
         while self.global_step < end:
             if self.governor is not None:
