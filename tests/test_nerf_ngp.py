@@ -377,3 +377,31 @@ def test_thread_governor_first_probe():
             ThreadGovernor(2, first_probe=0)
     finally:
         torch.set_num_threads(old)
+
+
+def test_thread_governor_backoff():
+    from nerfkern.nerf.runtime import ThreadGovernor
+
+    old = torch.get_num_threads()
+    try:
+        def probes(gov, speed, n):
+            used = []
+            for _ in range(n):
+                used.append(gov.before_step())
+                gov.after_step(speed[used[-1]])
+            # steps (1-based) where a probe of the other choice starts, after the switch at step 4-5
+            return [k + 1 for k, t in enumerate(used) if k > 5 and t != gov.current and used[k - 1] == gov.current]
+
+        busy = {2: 0.080, 1: 0.010}  # two threads 8x slower: the probes of 2 threads come ever later
+        gov = ThreadGovernor(2, probe_every=10, first_probe=4, backoff=True)
+        assert probes(gov, busy, 400) == [24, 64, 144, 224, 304, 384]
+        assert gov.current == 1 and gov.interval == 80
+        plain = ThreadGovernor(2, probe_every=10, first_probe=4)
+        assert probes(plain, busy, 60) == [14, 24, 34, 44, 54] and plain.interval == 10
+        near = {2: 0.015, 1: 0.010}  # less than 2x apart: no back-off
+        gov = ThreadGovernor(2, probe_every=10, first_probe=4, backoff=True)
+        assert probes(gov, near, 60) == [14, 24, 34, 44, 54] and gov.interval == 10 and gov.current == 1
+        with pytest.raises(TypeError, match="backoff must be a bool"):
+            ThreadGovernor(2, backoff=1)
+    finally:
+        torch.set_num_threads(old)

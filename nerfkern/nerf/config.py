@@ -55,7 +55,7 @@ class TrainConfig:
     Run: ``seed``, ``threads`` (``torch.set_num_threads``), ``adaptive_threads`` (let a
     :class:`~nerfkern.nerf.runtime.ThreadGovernor` drop to one thread while that is
     faster; ``thread_first_probe``: the step of its first trial of the other thread count,
-    None: its default, step 100), ``max_train_seconds`` (stop training when exceeded; None: no limit),
+    None: its default, step 100; ``thread_probe_backoff``: its ``backoff``), ``max_train_seconds`` (stop training when exceeded; None: no limit),
     ``log_every``, ``checkpoint_every`` (0: only at the end), ``eval_chunk`` rays per chunk
     at evaluation, ``eval_views`` (None: the whole test split), ``downscale`` of the images.
     """
@@ -115,6 +115,7 @@ class TrainConfig:
     threads: Optional[int] = 2
     adaptive_threads: bool = True
     thread_first_probe: Optional[int] = None
+    thread_probe_backoff: bool = False
     max_train_seconds: Optional[float] = 240.0
     log_every: int = 10
     checkpoint_every: int = 0
@@ -168,11 +169,12 @@ PRESETS: Dict[str, dict] = {
     # the box, marching step 0.025, refreshed from the density every 16 steps, EMA decay 0.8)
     # with early ray termination (transmittance < 1e-4), on white; Adam betas (0.9, 0.99),
     # eps 1e-15 (fused), lr 1e-2 after a 100-step linear warm-up, decayed to 1e-3; 1000 steps
-    # of 1024 rays; the thread governor tries one thread at step 10 already.
+    # of 1024 rays; the thread governor tries one thread at step 4 already, and probes less
+    # often while the other thread count stays more than twice as slow.
     "ngp": dict(field="ngp", sampler="occgrid", hash_log2_size=16, width=64, autocast_bf16=True,
                 grid_step_size=0.025, grid_ema_decay=0.8, adam_betas=(0.9, 0.99), adam_eps=1e-15, adam_fused=True,
-                lr=1e-2, lr_final=1e-3, lr_warmup_steps=100, steps=1000, batch_rays=1024, thread_first_probe=10,
-                max_train_seconds=240.0),
+                lr=1e-2, lr_final=1e-3, lr_warmup_steps=100, steps=1000, batch_rays=1024, thread_first_probe=4,
+                thread_probe_backoff=True, max_train_seconds=240.0),
     "tiny": dict(depth=2, width=32, skips=(), pos_freqs=4, dir_freqs=2, fine_network=True, autocast_bf16=False,
                  n_coarse=8, n_fine=8, steps=100, batch_rays=256, lr=1e-2, lr_final=1e-3, coarse_weight=1.0,
                  adaptive_threads=False, max_train_seconds=None, log_every=5, eval_chunk=4096),
@@ -180,7 +182,7 @@ PRESETS: Dict[str, dict] = {
 
 #: Fields that a resumed run takes from the caller's configuration (the rest: from the checkpoint).
 RUN_FIELDS = ("steps", "backend", "threads", "adaptive_threads", "max_train_seconds", "log_every", "checkpoint_every",
-              "eval_chunk", "eval_views", "thread_first_probe")
+              "eval_chunk", "eval_views", "thread_first_probe", "thread_probe_backoff")
 
 
 def make_config(preset: str = "demo", **overrides) -> TrainConfig:
@@ -234,7 +236,7 @@ def validate_config(cfg: TrainConfig) -> None:
         raise TypeError(f"adam_betas must be 2 numbers, got {cfg.adam_betas!r}")
     for k, b in enumerate(cfg.adam_betas):
         check_real(f"adam_betas[{k}]", b, ge=0, lt=1)
-    for name in ("fine_network", "autocast_bf16", "adaptive_threads", "adam_fused"):
+    for name in ("fine_network", "autocast_bf16", "adaptive_threads", "adam_fused", "thread_probe_backoff"):
         check_bool(name, getattr(cfg, name))
     for name in ("lr", "lr_final", "adam_eps"):
         check_real(name, getattr(cfg, name), gt=0, finite=True)

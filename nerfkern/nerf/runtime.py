@@ -6,7 +6,7 @@ from typing import Dict, List, Optional
 
 import torch
 
-from nerfkern._checks import check_int, env_flag
+from nerfkern._checks import check_bool, check_int, env_flag
 
 __all__ = ["tune_allocator", "ThreadGovernor"]
 
@@ -40,19 +40,24 @@ class ThreadGovernor:
     step times of each choice, re-times the other choice for two steps every
     ``probe_every`` steps (the first time after ``first_probe`` steps, default
     ``probe_every``; sooner after three steps in a row slower than twice the current
-    median) and uses the faster. Results do not depend on the thread count beyond
-    floating-point summation order.
+    median) and uses the faster. With ``backoff``, a probe that finds the other choice more
+    than twice as slow doubles the interval to the next one (up to ``8 * probe_every``;
+    back to ``probe_every`` otherwise), so that a machine busy for long pays less for
+    probing. Results do not depend on the thread count beyond floating-point summation
+    order.
 
     Use: ``before_step()`` (sets the thread count), run the step, ``after_step(seconds)``.
     """
 
     def __init__(self, threads: int, probe_every: int = 100, window: int = 3,
-                 first_probe: Optional[int] = None) -> None:
+                 first_probe: Optional[int] = None, backoff: bool = False) -> None:
         threads = check_int("threads", threads, ge=1)
         self.options = [threads, 1] if threads > 1 else [threads]
         self.probe_every = check_int("probe_every", probe_every, ge=1)
         self.first_probe = self.probe_every if first_probe is None else check_int("first_probe", first_probe, ge=1)
         self.window = check_int("window", window, ge=1)
+        self.backoff = check_bool("backoff", backoff)
+        self.interval = self.probe_every
         self.times: Dict[int, List[float]] = {t: [] for t in self.options}
         self.current = self.options[0]
         self.switches = 0
@@ -71,7 +76,7 @@ class ThreadGovernor:
         """Pick (and apply with ``torch.set_num_threads``) the thread count of the next step."""
         self._step += 1
         other = [t for t in self.options if t != self.current]
-        every = self.first_probe if self._last_probe == 0 else self.probe_every
+        every = self.first_probe if self._last_probe == 0 else self.interval
         if other and self._probe_left == 0 and self._step > 3 and (
                 self._step - self._last_probe >= every or self._slow >= 3):
             self._probe_left, self._last_probe, self._slow = 2, self._step, 0
@@ -92,7 +97,12 @@ class ThreadGovernor:
         if self._used == self.current and med is not None:
             self._slow = self._slow + 1 if 1e3 * seconds > 2.0 * med else 0
         if len(self.options) > 1 and all(self.times[t] for t in self.options) and self._probe_left == 0:
+            probed = self._used != self.current  # the last step of a probe
             best = min(self.options, key=lambda t: self.median_ms(t))
             if best != self.current:
                 self.current = best
                 self.switches += 1
+            if self.backoff and probed:
+                other = [t for t in self.options if t != self.current][0]
+                slower = self.median_ms(other) > 2.0 * self.median_ms(self.current)
+                self.interval = min(2 * self.interval, 8 * self.probe_every) if slower else self.probe_every

@@ -269,8 +269,8 @@ class Trainer:
             bar = tqdm(total=cfg.steps, initial=self.global_step, desc="train", dynamic_ncols=True, leave=True)
         loop_start = time.perf_counter()
         self.renderer.train()
-        self.governor = (ThreadGovernor(torch.get_num_threads(), first_probe=cfg.thread_first_probe)
-                         if cfg.adaptive_threads else None)
+        self.governor = (ThreadGovernor(torch.get_num_threads(), first_probe=cfg.thread_first_probe,
+                                        backoff=cfg.thread_probe_backoff) if cfg.adaptive_threads else None)
         end = cfg.steps if stop_at is None else min(cfg.steps, int(stop_at))
         while self.global_step < end:
             if self.governor is not None:
