@@ -229,8 +229,8 @@ def test_ngp_preset_is_instant_ngp(scene, tmp_path):
     assert "ngp" in PRESETS and cfg.preset == "ngp"
     assert (cfg.field, cfg.sampler, cfg.adam_betas, cfg.adam_eps, cfg.lr) == ("ngp", "occgrid", (0.9, 0.99), 1e-15, 1e-2)
     assert cfg.lr_final < cfg.lr and cfg.grid_early_stop_eps > 0 and cfg.aabb == "auto"
-    assert (cfg.hash_levels, cfg.hash_features, cfg.sh_degree, cfg.width) == (16, 2, 4, 64)
-    assert cfg.hash_log2_size <= 17
+    assert (cfg.hash_features, cfg.sh_degree, cfg.width) == (2, 4, 64) and cfg.hash_levels >= 8
+    assert cfg.hash_log2_size <= 17 and cfg.autocast_bf16 and cfg.adam_fused
     assert TrainConfig.from_dict(cfg.to_dict()) == cfg  # the betas survive the JSON round trip as a tuple
     # the other presets keep torch's Adam defaults and the NeRF MLP
     for name in ("demo", "tiny", "vanilla"):

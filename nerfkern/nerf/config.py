@@ -160,21 +160,23 @@ PRESETS: Dict[str, dict] = {
                     n_coarse=64, n_fine=128, aabb=None, steps=200_000, batch_rays=4096, lr=5e-4, lr_final=5e-5,
                     coarse_weight=1.0, threads=None, adaptive_threads=False, max_train_seconds=None, log_every=100,
                     checkpoint_every=10_000, eval_chunk=16384),
+    # Instant-NGP (Müller et al. 2022), sized for 2 CPU cores and the built-in scene: a hash
+    # grid over the scene box (12 levels, F = 2, T = 2^16 rows per level, resolutions 16 to
+    # 511, N_max = 512; 1,581,760 parameters in all), degree-4 spherical harmonics of the
+    # direction, a 1 x 64 density and a 2 x 64 colour MLP (no biases, bf16 autocast),
+    # trunc_exp density; the occupancy grid (64^3 over the box, marching step 0.025,
+    # refreshed from the density every 32 steps, EMA decay 0.8) with early ray termination
+    # (transmittance < 1e-3), on white; Adam betas (0.9, 0.99), eps 1e-15 (fused), lr 1e-2
+    # after a 100-step linear warm-up, decayed to 1e-3; 900 steps of 1024 rays; the thread
+    # governor tries one thread at step 4 already, and probes less often while the other
+    # thread count stays > 2x slower.
+    "ngp": dict(field="ngp", sampler="occgrid", hash_levels=12, hash_log2_size=16, width=64, autocast_bf16=True,
+                grid_step_size=0.025, grid_update_every=32, grid_ema_decay=0.8, grid_early_stop_eps=1e-3,
+                adam_betas=(0.9, 0.99), adam_eps=1e-15, adam_fused=True, lr=1e-2, lr_final=1e-3,
+                lr_warmup_steps=100, steps=900, batch_rays=1024, thread_first_probe=4, thread_probe_backoff=True,
+                max_train_seconds=240.0),
     # Unit tests and smoke runs: 2x32 networks, 8 + 8 samples, 100 steps of 256 rays (fp32,
     # fixed threads: reproducible).
-    # Instant-NGP (Müller et al. 2022), sized for 2 CPU cores and the built-in scene: a hash
-    # grid over the scene box (16 levels, F = 2, T = 2^16 rows per level, resolutions 16 to
-    # 512), degree-4 spherical harmonics of the direction, a 1 x 64 density and a 2 x 64
-    # colour MLP (no biases, bf16 autocast), trunc_exp density; the occupancy grid (64^3 over
-    # the box, marching step 0.025, refreshed from the density every 16 steps, EMA decay 0.8)
-    # with early ray termination (transmittance < 1e-4), on white; Adam betas (0.9, 0.99),
-    # eps 1e-15 (fused), lr 1e-2 after a 100-step linear warm-up, decayed to 1e-3; 1000 steps
-    # of 1024 rays; the thread governor tries one thread at step 4 already, and probes less
-    # often while the other thread count stays more than twice as slow.
-    "ngp": dict(field="ngp", sampler="occgrid", hash_log2_size=16, width=64, autocast_bf16=True,
-                grid_step_size=0.025, grid_ema_decay=0.8, adam_betas=(0.9, 0.99), adam_eps=1e-15, adam_fused=True,
-                lr=1e-2, lr_final=1e-3, lr_warmup_steps=100, steps=1000, batch_rays=1024, thread_first_probe=4,
-                thread_probe_backoff=True, max_train_seconds=240.0),
     "tiny": dict(depth=2, width=32, skips=(), pos_freqs=4, dir_freqs=2, fine_network=True, autocast_bf16=False,
                  n_coarse=8, n_fine=8, steps=100, batch_rays=256, lr=1e-2, lr_final=1e-3, coarse_weight=1.0,
                  adaptive_threads=False, max_train_seconds=None, log_every=5, eval_chunk=4096),
