@@ -1,7 +1,7 @@
 """The ``nerfkern`` command: ``train``, ``demo`` and ``bench``.
 
     nerfkern demo [--backend warp|torch] [...]        built-in scene (made if missing), train, evaluate
-    nerfkern train --data DIR [--preset demo|vanilla|tiny] [--backend warp|torch] [...]
+    nerfkern train --data DIR [--preset demo|ngp|vanilla|tiny] [--backend warp|torch] [...]
     nerfkern bench [--quick] [--only NAME] [--device cpu|cuda] [...]   the benchmark suite (python -m nerfkern.bench)
 
 ``python -m nerfkern ...`` is the same command. Building the parser, ``--help`` and argument
@@ -61,14 +61,15 @@ def _samples_list(text: str):
 
 #: The names of the training presets (the keys of ``nerfkern.nerf``'s ``PRESETS``, which the
 #: test suite checks against this list), here so that parsing imports no torch.
-PRESET_NAMES = ("demo", "tiny", "vanilla")
+PRESET_NAMES = ("demo", "ngp", "tiny", "vanilla")
 #: The renderer's samplers (``nerfkern.nerf.config.SAMPLERS``, checked by the test suite).
 SAMPLER_NAMES = ("hierarchical", "occgrid", "proposal")
 
 
 def _add_training_options(p: argparse.ArgumentParser, demo: bool) -> None:
     p.add_argument("--preset", choices=PRESET_NAMES, default="demo",
-                   help="configuration preset (default: demo, sized for a laptop CPU; vanilla: the paper's, for a GPU)")
+                   help="configuration preset (default: demo, sized for a laptop CPU; ngp: Instant-NGP's hash grid and "
+                        "occupancy grid, for a CPU; vanilla: the paper's, for a GPU)")
     p.add_argument("--backend", choices=["warp", "torch"], default="warp",
                    help="nerfkern's Warp ops (default) or their pure-torch reference twins, in the same pipeline")
     p.add_argument("--out", default="runs", help="parent folder of the run folder (default: ./runs)")
