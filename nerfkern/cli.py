@@ -1,6 +1,6 @@
 """The ``nerfkern`` command: ``train``, ``demo`` and ``bench``.
 
-    nerfkern demo [--backend warp|torch] [...]        built-in scene (made if missing), train, evaluate
+    nerfkern demo [--preset ngp|demo|...] [--backend warp|torch] [...]   built-in scene (made if missing), train, evaluate
     nerfkern train --data DIR [--preset demo|ngp|vanilla|tiny] [--backend warp|torch] [...]
     nerfkern bench [--quick] [--only NAME] [--device cpu|cuda] [...]   the benchmark suite (python -m nerfkern.bench)
 
@@ -64,12 +64,16 @@ def _samples_list(text: str):
 PRESET_NAMES = ("demo", "ngp", "tiny", "vanilla")
 #: The renderer's samplers (``nerfkern.nerf.config.SAMPLERS``, checked by the test suite).
 SAMPLER_NAMES = ("hierarchical", "occgrid", "proposal")
+#: What ``nerfkern demo`` trains without ``--preset``: ``ngp``, which beats ``demo`` on this
+#: project's 2-core CPU in both test PSNR and training time (README, "The NeRF demo").
+DEMO_PRESET = "ngp"
 
 
 def _add_training_options(p: argparse.ArgumentParser, demo: bool) -> None:
-    p.add_argument("--preset", choices=PRESET_NAMES, default="demo",
-                   help="configuration preset (default: demo, sized for a laptop CPU; ngp: Instant-NGP's hash grid and "
-                        "occupancy grid, for a CPU; vanilla: the paper's, for a GPU)")
+    p.add_argument("--preset", choices=PRESET_NAMES, default=DEMO_PRESET if demo else "demo",
+                   help=f"configuration preset (default: {DEMO_PRESET if demo else 'demo'}; ngp: Instant-NGP's hash grid, "
+                        "spherical harmonics and occupancy grid, sized for a CPU; demo: the article's NeRF, sized for a "
+                        "laptop CPU; vanilla: the paper's, for a GPU; tiny: seconds)")
     p.add_argument("--backend", choices=["warp", "torch"], default="warp",
                    help="nerfkern's Warp ops (default) or their pure-torch reference twins, in the same pipeline")
     p.add_argument("--out", default="runs", help="parent folder of the run folder (default: ./runs)")

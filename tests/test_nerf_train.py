@@ -299,3 +299,14 @@ def test_atomic_writes(tmp_path):
         atomic_write(tmp_path / "keep.txt", failing)
     assert (tmp_path / "keep.txt").read_text() == "old"  # the target is untouched
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json", "b.json", "keep.txt", "t.pt"]  # no .tmp left
+
+
+def test_demo_runs_the_ngp_preset_and_train_the_demo_preset_by_default():
+    from nerfkern import cli
+    from nerfkern.nerf.config import PRESETS
+
+    parser = cli.build_parser()
+    assert cli.DEMO_PRESET in PRESETS
+    assert parser.parse_args(["demo"]).preset == cli.DEMO_PRESET == "ngp"
+    assert parser.parse_args(["train", "--data", "x"]).preset == "demo"
+    assert parser.parse_args(["demo", "--preset", "demo"]).preset == "demo"
