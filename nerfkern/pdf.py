@@ -122,7 +122,7 @@ def importance_sampling(intervals: RayIntervals, cdfs: Tensor, n_intervals_per_r
     C.check_floats(**{"intervals.vals": vals, "cdfs": cdfs})
     C.check_same_shape("intervals.vals", vals, cdfs=cdfs)
     C.check_bool("stratified", stratified)
-    C.check_generator("generator", generator)
+    C.check_generator("generator", generator, vals.device if stratified else None)
     packed = isinstance(n_intervals_per_ray, Tensor)
     if packed:
         counts = n_intervals_per_ray
