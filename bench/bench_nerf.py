@@ -2,7 +2,7 @@
 
     python -m nerfkern.bench.bench_nerf [--steps N] [--quick] [--device cuda]   # median step time per backend
 
-Both backends run the very same pipeline (:class:`nerfkern.nerf.renderer.NeRFRenderer`)
+Both backends run the very same model (:class:`nerfkern.nerf.model.NeRFModel`)
 with the same networks, rays and seeds; only the ops differ (nerfkern's Warp ops vs their
 twins in :mod:`nerfkern.reference`). ``cases()`` follows the suite's convention (see
 :mod:`nerfkern.bench`); standalone, the backends' steps are interleaved.
@@ -18,9 +18,8 @@ import time
 import torch
 
 from nerfkern.nerf.config import make_config
-from nerfkern.nerf.renderer import NeRFRenderer
+from nerfkern.nerf.model import NeRFModel, build_model
 from nerfkern.nerf.runtime import tune_allocator
-from nerfkern.nerf.train import build_renderer
 
 from .measure import synchronize
 
@@ -38,14 +37,13 @@ def make_step(backend: str, preset: str = "demo", batch_rays: int | None = None,
     """A zero-argument callable running one optimisation step (forward, loss, backward, Adam) on ``device``."""
     cfg = make_config(preset, backend=backend, **({"batch_rays": batch_rays} if batch_rays else {}), **overrides)
     torch.manual_seed(seed)
-    renderer: NeRFRenderer = build_renderer(cfg, 2.0, 6.0, aabb=(-1.0, -1.0, -0.85, 1.1, 1.1, 0.65)).to(device)
-    opt = torch.optim.Adam(renderer.parameters(), lr=cfg.lr)
-    rays_o, rays_d, rgb = (t.to(device) for t in _rays(cfg.batch_rays, seed))
+    model: NeRFModel = build_model(cfg, 2.0, 6.0, aabb=(-1.0, -1.0, -0.85, 1.1, 1.1, 0.65)).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr)
+    rays_o, rays_d, rgb = (t.to(device) for t in _rays(cfg.optim.batch_rays, seed))
     gen = torch.Generator(device=device).manual_seed(seed)
 
     def step():
-        out = renderer(rays_o, rays_d, perturb=True, generator=gen)
-        loss = torch.mean((out.final.rgb - rgb) ** 2) + cfg.coarse_weight * torch.mean((out.coarse.rgb - rgb) ** 2)
+        loss = model.loss(model(rays_o, rays_d, perturb=True, generator=gen), rgb).total
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -57,7 +55,7 @@ def cases(quick: bool = False, device: str = "cpu") -> list:
     batch = 64 if quick else None
     return [{
         "name": "NeRF training step (demo preset)",
-        "size": f"{batch or make_config('demo').batch_rays} rays",
+        "size": f"{batch or make_config('demo').optim.batch_rays} rays",
         "fns": {"warp": make_step("warp", batch_rays=batch, device=device),
                 "torch eager": make_step("torch", batch_rays=batch, device=device)},
     }]

@@ -5,9 +5,9 @@ built-in scene, the two backends' steps alternating (A B A B ...) in one process
 
 One :class:`~nerfkern.nerf.train.Trainer` trains ``--warmup`` steps on the warp backend (so
 that the occupancy grid and the densities are those of a run in progress, not of an empty
-start), then runs ``--steps`` timed steps per backend, switching the very same renderer and
+start), then runs ``--steps`` timed steps per backend, switching the very same model and
 networks between nerfkern's Warp ops and their pure-torch twins
-(:meth:`~nerfkern.nerf.renderer.NeRFRenderer.set_backend`) before every step: the same
+(:meth:`~nerfkern.nerf.model.NeRFModel.set_backend`) before every step: the same
 state, the same rays distribution, the same grid refreshes (each backend's own estimator
 ops). Prints the median and mean step time per backend, their ratio, the samples per ray
 and the load average before and after. The thread count is fixed (no thread governor).
@@ -51,25 +51,26 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         trainer = Trainer(data, cfg, out_dir=tmp, name="bench", log=lambda s: None)
         trainer.run(stop_at=args.warmup, progress=False)
-        renderer = trainer.renderer
+        model = trainer.model
         times = {"warp": [], "torch": []}
         kept = {"warp": 0, "torch": 0}
         for k in range(2 * args.steps):
             backend = ("warp", "torch")[k % 2]
-            renderer.set_backend(backend)
-            before = trainer.samples_kept
+            model.set_backend(backend)
+            before = trainer.counts["samples"]
+            batch = trainer.next_batch()
             t0 = time.perf_counter()
-            trainer.step()
+            trainer.step(batch)
             times[backend].append(time.perf_counter() - t0)
-            kept[backend] += trainer.samples_kept - before
-        renderer.set_backend("warp")
+            kept[backend] += trainer.counts["samples"] - before
+        model.set_backend("warp")
     load1 = os.getloadavg()
-    print(f"{args.preset} preset, built-in scene, {args.threads} threads, {cfg.batch_rays} rays/step, "
+    print(f"{args.preset} preset, built-in scene, {args.threads} threads, {cfg.optim.batch_rays} rays/step, "
           f"{args.warmup} warp steps first, then {args.steps} steps per backend alternating")
     med = {}
     for backend, v in times.items():
         med[backend] = statistics.median(v)
-        spr = kept[backend] / (args.steps * cfg.batch_rays)
+        spr = kept[backend] / (args.steps * cfg.optim.batch_rays)
         print(f"  {backend:<6} median {1e3 * med[backend]:7.1f} ms/step, mean {1e3 * statistics.mean(v):7.1f} ms/step, "
               f"{spr:.1f} samples/ray")
     print(f"  torch / warp = {med['torch'] / med['warp']:.2f}")

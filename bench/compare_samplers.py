@@ -67,12 +67,13 @@ def main(argv=None) -> int:
         times[sampler] = []
     torch.set_num_threads(args.threads)
     for t in trainers.values():
-        t.renderer.train()
+        t.model.train()
     every = max(1, min(500, args.steps // 4))
     for step in range(args.steps):
         for sampler, t in trainers.items():
+            batch = t.next_batch()
             t0 = time.perf_counter()
-            t.step()
+            t.step(batch)
             times[sampler].append(time.perf_counter() - t0)
         if (step + 1) % every == 0:
             print(f"step {step + 1}: " + ", ".join(f"{s} {1e3 * statistics.median(v[-every:]):.1f} ms"
@@ -89,12 +90,12 @@ def main(argv=None) -> int:
         extra = ""
         if sampler == "occgrid":
             extra = (f", samples/ray {spr:.1f} kept of {tm['marched_per_ray_mean']:.1f} marched, grid "
-                     f"{t.renderer.estimator.binaries.float().mean().item():.1%} occupied")
+                     f"{t.model.sampler.estimator.binaries.float().mean().item():.1%} occupied")
         elif sampler == "proposal":
             extra = (f", samples/ray {spr:.1f} (network) + {tm['proposal_samples_per_ray']} (proposal networks "
-                     f"{list(t.cfg.proposal_samples)}), {t.n_params} parameters")
+                     f"{list(t.cfg.sampler.samples)}), {t.n_params} parameters")
         else:
-            c = t.cfg
+            c = t.cfg.sampler
             evals = c.n_coarse + c.n_fine + (c.n_coarse if c.fine_network and c.n_fine > 0 else 0)
             extra = f", samples/ray {c.n_coarse}+{c.n_fine} ({evals} network evaluations), {t.n_params} parameters"
         print(f"{sampler}: step median {1e3 * statistics.median(times[sampler]):.1f} ms, mean "

@@ -162,9 +162,9 @@ def _config(args, parser: argparse.ArgumentParser):
     except (TypeError, ValueError) as exc:
         parser.error(str(exc))
     if args.no_time_limit:
-        cfg = dataclasses.replace(cfg, max_train_seconds=None)
+        cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, max_train_seconds=None))
     if args.fixed_threads:
-        cfg = dataclasses.replace(cfg, adaptive_threads=False)
+        cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, adaptive_threads=False))
     return cfg
 
 

@@ -1,4 +1,4 @@
-"""NeRFMLP (architecture, parameter count, encodings) and the hierarchical renderer."""
+"""NeRFMLP (architecture, parameter count, encodings) and the NeRF model with the hierarchical sampler."""
 
 import dataclasses
 import math
@@ -7,10 +7,15 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+import nerfkern
+import nerfkern.reference as reference
 from nerfkern.nerf.backend import ops as backend_ops
-from nerfkern.nerf.bounds import ray_aabb
-from nerfkern.nerf.model import NeRFMLP, count_parameters
-from nerfkern.nerf.renderer import NeRFRenderer, points_to_intervals, stratified_samples
+from nerfkern.nerf.bounds import clip_to_box
+from nerfkern.nerf.fields import NeRFMLP, count_parameters
+from nerfkern.nerf.losses import distortion
+from nerfkern.nerf.model import NeRFModel
+from nerfkern.nerf.samplers import HierarchicalSampler
+from nerfkern.nerf.samplers.hierarchical import points_to_intervals, stratified_samples
 
 
 def _small(**kw):
@@ -74,13 +79,13 @@ def test_direction_split_equals_concatenation():
 
 
 def test_encoding_backends_agree_and_gradients_flow():
-    m = _small(encoding_backend="warp").double()
+    m = _small(backend="warp").double()
     x = torch.rand(8, 4, 3, dtype=torch.float64)
     d = torch.randn(8, 1, 3, dtype=torch.float64)
     out_w = m(x, d)
     loss = out_w[0].sum() + out_w[1].sum()
     grads_w = torch.autograd.grad(loss, list(m.parameters()))
-    m.set_encoding_backend("torch")
+    m.set_backend("torch")
     out_t = m(x, d)
     grads_t = torch.autograd.grad(out_t[0].sum() + out_t[1].sum(), list(m.parameters()))
     for a, b in zip(out_w, out_t):
@@ -109,8 +114,8 @@ def test_model_validation():
         NeRFMLP(width=0)
     with pytest.raises(ValueError, match="density_activation"):
         NeRFMLP(density_activation="exp")
-    with pytest.raises(ValueError, match="encoding_backend"):
-        NeRFMLP(encoding_backend="jax")
+    with pytest.raises(ValueError, match="backend"):
+        NeRFMLP(backend="jax")
     with pytest.raises(TypeError, match="skips must be a sequence"):
         NeRFMLP(skips=4)
     with pytest.raises(ValueError, match="color_width"):
@@ -132,22 +137,25 @@ def _rays(n=64, seed=0, dtype=torch.float32):
     return o, d
 
 
-def test_ray_aabb_against_brute_force():
+@pytest.mark.parametrize("intersect", [nerfkern.ray_aabb_intersect, reference.ray_aabb_intersect])
+def test_clip_to_box_against_brute_force(intersect):
     o, d = _rays(200, seed=3, dtype=torch.float64)
     d[:5, 0] = 2.0  # some rays miss the box
     box = (-0.5, -0.4, -0.3, 0.6, 0.5, 0.4)
-    t0, t1, hit = ray_aabb(o, d, box, 2.0, 6.0)
+    t0, t1, hit = clip_to_box(o, d, torch.tensor([box], dtype=torch.float64), 2.0, 6.0, intersect)
     t = torch.linspace(2.0, 6.0, 40001, dtype=torch.float64)
     p = o[:, None, :] + t[None, :, None] * d[:, None, :]
     lo, hi = torch.tensor(box[:3], dtype=torch.float64), torch.tensor(box[3:], dtype=torch.float64)
     inside = ((p >= lo) & (p <= hi)).all(-1)
-    assert torch.equal(hit, inside.any(-1))
+    assert torch.equal(hit, inside.any(-1)) and 5 <= int((~hit).sum()) < 200
     first = torch.where(inside, t, torch.full_like(t, math.inf)).amin(-1)
     last = torch.where(inside, t, torch.full_like(t, -math.inf)).amax(-1)
     assert torch.allclose(t0[hit], first[hit], atol=2e-4) and torch.allclose(t1[hit], last[hit], atol=2e-4)
     assert torch.equal(t0[~hit], t1[~hit])
-    with pytest.raises(ValueError, match="min < max"):
-        ray_aabb(o, d, (1, 0, 0, 0, 1, 1), 2.0, 6.0)
+    assert bool(((t0 >= 2.0) & (t1 <= 6.0)).all())
+    # a box behind the near plane, or cut away by it, is missed
+    t0, t1, hit = clip_to_box(o, d, torch.tensor([box], dtype=torch.float64), 5.0, 6.0, intersect)
+    assert not bool(hit.any()) and torch.equal(t0, t1)
 
 
 def test_samples_and_intervals_tile_the_bounds():
@@ -162,21 +170,29 @@ def test_samples_and_intervals_tile_the_bounds():
     assert torch.allclose(t[0], torch.tensor([2.5, 3.5, 4.5, 5.5]))
 
 
-def _flat(out):
-    """Every tensor of a RenderResult by name (``rgb_fine``, ``weights_coarse``, ``hit``, ...)."""
-    d = {"distortion": out.distortion, "near": out.bounds.near, "far": out.bounds.far, "hit": out.bounds.hit}
-    for name, p in (("coarse", out.coarse), ("fine", out.fine)):
+def _dist(model, out):
+    return distortion(out.final, out.rays, model.ops.distortion_loss)
+
+
+def _flat(out, model=None):
+    """Every tensor of ModelOutputs by name (``rgb_final``, ``weights_coarse``, ``hit``, ...)."""
+    d = {"near": out.rays.near, "far": out.rays.far, "hit": out.rays.hit}
+    if model is not None:
+        d["distortion"] = _dist(model, out)
+    for name, p in (("coarse", out.coarse), ("final", out.final)):
         if p is not None:
-            d.update({f"{f.name}_{name}": getattr(p, f.name) for f in dataclasses.fields(p)})
+            d.update({f"{f.name}_{name}": getattr(p, f.name) for f in dataclasses.fields(p) if f.name != "samples"})
+            d.update({f"{k}_{name}": getattr(p.samples, k) for k in ("t_starts", "t_ends", "t", "edges")})
     return {k: v for k, v in d.items() if v is not None}
 
 
-def _renderer(backend="warp", shared=False, dtype=torch.float64, **kw):
+def _model(backend="warp", shared=False, dtype=torch.float64, n_coarse=12, n_fine=10,
+           aabb=(-1.0, -1.0, -1.0, 1.0, 1.0, 1.0), **kw):
+    """The article's model: two networks (one with ``shared``, its coarse outputs reused)."""
     coarse = _small(seed=1, density_activation="softplus")
     fine = None if shared else _small(seed=2, density_activation="softplus")
-    r = NeRFRenderer(coarse, fine, n_coarse=kw.pop("n_coarse", 12), n_fine=kw.pop("n_fine", 10), backend=backend,
-                     aabb=kw.pop("aabb", (-1.0, -1.0, -1.0, 1.0, 1.0, 1.0)), **kw)
-    return r.to(dtype)
+    sampler = HierarchicalSampler(n_coarse, n_fine, reuse_coarse=shared)
+    return NeRFModel(coarse, sampler, fine_field=fine, aabb=aabb, backend=backend, **kw).to(dtype)
 
 
 @pytest.mark.parametrize("shared", [False, True])
@@ -185,40 +201,43 @@ def test_backends_agree_in_the_same_pipeline(shared):
     d[:4, 1] = 3.0  # misses the box: pure background
     outs, grads = [], []
     for backend in ("warp", "torch"):
-        r = _renderer(backend, shared)
-        out = r(o, d, perturb=True, generator=torch.Generator().manual_seed(5), distortion=True)
-        loss = sum(t.square().sum() for t in (out.coarse.rgb, out.fine.rgb, out.fine.depth, out.distortion))
+        r = _model(backend, shared)
+        out = r(o, d, perturb=True, generator=torch.Generator().manual_seed(5))
+        loss = sum(t.square().sum() for t in (out.coarse.rgb, out.final.rgb, out.final.depth, _dist(r, out)))
         grads.append(torch.autograd.grad(loss, list(r.parameters())))
-        outs.append(_flat(out))
+        outs.append(_flat(out, r))
     assert outs[0].keys() == outs[1].keys()
     for k in outs[0]:
         if outs[0][k].is_floating_point():
             assert torch.allclose(outs[0][k], outs[1][k], rtol=1e-9, atol=1e-11), k
     assert not bool(outs[0]["hit"][:4].any())
-    assert torch.equal(outs[0]["rgb_fine"][:4], torch.ones(4, 3, dtype=torch.float64))
+    assert torch.equal(outs[0]["rgb_final"][:4], torch.ones(4, 3, dtype=torch.float64))
     for a, b in zip(*grads):
         assert torch.allclose(a, b, rtol=1e-7, atol=1e-10)
 
 
 def test_shared_network_reuse_equals_full_evaluation():
     """With one network, placing the coarse outputs among the merged samples is exact."""
-    r = _renderer("warp", shared=True)
+    r = _model("warp", shared=True)
     o, d = _rays(32, seed=1, dtype=torch.float64)
     got = r(o, d, perturb=True, generator=torch.Generator().manual_seed(3))
-    full = NeRFRenderer(r.coarse, r.coarse, n_coarse=r.n_coarse, n_fine=r.n_fine, aabb=r.aabb, backend="warp")
+    assert got.final.samples.positions is None  # nothing left to evaluate
+    s = r.sampler
+    full = NeRFModel(r.field, HierarchicalSampler(s.n_coarse, s.n_fine, reuse_coarse=False), aabb=r.aabb)
     want = full(o, d, perturb=True, generator=torch.Generator().manual_seed(3))
+    assert want.final.samples.positions.shape == (32, s.n_coarse + s.n_fine, 3)
     got, want = _flat(got), _flat(want)
-    for k in ("rgb_fine", "depth_fine", "acc_fine", "rgb_coarse"):
+    for k in ("rgb_final", "depth_final", "acc_final", "rgb_coarse"):
         assert torch.allclose(got[k], want[k], rtol=1e-12, atol=1e-13), k
 
 
 def test_gradients_reach_both_networks_and_chunking_is_exact():
-    r = _renderer("warp", dtype=torch.float32)
+    r = _model("warp", dtype=torch.float32)
     o, d = _rays(40, dtype=torch.float32)
     out = r(o, d, perturb=True, generator=torch.Generator().manual_seed(0))
-    (out.fine.rgb.sum() + out.coarse.rgb.sum()).backward()
-    assert all(p.grad is not None and bool(p.grad.abs().sum() > 0) for p in r.fine.pts_linears[0].parameters())
-    assert all(p.grad is not None and bool(p.grad.abs().sum() > 0) for p in r.coarse.pts_linears[0].parameters())
+    (out.final.rgb.sum() + out.coarse.rgb.sum()).backward()
+    assert all(p.grad is not None and bool(p.grad.abs().sum() > 0) for p in r.fine_field.pts_linears[0].parameters())
+    assert all(p.grad is not None and bool(p.grad.abs().sum() > 0) for p in r.field.pts_linears[0].parameters())
     full = r(o, d).final
     chunked = r.render_rays_chunked(o, d, chunk=7)
     for k in ("rgb", "depth", "acc"):
@@ -227,89 +246,101 @@ def test_gradients_reach_both_networks_and_chunking_is_exact():
 
 
 def test_background_and_coarse_only():
-    r = _renderer("torch", n_fine=0, background=(0.2, 0.4, 0.6))
+    r = _model("torch", n_fine=0, background=(0.2, 0.4, 0.6))
     for p in r.parameters():
         torch.nn.init.zeros_(p)
     with torch.no_grad():
-        r.coarse.density_linear.bias.fill_(-50.0)  # softplus(-51) ~ 0: empty space
+        r.field.density_linear.bias.fill_(-50.0)  # softplus(-51) ~ 0: empty space
+        r.fine_field.density_linear.bias.fill_(-50.0)
     o, d = _rays(8, dtype=torch.float64)
     out = r(o, d)
-    assert out.fine is None and out.final is out.coarse
-    assert torch.allclose(out.coarse.rgb, torch.tensor([[0.2, 0.4, 0.6]], dtype=torch.float64).expand(8, 3), atol=1e-12)
+    assert out.coarse is None and out.final.weights.shape == (8, 12)  # the coarse samples are the final ones
+    assert torch.allclose(out.final.rgb, torch.tensor([[0.2, 0.4, 0.6]], dtype=torch.float64).expand(8, 3), atol=1e-12)
     chunked = r.render_rays_chunked(o, d)
-    assert chunked.rgb.shape == (8, 3) and torch.equal(chunked.rgb, out.coarse.rgb)  # the coarse pass is the final one
-    black = _renderer("torch", background=None)
-    assert black(o, d).fine.rgb.shape == (8, 3)
+    assert chunked.rgb.shape == (8, 3) and torch.equal(chunked.rgb, out.final.rgb)
+    black = _model("torch", background=None)
+    assert black(o, d).final.rgb.shape == (8, 3)
 
 
-def test_renderer_validation():
+def test_model_and_sampler_validation():
     m = _small()
-    with pytest.raises(TypeError, match="coarse must be a NeRFMLP"):
-        NeRFRenderer(torch.nn.Linear(1, 1))
+    s = HierarchicalSampler(4, 4)
+    with pytest.raises(TypeError, match="field must be a Field"):
+        NeRFModel(torch.nn.Linear(1, 1), s)
+    with pytest.raises(TypeError, match="sampler must be a Sampler"):
+        NeRFModel(m, torch.nn.Linear(1, 1))
+    with pytest.raises(TypeError, match="fine_field must be a Field"):
+        NeRFModel(m, s, fine_field=torch.nn.Linear(1, 1))
     with pytest.raises(ValueError, match="n_coarse must be >= 2"):
-        NeRFRenderer(m, n_coarse=1)
+        HierarchicalSampler(n_coarse=1)
+    with pytest.raises(ValueError, match="n_fine must be >= 0"):
+        HierarchicalSampler(n_fine=-1)
     with pytest.raises(ValueError, match="near < far"):
-        NeRFRenderer(m, near=3.0, far=2.0)
+        NeRFModel(m, s, near=3.0, far=2.0)
     with pytest.raises(ValueError, match="backend"):
-        NeRFRenderer(m, backend="cuda")
+        NeRFModel(m, s, backend="cuda")
     with pytest.raises(ValueError, match="aabb"):
-        NeRFRenderer(m, aabb=(0, 0, 0, 1, 1))
+        NeRFModel(m, s, aabb=(0, 0, 0, 1, 1))
     with pytest.raises(ValueError, match="background"):
-        NeRFRenderer(m, background=(1.0, 1.0))
+        NeRFModel(m, s, background=(1.0, 1.0))
     with pytest.raises(ValueError, match=r"rays_o and rays_d must both be \[R, 3\]"):
-        NeRFRenderer(m)(torch.zeros(4, 3), torch.zeros(4, 2))
+        NeRFModel(m, s)(torch.zeros(4, 3), torch.zeros(4, 2))
     assert backend_ops("torch").volume_render.__module__.startswith("nerfkern.reference")
 
 
 # ------------------------------------------------------------- typed results, bounds
 
 
-def test_render_result_is_typed_and_keeps_each_pass_intervals():
-    from nerfkern.nerf.renderer import PassResult, RenderResult
+def test_outputs_are_typed_and_keep_each_pass_intervals():
+    from nerfkern.nerf.model import ModelOutputs
+    from nerfkern.nerf.renderer import PassResult
+    from nerfkern.nerf.samplers import SampleStats
 
-    r = _renderer("warp", shared=True)
+    r = _model("warp", shared=True)
     o, d = _rays(16, dtype=torch.float64)
     out = r(o, d, perturb=True, generator=torch.Generator().manual_seed(0))
-    assert isinstance(out, RenderResult) and out.distortion is None
-    assert isinstance(out.coarse, PassResult) and isinstance(out.fine, PassResult) and out.final is out.fine
-    for p, n in ((out.coarse, r.n_coarse), (out.fine, r.n_coarse + r.n_fine)):
+    assert isinstance(out, ModelOutputs) and out.proposal_levels == ()
+    assert out.stats == SampleStats(rays=16, samples=16 * 22)
+    assert isinstance(out.coarse, PassResult) and isinstance(out.final, PassResult)
+    for p, n in ((out.coarse, r.sampler.n_coarse), (out.final, r.sampler.n_coarse + r.sampler.n_fine)):
+        s = p.samples
         assert p.rgb.shape == (16, 3) and p.depth.shape == (16,) and p.acc.shape == (16,)
-        assert p.weights.shape == p.t.shape == p.t_starts.shape == p.t_ends.shape == (16, n)
-        assert p.edges.shape == (16, n + 1)
+        assert p.weights.shape == s.t.shape == p.t_starts.shape == p.t_ends.shape == (16, n)
+        assert s.edges.shape == (16, n + 1) and not s.packed and s.n_rays == 16
         # the starts and ends are views of the edges built once for the pass
-        assert p.t_starts.data_ptr() == p.edges.data_ptr() and torch.equal(p.t_ends, p.edges[:, 1:])
-        assert torch.equal(p.edges[:, 0], out.bounds.near) and torch.equal(p.edges[:, -1], out.bounds.far)
+        assert p.t_starts.data_ptr() == s.edges.data_ptr() and torch.equal(p.t_ends, s.edges[:, 1:])
+        assert torch.equal(s.edges[:, 0], out.rays.near) and torch.equal(s.edges[:, -1], out.rays.far)
         assert torch.allclose(p.acc, p.weights.sum(-1), rtol=1e-12, atol=1e-14)
         assert torch.allclose(p.depth, (p.weights * 0.5 * (p.t_starts + p.t_ends)).sum(-1), rtol=1e-12, atol=1e-14)
     with pytest.raises(dataclasses.FrozenInstanceError):
         out.coarse.rgb = None
-    coarse_only = _renderer("warp", n_fine=0)(o, d)
-    assert coarse_only.fine is None and coarse_only.final is coarse_only.coarse
+    coarse_only = _model("warp", n_fine=0)(o, d)
+    assert coarse_only.coarse is None and coarse_only.final.weights.shape == (16, r.sampler.n_coarse)
 
 
 @pytest.mark.parametrize("backend", ["warp", "torch"])
 def test_rays_that_miss_the_box_render_as_background_with_no_gradient(backend):
     """A miss gets an empty interval: weights exactly 0, the background colour, no gradient."""
-    r = _renderer(backend, shared=True, background=(0.1, 0.5, 0.9))
+    r = _model(backend, shared=True, background=(0.1, 0.5, 0.9))
     o, d = _rays(24, seed=2, dtype=torch.float64)
     d[::3, 0] = 2.5  # every third ray misses the box
-    out = r(o, d, distortion=True)
-    miss = ~out.bounds.hit
+    out = r(o, d)
+    miss = ~out.rays.hit
     n = int(miss.sum())
     assert bool(miss[::3].all()) and 8 <= n < 24
-    assert torch.equal(out.bounds.near[miss], out.bounds.far[miss])
-    for p in (out.coarse, out.fine):
+    assert torch.equal(out.rays.near[miss], out.rays.far[miss])
+    for p in (out.coarse, out.final):
         assert torch.equal(p.weights[miss], torch.zeros_like(p.weights[miss]))
-        assert torch.equal(p.rgb[miss], r.background.expand(n, 3))  # exactly the background colour
+        assert torch.equal(p.rgb[miss], r.renderer.background.expand(n, 3))  # exactly the background colour
         assert torch.equal(p.depth[miss], torch.zeros(n, dtype=torch.float64))
         assert torch.equal(p.acc[miss], torch.zeros(n, dtype=torch.float64))
         assert bool((p.acc[~miss] > 0).all())
-    assert torch.equal(out.distortion[miss], torch.zeros(n, dtype=torch.float64))
-    assert torch.allclose(r.background, torch.tensor([0.1, 0.5, 0.9], dtype=torch.float64))
+    assert torch.equal(_dist(r, out)[miss], torch.zeros(n, dtype=torch.float64))
+    assert torch.allclose(r.renderer.background, torch.tensor([0.1, 0.5, 0.9], dtype=torch.float64))
     # the misses change neither the hits' outputs nor the gradients
     target = torch.rand(24, 3, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
     grads_all = torch.autograd.grad(((out.final.rgb - target) ** 2).sum(), list(r.parameters()))
-    hit = out.bounds.hit.nonzero()[:, 0]
+    hit = out.rays.hit.nonzero()[:, 0]
     sub = r(o[hit], d[hit])
     assert torch.allclose(sub.final.rgb, out.final.rgb[hit], rtol=1e-12, atol=1e-14)
     grads_hit = torch.autograd.grad(((sub.final.rgb - target[hit]) ** 2).sum(), list(r.parameters()))
@@ -330,12 +361,15 @@ def test_forward_and_backward_read_nothing_on_the_host(backend, shared, monkeypa
     """No host synchronisation in a training step's rendering: with the ops' value checks
     off (they legitimately read their reductions), a forward and backward pass with rays
     that miss the box completes while every Python-level tensor-to-host read raises."""
-    import nerfkern
+    from nerfkern.nerf.config import LossConfig
+    from nerfkern.nerf.losses import NeRFLoss
 
-    r = _renderer(backend, shared, dtype=torch.float32)
+    r = _model(backend, shared, dtype=torch.float32,
+               loss=NeRFLoss(LossConfig(coarse_weight=0.5, distortion_weight=0.1, opacity_weight=0.1)))
     o, d = _rays(32, dtype=torch.float32)
     d[:5, 1] = 3.0  # misses
-    r(o, d, perturb=True, distortion=True)  # first call: kernels load
+    target = torch.rand(32, 3)
+    r.loss(r(o, d, perturb=True), target)  # first call: kernels load
 
     def refuse(name):
         def read(*args, **kwargs):
@@ -348,27 +382,27 @@ def test_forward_and_backward_read_nothing_on_the_host(backend, shared, monkeypa
             for name in _SYNCS:
                 m.setattr(torch.Tensor, name, refuse(f"Tensor.{name}"))
             m.setattr(torch, "nonzero", refuse("torch.nonzero"))
-            out = r(o, d, perturb=True, generator=torch.Generator().manual_seed(1), distortion=True)
-            loss = (out.final.rgb.square().mean() + out.coarse.rgb.square().mean() + out.distortion.mean()
-                    + out.final.acc.mean())
-            loss.backward()
+            out = r(o, d, perturb=True, generator=torch.Generator().manual_seed(1))
+            terms = r.loss(out, target)
+            terms.total.backward()
     finally:
         nerfkern.set_value_checks(previous)
-    assert all(p.grad is not None for p in r.coarse.parameters())
+    assert terms.distortion is not None and terms.opacity is not None and terms.coarse_mse is not None
+    assert all(p.grad is not None for p in r.field.parameters())
     with monkeypatch.context() as m:  # the probe itself works: the old filter's bool() would fail
         m.setattr(torch.Tensor, "__bool__", refuse("Tensor.__bool__"))
         with pytest.raises(AssertionError, match="host read"):
-            bool(out.bounds.hit.all())
+            bool(out.rays.hit.all())
 
 
 def test_the_box_is_checked_once_at_construction(monkeypatch):
     from nerfkern.nerf import bounds
 
     with pytest.raises(ValueError, match="min < max"):
-        _renderer(aabb=(0.0, 0.0, 0.0, 1.0, -1.0, 1.0))
+        _model(aabb=(0.0, 0.0, 0.0, 1.0, -1.0, 1.0))
     with pytest.raises(ValueError, match=r"aabb\[4\] must be finite"):
-        _renderer(aabb=(0.0, 0.0, 0.0, 1.0, math.inf, 1.0))
-    r = _renderer("torch")
+        _model(aabb=(0.0, 0.0, 0.0, 1.0, math.inf, 1.0))
+    r = _model("torch")
     assert r.aabb == (-1.0, -1.0, -1.0, 1.0, 1.0, 1.0)
     calls = []
     o, d = _rays(8, dtype=torch.float64)
@@ -377,27 +411,32 @@ def test_the_box_is_checked_once_at_construction(monkeypatch):
         r(o, d)
         r.render_rays_chunked(o, d)
     assert calls == []  # forward and evaluation use the box checked at construction
-    want = ray_aabb(o, d, (-1.0, -1.0, -1.0, 1.0, 1.0, 1.0), r.near, r.far)
-    got = r.ray_bounds(o, d)
-    assert all(torch.equal(a, b) for a, b in zip(got, want))
+    box = torch.tensor([r.aabb], dtype=torch.float64)
+    want = clip_to_box(o, d, box, r.near, r.far, reference.ray_aabb_intersect)
+    got = r.rays(o, d)
+    assert all(torch.equal(a, b) for a, b in zip((got.near, got.far, got.hit), want))
+    # the warp backend's op gives the same bounds, bit for bit
+    r.set_backend("warp")
+    got = r.rays(o, d)
+    assert all(torch.equal(a, b) for a, b in zip((got.near, got.far, got.hit), want))
 
 
-def test_one_backend_switch_serves_renderer_and_model():
-    import nerfkern
-    import nerfkern.reference as reference
-    from nerfkern.nerf.backend import BACKENDS, OPS, ops
+def test_one_backend_switch_serves_every_part():
+    from nerfkern.nerf.backend import BACKENDS, OPS, UsesOps, ops
 
     assert BACKENDS == ("warp", "torch")
     for name in OPS:
         assert getattr(ops("warp"), name) is getattr(nerfkern, name)
         assert getattr(ops("torch"), name) is getattr(reference, name)
-    r = _renderer("warp", shared=False)
-    assert r.ops is ops("warp") and r.coarse._encode is r.ops.positional_encoding
+    r = _model("warp", shared=False)
+    parts = [m for m in r.modules() if isinstance(m, UsesOps)]
+    assert {type(m).__name__ for m in parts} == {"NeRFModel", "NeRFMLP", "HierarchicalSampler", "VolumeRenderer",
+                                                 "NeRFLoss"}
+    assert all(m.ops is ops("warp") for m in parts)
     r.set_backend("torch")
-    assert r.ops is ops("torch") and r.backend == "torch"
-    assert r.coarse._encode is r.fine._encode is reference.positional_encoding
-    assert r.coarse.encoding_backend == "torch"
+    assert all(m.ops is ops("torch") and m.backend == "torch" for m in parts)
+    assert r.field.ops.positional_encoding is r.fine_field.ops.positional_encoding is reference.positional_encoding
     with pytest.raises(ValueError, match="backend must be one of 'warp', 'torch', got 'jax'"):
         ops("jax")
-    with pytest.raises(ValueError, match="encoding_backend"):
-        NeRFMLP(encoding_backend="cuda")
+    with pytest.raises(ValueError, match="backend"):
+        NeRFMLP(backend="cuda")

@@ -168,7 +168,41 @@ class OccGridEstimator(AbstractEstimator):
             ``(ray_indices, t_starts, t_ends)``: int64 ``[n_samples]`` (sorted) and float
             ``[n_samples]`` twice. Not differentiable.
         """
-        march, vis_density, vis_alpha, compact = self._ops()
+        early_stop_eps = C.check_real("early_stop_eps", early_stop_eps, ge=0.0)
+        alpha_thre = C.check_real("alpha_thre", alpha_thre, ge=0.0)
+        for name, fn in (("sigma_fn", sigma_fn), ("alpha_fn", alpha_fn)):
+            if fn is not None and not callable(fn):
+                raise TypeError(f"{name} must be callable or None, got {type(fn).__name__}")
+        ray_indices, t_starts, t_ends, packed_info = self.march(
+            rays_o, rays_d, near_plane=near_plane, far_plane=far_plane, t_min=t_min, t_max=t_max,
+            render_step_size=render_step_size, stratified=stratified, cone_angle=cone_angle)
+        if (alpha_thre > 0.0 or early_stop_eps > 0.0) and (sigma_fn is not None or alpha_fn is not None):
+            name, fn = ("sigmas", sigma_fn) if sigma_fn is not None else ("alphas", alpha_fn)
+            if t_starts.shape[0] != 0:
+                values = fn(t_starts, t_ends, ray_indices)
+            else:
+                values = torch.empty((0,), dtype=t_starts.dtype, device=t_starts.device)
+            if not isinstance(values, Tensor) or values.shape != t_starts.shape:
+                shape = C.shape_str(values) if isinstance(values, Tensor) else type(values).__name__
+                raise ValueError(f"{name} from {name[:-1]}_fn must have shape [n_samples] = "
+                                 f"{C.shape_str(t_starts)}, got {shape}")
+            ray_indices, t_starts, t_ends = self.keep_visible(
+                ray_indices, t_starts, t_ends, packed_info, early_stop_eps=early_stop_eps, alpha_thre=alpha_thre,
+                **{name: values})
+        return ray_indices, t_starts, t_ends
+
+    @torch.no_grad()
+    def march(self, rays_o: Tensor, rays_d: Tensor, near_plane: float = 0.0, far_plane: float = 1e10,
+              t_min: Optional[Tensor] = None, t_max: Optional[Tensor] = None, render_step_size: float = 1e-3,
+              stratified: bool = False, cone_angle: float = 0.0) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+        """The first half of :meth:`sampling` (nerfkern extension): every sample the grid gives,
+        before any visibility test. Arguments as :meth:`sampling`'s.
+
+        Returns:
+            ``(ray_indices, t_starts, t_ends, packed_info)``: int64 ``[n_samples]`` (sorted),
+            float ``[n_samples]`` twice and int64 ``[n_rays, 2]``, for :meth:`keep_visible`.
+        """
+        march = self._ops()[0]
         if not isinstance(rays_o, Tensor):
             raise TypeError(f"rays_o must be a torch.Tensor, got {type(rays_o).__name__}")
         if rays_o.dim() != 2 or rays_o.shape[-1] != 3:
@@ -176,12 +210,7 @@ class OccGridEstimator(AbstractEstimator):
         near_plane = C.check_real("near_plane", near_plane)
         far_plane = C.check_real("far_plane", far_plane)
         render_step_size = C.check_real("render_step_size", render_step_size, finite=True)
-        early_stop_eps = C.check_real("early_stop_eps", early_stop_eps, ge=0.0)
-        alpha_thre = C.check_real("alpha_thre", alpha_thre, ge=0.0)
         C.check_bool("stratified", stratified)
-        for name, fn in (("sigma_fn", sigma_fn), ("alpha_fn", alpha_fn)):
-            if fn is not None and not callable(fn):
-                raise TypeError(f"{name} must be callable or None, got {type(fn).__name__}")
         near_planes = torch.full_like(rays_o[..., 0], fill_value=near_plane)
         far_planes = torch.full_like(rays_o[..., 0], fill_value=far_plane)
         for name, t in (("t_min", t_min), ("t_max", t_max)):
@@ -194,28 +223,31 @@ class OccGridEstimator(AbstractEstimator):
         if stratified:
             near_planes += torch.rand_like(near_planes) * render_step_size
         # traverse_grids' samples as intervals (vals[is_left], vals[is_right]), written directly
-        ray_indices, t_starts, t_ends, packed_info = march(rays_o, rays_d, self.binaries, self.aabbs.to(rays_o.dtype),
-                                                           near_planes, far_planes, render_step_size, cone_angle)
+        return march(rays_o, rays_d, self.binaries, self.aabbs.to(rays_o.dtype), near_planes, far_planes,
+                     render_step_size, cone_angle)
 
-        if (alpha_thre > 0.0 or early_stop_eps > 0.0) and (sigma_fn is not None or alpha_fn is not None):
-            alpha_thre = max(min(alpha_thre, self.occs.mean().item()), 0.0)  # < 0 (invisible cells): no test
-            name, fn = ("sigmas", sigma_fn) if sigma_fn is not None else ("alphas", alpha_fn)
-            if t_starts.shape[0] != 0:
-                values = fn(t_starts, t_ends, ray_indices)
-            else:
-                values = torch.empty((0,), dtype=t_starts.dtype, device=t_starts.device)
-            if not isinstance(values, Tensor) or values.shape != t_starts.shape:
-                shape = C.shape_str(values) if isinstance(values, Tensor) else type(values).__name__
-                raise ValueError(f"{name} from {name[:-1]}_fn must have shape [n_samples] = "
-                                 f"{C.shape_str(t_starts)}, got {shape}")
-            if sigma_fn is not None:
-                masks = vis_density(t_starts, t_ends, values.to(t_starts.dtype), packed_info=packed_info,
-                                    early_stop_eps=early_stop_eps, alpha_thre=alpha_thre)
-            else:
-                masks = vis_alpha(values.to(t_starts.dtype), packed_info=packed_info, early_stop_eps=early_stop_eps,
-                                  alpha_thre=alpha_thre)
-            ray_indices, t_starts, t_ends = compact(masks, packed_info, ray_indices, t_starts, t_ends)
-        return ray_indices, t_starts, t_ends
+    @torch.no_grad()
+    def keep_visible(self, ray_indices: Tensor, t_starts: Tensor, t_ends: Tensor, packed_info: Tensor, *,
+                     sigmas: Optional[Tensor] = None, alphas: Optional[Tensor] = None, early_stop_eps: float = 1e-4,
+                     alpha_thre: float = 0.0) -> Tuple[Tensor, Tensor, Tensor]:
+        """The second half of :meth:`sampling` (nerfkern extension): of :meth:`march`'s samples,
+        keep those with transmittance ``T_i >= early_stop_eps`` and ``alpha_i >= min(alpha_thre,
+        occs.mean())``, judged from ``sigmas`` (or else ``alphas``) ``[n_samples]``.
+
+        Returns ``(ray_indices, t_starts, t_ends)`` of the kept samples."""
+        _, vis_density, vis_alpha, compact = self._ops()
+        early_stop_eps = C.check_real("early_stop_eps", early_stop_eps, ge=0.0)
+        alpha_thre = C.check_real("alpha_thre", alpha_thre, ge=0.0)
+        if (sigmas is None) == (alphas is None):
+            raise ValueError("keep_visible needs exactly one of sigmas and alphas")
+        alpha_thre = max(min(alpha_thre, self.occs.mean().item()), 0.0)  # < 0 (invisible cells): no test
+        if sigmas is not None:
+            masks = vis_density(t_starts, t_ends, sigmas.to(t_starts.dtype), packed_info=packed_info,
+                                early_stop_eps=early_stop_eps, alpha_thre=alpha_thre)
+        else:
+            masks = vis_alpha(alphas.to(t_starts.dtype), packed_info=packed_info, early_stop_eps=early_stop_eps,
+                              alpha_thre=alpha_thre)
+        return compact(masks, packed_info, ray_indices, t_starts, t_ends)
 
     @torch.no_grad()
     def update_every_n_steps(self, step: int, occ_eval_fn: Callable, occ_thre: float = 1e-2,

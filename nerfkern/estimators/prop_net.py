@@ -20,7 +20,7 @@ from nerfkern import _checks as C
 from nerfkern.data_specs import RayIntervals
 from nerfkern.estimators.base import AbstractEstimator
 
-__all__ = ["PropNetEstimator", "get_proposal_requires_grad_fn"]
+__all__ = ["PropNetEstimator", "get_proposal_requires_grad_fn", "levels_loss"]
 
 
 def _transform_stot(transform_type: str, s_vals: Tensor, t_min, t_max) -> Tensor:
@@ -136,20 +136,8 @@ class PropNetEstimator(AbstractEstimator):
         loss_scaler = C.check_real("loss_scaler", loss_scaler)
         if len(self.prop_cache) == 0:
             return torch.zeros((), device=self.device)
-        C.check_floats(trans=trans)
-        intervals, _ = self.prop_cache.pop()
-        if trans.dim() != 2 or trans.shape[-1] + 1 != intervals.vals.shape[-1] or trans.shape[0] != intervals.vals.shape[0]:
-            raise ValueError(f"trans must have shape [{intervals.vals.shape[0]}, {intervals.vals.shape[-1] - 1}] "
-                             f"(the last sampling's intervals), got {C.shape_str(trans)}")
-        _, _, pdf_loss = self._ops()
-        cdfs = (1.0 - torch.cat([trans, torch.zeros_like(trans[:, :1])], dim=-1)).detach()
-        q = intervals.vals.to(cdfs.dtype)
-        w = cdfs[..., 1:] - cdfs[..., :-1]
-        loss = torch.zeros((), dtype=cdfs.dtype, device=cdfs.device)
-        while self.prop_cache:
-            prop_intervals, prop_cdfs = self.prop_cache.pop()
-            key = prop_intervals.vals.to(cdfs.dtype)
-            loss = loss + pdf_loss(q[..., :-1], q[..., 1:], w, key, prop_cdfs.to(cdfs.dtype)).mean()
+        loss = levels_loss(list(self.prop_cache), trans, self._ops()[2])
+        self.prop_cache.clear()
         return loss * loss_scaler
 
     @torch.enable_grad()
@@ -196,3 +184,29 @@ def get_proposal_requires_grad_fn(target: float = 5.0, num_steps: int = 1000) ->
         return requires_grad
 
     return proposal_requires_grad_fn
+
+
+def levels_loss(levels: List, trans: Tensor, pdf_loss: Callable) -> Tensor:
+    """The interlevel loss of the levels one :meth:`PropNetEstimator.sampling` with
+    ``requires_grad=True`` cached (nerfkern extension; :meth:`PropNetEstimator.compute_loss`
+    is this on its ``prop_cache``): ``sum_levels mean(pdf_loss)`` of the fine CDF
+    ``1 - [trans, 0]`` (detached) against each proposal level's CDF.
+
+    Args:
+        levels: the cache's entries in order, ``[(intervals, cdfs), ..., (final_intervals, None)]``.
+        trans: the fine samples' transmittance, ``[n_rays, num_samples]``.
+        pdf_loss: :func:`nerfkern.pdf_loss` or its twin.
+    """
+    C.check_floats(trans=trans)
+    intervals, _ = levels[-1]
+    if trans.dim() != 2 or trans.shape[-1] + 1 != intervals.vals.shape[-1] or trans.shape[0] != intervals.vals.shape[0]:
+        raise ValueError(f"trans must have shape [{intervals.vals.shape[0]}, {intervals.vals.shape[-1] - 1}] "
+                         f"(the last sampling's intervals), got {C.shape_str(trans)}")
+    cdfs = (1.0 - torch.cat([trans, torch.zeros_like(trans[:, :1])], dim=-1)).detach()
+    q = intervals.vals.to(cdfs.dtype)
+    w = cdfs[..., 1:] - cdfs[..., :-1]
+    loss = torch.zeros((), dtype=cdfs.dtype, device=cdfs.device)
+    for prop_intervals, prop_cdfs in reversed(levels[:-1]):
+        key = prop_intervals.vals.to(cdfs.dtype)
+        loss = loss + pdf_loss(q[..., :-1], q[..., 1:], w, key, prop_cdfs.to(cdfs.dtype)).mean()
+    return loss

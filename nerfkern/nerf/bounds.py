@@ -1,7 +1,8 @@
 """Per-ray sampling bounds: the dataset's ``[near, far]``, clipped to an axis-aligned scene box.
 
 A box is ``(xmin, ymin, zmin, xmax, ymax, zmax)`` (:func:`check_aabb` validates one, on
-the host, once). :func:`ray_aabb` is the slab test in ``t`` along the given (un-normalised)
+the host, once). :func:`clip_to_box` clips with the slab test of the op
+:func:`nerfkern.ray_aabb_intersect` (or its twin), in ``t`` along the given (un-normalised)
 directions. A ray that misses the box gets the empty interval ``t_near == t_far``, so it
 can be rendered with every other ray: its sample intervals all have zero length, its
 weights are exactly 0 and its colour is the background. No step of it depends on the data
@@ -10,7 +11,7 @@ weights are exactly 0 and its colour is the background. No step of it depends on
 
 from __future__ import annotations
 
-from typing import NamedTuple, Sequence, Tuple, Union
+from typing import NamedTuple, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -18,7 +19,7 @@ from torch import Tensor
 
 from nerfkern._checks import check_real
 
-__all__ = ["RayBounds", "check_aabb", "ray_aabb", "full_bounds"]
+__all__ = ["RayBounds", "check_aabb", "clip_to_box", "full_bounds"]
 
 
 class RayBounds(NamedTuple):
@@ -55,33 +56,24 @@ def full_bounds(rays_o: Tensor, near: float, far: float) -> RayBounds:
                      torch.ones(r, dtype=torch.bool, device=rays_o.device))
 
 
-def ray_aabb(rays_o: Tensor, rays_d: Tensor, aabb: Union[Tensor, Sequence[float]], near: float, far: float
-             ) -> RayBounds:
-    """Clip ``[near, far]`` to the segment of each ray inside an axis-aligned box (slab test).
+def clip_to_box(rays_o: Tensor, rays_d: Tensor, aabbs: Tensor, near: float, far: float, intersect) -> RayBounds:
+    """Clip ``[near, far]`` to the segment of each ray inside one axis-aligned box.
 
     Args:
         rays_o, rays_d: ``[R, 3]`` (``t`` is measured along ``rays_d`` as given, e.g. z-depth).
-        aabb: ``(xmin, ymin, zmin, xmax, ymax, zmax)``: a sequence (checked with
-            :func:`check_aabb`) or a ``[6]`` tensor that the caller has checked already
-            (the renderer keeps one per dtype and device).
-        near, far: global bounds.
+        aabbs: ``[1, 6]`` box ``(xmin, ymin, zmin, xmax, ymax, zmax)`` in ``rays_o``'s dtype
+            and device, checked by the caller (:func:`check_aabb`).
+        near, far: global bounds (``0 <= near < far``).
+        intersect: the slab test, :func:`nerfkern.ray_aabb_intersect` or its twin (the
+            backend's ``ops.ray_aabb_intersect``).
 
     Returns:
         :class:`RayBounds` ``(t_near [R], t_far [R], hit [R])`` with
         ``near <= t_near < t_far <= far`` where ``hit``; where the ray misses the box (or the
         box lies outside ``[near, far]``), ``hit`` is False and ``t_near == t_far``.
     """
-    if isinstance(aabb, Tensor):
-        if aabb.shape != (6,):
-            raise ValueError(f"aabb must be (xmin, ymin, zmin, xmax, ymax, zmax), got shape {list(aabb.shape)}")
-        box = aabb.to(dtype=rays_o.dtype, device=rays_o.device)
-    else:
-        box = torch.tensor(check_aabb("aabb", aabb), dtype=rays_o.dtype, device=rays_o.device)
-    inv = 1.0 / torch.where(rays_d == 0, torch.full_like(rays_d, 1e-30), rays_d)
-    t0 = (box[:3] - rays_o) * inv
-    t1 = (box[3:] - rays_o) * inv
-    t_near = torch.minimum(t0, t1).amax(-1).clamp(min=near)
-    t_far = torch.maximum(t0, t1).amin(-1).clamp(max=far)
+    t_min, t_max, _ = intersect(rays_o, rays_d, aabbs, near_plane=near, far_plane=far, miss_value=near)
+    t_near, t_far = t_min[:, 0], t_max[:, 0]
     hit = t_far > t_near
     t_near = torch.where(hit, t_near, t_far.clamp(min=near, max=far))
     t_far = torch.where(hit, t_far, t_near)

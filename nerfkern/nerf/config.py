@@ -1,78 +1,114 @@
-"""The configuration of a NeRF training run: :class:`TrainConfig`, the :data:`PRESETS` and
-:func:`make_config`, which checks every field (:func:`validate_config`).
+"""The configuration of a NeRF training run, one dataclass per component, and the presets that
+compose them.
+
+A :class:`TrainConfig` holds the ``preset`` name, the ``backend`` and one configuration per part
+of the system:
+
+* ``data`` - :class:`DataConfig`: the scene box and the image downscale;
+* ``field`` - the radiance field: :class:`NeRFFieldConfig` (the article's MLP) or
+  :class:`NGPFieldConfig` (Instant-NGP's hash grid);
+* ``sampler`` - where the field is evaluated: :class:`HierarchicalConfig` (coarse strata +
+  ``sample_pdf``), :class:`OccGridConfig` (an occupancy grid) or :class:`ProposalConfig`
+  (proposal density networks);
+* ``optim`` - :class:`OptimConfig`: steps, rays per step, Adam and the learning-rate schedule;
+* ``loss`` - :class:`LossConfig`: the weights of the loss terms;
+* ``run`` - :class:`RuntimeConfig`: seed, threads, time limit, logging, checkpoints, evaluation.
+
+:data:`PRESETS` are compositions of these. :func:`make_config` takes a preset name and
+overrides by their flat names (the command line's: ``n_coarse``, ``grid_resolution``,
+``lr``, ...; :data:`FLAT_NAMES` maps each onto its component), or whole components
+(``field="ngp"`` / ``sampler="occgrid"``: that kind with its defaults, or a component object).
+An override that belongs to a part the configuration does not have (``n_coarse`` with the
+occupancy-grid sampler) is a ``ValueError`` naming both.
+
+``config.json`` holds :meth:`TrainConfig.to_dict` (format :data:`CONFIG_FORMAT`, nested by
+component); :meth:`TrainConfig.from_dict` also reads the flat dictionaries of earlier
+releases (format 1), so their run folders still resume.
 
 Importing this module imports neither torch nor Warp (the command line builds its parser
-from :data:`PRESETS`); the checks load :mod:`nerfkern._checks` when they run.
+without them); the checks load :mod:`nerfkern._scalars` when they run.
 """
 
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Dict, Optional, Tuple
+from typing import ClassVar, Dict, Optional, Tuple, Union
 
-__all__ = ["TrainConfig", "PRESETS", "RUN_FIELDS", "SAMPLERS", "FIELDS", "make_config", "validate_config"]
+__all__ = ["DataConfig", "NeRFFieldConfig", "NGPFieldConfig", "HierarchicalConfig", "OccGridConfig", "ProposalConfig",
+           "OptimConfig", "LossConfig", "RuntimeConfig", "TrainConfig", "PRESETS", "FIELDS", "SAMPLERS",
+           "FLAT_NAMES", "RUN_FIELDS", "CONFIG_FORMAT", "DENSITY_ACTIVATIONS", "make_config", "validate_config"]
 
-#: The renderer's samplers (:data:`nerfkern.nerf.renderer.SAMPLERS`, here without torch).
-SAMPLERS = ("hierarchical", "occgrid", "proposal")
-#: The radiance fields: ``"nerf"`` (:class:`~nerfkern.nerf.model.NeRFMLP`) and ``"ngp"``
-#: (:class:`~nerfkern.nerf.ngp.NGPField`).
-FIELDS = ("nerf", "ngp")
+#: The format of :meth:`TrainConfig.to_dict` (1: the flat dictionary of earlier releases).
+CONFIG_FORMAT = 2
+#: The NeRF MLP's density activations (:class:`~nerfkern.nerf.fields.NeRFMLP`).
+DENSITY_ACTIVATIONS = ("relu", "softplus")
+
+
+def _checks():
+    from nerfkern import _scalars
+
+    return _scalars
+
+
+def _check_ints(name: str, value, ge: int) -> Tuple[int, ...]:
+    if isinstance(value, (str, bytes)) or not isinstance(value, (tuple, list)):
+        raise TypeError(f"{name} must be a sequence of ints, got {type(value).__name__}")
+    return tuple(_checks().check_int(f"{name}[{k}]", v, ge=ge) for k, v in enumerate(value))
+
+
+class _Component:
+    """Shared by the component dataclasses: the JSON round trip (tuples as lists) and the checks."""
+
+    #: the kind of part (fields and samplers; ``""`` for the others)
+    kind: ClassVar[str] = ""
+
+    def to_dict(self) -> dict:
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        d = {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+        return {"kind": self.kind, **d} if self.kind else d
+
+    @classmethod
+    def from_dict(cls, d: dict, where: str):
+        d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k != "kind"}
+        unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
+        if unknown:
+            raise ValueError(f"unknown {where} config keys: {unknown}")
+        return cls(**d)
+
+    def validate(self) -> None:  # pragma: no cover - every component overrides it
+        raise NotImplementedError
 
 
 @dataclass
-class TrainConfig:
-    """Every knob of a training run (a preset fills them; keywords override).
+class DataConfig(_Component):
+    """The dataset side: ``aabb`` the scene box, ``"auto"`` (the dataset's, when its transforms
+    JSON records one), 6 numbers ``(xmin, ymin, zmin, xmax, ymax, zmax)`` or None (the
+    dataset's near/far only; fields and samplers that need a box then take the dataset's);
+    ``downscale`` of the images."""
 
-    Model: ``depth``/``width``/``skips``/``pos_freqs``/``dir_freqs``/``color_width``/
-    ``density_activation`` of both networks (see :class:`~nerfkern.nerf.model.NeRFMLP`);
-    ``fine_network=False`` shares one network between the passes; ``autocast_bf16`` runs
-    the MLPs' linear layers in bfloat16.
-    Field: ``field`` ``"nerf"`` (:class:`~nerfkern.nerf.model.NeRFMLP`, the fields above) or
-    ``"ngp"`` (:class:`~nerfkern.nerf.ngp.NGPField` over the scene box, which it needs, as
-    the occupancy grid does: ``aabb``, or the dataset's when ``aabb`` is None; hash
-    grid of ``hash_levels`` levels of ``2**hash_log2_size`` rows of ``hash_features``
-    features, resolutions ``hash_base_resolution`` to ``hash_max_resolution``, ``sh_degree``
-    direction bands, hidden ``width``, ``density_bias``; ``depth``, ``skips``, ``pos_freqs``,
-    ``dir_freqs``, ``color_width`` and ``density_activation`` are then not used).
-    Rendering: ``n_coarse``, ``n_fine`` samples per ray; ``aabb`` scene box: ``"auto"``
-    (the dataset's box, :attr:`BlenderDataset.aabb <nerfkern.nerf.data.BlenderDataset>`,
-    when its transforms JSON records one), 6 numbers, or None (the dataset's near/far
-    only); ``pdf_padding``.
-    Sampler: ``sampler`` ``"hierarchical"`` (coarse strata + ``sample_pdf``) or
-    ``"occgrid"`` (an occupancy grid over the scene box skips empty space, nerfacc-style: one
-    pass of the coarse network at the visible marched samples; it needs a box: ``aabb``, or
-    the dataset's when ``aabb`` is None; ``n_coarse``/``n_fine``
-    and ``fine_network`` are then not used; see :mod:`nerfkern.nerf.renderer`), with
-    ``grid_resolution``, ``grid_levels``, ``grid_step_size`` (None: box diagonal / 256),
-    ``grid_early_stop_eps``, ``grid_alpha_thre``, ``grid_cone_angle``, and the training-time
-    refresh from the network's density every ``grid_update_every`` steps (all cells during
-    the first ``grid_warmup_steps``), threshold ``grid_occ_thre``, decay ``grid_ema_decay``.
-    Optimisation: ``steps``, ``batch_rays``, ``lr`` -> ``lr_final`` (exponential, after a
-    linear warm-up from ``lr / 100`` over ``lr_warmup_steps``), Adam
-    ``adam_eps``, ``adam_betas``, ``adam_fused`` (torch's fused Adam kernel: one pass over every
-    parameter, for large hash tables), ``coarse_weight``, ``distortion_weight``, ``opacity_weight``.
-    Run: ``seed``, ``threads`` (``torch.set_num_threads``), ``adaptive_threads`` (let a
-    :class:`~nerfkern.nerf.runtime.ThreadGovernor` drop to one thread while that is
-    faster; ``thread_first_probe``: the step of its first trial of the other thread count,
-    None: its default, step 100; ``thread_probe_backoff``: its ``backoff``), ``max_train_seconds`` (stop training when exceeded; None: no limit),
-    ``log_every``, ``checkpoint_every`` (0: only at the end), ``eval_chunk`` rays per chunk
-    at evaluation, ``eval_views`` (None: the whole test split), ``downscale`` of the images.
+    aabb: Optional[object] = "auto"
+    downscale: int = 1
 
-    Proposal sampler (``sampler="proposal"``: Mip-NeRF 360 / nerfacto; proposal density
-    networks place the samples of one pass of the coarse network, in ``[near, far]`` or the
-    box's per-ray bounds; ``n_coarse``/``n_fine``/``fine_network`` not used;
-    :mod:`nerfkern.nerf.proposal`): one :class:`~nerfkern.nerf.proposal.DensityMLP`
-    (``proposal_depth`` x ``proposal_width``, ``proposal_pos_freqs``) per entry of
-    ``proposal_samples`` (intervals per ray at each level), ``proposal_nerf_samples`` final
-    intervals per ray, ``proposal_sampling_type`` ``"uniform"`` or ``"lindisp"``; the
-    interlevel loss, weight ``proposal_loss_weight``, on the steps of nerfacc's
-    ``get_proposal_requires_grad_fn(proposal_update_target, proposal_update_steps)``.
-    """
+    def validate(self) -> None:
+        C = _checks()
+        C.check_int("downscale", self.downscale, ge=1)
+        if isinstance(self.aabb, str):
+            if self.aabb != "auto":
+                raise ValueError(f"aabb must be 'auto', None or 6 numbers, got {self.aabb!r}")
+        elif self.aabb is not None:
+            from .bounds import check_aabb
 
-    preset: str = "demo"
-    backend: str = "warp"
-    # model (the defaults are the demo preset)
+            check_aabb("aabb", self.aabb)
+
+
+@dataclass
+class NeRFFieldConfig(_Component):
+    """The article's NeRF MLP (:class:`~nerfkern.nerf.fields.NeRFMLP`): ``depth`` x ``width``
+    trunk with ``skips``, ``pos_freqs`` / ``dir_freqs`` encoding frequencies, ``color_width``
+    (None: ``width // 2``), ``density_activation``, ``autocast_bf16`` (bfloat16 linear layers)."""
+
+    kind: ClassVar[str] = "nerf"
     depth: int = 4
     width: int = 64
     skips: Tuple[int, ...] = (2,)
@@ -80,44 +116,141 @@ class TrainConfig:
     dir_freqs: int = 4
     color_width: Optional[int] = None
     density_activation: str = "softplus"
-    fine_network: bool = False
     autocast_bf16: bool = True
-    # field
-    field: str = "nerf"
+
+    def validate(self) -> None:
+        C = _checks()
+        C.check_int("depth", self.depth, ge=1)
+        C.check_int("width", self.width, ge=1)
+        C.check_int("pos_freqs", self.pos_freqs, ge=0)
+        C.check_int("dir_freqs", self.dir_freqs, ge=0)
+        if self.color_width is not None:
+            C.check_int("color_width", self.color_width, ge=1)
+        _check_ints("skips", self.skips, ge=0)
+        C.check_choice("density_activation", self.density_activation, DENSITY_ACTIVATIONS)
+        C.check_bool("autocast_bf16", self.autocast_bf16)
+
+
+@dataclass
+class NGPFieldConfig(_Component):
+    """Instant-NGP's field (:class:`~nerfkern.nerf.fields.NGPField`) over the scene box: a hash
+    grid of ``hash_levels`` levels of ``2**hash_log2_size`` rows of ``hash_features``
+    features, resolutions ``hash_base_resolution`` to ``hash_max_resolution``; ``sh_degree``
+    direction bands, hidden ``width``, ``density_bias``, ``autocast_bf16``."""
+
+    kind: ClassVar[str] = "ngp"
     hash_levels: int = 16
     hash_features: int = 2
     hash_log2_size: int = 17
     hash_base_resolution: int = 16
     hash_max_resolution: float = 512.0
+    width: int = 64
     sh_degree: int = 4
     density_bias: float = -1.0
-    # rendering
+    autocast_bf16: bool = True
+
+    def validate(self) -> None:
+        C = _checks()
+        C.check_int("hash_levels", self.hash_levels, ge=1)
+        C.check_int("hash_features", self.hash_features, ge=1)
+        C.check_int("hash_log2_size", self.hash_log2_size, ge=0, le=30)
+        C.check_int("hash_base_resolution", self.hash_base_resolution, ge=1)
+        C.check_real("hash_max_resolution", self.hash_max_resolution, ge=self.hash_base_resolution, finite=True)
+        C.check_int("width", self.width, ge=1)
+        C.check_int("sh_degree", self.sh_degree, ge=1, le=4)
+        C.check_real("density_bias", self.density_bias, finite=True)
+        C.check_bool("autocast_bf16", self.autocast_bf16)
+
+
+@dataclass
+class HierarchicalConfig(_Component):
+    """The article's sampler (:class:`~nerfkern.nerf.samplers.HierarchicalSampler`):
+    ``n_coarse`` stratified samples, ``n_fine`` importance samples of the coarse weights (plus
+    ``pdf_padding``); ``fine_network``: a second field for the fine pass (else the coarse
+    field serves both, its coarse outputs reused)."""
+
+    kind: ClassVar[str] = "hierarchical"
     n_coarse: int = 24
     n_fine: int = 24
-    aabb: Optional[object] = "auto"
     pdf_padding: float = 1e-5
-    # sampler
-    sampler: str = "hierarchical"
-    grid_resolution: int = 64
-    grid_levels: int = 1
-    grid_step_size: Optional[float] = None
-    grid_early_stop_eps: float = 1e-4
-    grid_alpha_thre: float = 0.0
-    grid_cone_angle: float = 0.0
-    grid_update_every: int = 16
-    grid_warmup_steps: int = 256
-    grid_occ_thre: float = 0.01
-    grid_ema_decay: float = 0.95
-    proposal_samples: Tuple[int, ...] = (64,)
-    proposal_nerf_samples: int = 32
-    proposal_depth: int = 2
-    proposal_width: int = 32
-    proposal_pos_freqs: int = 5
-    proposal_sampling_type: str = "uniform"
-    proposal_loss_weight: float = 1.0
-    proposal_update_target: float = 5.0
-    proposal_update_steps: int = 1000
-    # optimisation
+    fine_network: bool = False
+
+    def validate(self) -> None:
+        C = _checks()
+        C.check_int("n_coarse", self.n_coarse, ge=2)
+        C.check_int("n_fine", self.n_fine, ge=0)
+        C.check_real("pdf_padding", self.pdf_padding, ge=0, finite=True)
+        C.check_bool("fine_network", self.fine_network)
+
+
+@dataclass
+class OccGridConfig(_Component):
+    """The occupancy-grid sampler (:class:`~nerfkern.nerf.samplers.OccGridSampler`) over the
+    scene box: ``resolution`` voxels per axis, ``levels``, marching ``step_size`` (None: box
+    diagonal / 256), ``early_stop_eps``, ``alpha_thre``, ``cone_angle``; refreshed from the
+    field's density every ``update_every`` steps (all cells during the first
+    ``warmup_steps``) with threshold ``occ_thre`` and decay ``ema_decay``."""
+
+    kind: ClassVar[str] = "occgrid"
+    resolution: int = 64
+    levels: int = 1
+    step_size: Optional[float] = None
+    early_stop_eps: float = 1e-4
+    alpha_thre: float = 0.0
+    cone_angle: float = 0.0
+    update_every: int = 16
+    warmup_steps: int = 256
+    occ_thre: float = 0.01
+    ema_decay: float = 0.95
+
+    def validate(self) -> None:
+        C = _checks()
+        for name in ("resolution", "levels", "update_every"):
+            C.check_int(f"grid_{name}", getattr(self, name), ge=1)
+        C.check_int("grid_warmup_steps", self.warmup_steps, ge=0)
+        if self.step_size is not None:
+            C.check_real("grid_step_size", self.step_size, gt=0, finite=True)
+        for name in ("early_stop_eps", "alpha_thre", "occ_thre", "ema_decay"):
+            C.check_real(f"grid_{name}", getattr(self, name), ge=0, le=1)
+        C.check_real("grid_cone_angle", self.cone_angle, ge=0, finite=True)
+
+
+@dataclass
+class ProposalConfig(_Component):
+    """The proposal sampler (:class:`~nerfkern.nerf.samplers.ProposalSampler`): one density
+    network (``depth`` x ``width``, ``pos_freqs``) per entry of ``samples`` (intervals per ray
+    at each level), ``nerf_samples`` intervals of the radiance field's pass,
+    ``sampling_type`` ``"uniform"`` or ``"lindisp"``; the interlevel loss trains the networks
+    on the steps of nerfacc's ``get_proposal_requires_grad_fn(update_target, update_steps)``."""
+
+    kind: ClassVar[str] = "proposal"
+    samples: Tuple[int, ...] = (64,)
+    nerf_samples: int = 32
+    depth: int = 2
+    width: int = 32
+    pos_freqs: int = 5
+    sampling_type: str = "uniform"
+    update_target: float = 5.0
+    update_steps: int = 1000
+
+    def validate(self) -> None:
+        C = _checks()
+        samples = _check_ints("proposal_samples", self.samples, ge=1)
+        if len(samples) == 0:
+            raise ValueError("proposal_samples must hold one sample count per proposal network (>= 1), got []")
+        for name in ("nerf_samples", "depth", "width", "update_steps"):
+            C.check_int(f"proposal_{name}", getattr(self, name), ge=1)
+        C.check_int("proposal_pos_freqs", self.pos_freqs, ge=0)
+        C.check_choice("proposal_sampling_type", self.sampling_type, ("uniform", "lindisp"))
+        C.check_real("proposal_update_target", self.update_target, ge=0, finite=True)
+
+
+@dataclass
+class OptimConfig(_Component):
+    """``steps`` of ``batch_rays`` rays; Adam (``adam_eps``, ``adam_betas``, ``adam_fused``:
+    torch's fused kernel); learning rate ``lr`` -> ``lr_final`` (exponential, after a linear
+    warm-up from ``lr / 100`` over ``lr_warmup_steps``)."""
+
     steps: int = 2500
     batch_rays: int = 1024
     lr: float = 5e-3
@@ -126,10 +259,50 @@ class TrainConfig:
     adam_betas: Tuple[float, float] = (0.9, 0.999)
     adam_fused: bool = False
     lr_warmup_steps: int = 0
+
+    def validate(self) -> None:
+        C = _checks()
+        C.check_int("steps", self.steps, ge=1)
+        C.check_int("batch_rays", self.batch_rays, ge=1)
+        C.check_int("lr_warmup_steps", self.lr_warmup_steps, ge=0)
+        for name in ("lr", "lr_final", "adam_eps"):
+            C.check_real(name, getattr(self, name), gt=0, finite=True)
+        if isinstance(self.adam_betas, (str, bytes)) or not isinstance(self.adam_betas, (tuple, list)) \
+                or len(self.adam_betas) != 2:
+            raise TypeError(f"adam_betas must be 2 numbers, got {self.adam_betas!r}")
+        for k, b in enumerate(self.adam_betas):
+            C.check_real(f"adam_betas[{k}]", b, ge=0, lt=1)
+        C.check_bool("adam_fused", self.adam_fused)
+
+
+@dataclass
+class LossConfig(_Component):
+    """Weights of the loss terms (:mod:`nerfkern.nerf.losses`; 0 turns a term off):
+    ``coarse_weight`` (the coarse pass's MSE, hierarchical sampler), ``distortion_weight``
+    (Mip-NeRF 360's distortion loss), ``opacity_weight`` (L1 on the accumulated opacity),
+    ``interlevel_weight`` (the proposal sampler's interlevel loss)."""
+
     coarse_weight: float = 0.1
     distortion_weight: float = 0.0
     opacity_weight: float = 0.0
-    # run
+    interlevel_weight: float = 1.0
+
+    def validate(self) -> None:
+        C = _checks()
+        for name in ("coarse_weight", "distortion_weight", "opacity_weight", "interlevel_weight"):
+            C.check_real(name, getattr(self, name), ge=0, finite=True)
+
+
+@dataclass
+class RuntimeConfig(_Component):
+    """How a run runs (nothing here changes what is learnt, except through ``seed``):
+    ``seed``; ``threads`` (``torch.set_num_threads``; None: torch's default);
+    ``adaptive_threads`` (a :class:`~nerfkern.nerf.runtime.ThreadGovernor` drops to one
+    thread while that is faster; ``thread_first_probe``: the step of its first trial, None:
+    step 100; ``thread_probe_backoff``); ``max_train_seconds`` (None: no limit);
+    ``log_every``; ``checkpoint_every`` (0: at the end); ``eval_chunk`` rays per chunk at
+    evaluation; ``eval_views`` (None: the whole test split)."""
+
     seed: int = 0
     threads: Optional[int] = 2
     adaptive_threads: bool = True
@@ -140,48 +313,193 @@ class TrainConfig:
     checkpoint_every: int = 0
     eval_chunk: int = 8192
     eval_views: Optional[int] = None
-    downscale: int = 1
+
+    def validate(self) -> None:
+        C = _checks()
+        for name in ("log_every", "eval_chunk"):
+            C.check_int(name, getattr(self, name), ge=1)
+        for name in ("checkpoint_every", "seed"):
+            C.check_int(name, getattr(self, name), ge=0)
+        for name in ("threads", "eval_views", "thread_first_probe"):
+            if getattr(self, name) is not None:
+                C.check_int(name, getattr(self, name), ge=1)
+        for name in ("adaptive_threads", "thread_probe_backoff"):
+            C.check_bool(name, getattr(self, name))
+        if self.max_train_seconds is not None:
+            C.check_real("max_train_seconds", self.max_train_seconds, gt=0)
+
+
+#: The radiance fields by kind.
+FIELD_CONFIGS: Dict[str, type] = {c.kind: c for c in (NeRFFieldConfig, NGPFieldConfig)}
+#: The samplers by kind.
+SAMPLER_CONFIGS: Dict[str, type] = {c.kind: c for c in (HierarchicalConfig, OccGridConfig, ProposalConfig)}
+#: The field kinds: ``"nerf"`` and ``"ngp"``.
+FIELDS = tuple(FIELD_CONFIGS)
+#: The sampler kinds: ``"hierarchical"``, ``"occgrid"`` and ``"proposal"``.
+SAMPLERS = tuple(SAMPLER_CONFIGS)
+FieldConfig = Union[NeRFFieldConfig, NGPFieldConfig]
+SamplerConfig = Union[HierarchicalConfig, OccGridConfig, ProposalConfig]
+
+#: Component attribute -> its dataclass (fields and samplers: by kind, above).
+_PLAIN = {"data": DataConfig, "optim": OptimConfig, "loss": LossConfig, "run": RuntimeConfig}
+
+#: Flat names (the command line's, and the keys of format-1 ``config.json``) -> ``(component,
+#: field)``. A name absent here is the field of that name in the one component that has it.
+_RENAMED = {
+    "grid_resolution": ("sampler", "resolution"), "grid_levels": ("sampler", "levels"),
+    "grid_step_size": ("sampler", "step_size"), "grid_early_stop_eps": ("sampler", "early_stop_eps"),
+    "grid_alpha_thre": ("sampler", "alpha_thre"), "grid_cone_angle": ("sampler", "cone_angle"),
+    "grid_update_every": ("sampler", "update_every"), "grid_warmup_steps": ("sampler", "warmup_steps"),
+    "grid_occ_thre": ("sampler", "occ_thre"), "grid_ema_decay": ("sampler", "ema_decay"),
+    "proposal_samples": ("sampler", "samples"), "proposal_nerf_samples": ("sampler", "nerf_samples"),
+    "proposal_depth": ("sampler", "depth"), "proposal_width": ("sampler", "width"),
+    "proposal_pos_freqs": ("sampler", "pos_freqs"), "proposal_sampling_type": ("sampler", "sampling_type"),
+    "proposal_update_target": ("sampler", "update_target"), "proposal_update_steps": ("sampler", "update_steps"),
+    "proposal_loss_weight": ("loss", "interlevel_weight"),
+}
+
+
+def _flat_names() -> Dict[str, Tuple[str, str, Tuple[str, ...]]]:
+    """``flat name -> (component, field, kinds that have it)`` (kinds empty: every config has it)."""
+    renamed = {target: flat for flat, target in _RENAMED.items()}
+    names: Dict[str, Tuple[str, str, Tuple[str, ...]]] = {}
+    parts = [(comp, "", cls) for comp, cls in _PLAIN.items()]
+    parts += [(comp, kind, cls) for comp, table in (("field", FIELD_CONFIGS), ("sampler", SAMPLER_CONFIGS))
+              for kind, cls in table.items()]
+    for comp, kind, cls in parts:
+        for f in dataclasses.fields(cls):
+            flat = renamed.get((comp, f.name), f.name)
+            seen_comp, seen_name, kinds = names.get(flat, (comp, f.name, ()))
+            if (seen_comp, seen_name) != (comp, f.name):  # pragma: no cover - a naming mistake in this module
+                raise AssertionError(f"flat name {flat!r} maps to {seen_comp}.{seen_name} and {comp}.{f.name}")
+            names[flat] = (comp, f.name, kinds + ((kind,) if kind else ()))
+    return names
+
+
+#: Every flat override name -> ``(component, field, kinds)``: the component attribute of
+#: :class:`TrainConfig`, the field's name there, and (fields and samplers) the kinds that have it.
+FLAT_NAMES: Dict[str, Tuple[str, str, Tuple[str, ...]]] = _flat_names()
+
+
+@dataclass
+class TrainConfig:
+    """Every setting of a training run, by component (see the module docstring)."""
+
+    preset: str = "demo"
+    backend: str = "warp"
+    data: DataConfig = dataclasses.field(default_factory=DataConfig)
+    field: FieldConfig = dataclasses.field(default_factory=NeRFFieldConfig)
+    sampler: SamplerConfig = dataclasses.field(default_factory=HierarchicalConfig)
+    optim: OptimConfig = dataclasses.field(default_factory=OptimConfig)
+    loss: LossConfig = dataclasses.field(default_factory=LossConfig)
+    run: RuntimeConfig = dataclasses.field(default_factory=RuntimeConfig)
 
     def to_dict(self) -> dict:
-        """The fields as JSON-ready values (tuples as lists)."""
-        d = dataclasses.asdict(self)
-        d["skips"] = list(self.skips)
-        d["adam_betas"] = list(self.adam_betas)
-        d["aabb"] = self.aabb if self.aabb is None or isinstance(self.aabb, str) else list(self.aabb)
-        d["proposal_samples"] = list(self.proposal_samples)
+        """JSON-ready, nested by component (format :data:`CONFIG_FORMAT`)."""
+        d = {"format": CONFIG_FORMAT, "preset": self.preset, "backend": self.backend}
+        for comp in ("data", "field", "sampler", "optim", "loss", "run"):
+            d[comp] = getattr(self, comp).to_dict()
         return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
-        """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError``."""
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
+        """Inverse of :meth:`to_dict`; also reads the flat dictionaries of format 1 (earlier
+        releases' ``config.json``). Unknown keys raise ``ValueError``."""
+        if not isinstance(d, dict):
+            raise TypeError(f"a config must be a dict, got {type(d).__name__}")
+        fmt = d.get("format", 1)
+        if fmt == 1:
+            return _from_flat(d)
+        if fmt != CONFIG_FORMAT:
+            raise ValueError(f"config format {fmt!r} is not known to this release (it reads formats 1 and "
+                             f"{CONFIG_FORMAT}); a newer nerfkern wrote it")
+        unknown = sorted(set(d) - {"format", "preset", "backend", "data", "field", "sampler", "optim", "loss", "run"})
         if unknown:
             raise ValueError(f"unknown config keys: {unknown}")
-        d = dict(d)
-        if "skips" in d:
-            d["skips"] = tuple(d["skips"])
-        if "adam_betas" in d:
-            d["adam_betas"] = tuple(d["adam_betas"])
-        if d.get("aabb") is not None and not isinstance(d["aabb"], str):
-            d["aabb"] = tuple(d["aabb"])
-        if "proposal_samples" in d:
-            d["proposal_samples"] = tuple(d["proposal_samples"])
-        return cls(**d)
+        parts = {comp: c.from_dict(d.get(comp, {}), comp) for comp, c in _PLAIN.items()}
+        for comp, table in (("field", FIELD_CONFIGS), ("sampler", SAMPLER_CONFIGS)):
+            sub = d.get(comp, {})
+            kind = sub.get("kind", None)
+            if kind not in table:
+                raise ValueError(f"config {comp}.kind must be one of {list(table)}, got {kind!r}")
+            parts[comp] = table[kind].from_dict(sub, comp)
+        return cls(preset=d.get("preset", "demo"), backend=d.get("backend", "warp"), **parts)
+
+    def flat(self) -> Dict[str, object]:
+        """The settings by their flat names (those of :data:`FLAT_NAMES` this configuration has)."""
+        out: Dict[str, object] = {}
+        for flat, (comp, name, _) in FLAT_NAMES.items():
+            part = getattr(self, comp)
+            if any(f.name == name for f in dataclasses.fields(part)):
+                out[flat] = getattr(part, name)
+        return out
 
 
-#: Named presets: overrides of :class:`TrainConfig`'s defaults.
-PRESETS: Dict[str, dict] = {
-    # For 2 CPU cores and the built-in 100x100 scene: the defaults of TrainConfig. One 4x64
-    # network serves both passes (Mip-NeRF style, its coarse outputs reused among the merged
-    # samples), bf16 autocast for the MLP, 24 + 24 samples inside the scene box, 2500 steps
-    # of 1024 rays, training capped at 240 s.
-    "demo": dict(),
+def _component(comp: str, value, table: Dict[str, type]):
+    """A field or sampler override: a kind name (its defaults) or a component object."""
+    if isinstance(value, str):
+        from nerfkern._scalars import check_choice
+
+        return table[check_choice(comp, value, tuple(table))]()
+    if not isinstance(value, tuple(table.values())):
+        raise TypeError(f"{comp} must be one of {list(table)} or a {' / '.join(c.__name__ for c in table.values())}, "
+                        f"got {type(value).__name__}")
+    return value
+
+
+def _apply(cfg: TrainConfig, overrides: dict, *, strict: bool) -> TrainConfig:
+    """``cfg`` with flat ``overrides`` set on their components. With ``strict`` an override of
+    a part ``cfg`` does not have (``n_coarse`` with the occupancy-grid sampler) is a
+    ``ValueError``; otherwise it is dropped (format-1 configs hold every part's settings)."""
+    changes: Dict[str, dict] = {}
+    for flat, value in overrides.items():
+        if flat not in FLAT_NAMES:
+            raise ValueError(f"unknown config key {flat!r}")
+        comp, name, kinds = FLAT_NAMES[flat]
+        part = getattr(cfg, comp)
+        if kinds and part.kind not in kinds:
+            if strict:
+                raise ValueError(f"{flat} is a setting of the {' / '.join(kinds)} {comp}, but this configuration's "
+                                 f"{comp} is {part.kind!r}")
+            continue
+        changes.setdefault(comp, {})[name] = value
+    return dataclasses.replace(cfg, **{comp: dataclasses.replace(getattr(cfg, comp), **kw)
+                                       for comp, kw in changes.items()})
+
+
+def _from_flat(d: dict) -> TrainConfig:
+    """A format-1 (flat) dictionary: its field and sampler kinds, then every other key on the
+    component that has it (keys of the parts the run did not use had no effect: dropped)."""
+    d = dict(d)
+    d.pop("format", None)
+    preset, backend = d.pop("preset", "demo"), d.pop("backend", "warp")
+    field_kind, sampler_kind = d.pop("field", "nerf"), d.pop("sampler", "hierarchical")
+    cfg = TrainConfig(preset=preset, backend=backend, field=_component("field", field_kind, FIELD_CONFIGS),
+                      sampler=_component("sampler", sampler_kind, SAMPLER_CONFIGS))
+    d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+    return _apply(cfg, d, strict=False)
+
+
+def _preset(**parts) -> TrainConfig:
+    return TrainConfig(**parts)
+
+
+#: Named presets, each a composition of components.
+PRESETS: Dict[str, TrainConfig] = {
+    # For 2 CPU cores and the built-in 100x100 scene: one 4x64 network serves both passes
+    # (Mip-NeRF style, its coarse outputs reused among the merged samples), bf16 autocast
+    # for the MLP, 24 + 24 samples inside the scene box, 2500 steps of 1024 rays, training
+    # capped at 240 s.
+    "demo": _preset(),
     # The paper's configuration, for a GPU: two 8x256 networks, 64 + 128 samples in [near, far].
-    "vanilla": dict(depth=8, width=256, skips=(4,), density_activation="relu", fine_network=True, autocast_bf16=False,
-                    n_coarse=64, n_fine=128, aabb=None, steps=200_000, batch_rays=4096, lr=5e-4, lr_final=5e-5,
-                    coarse_weight=1.0, threads=None, adaptive_threads=False, max_train_seconds=None, log_every=100,
-                    checkpoint_every=10_000, eval_chunk=16384),
+    "vanilla": _preset(
+        data=DataConfig(aabb=None),
+        field=NeRFFieldConfig(depth=8, width=256, skips=(4,), density_activation="relu", autocast_bf16=False),
+        sampler=HierarchicalConfig(n_coarse=64, n_fine=128, fine_network=True),
+        optim=OptimConfig(steps=200_000, batch_rays=4096, lr=5e-4, lr_final=5e-5),
+        loss=LossConfig(coarse_weight=1.0),
+        run=RuntimeConfig(threads=None, adaptive_threads=False, max_train_seconds=None, log_every=100,
+                          checkpoint_every=10_000, eval_chunk=16384)),
     # Instant-NGP (Müller et al. 2022), sized for 2 CPU cores and the built-in scene: a hash
     # grid over the scene box (12 levels, F = 2, T = 2^16 rows per level, resolutions 16 to
     # 511, N_max = 512; 1,581,760 parameters in all), degree-4 spherical harmonics of the
@@ -192,113 +510,80 @@ PRESETS: Dict[str, dict] = {
     # after a 100-step linear warm-up, decayed to 1e-3; 900 steps of 1024 rays; the thread
     # governor tries one thread at step 4 already, and probes less often while the other
     # thread count stays > 2x slower.
-    "ngp": dict(field="ngp", sampler="occgrid", hash_levels=12, hash_log2_size=16, width=64, autocast_bf16=True,
-                grid_step_size=0.025, grid_update_every=32, grid_ema_decay=0.8, grid_early_stop_eps=1e-3,
-                adam_betas=(0.9, 0.99), adam_eps=1e-15, adam_fused=True, lr=1e-2, lr_final=1e-3,
-                lr_warmup_steps=100, steps=900, batch_rays=1024, thread_first_probe=4, thread_probe_backoff=True,
-                max_train_seconds=240.0),
+    "ngp": _preset(
+        field=NGPFieldConfig(hash_levels=12, hash_log2_size=16, width=64, autocast_bf16=True),
+        sampler=OccGridConfig(step_size=0.025, update_every=32, ema_decay=0.8, early_stop_eps=1e-3),
+        optim=OptimConfig(steps=900, batch_rays=1024, lr=1e-2, lr_final=1e-3, lr_warmup_steps=100,
+                          adam_betas=(0.9, 0.99), adam_eps=1e-15, adam_fused=True),
+        run=RuntimeConfig(thread_first_probe=4, thread_probe_backoff=True, max_train_seconds=240.0)),
     # Unit tests and smoke runs: 2x32 networks, 8 + 8 samples, 100 steps of 256 rays (fp32,
     # fixed threads: reproducible).
-    "tiny": dict(depth=2, width=32, skips=(), pos_freqs=4, dir_freqs=2, fine_network=True, autocast_bf16=False,
-                 n_coarse=8, n_fine=8, steps=100, batch_rays=256, lr=1e-2, lr_final=1e-3, coarse_weight=1.0,
-                 adaptive_threads=False, max_train_seconds=None, log_every=5, eval_chunk=4096),
+    "tiny": _preset(
+        field=NeRFFieldConfig(depth=2, width=32, skips=(), pos_freqs=4, dir_freqs=2, autocast_bf16=False),
+        sampler=HierarchicalConfig(n_coarse=8, n_fine=8, fine_network=True),
+        optim=OptimConfig(steps=100, batch_rays=256, lr=1e-2, lr_final=1e-3),
+        loss=LossConfig(coarse_weight=1.0),
+        run=RuntimeConfig(adaptive_threads=False, max_train_seconds=None, log_every=5, eval_chunk=4096)),
 }
 
-#: Fields that a resumed run takes from the caller's configuration (the rest: from the checkpoint).
-RUN_FIELDS = ("steps", "backend", "threads", "adaptive_threads", "max_train_seconds", "log_every", "checkpoint_every",
-              "eval_chunk", "eval_views", "thread_first_probe", "thread_probe_backoff")
+#: What a resumed run takes from the caller's configuration: ``backend``, the number of
+#: ``steps`` (to train on) and the whole ``run`` component; the rest comes from the checkpoint.
+RUN_FIELDS = ("backend", "optim.steps", "run")
 
 
 def make_config(preset: str = "demo", **overrides) -> TrainConfig:
-    """A :class:`TrainConfig` from a preset name and keyword overrides (``None`` values are
-    ignored), checked with :func:`validate_config`."""
-    from nerfkern._checks import check_choice
+    """A :class:`TrainConfig` from a preset and overrides (``None`` values are ignored),
+    checked with :func:`validate_config`.
+
+    ``field`` / ``sampler`` (a kind name or a component object) and ``data`` / ``optim`` /
+    ``loss`` / ``run`` (component objects) replace that part; a kind name equal to the
+    preset's keeps the preset's settings. Every other keyword is a flat name
+    (:data:`FLAT_NAMES`) set on its component.
+
+    >>> make_config("ngp", steps=100).optim.steps
+    100
+    >>> make_config("demo", sampler="occgrid", grid_resolution=32).sampler
+    OccGridConfig(resolution=32, levels=1, step_size=None, early_stop_eps=0.0001, alpha_thre=0.0, cone_angle=0.0, update_every=16, warmup_steps=256, occ_thre=0.01, ema_decay=0.95)
+    """
+    from nerfkern._scalars import check_choice
 
     check_choice("preset", preset, tuple(PRESETS))
-    values = {**PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None}}
-    cfg = TrainConfig(preset=preset, **values)
+    overrides = {k: v for k, v in overrides.items() if v is not None}
+    cfg = dataclasses.replace(PRESETS[preset], preset=preset)
+    if "backend" in overrides:
+        cfg = dataclasses.replace(cfg, backend=overrides.pop("backend"))
+    for comp, table in (("field", FIELD_CONFIGS), ("sampler", SAMPLER_CONFIGS)):
+        if comp in overrides:
+            value = overrides.pop(comp)
+            if not (isinstance(value, str) and value == getattr(cfg, comp).kind):
+                cfg = dataclasses.replace(cfg, **{comp: _component(comp, value, table)})
+    for comp, cls in _PLAIN.items():
+        if comp in overrides:
+            value = overrides.pop(comp)
+            if not isinstance(value, cls):
+                raise TypeError(f"{comp} must be a {cls.__name__}, got {type(value).__name__}")
+            cfg = dataclasses.replace(cfg, **{comp: value})
+    cfg = _apply(cfg, overrides, strict=True)
     validate_config(cfg)
     return cfg
 
 
 def validate_config(cfg: TrainConfig) -> None:
-    """Check every field of ``cfg``: ``TypeError``/``ValueError`` naming the field."""
-    from nerfkern._checks import check_bool, check_choice, check_int, check_real
-
-    from .backend import check_backend
-    from .bounds import check_aabb
-    from .model import DENSITY_ACTIVATIONS
-
+    """Check every component of ``cfg``: ``TypeError``/``ValueError`` naming the setting."""
+    C = _checks()
     if not isinstance(cfg, TrainConfig):
         raise TypeError(f"cfg must be a TrainConfig, got {type(cfg).__name__}")
     if not isinstance(cfg.preset, str):
         raise TypeError(f"preset must be a str, got {type(cfg.preset).__name__}")
-    for name in ("depth", "width", "steps", "batch_rays", "log_every", "eval_chunk", "downscale"):
-        check_int(name, getattr(cfg, name), ge=1)
-    check_int("n_coarse", cfg.n_coarse, ge=2)
-    for name in ("n_fine", "pos_freqs", "dir_freqs", "checkpoint_every", "seed", "lr_warmup_steps"):
-        check_int(name, getattr(cfg, name), ge=0)
-    for name in ("threads", "eval_views", "color_width", "thread_first_probe"):
-        if getattr(cfg, name) is not None:
-            check_int(name, getattr(cfg, name), ge=1)
-    if isinstance(cfg.skips, (str, bytes)) or not isinstance(cfg.skips, (tuple, list)):
-        raise TypeError(f"skips must be a sequence of ints, got {type(cfg.skips).__name__}")
-    for k, s in enumerate(cfg.skips):
-        check_int(f"skips[{k}]", s, ge=0)
-    check_backend(cfg.backend)
-    check_choice("density_activation", cfg.density_activation, DENSITY_ACTIVATIONS)
-    check_choice("field", cfg.field, FIELDS)
-    check_int("hash_levels", cfg.hash_levels, ge=1)
-    check_int("hash_features", cfg.hash_features, ge=1)
-    check_int("hash_log2_size", cfg.hash_log2_size, ge=0, le=30)
-    check_int("hash_base_resolution", cfg.hash_base_resolution, ge=1)
-    check_real("hash_max_resolution", cfg.hash_max_resolution, ge=cfg.hash_base_resolution, finite=True)
-    check_int("sh_degree", cfg.sh_degree, ge=1, le=4)
-    check_real("density_bias", cfg.density_bias, finite=True)
-    if isinstance(cfg.adam_betas, (str, bytes)) or not isinstance(cfg.adam_betas, (tuple, list)) \
-            or len(cfg.adam_betas) != 2:
-        raise TypeError(f"adam_betas must be 2 numbers, got {cfg.adam_betas!r}")
-    for k, b in enumerate(cfg.adam_betas):
-        check_real(f"adam_betas[{k}]", b, ge=0, lt=1)
-    for name in ("fine_network", "autocast_bf16", "adaptive_threads", "adam_fused", "thread_probe_backoff"):
-        check_bool(name, getattr(cfg, name))
-    for name in ("lr", "lr_final", "adam_eps"):
-        check_real(name, getattr(cfg, name), gt=0, finite=True)
-    for name in ("coarse_weight", "distortion_weight", "opacity_weight", "pdf_padding"):
-        check_real(name, getattr(cfg, name), ge=0, finite=True)
-    if cfg.max_train_seconds is not None:
-        check_real("max_train_seconds", cfg.max_train_seconds, gt=0)
-    check_choice("sampler", cfg.sampler, SAMPLERS)
-    for name in ("grid_resolution", "grid_levels", "grid_update_every"):
-        check_int(name, getattr(cfg, name), ge=1)
-    check_int("grid_warmup_steps", cfg.grid_warmup_steps, ge=0)
-    if cfg.grid_step_size is not None:
-        check_real("grid_step_size", cfg.grid_step_size, gt=0, finite=True)
-    for name in ("grid_early_stop_eps", "grid_alpha_thre", "grid_occ_thre", "grid_ema_decay"):
-        check_real(name, getattr(cfg, name), ge=0, le=1)
-    check_real("grid_cone_angle", cfg.grid_cone_angle, ge=0, finite=True)
-    _validate_proposal(cfg)
-    if isinstance(cfg.aabb, str):
-        if cfg.aabb != "auto":
-            raise ValueError(f"aabb must be 'auto', None or 6 numbers, got {cfg.aabb!r}")
-    elif cfg.aabb is not None:
-        check_aabb("aabb", cfg.aabb)
+    from .backend import BACKENDS
 
-
-def _validate_proposal(cfg: TrainConfig) -> None:
-    """The proposal sampler's fields (checked whatever the sampler, like the grid's)."""
-    from nerfkern._checks import check_choice, check_int, check_real
-
-    ps = cfg.proposal_samples
-    if isinstance(ps, (str, bytes)) or not isinstance(ps, (tuple, list)):
-        raise TypeError(f"proposal_samples must be a sequence of ints, got {type(ps).__name__}")
-    if len(ps) == 0:
-        raise ValueError("proposal_samples must hold one sample count per proposal network (>= 1), got []")
-    for k, n in enumerate(ps):
-        check_int(f"proposal_samples[{k}]", n, ge=1)
-    for name in ("proposal_nerf_samples", "proposal_depth", "proposal_width", "proposal_update_steps"):
-        check_int(name, getattr(cfg, name), ge=1)
-    check_int("proposal_pos_freqs", cfg.proposal_pos_freqs, ge=0)
-    check_choice("proposal_sampling_type", cfg.proposal_sampling_type, ("uniform", "lindisp"))
-    for name in ("proposal_loss_weight", "proposal_update_target"):
-        check_real(name, getattr(cfg, name), ge=0, finite=True)
+    C.check_choice("backend", cfg.backend, BACKENDS)
+    for comp, cls in _PLAIN.items():
+        if not isinstance(getattr(cfg, comp), cls):
+            raise TypeError(f"{comp} must be a {cls.__name__}, got {type(getattr(cfg, comp)).__name__}")
+    for comp, table in (("field", FIELD_CONFIGS), ("sampler", SAMPLER_CONFIGS)):
+        if not isinstance(getattr(cfg, comp), tuple(table.values())):
+            raise TypeError(f"{comp} must be one of {[c.__name__ for c in table.values()]}, "
+                            f"got {type(getattr(cfg, comp)).__name__}")
+    for comp in ("data", "field", "sampler", "optim", "loss", "run"):
+        getattr(cfg, comp).validate()

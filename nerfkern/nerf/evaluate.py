@@ -1,4 +1,4 @@
-"""Evaluation of a trained renderer on a dataset split: PSNR, SSIM, depth error, images."""
+"""Evaluation of a trained model on a dataset split: PSNR, SSIM, depth error, images."""
 
 from __future__ import annotations
 
@@ -11,18 +11,18 @@ import torch
 from .config import TrainConfig
 from .data import BlenderDataset
 from .metrics import psnr, ssim
-from .renderer import NeRFRenderer
+from .model import NeRFModel
 
 __all__ = ["evaluate"]
 
 
 @torch.no_grad()
-def evaluate(renderer: NeRFRenderer, ds: BlenderDataset, run_dir, cfg: TrainConfig,
+def evaluate(model: NeRFModel, ds: BlenderDataset, run_dir, cfg: TrainConfig,
              log: Callable[[str], None] = print, write_images: bool = True) -> dict:
     """Render the views of ``ds`` and score them: PSNR and SSIM per view, and their means.
 
-    Renders the first ``cfg.eval_views`` views (all with None) in chunks of
-    ``cfg.eval_chunk`` rays and writes ``test/r_<k>.png`` (ground truth | prediction |
+    Renders the first ``cfg.run.eval_views`` views (all with None) in chunks of
+    ``cfg.run.eval_chunk`` rays and writes ``test/r_<k>.png`` (ground truth | prediction |
     depth) under ``run_dir``. With ground-truth depth maps, also reports the mean absolute
     z-depth error over pixels that both the ground truth and the prediction (opacity > 0.5)
     cover, with the predicted depth ``depth / opacity``.
@@ -32,13 +32,13 @@ def evaluate(renderer: NeRFRenderer, ds: BlenderDataset, run_dir, cfg: TrainConf
     """
     from .viz import colorize_depth, save_png, side_by_side
 
-    renderer.eval()
+    model.eval()
     run_dir = Path(run_dir)
-    n = len(ds) if cfg.eval_views is None else min(cfg.eval_views, len(ds))
+    n = len(ds) if cfg.run.eval_views is None else min(cfg.run.eval_views, len(ds))
     views = []
     for k in range(n):
         rays_o, rays_d = ds.rays(k)
-        out = renderer.render_rays_chunked(rays_o, rays_d, chunk=cfg.eval_chunk)
+        out = model.render_rays_chunked(rays_o, rays_d, chunk=cfg.run.eval_chunk)
         h, w = ds.height, ds.width
         pred = out.rgb.reshape(h, w, 3).clamp(0.0, 1.0)
         acc = out.acc.reshape(h, w)
@@ -61,5 +61,5 @@ def evaluate(renderer: NeRFRenderer, ds: BlenderDataset, run_dir, cfg: TrainConf
     dm = [v["depth_mae"] for v in views if v.get("depth_mae") is not None]
     if dm:
         res["depth_mae_mean"] = float(np.mean(dm))
-    renderer.train()
+    model.train()
     return res

@@ -1,190 +1,209 @@
-"""The canonical NeRF MLP (Mildenhall et al. 2020), with width, depth and skips configurable.
+"""The NeRF model: a field, a sampler and the renderer, joined by one data path.
 
-Architecture (defaults: the paper's, 595,844 trainable parameters)::
+One forward pass of :class:`NeRFModel` reads straight down, each part called once with what
+the one before returned and nothing handed back up:
 
-    gamma(x)  = positional_encoding(x, L_pos=10)              63 values for 3-D points
-    gamma(d)  = positional_encoding(d / |d|, L_dir=4)         27 values
-    h_0 = relu(W_0 gamma(x))
-    h_i = relu(W_i h_{i-1})                 for i = 1 .. depth-1, except that a layer
-                                            listed in ``skips`` has its output
-                                            concatenated with gamma(x): the next layer
-                                            reads [gamma(x), h_i]  (the paper: skips=(4,),
-                                            so the sixth layer's input is 63 + 256 wide)
-    sigma  = act(W_sigma h)                 view-independent density >= 0 (ReLU, or softplus)
-    f      = W_f h                          256-d feature (no activation)
-    c      = sigmoid(W_c2 relu(W_c1 [f, gamma(d)]))   128-unit colour head
+1. :meth:`NeRFModel.rays`: each ray's sampling bounds, ``[near, far]`` (z-depths), clipped
+   to the scene box with the backend's ``ray_aabb_intersect`` when the model has a box
+   (:class:`~nerfkern.nerf.rays.Rays`; a ray that misses the box gets ``near == far``, so its
+   intervals have zero length and it renders as the background);
+2. ``sampler.sample(rays, field, renderer)`` (:mod:`nerfkern.nerf.samplers`): the samples of
+   the final pass, and what the sampler computed on the way (a coarse pass, proposal levels,
+   counts);
+3. the field (``fine_field`` when the model has one, else ``field``) at the samples, unless
+   the sampler returned its outputs there already;
+4. ``renderer`` (:class:`~nerfkern.nerf.renderer.VolumeRenderer`): the final pass.
 
-The article's listing sizes the widened layer by ``i in skip_layers`` but concatenates
-after layer ``i``, so the widened layer is one too early and its forward raises a shape
-error; here the layer after a skip is the one that is widened (as in the original code).
-
-The direction enters only the colour head, and through a linear layer: the product
-``W_c1 [f, gamma(d)] = W_c1[:, :256] f + W_c1[:, 256:] gamma(d)`` is evaluated as written
-on the right, so ``gamma(d)`` and its projection are computed once per ray (directions
-``[..., 1, 3]`` broadcast over the samples) instead of once per sample. Same parameters,
-same function, less work.
+The result is :class:`ModelOutputs`, from which :class:`~nerfkern.nerf.losses.NeRFLoss`
+(``model.loss``) computes the training loss. :func:`build_model` assembles a model from a
+:class:`~nerfkern.nerf.config.TrainConfig`. ``model.set_backend("torch")``
+(:func:`nerfkern.nerf.backend.set_backend`) moves every part between the Warp ops and their twins.
 """
 
 from __future__ import annotations
 
-from typing import Sequence, Tuple
+from dataclasses import dataclass
+from typing import Dict, Optional, Sequence, Tuple
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
-from nerfkern._checks import check_bool, check_choice, check_int
+from nerfkern._checks import check_bool, check_int, check_real
 
 from . import backend as B
+from .bounds import RayBounds, check_aabb, clip_to_box, full_bounds
+from .config import HierarchicalConfig, TrainConfig
+from .fields import make_field
+from .losses import NeRFLoss
+from .rays import Rays
+from .renderer import PassResult, RayOutputs, VolumeRenderer
+from .samplers import SampleStats, make_sampler
 
-__all__ = ["NeRFMLP", "count_parameters", "DENSITY_ACTIVATIONS"]
-
-DENSITY_ACTIVATIONS = ("relu", "softplus")
+__all__ = ["ModelOutputs", "NeRFModel", "build_model"]
 
 
-def count_parameters(module: nn.Module) -> int:
-    """Number of trainable parameters (``requires_grad``) of a module."""
-    return sum(p.numel() for p in module.parameters() if p.requires_grad)
+@dataclass(frozen=True)
+class ModelOutputs:
+    """What :meth:`NeRFModel.forward` returns.
 
-
-class NeRFMLP(nn.Module):
-    """NeRF's radiance-field MLP: ``(x, d) -> (rgb, sigma)``.
-
-    Args:
-        depth: number of trunk layers (8).
-        width: trunk width (256).
-        skips: trunk layers (0-based) whose output is concatenated with ``gamma(x)``
-            before the next layer (``(4,)``: the sixth layer reads ``[gamma(x), h_4]``).
-            Each must be in ``[0, depth - 2]``.
-        pos_freqs: ``L`` for positions (10 -> 63 values with the raw input).
-        dir_freqs: ``L`` for directions (4 -> 27 values).
-        color_width: width of the colour head's hidden layer (default ``width // 2``).
-        density_activation: ``"relu"`` (the paper) or ``"softplus"`` (``softplus(raw - 1)``,
-            as Mip-NeRF: smooth, never stuck at zero gradient, starts near-transparent).
-        encoding_backend: ``"warp"`` (the fused :func:`nerfkern.positional_encoding`) or
-            ``"torch"`` (its twin in :mod:`nerfkern.reference`), from
-            :func:`nerfkern.nerf.backend.ops`.
-        autocast_bf16: run the linear layers under bfloat16 autocast (float32 inputs on
-            cpu/cuda); the outputs are float32.
-        in_dim, dir_dim: coordinate dims of points and directions (3).
-
-    Shapes: :meth:`forward` takes points ``x [..., in_dim]`` and directions
-    ``d [..., dir_dim]`` whose leading dims broadcast against ``x``'s (e.g. ``x [R, S, 3]``
-    with ``d [R, 1, 3]``); it returns ``rgb [..., 3]`` in ``(0, 1)`` and ``sigma [...]``
-    ``>= 0`` over ``x``'s leading dims. Directions are normalised inside.
+    Attributes:
+        final: the final pass (:class:`~nerfkern.nerf.renderer.PassResult`): its colours are
+            the model's.
+        coarse: the hierarchical sampler's coarse pass, when there is a fine pass after it.
+        rays: the rays with their bounds (``rays.hit``: the ray meets the box).
+        proposal_levels: the proposal sampler's levels for the interlevel loss (on its update
+            steps; else empty).
+        stats: the sampler's :class:`~nerfkern.nerf.samplers.SampleStats`.
     """
 
-    def __init__(
-        self,
-        depth: int = 8,
-        width: int = 256,
-        skips: Sequence[int] = (4,),
-        pos_freqs: int = 10,
-        dir_freqs: int = 4,
-        color_width: int | None = None,
-        density_activation: str = "relu",
-        encoding_backend: str = "warp",
-        in_dim: int = 3,
-        dir_dim: int = 3,
-        autocast_bf16: bool = False,
-    ) -> None:
+    final: PassResult
+    coarse: Optional[PassResult]
+    rays: Rays
+    proposal_levels: Tuple
+    stats: SampleStats
+
+
+def _check_rays(rays_o: Tensor, rays_d: Tensor) -> None:
+    if rays_o.dim() != 2 or rays_o.shape[-1] != 3 or rays_d.shape != rays_o.shape:
+        raise ValueError(f"rays_o and rays_d must both be [R, 3], got {list(rays_o.shape)} and {list(rays_d.shape)}")
+
+
+class NeRFModel(B.UsesOps, nn.Module):
+    """A radiance field, its sampler and the renderer (module docstring).
+
+    Args:
+        field: the :class:`~nerfkern.nerf.fields.Field` the sampler queries (and the final
+            pass evaluates, without ``fine_field``).
+        sampler: a :class:`~nerfkern.nerf.samplers.Sampler`.
+        fine_field: a second field for the final pass (the article's fine network), or None.
+        near, far: z-depth bounds (``0 <= near < far``).
+        aabb: optional scene box ``(xmin, ymin, zmin, xmax, ymax, zmax)`` that clips the
+            bounds per ray.
+        background: ``[3]`` colour behind every ray (None: black). Default white.
+        loss: the :class:`~nerfkern.nerf.losses.NeRFLoss` of :meth:`loss` (default weights if None).
+        backend: ``"warp"`` or ``"torch"``, for every part (:func:`~nerfkern.nerf.backend.set_backend`).
+    """
+
+    def __init__(self, field: nn.Module, sampler: nn.Module, *, fine_field: Optional[nn.Module] = None,
+                 near: float = 2.0, far: float = 6.0, aabb: Optional[Sequence[float]] = None,
+                 background: Optional[Sequence[float]] = (1.0, 1.0, 1.0), loss: Optional[NeRFLoss] = None,
+                 backend: str = "warp") -> None:
         super().__init__()
-        self.depth = check_int("depth", depth, ge=1)
-        self.width = check_int("width", width, ge=1)
-        self.pos_freqs = check_int("pos_freqs", pos_freqs, ge=0)
-        self.dir_freqs = check_int("dir_freqs", dir_freqs, ge=0)
-        self.in_dim = check_int("in_dim", in_dim, ge=1)
-        self.dir_dim = check_int("dir_dim", dir_dim, ge=1)
-        self.color_width = self.width // 2 if color_width is None else check_int("color_width", color_width, ge=1)
-        if self.color_width < 1:
-            raise ValueError(f"color_width must be >= 1 (width // 2 is 0 for width={width}); pass color_width")
-        if isinstance(skips, (str, bytes)) or not isinstance(skips, Sequence):
-            raise TypeError(f"skips must be a sequence of ints, got {type(skips).__name__}")
-        skips = tuple(check_int(f"skips[{k}]", s, ge=0) for k, s in enumerate(skips))
-        for s in skips:
-            if s > self.depth - 2:
-                raise ValueError(f"skip layer {s} has no next trunk layer to feed (depth={self.depth}): "
-                                 f"skips must lie in [0, {self.depth - 2}]")
-        self.skips = tuple(sorted(set(skips)))
-        self.density_activation = check_choice("density_activation", density_activation, DENSITY_ACTIVATIONS)
-        self.set_encoding_backend(encoding_backend)
-        self.autocast_bf16 = check_bool("autocast_bf16", autocast_bf16)
+        from .fields import Field
+        from .samplers import Sampler
 
-        self.pos_dim = self.in_dim * (2 * self.pos_freqs + 1)
-        self.dir_enc_dim = self.dir_dim * (2 * self.dir_freqs + 1)
-        layers = [nn.Linear(self.pos_dim, self.width)]
-        for i in range(1, self.depth):
-            extra = self.pos_dim if (i - 1) in self.skips else 0
-            layers.append(nn.Linear(self.width + extra, self.width))
-        self.pts_linears = nn.ModuleList(layers)
-        self.density_linear = nn.Linear(self.width, 1)
-        self.feature_linear = nn.Linear(self.width, self.width)
-        self.color_hidden = nn.Linear(self.width + self.dir_enc_dim, self.color_width)
-        self.color_out = nn.Linear(self.color_width, 3)
+        if not isinstance(field, Field):
+            raise TypeError(f"field must be a Field (density(x) and field(x, d)), got {type(field).__name__}")
+        if fine_field is not None and not isinstance(fine_field, Field):
+            raise TypeError(f"fine_field must be a Field or None, got {type(fine_field).__name__}")
+        if not isinstance(sampler, Sampler):
+            raise TypeError(f"sampler must be a Sampler (sample and before_step), got {type(sampler).__name__}")
+        self.field = field
+        self.fine_field = fine_field
+        self.sampler = sampler
+        self.renderer = VolumeRenderer(background)
+        self.loss = NeRFLoss() if loss is None else loss
+        self.near = check_real("near", near, ge=0, finite=True)
+        self.far = check_real("far", far, finite=True)
+        if not self.near < self.far:
+            raise ValueError(f"need 0 <= near < far, got near={near}, far={far}")
+        self.aabb = None if aabb is None else check_aabb("aabb", aabb)
+        self._boxes: Dict[Tuple[torch.dtype, torch.device], Tensor] = {}
+        self.set_backend(backend)  # every part on the model's backend
 
-    def set_encoding_backend(self, backend: str) -> None:
-        """Switch the positional encoding between ``"warp"`` and ``"torch"`` (same values;
-        :func:`nerfkern.nerf.backend.ops`)."""
-        self._encode = B.ops(backend, name="encoding_backend").positional_encoding
-        self.encoding_backend = backend
+    @property
+    def final_field(self) -> nn.Module:
+        """The field of the final pass: ``fine_field`` if set, else ``field``."""
+        return self.field if self.fine_field is None else self.fine_field
 
-    def extra_repr(self) -> str:
-        return (f"depth={self.depth}, width={self.width}, skips={self.skips}, pos_freqs={self.pos_freqs}, "
-                f"dir_freqs={self.dir_freqs}, density={self.density_activation}, encoding={self.encoding_backend}")
+    def before_step(self, step: int) -> None:
+        """Training-time upkeep before step ``step`` (the sampler's: grid refresh, proposal schedule)."""
+        self.sampler.before_step(step, self.field)
 
-    def density_from_features(self, h: Tensor) -> Tensor:
-        raw = self.density_linear(h)[..., 0]
-        if self.density_activation == "relu":
-            return F.relu(raw)
-        return F.softplus(raw - 1.0)
+    def rays(self, rays_o: Tensor, rays_d: Tensor) -> Rays:
+        """:class:`~nerfkern.nerf.rays.Rays` with each ray's bounds: ``[near, far]``, clipped
+        to ``aabb`` if set (misses: ``near == far``)."""
+        if self.aabb is None:
+            b = full_bounds(rays_o, self.near, self.far)
+        else:
+            key = (rays_o.dtype, rays_o.device)
+            box = self._boxes.get(key)
+            if box is None:
+                box = self._boxes[key] = torch.tensor([self.aabb], dtype=rays_o.dtype, device=rays_o.device)
+            b = clip_to_box(rays_o, rays_d, box, self.near, self.far, self.ops.ray_aabb_intersect)
+        return Rays(rays_o, rays_d, b.near, b.far, b.hit)
 
-    def forward(self, x: Tensor, d: Tensor) -> Tuple[Tensor, Tensor]:
-        """``rgb [..., 3]`` and ``sigma [...]`` at points ``x [..., 3]`` seen along ``d``."""
-        if x.shape[-1] != self.in_dim:
-            raise ValueError(f"x must have shape [..., {self.in_dim}], got {list(x.shape)}")
-        if d.shape[-1] != self.dir_dim:
-            raise ValueError(f"d must have shape [..., {self.dir_dim}], got {list(d.shape)}")
-        d_unit = d / torch.linalg.vector_norm(d, dim=-1, keepdim=True).clamp_min(1e-12)
-        gx = self._encode(x, self.pos_freqs)
-        gd = self._encode(d_unit, self.dir_freqs)
-        if self.autocast_bf16 and x.device.type in ("cpu", "cuda") and x.dtype == torch.float32:
-            with torch.autocast(x.device.type, dtype=torch.bfloat16):
-                # cast once: else every layer (and the skip's cat, which promotes) casts again
-                rgb, sigma = self._heads(gx.to(torch.bfloat16), gd.to(torch.bfloat16))
-            return rgb.float(), sigma.float()
-        return self._heads(gx, gd)
+    def forward(self, rays_o: Tensor, rays_d: Tensor, *, perturb: bool = False,
+                generator: Optional[torch.Generator] = None, bounds: Optional[RayBounds] = None) -> ModelOutputs:
+        """Render rays ``rays_o, rays_d [R, 3]`` (``rays_d`` un-normalised, ``t`` = z-depth).
 
-    def density(self, x: Tensor) -> Tensor:
-        """``sigma [...]`` at points ``x [..., 3]``: the trunk and the density head of
-        :meth:`forward` only (no colour head, no directions), e.g. to update an occupancy grid
-        or to test visibility; equal to :meth:`forward`'s ``sigma``."""
-        if x.shape[-1] != self.in_dim:
-            raise ValueError(f"x must have shape [..., {self.in_dim}], got {list(x.shape)}")
-        gx = self._encode(x, self.pos_freqs)
-        if self.autocast_bf16 and x.device.type in ("cpu", "cuda") and x.dtype == torch.float32:
-            with torch.autocast(x.device.type, dtype=torch.bfloat16):
-                return self.density_from_features(self._trunk(gx.to(torch.bfloat16))).float()
-        return self.density_from_features(self._trunk(gx))
+        Every ray is rendered; a ray that misses the box gets the background colour, zero
+        depth and zero opacity (and no gradient). Nothing here reads a tensor on the host.
 
-    def _trunk(self, gx: Tensor) -> Tensor:
-        h = gx
-        for i, layer in enumerate(self.pts_linears):
-            h = F.relu(layer(h))
-            if i in self.skips:
-                h = torch.cat([gx, h], dim=-1)
-        return h
+        Args:
+            perturb: stratified jitter of the samples (training); deterministic otherwise.
+            generator: ``torch.Generator`` for the hierarchical sampler's jitter.
+            bounds: the rays' bounds (:meth:`rays`), if the caller has them already.
+        """
+        _check_rays(rays_o, rays_d)
+        check_bool("perturb", perturb)
+        rays = self.rays(rays_o, rays_d) if bounds is None else Rays(rays_o, rays_d, *bounds)
+        sampled = self.sampler.sample(rays, self.field, self.renderer, perturb=perturb, generator=generator)
+        if sampled.field_outputs is not None:
+            rgb, sigma = sampled.field_outputs
+        else:
+            rgb, sigma = self.final_field(sampled.samples.positions, sampled.samples.directions)
+        final = self.renderer(rgb, sigma, sampled.samples)
+        return ModelOutputs(final, sampled.coarse, rays, sampled.proposal_levels, sampled.stats)
 
-    def _heads(self, gx: Tensor, gd: Tensor) -> Tuple[Tensor, Tensor]:
-        h = gx
-        for i, layer in enumerate(self.pts_linears):
-            h = F.relu(layer(h))
-            if i in self.skips:
-                h = torch.cat([gx, h], dim=-1)
-        sigma = self.density_from_features(h)
-        feature = self.feature_linear(h)
-        w = self.color_hidden.weight
-        # W [f, gamma(d)] + b == W_f f + (W_d gamma(d) + b), the direction term once per ray
-        dir_term = F.linear(gd, w[:, self.width:], self.color_hidden.bias)
-        hidden = F.relu(F.linear(feature, w[:, : self.width]) + dir_term)
-        rgb = torch.sigmoid(self.color_out(hidden))
-        return rgb, sigma
+    @torch.no_grad()
+    def render_rays_chunked(self, rays_o: Tensor, rays_d: Tensor, chunk: int = 8192) -> RayOutputs:
+        """Render many rays in chunks of ``chunk`` rays, without autograd (bounded memory).
+
+        Evaluation, not training: unless the sampler places no samples on them anyway
+        (``sampler.skips_missed_rays``), each chunk's rays that miss the box are left out of
+        the forward pass (their outputs are the background, 0 and 0, as :meth:`forward` gives
+        them). Returns the final pass's :class:`~nerfkern.nerf.renderer.RayOutputs`.
+        """
+        chunk = check_int("chunk", chunk, ge=1)
+        _check_rays(rays_o, rays_d)
+        rgb, depth, acc = [], [], []
+        for start in range(0, rays_o.shape[0], chunk):
+            o, d = rays_o[start:start + chunk], rays_d[start:start + chunk]
+            rays = self.rays(o, d)
+            bounds = RayBounds(rays.near, rays.far, rays.hit)
+            idx = None if self.sampler.skips_missed_rays else rays.hit.nonzero()[:, 0]
+            if idx is None or idx.numel() == o.shape[0]:
+                out = self.forward(o, d, bounds=bounds).final
+                rgb.append(out.rgb), depth.append(out.depth), acc.append(out.acc)
+                continue
+            r = o.shape[0]
+            c_rgb, c_depth, c_acc = self.renderer.background_like(r, o).clone(), o.new_zeros(r), o.new_zeros(r)
+            if idx.numel() > 0:
+                sub = RayBounds(bounds.near[idx], bounds.far[idx], bounds.hit[idx])
+                out = self.forward(o[idx], d[idx], bounds=sub).final
+                c_rgb = c_rgb.index_copy(0, idx, out.rgb)
+                c_depth = c_depth.index_copy(0, idx, out.depth)
+                c_acc = c_acc.index_copy(0, idx, out.acc)
+            rgb.append(c_rgb), depth.append(c_depth), acc.append(c_acc)
+        if not rgb:
+            return RayOutputs(rays_o.new_zeros((0, 3)), rays_o.new_zeros(0), rays_o.new_zeros(0))
+        return RayOutputs(torch.cat(rgb), torch.cat(depth), torch.cat(acc))
+
+
+def build_model(cfg: TrainConfig, near: float, far: float, aabb=None) -> NeRFModel:
+    """The model of a configuration (seeded by the caller): its field (and the fine field of a
+    hierarchical sampler with ``fine_network``), its sampler and its loss.
+
+    ``aabb`` overrides ``cfg.data.aabb`` (pass the resolved box when it is ``"auto"``, for
+    instance the dataset's); with neither, the model samples ``[near, far]``.
+    """
+    data_box = cfg.data.aabb
+    box = aabb if aabb is not None else (None if isinstance(data_box, str) else data_box)
+    field = make_field(cfg.field, box, cfg.backend)
+    s = cfg.sampler
+    two_fields = isinstance(s, HierarchicalConfig) and s.fine_network and s.n_fine > 0
+    fine = make_field(cfg.field, box, cfg.backend) if two_fields else None
+    sampler = make_sampler(s, near=near, box=box, backend=cfg.backend)
+    return NeRFModel(field, sampler, fine_field=fine, near=near, far=far, aabb=box,
+                     loss=NeRFLoss(cfg.loss, cfg.backend), backend=cfg.backend)

@@ -40,8 +40,8 @@ from torch import Tensor, nn
 from nerfkern._checks import check_bool, check_int, check_real
 from nerfkern.hashgrid import HashGridEncoding
 
-from . import backend as B
-from .bounds import check_aabb
+from .. import backend as B
+from ..bounds import check_aabb
 
 __all__ = ["NGPField", "trunc_exp", "TRUNC_EXP_CLAMP"]
 
@@ -67,7 +67,7 @@ def trunc_exp(x: Tensor) -> Tensor:
     return _TruncExp.apply(x)
 
 
-class NGPField(nn.Module):
+class NGPField(B.UsesOps, nn.Module):
     """Instant-NGP's radiance field ``(x, d) -> (rgb, sigma)``; the module docstring gives the
     network.
 
@@ -80,7 +80,8 @@ class NGPField(nn.Module):
         sh_degree: bands of the direction encoding, 1..4 (4: 16 values).
         density_bias: added to the raw log-density before ``trunc_exp`` (-1, as nerfacc's
             Instant-NGP field: the initial density is about ``e^-1``).
-        encoding_backend: ``"warp"`` or ``"torch"`` (:func:`nerfkern.nerf.backend.ops`).
+        backend: ``"warp"`` or ``"torch"`` (:func:`nerfkern.nerf.backend.ops`; switched with
+            :func:`~nerfkern.nerf.backend.set_backend`).
         autocast_bf16: run the linear layers under bfloat16 autocast (float32 inputs on
             cpu/cuda); the encodings and the outputs stay float32.
 
@@ -95,7 +96,7 @@ class NGPField(nn.Module):
 
     def __init__(self, aabb: Sequence[float], *, n_levels: int = 16, n_features_per_level: int = 2,
                  log2_hashmap_size: int = 17, base_resolution: int = 16, max_resolution: float = 512,
-                 width: int = 64, sh_degree: int = 4, density_bias: float = -1.0, encoding_backend: str = "warp",
+                 width: int = 64, sh_degree: int = 4, density_bias: float = -1.0, backend: str = "warp",
                  autocast_bf16: bool = False) -> None:
         super().__init__()
         self.aabb = check_aabb("aabb", aabb)
@@ -115,17 +116,15 @@ class NGPField(nn.Module):
         self.color_in = nn.Linear(self.GEO_DIM + self.sh_degree**2, self.width, bias=False)
         self.color_mlp = nn.Sequential(nn.Linear(self.width, self.width, bias=False), nn.ReLU(),
                                        nn.Linear(self.width, 3, bias=False))
-        self.set_encoding_backend(encoding_backend)
+        self.ops = B.ops(backend)
+        self.backend_changed()
 
-    def set_encoding_backend(self, backend: str) -> None:
-        """Switch both encodings between ``"warp"`` and ``"torch"`` (same values;
-        :func:`nerfkern.nerf.backend.ops`)."""
-        self._ops = B.ops(backend, name="encoding_backend")
-        self.encoding_backend = self.encoding.backend = backend
+    def backend_changed(self) -> None:
+        self.encoding.backend = self.ops.name  # the HashGridEncoding module, called on its own, agrees
 
     def extra_repr(self) -> str:
         return (f"aabb={self.aabb}, width={self.width}, sh_degree={self.sh_degree}, "
-                f"density_bias={self.density_bias}, encoding={self.encoding_backend}")
+                f"density_bias={self.density_bias}, backend={self.backend}")
 
     # ------------------------------------------------------------------ pieces
     def _autocast(self, x: Tensor) -> bool:
@@ -138,7 +137,7 @@ class NGPField(nn.Module):
         lead = x.shape[:-1]
         u = ((x - self.box_min.to(x.dtype)) / self.box_size.to(x.dtype)).reshape(-1, 3)
         enc = self.encoding
-        e = self._ops.hash_grid_encoding(u.contiguous(), enc.table, enc.base_resolution, enc.per_level_scale)
+        e = self.ops.hash_grid_encoding(u.contiguous(), enc.table, enc.base_resolution, enc.per_level_scale)
         if self._autocast(x):
             with torch.autocast(x.device.type, dtype=torch.bfloat16):
                 h = self.density_mlp(e.to(torch.bfloat16)).float()
@@ -159,7 +158,7 @@ class NGPField(nn.Module):
             raise ValueError(f"d must have shape [..., 3], got {list(d.shape)}")
         h, sigma = self._geo(x)
         d_unit = d / torch.linalg.vector_norm(d, dim=-1, keepdim=True).clamp_min(1e-12)
-        s = self._ops.spherical_harmonics_encoding(d_unit.reshape(-1, 3).contiguous(), self.sh_degree)
+        s = self.ops.spherical_harmonics_encoding(d_unit.reshape(-1, 3).contiguous(), self.sh_degree)
         s = s.reshape(*d.shape[:-1], self.sh_degree**2)
         w = self.color_in.weight
         if self._autocast(x):
