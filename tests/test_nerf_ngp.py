@@ -8,8 +8,8 @@ import torch
 
 import nerfkern
 import nerfkern.reference as reference
-from nerfkern.nerf.model import count_parameters
-from nerfkern.nerf.ngp import TRUNC_EXP_CLAMP, NGPField, trunc_exp
+from nerfkern.nerf.fields import count_parameters
+from nerfkern.nerf.fields.ngp import TRUNC_EXP_CLAMP, NGPField, trunc_exp
 
 BOX = (-1.0, -0.5, -1.5, 1.0, 1.5, 0.5)
 
@@ -94,8 +94,8 @@ def test_backend_twins_agree_outputs_and_gradients():
     d = torch.randn(8, 1, 3, dtype=torch.float64)
     out = {}
     for backend in ("warp", "torch"):
-        f.set_encoding_backend(backend)
-        assert f.encoding_backend == backend
+        f.set_backend(backend)
+        assert f.backend == f.encoding.backend == backend
         rgb, sigma = f(x, d)
         loss = (rgb * torch.linspace(0.1, 1, 3, dtype=torch.float64)).sum() + (sigma * sigma).sum()
         out[backend] = (rgb, sigma, torch.autograd.grad(loss, list(f.parameters())))
@@ -108,11 +108,11 @@ def test_backend_twins_agree_outputs_and_gradients():
 
 def test_backends_use_the_switched_ops():
     f = _field()
-    assert f._ops.hash_grid_encoding is nerfkern.hash_grid_encoding
-    assert f._ops.spherical_harmonics_encoding is nerfkern.spherical_harmonics_encoding
-    f.set_encoding_backend("torch")
-    assert f._ops.hash_grid_encoding is reference.hash_grid_encoding
-    assert f._ops.spherical_harmonics_encoding is reference.spherical_harmonics_encoding
+    assert f.ops.hash_grid_encoding is nerfkern.hash_grid_encoding
+    assert f.ops.spherical_harmonics_encoding is nerfkern.spherical_harmonics_encoding
+    f.set_backend("torch")
+    assert f.ops.hash_grid_encoding is reference.hash_grid_encoding
+    assert f.ops.spherical_harmonics_encoding is reference.spherical_harmonics_encoding
 
 
 def test_gradients_reach_the_table_rows_the_points_touch_and_every_layer():
@@ -188,8 +188,8 @@ def test_validation():
         NGPField(BOX, log2_hashmap_size=12.0)
     with pytest.raises(ValueError, match="density_bias"):
         NGPField(BOX, density_bias=float("nan"))
-    with pytest.raises(ValueError, match="encoding_backend"):
-        NGPField(BOX, encoding_backend="jax")
+    with pytest.raises(ValueError, match="backend"):
+        NGPField(BOX, backend="jax")
     with pytest.raises(TypeError, match="autocast_bf16"):
         NGPField(BOX, autocast_bf16=1)
     f = _field()
@@ -227,22 +227,23 @@ def test_ngp_preset_is_instant_ngp(scene, tmp_path):
 
     cfg = make_config("ngp")
     assert "ngp" in PRESETS and cfg.preset == "ngp"
-    assert (cfg.field, cfg.sampler, cfg.adam_betas, cfg.adam_eps, cfg.lr) == ("ngp", "occgrid", (0.9, 0.99), 1e-15, 1e-2)
-    assert cfg.lr_final < cfg.lr and cfg.grid_early_stop_eps > 0 and cfg.aabb == "auto"
-    assert (cfg.hash_features, cfg.sh_degree, cfg.width) == (2, 4, 64) and cfg.hash_levels >= 8
-    assert cfg.hash_log2_size <= 17 and cfg.autocast_bf16 and cfg.adam_fused
+    f, o = cfg.field, cfg.optim
+    assert (f.kind, cfg.sampler.kind, o.adam_betas, o.adam_eps, o.lr) == ("ngp", "occgrid", (0.9, 0.99), 1e-15, 1e-2)
+    assert o.lr_final < o.lr and cfg.sampler.early_stop_eps > 0 and cfg.data.aabb == "auto"
+    assert (f.hash_features, f.sh_degree, f.width) == (2, 4, 64) and f.hash_levels >= 8
+    assert f.hash_log2_size <= 17 and f.autocast_bf16 and o.adam_fused
     assert TrainConfig.from_dict(cfg.to_dict()) == cfg  # the betas survive the JSON round trip as a tuple
     # the other presets keep torch's Adam defaults and the NeRF MLP
     for name in ("demo", "tiny", "vanilla"):
         other = make_config(name)
-        assert (other.field, other.adam_betas, other.adam_fused, other.lr_warmup_steps) == ("nerf", (0.9, 0.999),
-                                                                                         False, 0)
+        o = other.optim
+        assert (other.field.kind, o.adam_betas, o.adam_fused, o.lr_warmup_steps) == ("nerf", (0.9, 0.999), False, 0)
     trainer = Trainer(scene, make_config("ngp", **SMALL), out_dir=tmp_path, name="setup", log=_quiet)
-    r = trainer.renderer
-    assert isinstance(r.coarse, NGPField) and r.fine is None and r.sampler == "occgrid"
-    assert r.coarse.aabb == r.aabb == trainer.train_ds.aabb  # the hash grid covers the dataset's box
-    assert r.coarse.encoding.table.shape == (4, 2**12, 2) and r.coarse.autocast_bf16
-    assert tuple(r.background.tolist()) == (1.0, 1.0, 1.0)  # the scene's images are composited on white
+    r = trainer.model
+    assert isinstance(r.field, NGPField) and r.fine_field is None and type(r.sampler).__name__ == "OccGridSampler"
+    assert r.field.aabb == r.aabb == r.sampler.aabb == trainer.train_ds.aabb  # the hash grid covers the dataset's box
+    assert r.field.encoding.table.shape == (4, 2**12, 2) and r.field.autocast_bf16
+    assert tuple(r.renderer.background.tolist()) == (1.0, 1.0, 1.0)  # the scene's images are composited on white
     group = trainer.optimizer.param_groups[0]
     assert group["betas"] == (0.9, 0.99) and group["eps"] == 1e-15 and group["fused"]
     assert group["lr"] == pytest.approx(1e-2 * 0.01)  # the warm-up starts at 1%
@@ -258,8 +259,9 @@ def test_lr_warmup_then_exponential_decay():
     assert _lr_at(cfg, 5) == pytest.approx((0.01 + 0.99 * 0.5) * decay[5])
     assert [_lr_at(cfg, s) for s in range(10, 101)] == pytest.approx(decay[10:])
     demo = make_config("demo")  # no warm-up: the schedule is exactly the exponential one
-    assert [_lr_at(demo, s) for s in (0, 7, demo.steps)] == [demo.lr * (demo.lr_final / demo.lr) ** (s / demo.steps)
-                                                            for s in (0, 7, demo.steps)]
+    o = demo.optim
+    assert [_lr_at(demo, s) for s in (0, 7, o.steps)] == [o.lr * (o.lr_final / o.lr) ** (s / o.steps)
+                                                         for s in (0, 7, o.steps)]
 
 
 @pytest.mark.parametrize("backend", ["warp", "torch"])
@@ -272,12 +274,12 @@ def test_ngp_short_training(scene, tmp_path, backend):
     losses = [h["loss"] for h in res.history]
     assert len(losses) == 60
     assert sum(losses[-5:]) < 0.6 * sum(losses[:5]), (losses[:5], losses[-5:])
-    est = res.renderer.estimator
+    est = res.model.sampler.estimator
     occupied = float(est.binaries.float().mean())
     assert 0.0 < occupied < 1.0  # the grid was refreshed from the density: some cells empty, some not
     t = res.metrics["timing"]
     assert 0 < t["samples_per_ray_mean"] <= t["marched_per_ray_mean"]
-    assert res.metrics["config"]["field"] == "ngp" and 5.0 < res.metrics["psnr_mean"] < 60.0
+    assert res.metrics["config"]["field"]["kind"] == "ngp" and 5.0 < res.metrics["psnr_mean"] < 60.0
     assert (tmp_path / "run" / "test" / "r_0.png").is_file()
 
 
@@ -303,15 +305,19 @@ def test_ngp_resume_round_trip(scene, tmp_path):
     resumed = train(scene, cfg, out_dir=tmp_path, name="resumed", resume=True, progress=False, evaluate_after=False,
                     log=_quiet)
     assert [h["loss"] for h in resumed.history] == pytest.approx([h["loss"] for h in straight.history], rel=1e-4)
-    assert torch.equal(resumed.renderer.estimator.binaries, straight.renderer.estimator.binaries)
+    assert torch.equal(resumed.model.sampler.estimator.binaries, straight.model.sampler.estimator.binaries)
 
 
 def test_ngp_config_validation(scene, tmp_path):
     from nerfkern.nerf.config import make_config, validate_config
-    from nerfkern.nerf.train import Trainer, build_renderer
+    from nerfkern.nerf.model import build_model
+    from nerfkern.nerf.train import Trainer
 
     for kw, exc, match in [
         (dict(field="mlp"), ValueError, "field must be one of"),
+        (dict(n_coarse=8), ValueError, "n_coarse is a setting of the hierarchical sampler, but this configuration's "
+                                       "sampler is 'occgrid'"),
+        (dict(depth=3), ValueError, "depth is a setting of the nerf field, but this configuration's field is 'ngp'"),
         (dict(hash_levels=0), ValueError, "hash_levels must be >= 1"),
         (dict(hash_features=1.5), TypeError, "hash_features must be an int"),
         (dict(hash_log2_size=31), ValueError, "hash_log2_size must be >= 0 and <= 30, got 31"),
@@ -327,13 +333,15 @@ def test_ngp_config_validation(scene, tmp_path):
     ]:
         with pytest.raises(exc, match=match):
             make_config("ngp", **kw)
-    with pytest.raises(ValueError, match="field='ngp' needs a scene box"):  # no box given and none from a dataset
-        build_renderer(make_config("ngp", sampler="hierarchical"), 2.0, 6.0, None)
+    with pytest.raises(ValueError, match="field 'ngp' needs a scene box"):  # no box given and none from a dataset
+        build_model(make_config("ngp", sampler="hierarchical"), 2.0, 6.0, None)
     # aabb=None (set directly: make_config ignores None overrides): the dataset's box, as for the occupancy grid
-    cfg = dataclasses.replace(make_config("ngp", sampler="hierarchical", **SMALL), aabb=None)
+    small = {k: v for k, v in SMALL.items() if not k.startswith("grid")}
+    cfg = make_config("ngp", sampler="hierarchical", **small)
+    cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, aabb=None))
     validate_config(cfg)
     trainer = Trainer(scene, cfg, out_dir=tmp_path, name="nobox", log=_quiet)
-    assert trainer.renderer.coarse.aabb == trainer.train_ds.aabb
+    assert trainer.model.field.aabb == trainer.train_ds.aabb
 
 
 def test_ngp_field_under_the_hierarchical_sampler(scene, tmp_path):
@@ -344,7 +352,7 @@ def test_ngp_field_under_the_hierarchical_sampler(scene, tmp_path):
     cfg = make_config("ngp", sampler="hierarchical", n_coarse=8, n_fine=8, steps=40,
                       **{k: v for k, v in SMALL.items() if not k.startswith("grid")})
     res = train(scene, cfg, out_dir=tmp_path, name="hier", progress=False, log=_quiet)
-    assert isinstance(res.renderer.coarse, NGPField) and res.renderer.estimator is None
+    assert isinstance(res.model.field, NGPField) and type(res.model.sampler).__name__ == "HierarchicalSampler"
     losses = [h["loss"] for h in res.history]
     assert sum(losses[-5:]) < 0.7 * sum(losses[:5]), (losses[:5], losses[-5:])
 

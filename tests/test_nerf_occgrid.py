@@ -1,4 +1,4 @@
-"""The NeRF system's occupancy-grid sampler (``sampler="occgrid"``): training with grid
+"""The NeRF system's occupancy-grid sampler (``OccGridSampler``): training with grid
 refreshes, both backends alike, evaluation and chunked rendering, checkpoints, config and CLI
 checks. The hierarchical sampler's tests (tests/test_nerf_*.py) keep proving the default."""
 
@@ -9,12 +9,13 @@ import torch
 
 from nerfkern import cli
 from nerfkern.nerf import config as nerf_config
-from nerfkern.nerf import renderer as nerf_renderer
-from nerfkern.nerf.config import TrainConfig, make_config
-from nerfkern.nerf.model import NeRFMLP
-from nerfkern.nerf.renderer import NeRFRenderer, PackedPassResult
+from nerfkern.nerf.config import HierarchicalConfig, OccGridConfig, TrainConfig, make_config
+from nerfkern.nerf.fields import NeRFMLP
+from nerfkern.nerf.losses import distortion
+from nerfkern.nerf.model import NeRFModel, build_model
+from nerfkern.nerf.samplers import HierarchicalSampler, OccGridSampler, make_sampler
 from nerfkern.nerf.scene import make_scene
-from nerfkern.nerf.train import Trainer, build_renderer, train
+from nerfkern.nerf.train import Trainer, train
 
 GRID = dict(sampler="occgrid", grid_resolution=16, grid_warmup_steps=16, grid_update_every=4)
 
@@ -32,26 +33,28 @@ def _quiet(*_):
 def test_occgrid_training_refreshes_the_grid_and_the_loss_falls(scene, tmp_path):
     cfg = make_config("tiny", steps=60, threads=1, eval_views=1, log_every=1, **GRID)
     trainer = Trainer(scene, cfg, out_dir=tmp_path, name="occ", log=_quiet)
-    r = trainer.renderer
-    assert r.sampler == "occgrid" and r.fine is None  # one network: no fine pass
-    assert not r.estimator.binaries.any()  # empty until the first refresh
+    r = trainer.model
+    assert isinstance(r.sampler, OccGridSampler) and r.fine_field is None  # one network: no fine pass
+    est = r.sampler.estimator
+    assert not est.binaries.any()  # empty until the first refresh
     trainer.run(progress=False)
     res = trainer.finish()
     losses = [h["loss"] for h in res.history]
     assert len(losses) == 60
     assert sum(losses[-10:]) / 10 < 0.7 * losses[0], (losses[0], losses[-10:])
-    occupied = r.estimator.binaries.float().mean().item()
+    assert r.sampler.estimator is est
+    occupied = est.binaries.float().mean().item()
     assert 0.0 < occupied < 1.0, occupied
-    assert (r.estimator.occs > 0).any()
+    assert (est.occs > 0).any()
     metrics = json.loads((tmp_path / "occ" / "metrics.json").read_text())
-    assert metrics["config"]["sampler"] == "occgrid"
+    assert metrics["config"]["sampler"]["kind"] == "occgrid"
     assert 5.0 < metrics["psnr_mean"] < 60.0
     t = metrics["timing"]
     assert 0 < t["samples_per_ray_mean"] <= t["marched_per_ray_mean"]
     assert (tmp_path / "occ" / "test" / "r_0.png").is_file()
-    assert "samples_per_ray_mean" not in train(scene, make_config("tiny", steps=2, threads=1), out_dir=tmp_path,
-                                               name="hier", progress=False, evaluate_after=False,
-                                               log=_quiet).metrics["timing"]
+    hier = train(scene, make_config("tiny", steps=2, threads=1), out_dir=tmp_path, name="hier", progress=False,
+                 evaluate_after=False, log=_quiet).metrics["timing"]
+    assert hier["samples_per_ray_mean"] == 16 and "marched_per_ray_mean" not in hier  # 8 + 8, nothing marched
 
 
 def test_occgrid_backends_train_alike(scene, tmp_path):
@@ -60,7 +63,7 @@ def test_occgrid_backends_train_alike(scene, tmp_path):
         cfg = make_config("tiny", backend=backend, steps=12, threads=1, log_every=1, **GRID)
         res = train(scene, cfg, out_dir=tmp_path, name=backend, progress=False, evaluate_after=False, log=_quiet)
         finals.append([h["loss"] for h in res.history])
-        grids.append(res.renderer.estimator.binaries.clone())
+        grids.append(res.model.sampler.estimator.binaries.clone())
     assert finals[0] == pytest.approx(finals[1], rel=1e-3)
     assert torch.equal(grids[0], grids[1])
 
@@ -70,29 +73,32 @@ def test_occgrid_checkpoint_resume_keeps_the_grid(scene, tmp_path):
     straight = train(scene, cfg, out_dir=tmp_path, name="straight", progress=False, evaluate_after=False, log=_quiet)
     train(scene, cfg, out_dir=tmp_path, name="resumed", progress=False, evaluate_after=False, stop_at=8, log=_quiet)
     ckpt = torch.load(tmp_path / "resumed" / "checkpoint.pt", weights_only=False)
-    assert {"estimator.binaries", "estimator.occs", "estimator.aabbs"} <= set(ckpt["renderer"])
+    assert {"sampler.estimator.binaries", "sampler.estimator.occs", "sampler.estimator.aabbs"} <= set(ckpt["model"])
     resumed = train(scene, cfg, out_dir=tmp_path, name="resumed", resume=True, progress=False, evaluate_after=False,
                     log=_quiet)
-    assert resumed.renderer.sampler == "occgrid"
+    assert isinstance(resumed.model.sampler, OccGridSampler)
     assert [h["loss"] for h in resumed.history] == pytest.approx([h["loss"] for h in straight.history], rel=1e-4)
-    assert torch.equal(resumed.renderer.estimator.binaries, straight.renderer.estimator.binaries)
+    assert torch.equal(resumed.model.sampler.estimator.binaries, straight.model.sampler.estimator.binaries)
 
 
 def test_occgrid_without_a_configured_box_takes_the_datasets(scene, tmp_path):
     import dataclasses
 
-    cfg = dataclasses.replace(make_config("tiny", steps=2, threads=1, **GRID), aabb=None)  # as the vanilla preset
+    cfg = make_config("tiny", steps=2, threads=1, **GRID)
+    cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, aabb=None))  # as the vanilla preset
     trainer = Trainer(scene, cfg, out_dir=tmp_path, name="nobox", log=_quiet)
-    assert trainer.renderer.aabb == pytest.approx(trainer.train_ds.aabb)
+    assert trainer.model.aabb == pytest.approx(trainer.train_ds.aabb)
     trainer.run(progress=False)
     assert trainer.global_step == 2
 
 
-def _renderer(sampler="occgrid", backend="warp", **kw):
+BOX = (-1, -1, -1, 1, 1, 1)
+
+
+def _model(backend="warp", **kw):
     torch.manual_seed(0)
     net = NeRFMLP(depth=2, width=16, skips=(), pos_freqs=2, dir_freqs=1, density_activation="softplus")
-    return NeRFRenderer(net, None, n_coarse=8, n_fine=8, near=2.0, far=6.0, aabb=(-1, -1, -1, 1, 1, 1),
-                        backend=backend, sampler=sampler, grid_resolution=8, **kw)
+    return NeRFModel(net, OccGridSampler(BOX, resolution=8, **kw), near=2.0, far=6.0, aabb=BOX, backend=backend)
 
 
 def _rays(n=64, seed=0):
@@ -103,35 +109,38 @@ def _rays(n=64, seed=0):
 
 
 def test_occgrid_render_empty_and_full_grid():
-    r = _renderer()
+    r = _model()
     o, d = _rays()
     out = r(o, d)
-    assert isinstance(out.final, PackedPassResult) and out.fine is None
-    assert out.final.t_starts.shape[0] == 0 and out.final.marched == 0  # empty grid: nothing to sample
-    assert torch.equal(out.final.rgb, r.background.expand(64, 3)) and torch.equal(out.final.acc, torch.zeros(64))
-    r.estimator.binaries[:] = True
-    full = r(o, d, distortion=True)
-    f = full.final
+    assert out.final.samples.packed and out.coarse is None
+    assert out.final.t_starts.shape[0] == 0 and out.stats.marched == 0  # empty grid: nothing to sample
+    assert torch.equal(out.final.rgb, r.renderer.background.expand(64, 3))
+    assert torch.equal(out.final.acc, torch.zeros(64))
+    r.sampler.estimator.binaries[:] = True
+    full = r(o, d)
+    f, s = full.final, full.final.samples
     n = f.t_starts.shape[0]
-    assert n > 0 and f.marched >= n
+    assert n > 0 and full.stats.marched >= n == full.stats.samples and full.stats.rays == 64
     # z-depths: starts and midpoints inside each ray's [near, far] of the box (as in nerfacc, the
     # last step may end past far), sorted by ray, intervals of the grid's step
-    near, far = full.bounds.near[f.ray_indices], full.bounds.far[f.ray_indices]
-    dnorm = torch.linalg.vector_norm(d, dim=-1)[f.ray_indices]
+    near, far = full.rays.near[s.ray_indices], full.rays.far[s.ray_indices]
+    dnorm = torch.linalg.vector_norm(d, dim=-1)[s.ray_indices]
+    step = r.sampler.step_size
     assert bool((f.t_starts >= near - 1e-5).all()) and bool(((f.t_starts + f.t_ends) / 2 <= far + 1e-5).all())
-    assert bool((f.t_ends <= far + r.grid_step_size / dnorm + 1e-5).all())
-    assert bool((f.ray_indices[1:] >= f.ray_indices[:-1]).all())
-    assert torch.allclose((f.t_ends - f.t_starts) * dnorm, torch.full((n,), r.grid_step_size), rtol=1e-4)
-    assert full.distortion.shape == (64,) and bool((full.distortion >= 0).all())
+    assert bool((f.t_ends <= far + step / dnorm + 1e-5).all())
+    assert bool((s.ray_indices[1:] >= s.ray_indices[:-1]).all())
+    assert torch.allclose((f.t_ends - f.t_starts) * dnorm, torch.full((n,), step), rtol=1e-4)
+    dist = distortion(f, full.rays, r.ops.distortion_loss)
+    assert dist.shape == (64,) and bool((dist >= 0).all()) and bool((dist > 0).any())
     # gradients reach the network through the packed pass
-    (f.rgb.sum() + full.distortion.sum()).backward()
-    assert r.coarse.density_linear.weight.grad.abs().sum() > 0
+    (f.rgb.sum() + dist.sum()).backward()
+    assert r.field.density_linear.weight.grad.abs().sum() > 0
 
 
 def test_occgrid_chunked_rendering_equals_forward_and_backends_agree():
-    r = _renderer()
-    r.estimator.binaries[:] = True
-    r.estimator.binaries[:, :4] = False  # half the box empty
+    r = _model()
+    r.sampler.estimator.binaries[:] = True
+    r.sampler.estimator.binaries[:, :4] = False  # half the box empty
     r.eval()
     o, d = _rays(50)
     with torch.no_grad():
@@ -139,34 +148,40 @@ def test_occgrid_chunked_rendering_equals_forward_and_backends_agree():
     chunked = r.render_rays_chunked(o, d, chunk=7)
     assert torch.allclose(chunked.rgb, whole.rgb, atol=1e-6) and torch.allclose(chunked.depth, whole.depth, atol=1e-5)
     r.set_backend("torch")
-    assert type(r.estimator).__module__ == "nerfkern.reference.estimators.occ_grid"
-    assert torch.equal(r.estimator.binaries[:, :4], torch.zeros_like(r.estimator.binaries[:, :4]))
+    est = r.sampler.estimator
+    assert type(est).__module__ == "nerfkern.reference.estimators.occ_grid" and not est.training  # state carried
+    assert torch.equal(est.binaries[:, :4], torch.zeros_like(est.binaries[:, :4])) and bool(est.binaries[:, 4:].all())
     twin = r.render_rays_chunked(o, d, chunk=64)
     assert torch.allclose(twin.rgb, whole.rgb, atol=1e-5) and torch.allclose(twin.acc, whole.acc, atol=1e-5)
 
 
-def test_occgrid_early_stop_keeps_a_prefix_and_update_grid_marks_dense_cells():
-    r = _renderer(early_stop_eps=0.5)
-    r.estimator.binaries[:] = True
+def test_occgrid_early_stop_keeps_a_prefix_and_before_step_refreshes_the_grid():
+    r = _model(early_stop_eps=0.5, warmup_steps=1, update_every=1)
+    est = r.sampler.estimator
+    est.binaries[:] = True
     with torch.no_grad():
-        r.coarse.density_linear.bias.fill_(6.0)  # dense: the rays turn opaque inside the box
+        r.field.density_linear.bias.fill_(6.0)  # dense: the rays turn opaque inside the box
     o, d = _rays(16)
     with torch.no_grad():
-        few = r(o, d).final
-    r.early_stop_eps = 0.0
-    r.alpha_thre = 0.0
+        few = r(o, d).stats
+    r.sampler.early_stop_eps = 0.0
+    r.sampler.alpha_thre = 0.0
     with torch.no_grad():
-        every = r(o, d).final
-    assert few.t_starts.shape[0] < every.t_starts.shape[0] == every.marched == few.marched
+        every = r(o, d).stats
+    assert few.samples < every.samples == every.marched == few.marched
     r.train()
-    r.update_grid(0, warmup_steps=1, n=1)  # one refresh over every cell from the network's density
-    dens = r.coarse.density(r.estimator.grid_coords.float() / 8 * 2 - 1 + 1 / 8)
-    assert r.estimator.occs.shape == dens.shape and bool((r.estimator.occs > 0).all())
-    r.update_grid(3, n=2)  # not a refresh step: unchanged
-    before = r.estimator.occs.clone()
-    r.update_grid(5, n=2)
-    assert torch.equal(before, r.estimator.occs)
-    _renderer(sampler="hierarchical").update_grid(0)  # a no-op without a grid
+    r.before_step(0)  # one refresh over every cell from the network's density
+    dens = r.field.density(est.grid_coords.float() / 8 * 2 - 1 + 1 / 8)
+    assert est.occs.shape == dens.shape and bool((est.occs > 0).all())
+    r.sampler.update_every = 2
+    r.before_step(3)  # not a refresh step: unchanged
+    before = est.occs.clone()
+    r.before_step(5)
+    assert torch.equal(before, est.occs)
+    r.before_step(6)  # a refresh step: the EMA moves
+    assert not torch.equal(before, est.occs)
+    hier = NeRFModel(r.field, HierarchicalSampler(4, 4), aabb=BOX)
+    hier.before_step(0)  # a no-op without a grid
 
 
 def test_density_equals_the_forward_sigma():
@@ -180,10 +195,13 @@ def test_density_equals_the_forward_sigma():
         net.density(torch.rand(4, 2))
 
 
-def test_occgrid_config_and_renderer_checks(scene, tmp_path):
-    assert TrainConfig().sampler == "hierarchical"  # the default is unchanged
-    assert nerf_config.SAMPLERS == nerf_renderer.SAMPLERS == cli.SAMPLER_NAMES
-    assert make_config("vanilla", sampler="occgrid").sampler == "occgrid"  # any preset
+def test_occgrid_config_and_sampler_checks(scene, tmp_path):
+    assert isinstance(TrainConfig().sampler, HierarchicalConfig)  # the default is unchanged
+    assert nerf_config.SAMPLERS == cli.SAMPLER_NAMES
+    assert make_config("vanilla", sampler="occgrid").sampler == OccGridConfig()  # any preset, with its defaults
+    with pytest.raises(ValueError, match="grid_resolution is a setting of the occgrid sampler, but this "
+                                         "configuration's sampler is 'hierarchical'"):
+        make_config("demo", grid_resolution=32)
     with pytest.raises(ValueError, match="sampler must be one of"):
         make_config("demo", sampler="grid")
     with pytest.raises(TypeError, match="sampler"):
@@ -195,19 +213,19 @@ def test_occgrid_config_and_renderer_checks(scene, tmp_path):
                             ("grid_occ_thre", float("nan"), ValueError), ("grid_ema_decay", 2.0, ValueError),
                             ("grid_cone_angle", -1.0, ValueError), ("grid_resolution", 2.5, TypeError)):
         with pytest.raises(err, match=field):
-            make_config("tiny", **{field: bad})
+            make_config("tiny", sampler="occgrid", **{field: bad})
     with pytest.raises(ValueError, match="needs a scene box"):
-        build_renderer(make_config("vanilla", sampler="occgrid"), 2.0, 6.0)  # vanilla has no box
-    assert build_renderer(make_config("vanilla", sampler="occgrid"), 2.0, 6.0, aabb=(-1, -1, -1, 1, 1, 1)).fine is None
+        build_model(make_config("vanilla", sampler="occgrid"), 2.0, 6.0)  # vanilla has no box
+    assert build_model(make_config("vanilla", sampler="occgrid"), 2.0, 6.0, aabb=BOX).fine_field is None
     with pytest.raises(ValueError, match="needs a scene box"):
-        NeRFRenderer(NeRFMLP(depth=2, width=8, skips=()), sampler="occgrid")
-    with pytest.raises(ValueError, match="sampler must be one of"):
-        NeRFRenderer(NeRFMLP(depth=2, width=8, skips=()), sampler="uniform")
-    with pytest.raises(ValueError, match="grid_step_size"):
-        _renderer(grid_step_size=-1.0)
+        make_sampler(OccGridConfig(), near=2.0, box=None)
+    with pytest.raises(TypeError, match="cfg must be a HierarchicalConfig"):
+        make_sampler("uniform", near=2.0, box=BOX)
+    with pytest.raises(ValueError, match="step_size"):
+        OccGridSampler(BOX, step_size=-1.0)
     with pytest.raises(ValueError, match="early_stop_eps"):
-        _renderer(early_stop_eps=2.0)
-    assert _renderer().grid_step_size == pytest.approx(2 * 3**0.5 / 256)
+        OccGridSampler(BOX, early_stop_eps=2.0)
+    assert OccGridSampler(BOX).step_size == pytest.approx(2 * 3**0.5 / 256)
 
 
 def _cli_error(argv, capsys):
@@ -225,8 +243,8 @@ def test_cli_sampler_option(scene, tmp_path, capsys):
                    "cli", "--no-progress"])
     assert rc == 0 and "test PSNR" in capsys.readouterr().out
     cfg = json.loads((tmp_path / "cli" / "config.json").read_text())
-    assert cfg["sampler"] == "occgrid" and cfg["grid_resolution"] == 16
+    assert cfg["sampler"]["kind"] == "occgrid" and cfg["sampler"]["resolution"] == 16
     rc = cli.main(["demo", "--data", str(scene), "--preset", "tiny", "--sampler", "occgrid", "--steps", "3",
                    "--eval-views", "1", "--threads", "1", "--out", str(tmp_path), "--name", "demo", "--no-progress"])
     assert rc == 0
-    assert json.loads((tmp_path / "demo" / "config.json").read_text())["sampler"] == "occgrid"
+    assert json.loads((tmp_path / "demo" / "config.json").read_text())["sampler"]["kind"] == "occgrid"

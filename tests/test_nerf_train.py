@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -63,7 +64,7 @@ def test_checkpoint_resume_round_trip(scene, tmp_path):
                     log=_quiet)
     assert [h["step"] for h in resumed.history] == [4, 8, 12, 16, 20, 24]
     assert [h["loss"] for h in resumed.history] == pytest.approx([h["loss"] for h in straight.history], rel=1e-5)
-    for a, b in zip(straight.renderer.state_dict().values(), resumed.renderer.state_dict().values()):
+    for a, b in zip(straight.model.state_dict().values(), resumed.model.state_dict().values()):
         assert torch.allclose(a, b, rtol=1e-5, atol=1e-6)
     with pytest.raises(FileNotFoundError, match="cannot resume"):
         train(scene, cfg, out_dir=tmp_path, name="nothing-here", resume=True, progress=False, log=_quiet)
@@ -76,9 +77,13 @@ def test_checkpoint_resume_round_trip(scene, tmp_path):
 def test_config_presets_and_validation(scene, tmp_path):
     assert set(PRESETS) >= {"demo", "vanilla", "tiny"}
     vanilla = make_config("vanilla")
-    assert (vanilla.depth, vanilla.width, vanilla.n_coarse, vanilla.n_fine, vanilla.skips) == (8, 256, 64, 128, (4,))
+    f, s = vanilla.field, vanilla.sampler
+    assert (f.depth, f.width, s.n_coarse, s.n_fine, f.skips, s.fine_network) == (8, 256, 64, 128, (4,), True)
     cfg = make_config("demo", steps=7)
-    assert cfg.steps == 7 and TrainConfig.from_dict(cfg.to_dict()) == cfg
+    assert cfg.optim.steps == 7 and TrainConfig.from_dict(cfg.to_dict()) == cfg
+    assert cfg.to_dict()["format"] == 2 and cfg.to_dict()["sampler"]["kind"] == "hierarchical"
+    # the presets are compositions of components; make_config copies, never shares, them
+    assert make_config("demo", steps=9).optim is not PRESETS["demo"].optim and PRESETS["demo"].optim.steps == 2500
     with pytest.raises(ValueError, match="preset must be one of"):
         make_config("huge")
     with pytest.raises(ValueError, match="backend"):
@@ -87,8 +92,16 @@ def test_config_presets_and_validation(scene, tmp_path):
         make_config("demo", n_coarse=1)
     with pytest.raises(ValueError, match="lr must be > 0"):
         make_config("demo", lr=-1.0)
-    with pytest.raises(ValueError, match="unknown config keys"):
+    with pytest.raises(ValueError, match="unknown config key"):
         TrainConfig.from_dict({"nope": 1})
+    with pytest.raises(ValueError, match="unknown config keys"):
+        TrainConfig.from_dict({"format": 2, "nope": 1})
+    with pytest.raises(ValueError, match="unknown optim config keys"):
+        TrainConfig.from_dict({**cfg.to_dict(), "optim": {"stpes": 3}})
+    with pytest.raises(ValueError, match="config format 3 is not known to this release"):
+        TrainConfig.from_dict({**cfg.to_dict(), "format": 3})
+    with pytest.raises(ValueError, match=r"config sampler.kind must be one of \['hierarchical', 'occgrid', "):
+        TrainConfig.from_dict({**cfg.to_dict(), "sampler": {"kind": "uniform"}})
     box = scene_aabb()
     assert all(-1.2 <= v <= 1.2 for v in box) and load_blender(scene).aabb == box  # the box travels with the dataset
     assert isinstance(tune_allocator(), bool)
@@ -103,12 +116,12 @@ def test_training_takes_the_box_from_the_dataset(scene, tmp_path):
 
     cfg = make_config("tiny", steps=2, threads=1)
     trainer = Trainer(scene, cfg, out_dir=tmp_path, name="auto", log=_quiet)
-    assert trainer.renderer.aabb == load_blender(scene).aabb == scene_aabb()
+    assert trainer.model.aabb == load_blender(scene).aabb == scene_aabb()
     n_all = trainer.train_ds.images.shape[0] * trainer.train_ds.height * trainer.train_ds.width
     assert 0 < trainer.rays_o.shape[0] < n_all  # rays that miss the box are left out once, at setup
     box = (-0.5, -0.5, -0.5, 0.5, 0.5, 0.5)
     assert Trainer(scene, make_config("tiny", aabb=box, threads=1), out_dir=tmp_path, name="given",
-                   log=_quiet).renderer.aabb == box
+                   log=_quiet).model.aabb == box
     bare = tmp_path / "bare"
     shutil.copytree(scene, bare)
     for split in ("train", "test"):
@@ -118,23 +131,30 @@ def test_training_takes_the_box_from_the_dataset(scene, tmp_path):
         path.write_text(json.dumps(meta))
     lines = []
     trainer = Trainer(bare, cfg, out_dir=tmp_path, name="bare", log=lines.append)
-    assert trainer.renderer.aabb is None and trainer.rays_o.shape[0] == n_all
+    assert trainer.model.aabb is None and trainer.rays_o.shape[0] == n_all
     assert any("records no scene box" in line for line in lines)
 
 
 def test_trainer_phases_equal_train(scene, tmp_path):
-    """Trainer(...) + step() x n + finish() is what train() does."""
+    """Trainer(...) + step(next_batch()) x n + finish() is what train() does."""
     cfg = make_config("tiny", steps=6, threads=1, log_every=2)
     want = train(scene, cfg, out_dir=tmp_path, name="train", progress=False, evaluate_after=False, log=_quiet)
     trainer = Trainer(scene, cfg, out_dir=tmp_path, name="phases", log=_quiet)
-    losses = [trainer.step() for _ in range(6)]
+    batches = [trainer.next_batch() for _ in range(6)]
+    assert all(b.origins.shape == b.directions.shape == b.rgb.shape == (256, 3) for b in batches)
+    trainer.gen.manual_seed(cfg.run.seed)  # the same batches again, drawn as train() draws them
+    losses = [trainer.step(trainer.next_batch()) for _ in range(6)]
     assert trainer.global_step == 6
     assert all(loss.dim() == 0 and not loss.requires_grad for pair in losses for loss in pair)
     assert [float(losses[k][0]) for k in (1, 3, 5)] == pytest.approx([h["loss"] for h in want.history], rel=1e-6)
     res = trainer.finish(evaluate_after=False)
     assert (res.run_dir / "checkpoint.pt").is_file() and (res.run_dir / "history.json").is_file()
-    for a, b in zip(want.renderer.state_dict().values(), res.renderer.state_dict().values()):
+    for a, b in zip(want.model.state_dict().values(), res.model.state_dict().values()):
         assert torch.allclose(a, b, rtol=1e-5, atol=1e-6)
+    # a step trains on the batch it is given: the same batch, the same loss; another batch, another
+    a, b, c = (Trainer(scene, cfg, out_dir=tmp_path, name=n, log=_quiet) for n in "abc")
+    la, lb, lc = a.step(batches[0]), b.step(batches[0]), c.step(batches[1])
+    assert torch.equal(la[0], lb[0]) and torch.equal(la[1], lb[1]) and not torch.equal(la[1], lc[1])
 
 
 # ------------------------------------------------------------------------------- CLI
@@ -202,27 +222,44 @@ def test_thread_governor_moves_to_the_faster_choice_and_back():
         torch.set_num_threads(old)
 
 
-def test_training_loss_terms():
-    from nerfkern.nerf.bounds import RayBounds
-    from nerfkern.nerf.renderer import PassResult, RenderResult
-    from nerfkern.nerf.train import training_loss
+def test_loss_terms():
+    import nerfkern
+    from nerfkern.nerf.config import LossConfig
+    from nerfkern.nerf.losses import NeRFLoss
+    from nerfkern.nerf.model import ModelOutputs
+    from nerfkern.nerf.rays import Rays, Samples
+    from nerfkern.nerf.renderer import PassResult
+    from nerfkern.nerf.samplers import SampleStats
+
+    # one ray, two samples: [0, 0.5] and [0.5, 1] with weights 0.5 and 0.25 (far - near = 1)
+    edges = torch.tensor([[0.0, 0.5, 1.0]])
+    samples = Samples(edges[:, :-1], edges[:, 1:], None, torch.zeros(1, 1, 3), torch.ones(1, 1), 1, edges=edges)
 
     def pas(rgb, acc):
-        z = torch.zeros(2, 1)
-        return PassResult(rgb=rgb, depth=torch.zeros(2), acc=acc, weights=z, t=z, edges=torch.zeros(2, 2), t_starts=z,
-                          t_ends=z)
+        return PassResult(rgb=torch.full((1, 3), rgb), depth=torch.zeros(1), acc=torch.full((1,), acc),
+                          weights=torch.tensor([[0.5, 0.25]]), samples=samples)
 
-    target = torch.zeros(2, 3)
-    coarse, fine = pas(torch.full((2, 3), 0.5), torch.full((2,), 0.25)), pas(torch.full((2, 3), 0.1), torch.ones(2))
-    bounds = RayBounds(torch.zeros(2), torch.ones(2), torch.ones(2, dtype=torch.bool))
-    out = RenderResult(coarse, fine, bounds, distortion=torch.full((2,), 3.0))
-    cfg = make_config("tiny", coarse_weight=0.5, distortion_weight=0.1, opacity_weight=0.2)
-    loss, mse = training_loss(cfg, out, target)
-    assert float(mse) == pytest.approx(0.01)
-    assert float(loss) == pytest.approx(0.01 + 0.5 * 0.25 + 0.1 * 3.0 + 0.2 * 1.0)
-    coarse_only = RenderResult(coarse, None, bounds)
-    loss, mse = training_loss(make_config("tiny", coarse_weight=0.5), coarse_only, target)
-    assert float(loss) == float(mse) == pytest.approx(0.25)  # the coarse pass is the final one, counted once
+    rays = Rays(torch.zeros(1, 3), torch.ones(1, 3), torch.zeros(1), torch.ones(1), torch.ones(1, dtype=torch.bool))
+    stats = SampleStats(1, 2)
+    target = torch.zeros(1, 3)
+    out = ModelOutputs(pas(0.1, 0.75), pas(0.5, 0.25), rays, (), stats)
+    loss = NeRFLoss(LossConfig(coarse_weight=0.5, distortion_weight=0.1, opacity_weight=0.2))
+    terms = loss(out, target)
+    # distortion by hand: 1/3 sum w^2 d + sum_i sum_j w_i w_j |m_i - m_j| = 1/3 (0.25 0.5 + 0.0625 0.5) + 2 (0.125 0.5)
+    dist = (0.25 * 0.5 + 0.0625 * 0.5) / 3 + 2 * 0.5 * 0.25 * 0.5
+    assert float(terms.mse) == pytest.approx(0.01) and float(terms.coarse_mse) == pytest.approx(0.25)
+    assert float(terms.distortion) == pytest.approx(dist) and float(terms.opacity) == pytest.approx(0.75)
+    assert terms.interlevel is None
+    assert float(terms.total) == pytest.approx(0.01 + 0.5 * 0.25 + 0.1 * dist + 0.2 * 0.75)
+    assert float(terms.distortion) == pytest.approx(float(nerfkern.distortion_loss(
+        torch.tensor([[0.5, 0.25]]), edges[:, :-1].contiguous(), edges[:, 1:].contiguous()).mean()))
+    coarse_only = ModelOutputs(pas(0.5, 0.25), None, rays, (), stats)
+    terms = NeRFLoss(LossConfig(coarse_weight=0.5))(coarse_only, target)
+    assert float(terms.total) == float(terms.mse) == pytest.approx(0.25) and terms.coarse_mse is None
+    with pytest.raises(TypeError, match="LossConfig"):
+        NeRFLoss({"coarse_weight": 1.0})
+    with pytest.raises(ValueError, match="opacity_weight must be >= 0"):
+        NeRFLoss(LossConfig(opacity_weight=-1.0))
 
 
 def test_config_checks_every_field():
@@ -243,6 +280,10 @@ def test_config_checks_every_field():
         (dict(max_train_seconds=0.0), ValueError, "max_train_seconds must be > 0"),
         (dict(density_activation="exp"), ValueError, "density_activation must be one of"),
         (dict(fine_network=1), TypeError, "fine_network must be a bool"),
+        (dict(field="ngp", depth=3), ValueError, "depth is a setting of the nerf field"),
+        (dict(field=3), TypeError, "field must be one of"),
+        (dict(optim={"steps": 3}), TypeError, "optim must be a OptimConfig"),
+        (dict(stpes=3), ValueError, "unknown config key 'stpes'"),
         (dict(aabb="box"), ValueError, "aabb must be 'auto', None or 6 numbers"),
         (dict(aabb=(0, 0, 0, 1, 1)), ValueError, "aabb must be 6 numbers"),
         (dict(aabb=(1, 0, 0, 0, 1, 1)), ValueError, "min < max"),
@@ -310,3 +351,54 @@ def test_demo_runs_the_ngp_preset_and_train_the_demo_preset_by_default():
     assert parser.parse_args(["demo"]).preset == cli.DEMO_PRESET == "ngp"
     assert parser.parse_args(["train", "--data", "x"]).preset == "demo"
     assert parser.parse_args(["demo", "--preset", "demo"]).preset == "demo"
+
+
+# ------------------------------------------------- run folders of the earlier release
+
+#: Run folders written by the release before the per-component configuration (format 1: a flat
+#: ``config.json``, the state under ``"renderer"`` with ``coarse.``/``fine.``/``estimator.``/
+#: ``proposal.`` keys), two steps into four, one per sampler.
+FORMAT1_RUNS = Path(__file__).parent / "data" / "format1_runs"
+
+
+@pytest.mark.parametrize("name", ["tiny-hier", "ngp-occgrid", "tiny-prop"])
+def test_format1_run_folders_resume(scene, tmp_path, name):
+    import shutil
+
+    run = tmp_path / name
+    shutil.copytree(FORMAT1_RUNS / name, run)
+    old = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert "format" not in old and "renderer" in old and old["step"] == 2
+    res = train(scene, out_dir=tmp_path, name=name, resume=True, progress=False, evaluate_after=False, log=_quiet)
+    assert [h["step"] for h in res.history] == [4] and res.metrics["timing"]["steps"] == 4
+    # every tensor of the old state went somewhere: same count, same values at the start (the
+    # optimiser state was loaded into the same parameters: two more steps changed them)
+    new = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert new["format"] == 2 and len(new["model"]) == len(old["renderer"])
+    assert json.loads((run / "config.json").read_text())["format"] == 2
+    kind = {"tiny-hier": "hierarchical", "ngp-occgrid": "occgrid", "tiny-prop": "proposal"}[name]
+    assert new["config"]["sampler"]["kind"] == kind and new["config"]["preset"] == old["config"]["preset"]
+
+
+def test_format1_configs_convert_and_a_foreign_checkpoint_is_refused(scene, tmp_path):
+    import shutil
+
+    from nerfkern.nerf.config import NGPFieldConfig, OccGridConfig
+
+    flat = json.loads((FORMAT1_RUNS / "ngp-occgrid" / "config.json").read_text())
+    cfg = TrainConfig.from_dict(flat)
+    assert isinstance(cfg.field, NGPFieldConfig) and isinstance(cfg.sampler, OccGridConfig)
+    assert (cfg.field.hash_levels, cfg.field.hash_log2_size, cfg.sampler.resolution) == (2, 8, 8)
+    assert (cfg.sampler.step_size, cfg.optim.batch_rays, cfg.data.downscale) == (0.025, 64, 4)
+    assert TrainConfig.from_dict(cfg.to_dict()) == cfg
+    run = tmp_path / "broken"
+    shutil.copytree(FORMAT1_RUNS / "tiny-hier", run)
+    ckpt = torch.load(run / "checkpoint.pt", weights_only=False)
+    ckpt["renderer"] = {"nonsense.weight": torch.zeros(1)}
+    torch.save(ckpt, run / "checkpoint.pt")
+    with pytest.raises(ValueError, match="does not fit this release's model"):
+        train(scene, out_dir=tmp_path, name="broken", resume=True, progress=False, evaluate_after=False, log=_quiet)
+    ckpt["config"] = {"format": 7}
+    torch.save(ckpt, run / "checkpoint.pt")
+    with pytest.raises(ValueError, match="cannot resume .*config format 7 is not known"):
+        train(scene, out_dir=tmp_path, name="broken", resume=True, progress=False, evaluate_after=False, log=_quiet)

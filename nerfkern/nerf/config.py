@@ -355,8 +355,9 @@ _RENAMED = {
     "proposal_depth": ("sampler", "depth"), "proposal_width": ("sampler", "width"),
     "proposal_pos_freqs": ("sampler", "pos_freqs"), "proposal_sampling_type": ("sampler", "sampling_type"),
     "proposal_update_target": ("sampler", "update_target"), "proposal_update_steps": ("sampler", "update_steps"),
-    "proposal_loss_weight": ("loss", "interlevel_weight"),
 }
+#: Format-1 names that this release calls otherwise.
+_FORMAT1_NAMES = {"proposal_loss_weight": "interlevel_weight"}
 
 
 def _flat_names() -> Dict[str, Tuple[str, str, Tuple[str, ...]]]:
@@ -476,7 +477,7 @@ def _from_flat(d: dict) -> TrainConfig:
     field_kind, sampler_kind = d.pop("field", "nerf"), d.pop("sampler", "hierarchical")
     cfg = TrainConfig(preset=preset, backend=backend, field=_component("field", field_kind, FIELD_CONFIGS),
                       sampler=_component("sampler", sampler_kind, SAMPLER_CONFIGS))
-    d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+    d = {_FORMAT1_NAMES.get(k, k): tuple(v) if isinstance(v, list) else v for k, v in d.items()}
     return _apply(cfg, d, strict=False)
 
 
