@@ -440,3 +440,45 @@ def test_one_backend_switch_serves_every_part():
         ops("jax")
     with pytest.raises(ValueError, match="backend"):
         NeRFMLP(backend="cuda")
+
+
+def test_a_field_and_a_sampler_of_ones_own_plug_in():
+    """The protocols are structural: any module with ``density`` and ``(x, d) -> (rgb, sigma)`` is
+    a field, any module with ``sample``, ``before_step`` and ``skips_missed_rays`` a sampler."""
+    from nerfkern.nerf.fields import Field
+    from nerfkern.nerf.rays import Samples
+    from nerfkern.nerf.samplers import Sampler, SamplerOutput, SampleStats
+
+    class Fog(torch.nn.Module):
+        """Constant density 0.5, colour (0.2, 0.3, 0.4) everywhere."""
+
+        def density(self, x):
+            return torch.full(x.shape[:-1], 0.5, dtype=x.dtype)
+
+        def forward(self, x, d):
+            return torch.tensor([0.2, 0.3, 0.4], dtype=x.dtype).expand(*x.shape[:-1], 3), self.density(x)
+
+    class Midpoint(torch.nn.Module):
+        """One sample per ray: the whole [near, far]."""
+
+        skips_missed_rays = False
+
+        def before_step(self, step, field):
+            pass
+
+        def sample(self, rays, field, renderer, *, perturb=False, generator=None):
+            ts, te = rays.near[:, None], rays.far[:, None]
+            dirs = rays.directions[:, None, :]
+            x = rays.origins[:, None, :] + (0.5 * (ts + te))[..., None] * dirs
+            norm = torch.linalg.vector_norm(rays.directions, dim=-1, keepdim=True)
+            return SamplerOutput(Samples(ts, te, x, dirs, norm, rays.n_rays), SampleStats(rays.n_rays, rays.n_rays))
+
+    assert isinstance(Fog(), Field) and isinstance(Midpoint(), Sampler)
+    o, d = _rays(6, dtype=torch.float64)
+    model = NeRFModel(Fog(), Midpoint(), near=2.0, far=6.0, background=None, backend="torch")
+    out = model(o, d)
+    # one interval of length 4 z-units: opacity 1 - exp(-0.5 |d| 4), colour its multiple
+    acc = 1 - torch.exp(-0.5 * torch.linalg.vector_norm(d, dim=-1) * 4.0)
+    assert torch.allclose(out.final.acc, acc, rtol=1e-12)
+    assert torch.allclose(out.final.rgb, acc[:, None] * torch.tensor([0.2, 0.3, 0.4], dtype=torch.float64))
+    assert out.stats == SampleStats(6, 6)

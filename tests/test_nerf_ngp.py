@@ -1,4 +1,4 @@
-"""The Instant-NGP field (nerfkern.nerf.ngp): shapes, backend twins, gradients, trunc_exp."""
+"""The Instant-NGP field (nerfkern.nerf.fields.ngp): shapes, backend twins, gradients, trunc_exp."""
 
 import dataclasses
 import math

@@ -527,3 +527,33 @@ def test_reference_grid_and_estimator_stay_free_of_warp():
     assert out.returncode == 0, out.stderr
     n, opacity = out.stdout.split()
     assert int(n) == 4 and abs(float(opacity) - (1 - math.exp(-2.0))) < 1e-6
+
+
+# ------------------------------------------------- march + keep_visible (nerfkern extension)
+
+
+@pytest.mark.parametrize("cls", [nerfkern.OccGridEstimator, reference.OccGridEstimator])
+def test_sampling_is_march_then_keep_visible(cls):
+    """``sampling`` is exactly ``march`` followed by ``keep_visible`` on the callback's values,
+    so a caller can evaluate the field between the two itself (and count what was marched)."""
+    est = _estimator(cls, res=16, levels=1, p=0.8)
+    est.occs.fill_(0.5)
+    o, d = _rays(40, 7, torch.float64)
+    sigma_fn = _sigma_fn(o, d)
+    kw = dict(render_step_size=0.01, early_stop_eps=1e-2, alpha_thre=0.05)
+    torch.manual_seed(3)
+    want = est.sampling(o, d, sigma_fn=sigma_fn, stratified=True, **kw)
+    torch.manual_seed(3)
+    ri, ts, te, info = est.march(o, d, render_step_size=0.01, stratified=True)
+    assert info.shape == (40, 2) and int(info[:, 1].sum()) == ts.shape[0] > want[1].shape[0] > 0
+    got = est.keep_visible(ri, ts, te, info, sigmas=sigma_fn(ts, te, ri), early_stop_eps=1e-2, alpha_thre=0.05)
+    assert all(torch.equal(a, b) for a, b in zip(got, want))
+    alphas = 1 - torch.exp(-sigma_fn(ts, te, ri) * (te - ts))
+    by_alpha = est.keep_visible(ri, ts, te, info, alphas=alphas, early_stop_eps=1e-2, alpha_thre=0.05)
+    assert torch.equal(by_alpha[0], want[0]) and torch.allclose(by_alpha[1], want[1])
+    with pytest.raises(ValueError, match="exactly one of sigmas and alphas"):
+        est.keep_visible(ri, ts, te, info)
+    with pytest.raises(ValueError, match="early_stop_eps"):
+        est.keep_visible(ri, ts, te, info, sigmas=sigma_fn(ts, te, ri), early_stop_eps=-1.0)
+    with pytest.raises(ValueError, match="t_min must be a tensor"):
+        est.march(o, d, t_min=torch.zeros(3))
