@@ -1,6 +1,6 @@
-"""nerfacc 0.5.3's public API on nerfkern: ``import nerfkern.nerfacc as nerfacc`` (or
-``sys.modules["nerfacc"] = nerfkern.nerfacc``) runs nerfacc code on the CPU and on CUDA, with
-nothing to compile.
+"""nerfacc 0.5.3's public API on nerfkern: ``import nerfkern.nerfacc as nerfacc`` runs nerfacc
+code on the CPU and on CUDA, with nothing to compile; after :func:`install`, code that imports
+``nerfacc`` (``from nerfacc.estimators.occ_grid import OccGridEstimator``) runs unchanged.
 
 The modules mirror nerfacc's (``volrend``, ``scan``, ``pack``, ``pdf``, ``grid``,
 ``data_specs``, ``cameras``, ``estimators.occ_grid``, ``estimators.prop_net``) with nerfacc's
@@ -9,6 +9,10 @@ native API differs on purpose (tensor ``searchsorted``; sorted ``ray_indices``),
 modules behave as nerfacc does; where nerfacc is wrong (its ``exclusive_prod`` backward
 divides by the input), they are right. The differences are listed in the README.
 """
+
+import importlib
+import pkgutil
+import sys
 
 from nerfkern.nerfacc.data_specs import RayIntervals, RaySamples
 from nerfkern.nerfacc.estimators.occ_grid import OccGridEstimator
@@ -23,6 +27,7 @@ from nerfkern.nerfacc.volrend import (accumulate_along_rays, render_transmittanc
                                       render_visibility_from_density, render_weight_from_alpha,
                                       render_weight_from_density, rendering)
 
+#: nerfacc 0.5.3's ``__all__``, unchanged (:func:`install` is nerfkern's own).
 __all__ = [
     "__version__",
     "inclusive_prod",
@@ -47,3 +52,26 @@ __all__ = [
     "OccGridEstimator",
     "PropNetEstimator",
 ]
+
+
+def install() -> None:
+    """Register this package as ``nerfacc`` in ``sys.modules``, with every submodule under its
+    nerfacc name (``nerfacc.volrend``, ``nerfacc.estimators.occ_grid``, ...), so that code
+    written for nerfacc 0.5.3 runs unchanged on nerfkern. Call it before that code imports
+    nerfacc; calling it again does nothing.
+
+    Raises ``RuntimeError`` when another ``nerfacc`` (the real package) is already imported:
+    its modules and objects would otherwise mix with these.
+    """
+    prefix = __name__
+    modules = {"nerfacc": sys.modules[prefix]}
+    for info in pkgutil.walk_packages(__path__, prefix + "."):
+        modules["nerfacc" + info.name[len(prefix):]] = importlib.import_module(info.name)
+    foreign = sorted(name for name, mod in sys.modules.items()
+                     if (name == "nerfacc" or name.startswith("nerfacc.")) and mod is not modules.get(name))
+    if foreign:
+        where = getattr(sys.modules[foreign[0]], "__file__", None) or "?"
+        raise RuntimeError(f"nerfkern.nerfacc.install(): another nerfacc is already imported ({foreign[0]} from "
+                           f"{where}); call install() before anything imports nerfacc, or use "
+                           f"`import nerfkern.nerfacc as nerfacc` instead")
+    sys.modules.update(modules)
