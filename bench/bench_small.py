@@ -219,7 +219,7 @@ def main(argv=None):
                    help="add 'warp split': every launch split over the threads (MIN_SAMPLES_PER_CHUNK = 1), to "
                         "check the split thresholds on a quiet machine")
     p.add_argument("--baseline", nargs="*", default=[], metavar="REV",
-                   help="add the fused op as of these git revisions (e.g. ba998db, the code before issue 7)")
+                   help="add the fused op as of these git revisions (e.g. ba998db, the single-pass kernels)")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--tune-malloc", action="store_true",
                    help="keep freed blocks in glibc's heap (nerfkern.nerf.train.tune_allocator, as the CLI does)")

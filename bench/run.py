@@ -3,7 +3,7 @@
     python -m nerfkern.bench                     # all cases, full size, on the CPU
     python -m nerfkern.bench --quick             # every case at tiny size (the smoke test)
     python -m nerfkern.bench --device cuda --json rows.json
-    python -m nerfkern.bench --only render --write bench/README.md
+    python -m nerfkern.bench --only render --write docs/benchmarks.md
 
 ``nerfkern bench ...`` is the same command. Each case times every implementation in this one
 process: median of ``--repeat`` rounds after warm-up (each round runs every implementation

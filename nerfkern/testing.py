@@ -68,6 +68,16 @@ TOLERANCES = {
 
 
 def tolerance(dtype: torch.dtype) -> Tolerance:
+    """The tolerance of ``dtype`` in :data:`TOLERANCES`; a ``TypeError`` for any other dtype.
+
+    >>> tolerance(torch.float32)
+    Tolerance(rtol=4e-06, atol=4e-06)
+    >>> tolerance(torch.float64).rtol
+    1e-12
+    >>> tolerance(torch.int64)
+    Traceback (most recent call last):
+    TypeError: no tolerance for dtype torch.int64; expected one of [torch.float64, torch.float32]
+    """
     if dtype not in TOLERANCES:
         raise TypeError(f"no tolerance for dtype {dtype}; expected one of {list(TOLERANCES)}")
     return TOLERANCES[dtype]
@@ -82,6 +92,17 @@ def assert_close(actual: Tensor, expected: Tensor, dtype: Optional[torch.dtype] 
     ``|actual - expected| <= rtol |expected|`` (``atol`` unused): for values far below 1
     whose contract is relative (``alpha = 1 - exp(-tau)`` at small ``tau``, say), which the
     default bound would pass at any relative error below ``atol``.
+
+    >>> expected = torch.tensor([1.0, 2.0, float("inf")], dtype=torch.float64)
+    >>> assert_close(expected.float(), expected)            # float32 rounding: within 4e-6
+    >>> assert_close(torch.tensor([1.0, 2.001, float("inf")]), expected, name="colors")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    AssertionError: colors: 1 of 3 values exceed rtol=4e-06, atol=4e-06 (first at flat index 1: 2.00...
+    >>> tiny = torch.tensor([1e-9])
+    >>> assert_close(tiny * 1.5, tiny)                       # 50% off, but far below atol: passes
+    >>> assert_close(tiny * 1.5, tiny, relative=True)        # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    AssertionError: output: 1 of 1 values exceed rtol=4e-06, relative ...
     """
     if actual.shape != expected.shape:
         raise AssertionError(f"{name}: shape {tuple(actual.shape)} != expected {tuple(expected.shape)}")
@@ -125,6 +146,16 @@ def assert_matches_reference(actual, reference_fn: Callable, args: Sequence, kwa
     Float tensors in ``args``/``kwargs`` are promoted to float64 (the reference is
     dtype-generic), so a float32 result is judged against the exact answer for its own
     float32 inputs. ``dtype`` picks the tolerance (default: the first float output's).
+
+    >>> from nerfkern import reference
+    >>> batch = ragged_batch([3, 0, 2], dtype=torch.float32)
+    >>> out = reference.volume_render(*batch.packed_args())  # a float32 renderer under test
+    >>> assert_matches_reference(out, reference.volume_render, batch.packed_args())
+    >>> wrong = (out[0] * 1.01,) + tuple(out[1:])
+    >>> assert_matches_reference(wrong, reference.volume_render, batch.packed_args(),
+    ...                          names=["colors", "opacities", "depths", "weights"])  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    AssertionError: colors: ... values exceed rtol=4e-06, atol=4e-06 ...
     """
     kwargs = kwargs or {}
     up = lambda v: v.detach().double() if isinstance(v, Tensor) and v.is_floating_point() else v  # noqa: E731
@@ -195,7 +226,15 @@ class RayBatch:
                 self.rgbs.reshape(r, s, 3))
 
     def permuted(self, perm: Tensor) -> "RayBatch":
-        """The same rays in the order ``perm`` (a permutation of ``range(n_rays)``)."""
+        """The same rays in the order ``perm`` (a permutation of ``range(n_rays)``).
+
+        >>> batch = ragged_batch([2, 0, 3])
+        >>> moved = batch.permuted(torch.tensor([2, 0, 1]))
+        >>> moved.packed_info.tolist(), moved.ray_indices.tolist()
+        ([[0, 3], [3, 2], [5, 0]], [0, 0, 0, 1, 1])
+        >>> torch.equal(moved.sigmas[:3], batch.sigmas[2:])
+        True
+        """
         starts, counts = self.packed_info[perm, 0], self.packed_info[perm, 1]
         index = torch.cat([torch.arange(int(s), int(s + c)) for s, c in zip(starts, counts)]) if self.n_samples else \
             torch.zeros(0, dtype=torch.int64)
@@ -218,6 +257,20 @@ def ragged_batch(counts: Sequence[int], *, dtype: torch.dtype = torch.float32, d
     Per ray, interval boundaries are sorted uniform draws in ``[near, far]``; a fraction
     ``zero_intervals`` of the intervals is made zero-length; densities are uniform in
     ``[0, sigma_max]``; colours uniform in ``[0, 1]``. Empty rays (count 0) are allowed.
+
+    >>> batch = ragged_batch([2, 0, 3], dtype=torch.float64, seed=1)
+    >>> batch.n_rays, batch.n_samples
+    (3, 5)
+    >>> batch.packed_info.tolist(), batch.ray_indices.tolist()
+    ([[0, 2], [2, 0], [2, 3]], [0, 0, 2, 2, 2])
+    >>> bool((batch.t_starts[1:2] == batch.t_ends[0:1]).all())   # contiguous within a ray
+    True
+    >>> bool(((batch.t_starts >= 2.0) & (batch.t_ends <= 6.0) & (batch.t_ends >= batch.t_starts)).all())
+    True
+    >>> torch.equal(ragged_batch([2, 0, 3], dtype=torch.float64, seed=1).sigmas, batch.sigmas)  # deterministic
+    True
+    >>> batch.is_uniform(), batched_batch(4, 8).batched()[0].shape
+    (False, torch.Size([4, 8]))
     """
     g = torch.Generator().manual_seed(seed)
     counts_t = torch.as_tensor(list(counts), dtype=torch.int64)

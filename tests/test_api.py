@@ -35,8 +35,7 @@ def test_docstring_examples_run(module):
     result = doctest.testmod(mod, extraglobs={"torch": torch, **{n: getattr(mod, n) for n in getattr(mod, "__all__", [])}},
                              optionflags=doctest.NORMALIZE_WHITESPACE)
     assert result.failed == 0
-    if module != "nerfkern.testing":
-        assert result.attempted > 0
+    assert result.attempted > 0
 
 
 def test_reference_never_imports_warp():
