@@ -62,10 +62,10 @@ def _samples_list(text: str):
 #: The names of the training presets (the keys of ``nerfkern.nerf``'s ``PRESETS``, which the
 #: test suite checks against this list), here so that parsing imports no torch.
 PRESET_NAMES = ("demo", "ngp", "tiny", "vanilla")
-#: The renderer's samplers (``nerfkern.nerf.config.SAMPLERS``, checked by the test suite).
+#: The samplers (``nerfkern.nerf.config.SAMPLERS``, checked by the test suite).
 SAMPLER_NAMES = ("hierarchical", "occgrid", "proposal")
-#: What ``nerfkern demo`` trains without ``--preset``: ``ngp``, which beats ``demo`` on this
-#: project's 2-core CPU in both test PSNR and training time (README, "The NeRF demo").
+#: What ``nerfkern demo`` trains without ``--preset``: ``ngp``, which beats ``demo`` on a
+#: 2-core CPU in both test PSNR and training time (README, "The NeRF demo").
 DEMO_PRESET = "ngp"
 
 
