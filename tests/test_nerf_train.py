@@ -83,7 +83,11 @@ def test_config_presets_and_validation(scene, tmp_path):
     assert cfg.optim.steps == 7 and TrainConfig.from_dict(cfg.to_dict()) == cfg
     assert cfg.to_dict()["format"] == 2 and cfg.to_dict()["sampler"]["kind"] == "hierarchical"
     # the presets are compositions of components; make_config copies, never shares, them
-    assert make_config("demo", steps=9).optim is not PRESETS["demo"].optim and PRESETS["demo"].optim.steps == 2500
+    mine = make_config("demo", steps=9)
+    assert mine.optim is not PRESETS["demo"].optim and mine.run is not PRESETS["demo"].run
+    mine.run.threads = 1
+    assert PRESETS["demo"].optim.steps == 2500 and PRESETS["demo"].run.threads == 2
+    assert all(PRESETS[name].preset == name for name in PRESETS)
     with pytest.raises(ValueError, match="preset must be one of"):
         make_config("huge")
     with pytest.raises(ValueError, match="backend"):

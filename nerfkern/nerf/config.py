@@ -31,13 +31,14 @@ without them); the checks load :mod:`nerfkern._scalars` when they run.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from dataclasses import dataclass
 from typing import ClassVar, Dict, Optional, Tuple, Union
 
 __all__ = ["DataConfig", "NeRFFieldConfig", "NGPFieldConfig", "HierarchicalConfig", "OccGridConfig", "ProposalConfig",
            "OptimConfig", "LossConfig", "RuntimeConfig", "TrainConfig", "PRESETS", "FIELDS", "SAMPLERS",
-           "FLAT_NAMES", "RUN_FIELDS", "CONFIG_FORMAT", "DENSITY_ACTIVATIONS", "make_config", "validate_config"]
+           "FLAT_NAMES", "CONFIG_FORMAT", "DENSITY_ACTIVATIONS", "make_config", "validate_config"]
 
 #: The format of :meth:`TrainConfig.to_dict` (1: the flat dictionary of earlier releases).
 CONFIG_FORMAT = 2
@@ -426,15 +427,6 @@ class TrainConfig:
             parts[comp] = table[kind].from_dict(sub, comp)
         return cls(preset=d.get("preset", "demo"), backend=d.get("backend", "warp"), **parts)
 
-    def flat(self) -> Dict[str, object]:
-        """The settings by their flat names (those of :data:`FLAT_NAMES` this configuration has)."""
-        out: Dict[str, object] = {}
-        for flat, (comp, name, _) in FLAT_NAMES.items():
-            part = getattr(self, comp)
-            if any(f.name == name for f in dataclasses.fields(part)):
-                out[flat] = getattr(part, name)
-        return out
-
 
 def _component(comp: str, value, table: Dict[str, type]):
     """A field or sampler override: a kind name (its defaults) or a component object."""
@@ -481,19 +473,16 @@ def _from_flat(d: dict) -> TrainConfig:
     return _apply(cfg, d, strict=False)
 
 
-def _preset(**parts) -> TrainConfig:
-    return TrainConfig(**parts)
-
-
 #: Named presets, each a composition of components.
 PRESETS: Dict[str, TrainConfig] = {
     # For 2 CPU cores and the built-in 100x100 scene: one 4x64 network serves both passes
     # (Mip-NeRF style, its coarse outputs reused among the merged samples), bf16 autocast
     # for the MLP, 24 + 24 samples inside the scene box, 2500 steps of 1024 rays, training
     # capped at 240 s.
-    "demo": _preset(),
+    "demo": TrainConfig(preset="demo"),
     # The paper's configuration, for a GPU: two 8x256 networks, 64 + 128 samples in [near, far].
-    "vanilla": _preset(
+    "vanilla": TrainConfig(
+        preset="vanilla",
         data=DataConfig(aabb=None),
         field=NeRFFieldConfig(depth=8, width=256, skips=(4,), density_activation="relu", autocast_bf16=False),
         sampler=HierarchicalConfig(n_coarse=64, n_fine=128, fine_network=True),
@@ -511,7 +500,8 @@ PRESETS: Dict[str, TrainConfig] = {
     # after a 100-step linear warm-up, decayed to 1e-3; 900 steps of 1024 rays; the thread
     # governor tries one thread at step 4 already, and probes less often while the other
     # thread count stays > 2x slower.
-    "ngp": _preset(
+    "ngp": TrainConfig(
+        preset="ngp",
         field=NGPFieldConfig(hash_levels=12, hash_log2_size=16, width=64, autocast_bf16=True),
         sampler=OccGridConfig(step_size=0.025, update_every=32, ema_decay=0.8, early_stop_eps=1e-3),
         optim=OptimConfig(steps=900, batch_rays=1024, lr=1e-2, lr_final=1e-3, lr_warmup_steps=100,
@@ -519,18 +509,14 @@ PRESETS: Dict[str, TrainConfig] = {
         run=RuntimeConfig(thread_first_probe=4, thread_probe_backoff=True, max_train_seconds=240.0)),
     # Unit tests and smoke runs: 2x32 networks, 8 + 8 samples, 100 steps of 256 rays (fp32,
     # fixed threads: reproducible).
-    "tiny": _preset(
+    "tiny": TrainConfig(
+        preset="tiny",
         field=NeRFFieldConfig(depth=2, width=32, skips=(), pos_freqs=4, dir_freqs=2, autocast_bf16=False),
         sampler=HierarchicalConfig(n_coarse=8, n_fine=8, fine_network=True),
         optim=OptimConfig(steps=100, batch_rays=256, lr=1e-2, lr_final=1e-3),
         loss=LossConfig(coarse_weight=1.0),
         run=RuntimeConfig(adaptive_threads=False, max_train_seconds=None, log_every=5, eval_chunk=4096)),
 }
-
-#: What a resumed run takes from the caller's configuration: ``backend``, the number of
-#: ``steps`` (to train on) and the whole ``run`` component; the rest comes from the checkpoint.
-RUN_FIELDS = ("backend", "optim.steps", "run")
-
 
 def make_config(preset: str = "demo", **overrides) -> TrainConfig:
     """A :class:`TrainConfig` from a preset and overrides (``None`` values are ignored),
@@ -550,7 +536,7 @@ def make_config(preset: str = "demo", **overrides) -> TrainConfig:
 
     check_choice("preset", preset, tuple(PRESETS))
     overrides = {k: v for k, v in overrides.items() if v is not None}
-    cfg = dataclasses.replace(PRESETS[preset], preset=preset)
+    cfg = copy.deepcopy(PRESETS[preset])  # the caller's own components, never the table's
     if "backend" in overrides:
         cfg = dataclasses.replace(cfg, backend=overrides.pop("backend"))
     for comp, table in (("field", FIELD_CONFIGS), ("sampler", SAMPLER_CONFIGS)):
