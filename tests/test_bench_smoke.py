@@ -99,3 +99,25 @@ def test_quick_render_cases_cover_every_kind_of_case():
 
 def test_mlp_work_runs_forward_and_backward():
     bench_render.mlp_work(32, "cpu", width=8)()
+
+
+def test_profile_step_reports_the_ops_of_a_training_step(tmp_path):
+    """The step profiler on a tiny run: nerfkern's ops are among the rows, the grouped self times
+    add up to the rows' own, and the command line writes its JSON."""
+    from nerfkern.bench import profile_step
+    from nerfkern.nerf.scene import make_scene
+
+    scene = make_scene(tmp_path / "scene", n_train=4, n_val=1, n_test=1, size=16, supersample=1)
+    step_ms, rows = profile_step.profile("tiny", warmup=1, steps=2, threads=1, data=scene)
+    names = {r["name"] for r in rows}
+    assert step_ms > 0 and {"nerfkern::volume_render", "nerfkern::sample_pdf"} <= names
+    assert all(r["calls"] > 0 and r["total_ms"] >= r["self_ms"] - 1e-9 for r in rows)
+    groups = profile_step.grouped(rows)
+    assert sum(g["self_ms"] for g in groups) == pytest.approx(sum(r["self_ms"] for r in rows))
+    assert {"compositing", "sampling"} <= {g["name"] for g in groups}
+    out = tmp_path / "rows.json"
+    assert profile_step.main(["--preset", "tiny", "--warmup", "1", "--steps", "1", "--data", str(scene), "--group",
+                              "--json", str(out)]) == 0
+    assert json.loads(out.read_text())["rows"]
+    with pytest.raises(SystemExit):
+        profile_step.main(["--steps", "0"])
