@@ -12,6 +12,8 @@ The :class:`Sampler` protocol:
   ``renderer`` composites a pass the sampler needs itself.
 * ``before_step(step, field)``: training-time upkeep before step ``step`` (the occupancy
   grid's refresh, the proposal networks' update schedule); a no-op for the others.
+* ``skips_missed_rays``: True when the sampler places no samples on rays that miss the scene
+  box (evaluation then need not leave them out).
 
 One file per sampler: :mod:`.hierarchical` (the article's coarse-to-fine sampling),
 :mod:`.occgrid` (an occupancy grid over the scene box), :mod:`.proposal` (proposal density

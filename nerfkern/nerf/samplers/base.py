@@ -33,7 +33,19 @@ class SampleStats:
 
 @dataclass(frozen=True)
 class SamplerOutput:
-    """What a :class:`Sampler` returns (module docstring)."""
+    """What a :class:`Sampler` returns.
+
+    Attributes:
+        samples: the final pass's :class:`~nerfkern.nerf.rays.Samples`.
+        stats: the batch's :class:`SampleStats`.
+        field_outputs: ``(rgb, sigma)`` at ``samples`` when the sampler computed them already
+            (the hierarchical sampler reusing its coarse outputs); None: the model evaluates
+            its field there.
+        coarse: the hierarchical sampler's coarse :class:`~nerfkern.nerf.renderer.PassResult`
+            (for the coarse loss term), when there is a fine pass after it.
+        proposal_levels: the proposal sampler's levels ``((intervals, cdfs), ...,
+            (final_intervals, None))`` on its update steps, for the interlevel loss; else empty.
+    """
 
     samples: Samples
     stats: SampleStats
