@@ -8,8 +8,12 @@ steps (so the occupancy grid and the densities are those of a run in progress), 
 Prints the wall-clock time per step, then one row per profiled op, sorted by self time:
 its calls per step, self time and total time (self + children) per step in ms, and its share
 of the step's wall time. nerfkern's ops appear under their custom-op names
-(``nerfkern::hash_grid_encoding``, ``nerfkern::hash_grid_encoding_backward``, ...), their
-autograd nodes as ``...Backward``; ``--group`` folds the rows into the families of
+(``nerfkern::hash_grid_encoding``, ``nerfkern::hash_grid_encoding_backward``, ...). A call
+with gradients goes through torch's autograd dispatch, whose record
+(``GeneratedBackwardFor_nerfkern_<op>_default``) sits inside the op's and holds its kernel's
+time: such rows are shown as ``nerfkern::<op> [forward, autograd]`` (the op's own row then
+holds only the calls without gradients, and the wrapper), and the autograd nodes
+(``..._defaultBackward``) as ``nerfkern::<op> [autograd node]``. ``--group`` folds the rows into the families of
 :data:`GROUPS` (MLP matmuls, hash grid, grid march, compositing, optimiser, ...). The thread
 count is fixed (no thread governor); ``--json FILE`` writes the rows.
 """
@@ -36,6 +40,21 @@ GROUPS = (
     ("MLP matmuls", ("aten::mm", "aten::addmm", "aten::bmm", "aten::linear", "aten::matmul")),
     ("optimiser", ("Optimizer.step", "_fused_adam", "adam")),
 )
+
+
+_AUTOGRAD = "GeneratedBackwardFor_nerfkern_"
+
+
+def label(name: str) -> str:
+    """A profiler record's name, with torch's autograd records of nerfkern's ops named after the
+    op (module docstring)."""
+    if name.startswith(_AUTOGRAD):
+        rest = name[len(_AUTOGRAD):]
+        if rest.endswith("_defaultBackward"):
+            return f"nerfkern::{rest[:-len('_defaultBackward')]} [autograd node]"
+        if rest.endswith("_default"):
+            return f"nerfkern::{rest[:-len('_default')]} [forward, autograd]"
+    return name
 
 
 def _group(name: str) -> str:
@@ -83,7 +102,7 @@ def profile(preset: str = "ngp", warmup: int = 300, steps: int = 50, threads: in
             wall = time.perf_counter() - t0
     rows = []
     for e in prof.key_averages():
-        rows.append({"name": e.key, "calls": e.count / steps, "self_ms": e.self_cpu_time_total / 1e3 / steps,
+        rows.append({"name": label(e.key), "calls": e.count / steps, "self_ms": e.self_cpu_time_total / 1e3 / steps,
                      "total_ms": e.cpu_time_total / 1e3 / steps})
     rows.sort(key=lambda r: -r["self_ms"])
     return 1e3 * wall / steps, rows

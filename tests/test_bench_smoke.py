@@ -111,6 +111,11 @@ def test_profile_step_reports_the_ops_of_a_training_step(tmp_path):
     step_ms, rows = profile_step.profile("tiny", warmup=1, steps=2, threads=1, data=scene)
     names = {r["name"] for r in rows}
     assert step_ms > 0 and {"nerfkern::volume_render", "nerfkern::sample_pdf"} <= names
+    # the autograd records of a call with gradients are named after the op
+    assert {"nerfkern::volume_render [forward, autograd]", "nerfkern::volume_render [autograd node]"} <= names
+    assert not any(n.startswith("GeneratedBackwardFor") for n in names)
+    assert profile_step.label("GeneratedBackwardFor_nerfkern_hash_grid_encoding_default") == \
+        "nerfkern::hash_grid_encoding [forward, autograd]"
     assert all(r["calls"] > 0 and r["total_ms"] >= r["self_ms"] - 1e-9 for r in rows)
     groups = profile_step.grouped(rows)
     assert sum(g["self_ms"] for g in groups) == pytest.approx(sum(r["self_ms"] for r in rows))
