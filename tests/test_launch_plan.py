@@ -9,9 +9,15 @@ when that device is not torch's current one.
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import logging
+import os
+import subprocess
+import sys
 
 import pytest
 import torch
+import warp as wp
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -19,7 +25,7 @@ import nerfkern
 from nerfkern import _launch
 from nerfkern import _checks as V
 from nerfkern import reference
-from nerfkern._launch import LaunchPlan, launch_plan
+from nerfkern._launch import LaunchPlan, cpu, cuda, launch_plan, warp_abi
 from nerfkern.kernels import render as KR
 from nerfkern.kernels import scan as K
 from nerfkern.testing import ragged_batch
@@ -100,10 +106,13 @@ def test_other_devices_are_rejected(device_type):
 
 
 def _direct_entries(monkeypatch, on: bool) -> None:
-    """Fresh launcher caches, with the CPU direct entry points on or off (``wp.launch`` only)."""
-    monkeypatch.setenv("NERFKERN_DIRECT", "1" if on else "0")
-    monkeypatch.setattr(_launch, "_launchers", {})
-    monkeypatch.setattr(_launch, "_cpu_entries", {})
+    """Fresh launcher caches, with the CPU direct entry points on or off (``wp.launch`` only);
+    the test's end restores the path and caches the process had."""
+    monkeypatch.setattr(cpu, "_launchers", {})
+    monkeypatch.setattr(cpu, "_cpu_entries", {})
+    monkeypatch.setattr(warp_abi, "current", warp_abi.current)
+    monkeypatch.setattr(warp_abi, "reason", warp_abi.reason)
+    cpu.set_direct(on)
 
 
 def _spy_launches(monkeypatch):
@@ -111,13 +120,13 @@ def _spy_launches(monkeypatch):
     through ``wp.launch`` (no direct entry points) so that each one is seen."""
     _direct_entries(monkeypatch, False)
     calls = []
-    real = _launch.wp.launch
+    real = wp.launch
 
     def spy(kernel, dim, inputs, **kwargs):
         calls.append((dim, inputs[0], str(kwargs.get("device"))))
         return real(kernel, dim=dim, inputs=inputs, **kwargs)
 
-    monkeypatch.setattr(_launch.wp, "launch", spy)
+    monkeypatch.setattr(wp, "launch", spy)
     return calls
 
 
@@ -173,10 +182,10 @@ def test_direct_cpu_entry_points_match_wp_launch_bitwise(monkeypatch, threads):
         for on in (False, True):
             _direct_entries(monkeypatch, on)
             results[on] = {name: call() for name, call in _direct_path_calls()}
-            entries = [e for e in _launch._cpu_entries.values() if e is not None]
+            entries = [e for e in cpu._cpu_entries.values() if e is not None]
             if on:  # every launch went through a checked direct entry
                 assert entries and all(e.checked for e in entries)
-                assert all(e is not None for e in _launch._cpu_entries.values())
+                assert all(e is not None for e in cpu._cpu_entries.values())
             else:
                 assert entries == []
     finally:
@@ -184,6 +193,109 @@ def test_direct_cpu_entry_points_match_wp_launch_bitwise(monkeypatch, threads):
     for name in results[False]:
         for a, b in zip(results[False][name], results[True][name]):
             assert torch.equal(a, b), name
+
+
+# ------------------------------------------------ Warp's private pieces, checked at import
+
+
+def test_this_warp_passes_the_checks_where_its_release_is_tested():
+    abi, why = warp_abi.check_warp()
+    if warp_abi.release_series(wp.config.version) in warp_abi.TESTED_WARP_VERSIONS:
+        assert abi is not None and why == ""
+        assert abi.offsets["data"] == 0 and abi.offsets["ndim"] > abi.offsets["strides"]
+    else:
+        assert abi is None and wp.config.version in why
+
+
+@pytest.mark.parametrize("version", ["1.18.2", "2.0.0", "0.9", "", "dev"])
+def test_an_untested_warp_release_selects_wp_launch(version):
+    abi, why = warp_abi.check_warp(version=version)
+    assert abi is None and "not a tested release" in why
+
+
+class _ReorderedArray(ctypes.Structure):  # strides before shape: a layout the packer must not trust
+    _fields_ = [("data", ctypes.c_uint64), ("grad", ctypes.c_uint64), ("strides", ctypes.c_int32 * 4),
+                ("shape", ctypes.c_int32 * 4), ("ndim", ctypes.c_uint16), ("flags", ctypes.c_uint16)]
+
+
+class _WiderArray(ctypes.Structure):  # eight dims instead of four
+    _fields_ = [("data", ctypes.c_uint64), ("grad", ctypes.c_uint64), ("shape", ctypes.c_int32 * 8),
+                ("strides", ctypes.c_int32 * 8), ("ndim", ctypes.c_uint16), ("flags", ctypes.c_uint16)]
+
+
+@pytest.mark.parametrize("array_t", [_ReorderedArray, _WiderArray, int])
+def test_a_changed_array_layout_selects_wp_launch(array_t):
+    version = "1.20.0"
+    abi, why = warp_abi.check_warp(version=version, array_t=array_t)
+    assert abi is None and "array" in why
+
+
+def test_a_missing_launch_class_selects_wp_launch(monkeypatch):
+    monkeypatch.setattr(warp_abi, "_LAUNCH_MODULES", ("warp._no_such_module",))
+    abi, why = warp_abi.check_warp(version="1.20.0")
+    assert abi is None and "Launch" in why
+
+
+def test_a_failed_check_launches_through_wp_launch_logs_once_and_gives_the_same_bits(monkeypatch, caplog):
+    """Every op of ``_direct_path_calls`` on the direct path, then with the checks failed (an
+    untested release): one debug line, no entry point used, every launch through
+    ``wp.launch``, the same bits."""
+    monkeypatch.setattr(_launch, "MIN_SAMPLES_PER_CHUNK", 1)
+    _direct_entries(monkeypatch, True)
+    direct = {name: call() for name, call in _direct_path_calls()}
+    assert any(e is not None for e in cpu._cpu_entries.values())
+    seen = []
+    real = wp.launch
+    monkeypatch.setattr(wp, "launch", lambda *a, **kw: (seen.append(1), real(*a, **kw)))
+    cpu._cpu_entries.clear()
+    cpu._launchers.clear()
+    with caplog.at_level(logging.DEBUG, logger="nerfkern.launch"):
+        warp_abi.select(*warp_abi.check_warp(version="1.0.0"))
+        fallback = {name: call() for name, call in _direct_path_calls()}
+        fallback_again = {name: call() for name, call in _direct_path_calls()}
+    lines = [r for r in caplog.records if r.name == "nerfkern.launch"]
+    assert len(lines) == 1 and lines[0].levelno == logging.DEBUG
+    assert "wp.launch" in lines[0].getMessage() and "1.0.0" in lines[0].getMessage()
+    assert warp_abi.current is None and seen
+    assert cpu._cpu_entries and all(e is None for e in cpu._cpu_entries.values())
+    for name in direct:
+        for a, b, c in zip(direct[name], fallback[name], fallback_again[name]):
+            assert torch.equal(a, b) and torch.equal(a, c), name
+
+
+def test_direct_path_can_be_switched_off_by_environment():
+    code = ("import nerfkern._launch as L; "
+            "print(L.warp_abi.current is None, L.warp_abi.reason)")
+    env = {**os.environ, "NERFKERN_DIRECT": "0"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["True", "NERFKERN_DIRECT=0"]
+
+
+# ------------------------------------------------------------------ arguments by name
+
+
+def test_launch_by_name_matches_the_positional_form():
+    b = ragged_batch([4, 0, 9, 2], dtype=torch.float64, seed=6)
+    out_pos, out_kw = (torch.full_like(b.sigmas, -1.0) for _ in range(2))
+    info = _launch.arr(b.packed_info)
+    _launch.launch(K.scan_fwd_kernel, 4, [info, 0, b.sigmas, 0, 0, out_pos], b.sigmas.device, b.n_samples)
+    names = _launch.kernel_params(K.scan_fwd_kernel)[1:]
+    _launch.launch(K.scan_fwd_kernel, 4, dict(zip(names, [info, 0, b.sigmas, 0, 0, out_kw])), b.sigmas.device,
+                   b.n_samples)
+    assert torch.equal(out_pos, out_kw) and not torch.equal(out_kw, torch.full_like(out_kw, -1.0))
+
+
+def test_launch_by_name_rejects_missing_and_unknown_parameters():
+    b = ragged_batch([3], dtype=torch.float32, seed=7)
+    names = list(_launch.kernel_params(KR.volume_render_transmit_kernel))
+    full = {n: b.sigmas.clone() for n in names}
+    _launch.launch_elementwise(KR.volume_render_transmit_kernel, 3, full, b.sigmas.device)
+    missing = dict(full)
+    del missing[names[1]]
+    with pytest.raises(TypeError, match=f"missing \\['{names[1]}'\\]"):
+        _launch.launch_elementwise(KR.volume_render_transmit_kernel, 3, missing, b.sigmas.device)
+    with pytest.raises(TypeError, match="unknown \\['sigma'\\]"):
+        _launch.launch_elementwise(KR.volume_render_transmit_kernel, 3, {**full, "sigma": b.sigmas}, b.sigmas.device)
 
 
 def test_launch_rejects_other_devices_before_launching(monkeypatch):
@@ -211,11 +323,11 @@ def test_cuda_inputs_never_reach_the_cpu_machinery(monkeypatch, index, current, 
         guards.append(i)
         yield
 
-    monkeypatch.setattr(_launch, "_launch_cuda", lambda k, dim, values, i: launched.append((dim, i, len(values))))
+    monkeypatch.setattr(cuda, "launch_cuda", lambda k, dim, values, i: launched.append((dim, i, len(values))))
     monkeypatch.setattr(torch.cuda, "current_device", lambda: current)
     monkeypatch.setattr(torch.cuda, "device", guard)
-    for name in ("_cpu_launcher", "_cpu_call", "_run_chunks", "_get_team", "_get_pool", "_elementwise_checked_call"):
-        monkeypatch.setattr(_launch, name, boom)
+    for name in ("run_rays", "run_elementwise", "cpu_launcher", "cpu_call", "run_chunks", "get_team", "get_pool"):
+        monkeypatch.setattr(cpu, name, boom)
     dev = torch.device("cuda") if index is None else torch.device("cuda", index)
     x = torch.zeros(8, dtype=torch.float32)
     empty = _launch.arr(torch.empty((0, 2), dtype=torch.int64))

@@ -20,7 +20,7 @@ def test_results_bitwise_identical_for_every_thread_count(monkeypatch, runner):
     monkeypatch.setattr(_launch, "MIN_SAMPLES_PER_CHUNK", 1)  # force chunking even at this size
     if runner == "pool":
         monkeypatch.setattr(_launch, "_team", None)  # as where torch does not run on GNU OpenMP
-    elif _launch._get_team() is None:
+    elif _launch.cpu.get_team() is None:
         pytest.skip("torch does not run on GNU OpenMP here: CPU chunks use the thread pool")
     old = torch.get_num_threads()
     try:
@@ -37,7 +37,7 @@ def test_results_bitwise_identical_for_every_thread_count(monkeypatch, runner):
 
 
 def test_openmp_team_runs_every_chunk_once_and_reraises():
-    team = _launch._get_team()
+    team = _launch.cpu.get_team()
     if team is None:
         pytest.skip("torch does not run on GNU OpenMP here")
     seen = []
