@@ -19,7 +19,7 @@ import torch
 from torch import Tensor
 
 from nerfkern import _checks as C
-from nerfkern._launch import arr, launch, launch_elementwise, per_sample_like, scalar
+from nerfkern._launch import arr, launch, launch_elementwise, per_sample_like, scalar, small_call_threads
 from nerfkern._op import KernelOp
 from nerfkern._outputs import RenderOutput
 from nerfkern.kernels import render as K
@@ -60,8 +60,10 @@ def _transmit(t_starts: Tensor, t_ends: Tensor, sigmas: Tensor, out: Tensor, cov
         alphas, decays = out, torch.empty_like(sigmas)
     else:
         alphas, decays = torch.empty((2, n), dtype=sigmas.dtype, device=sigmas.device).unbind(0)
-    launch_elementwise(K.volume_render_transmit_kernel, n, [arr(t_starts), arr(t_ends), arr(sigmas), arr(alphas),
-                                                              arr(decays)], sigmas.device, n // _TRANSMIT_COST)
+    launch_elementwise(K.volume_render_transmit_kernel, n,
+                       dict(t_starts=arr(t_starts), t_ends=arr(t_ends), sigmas=arr(sigmas), alphas=arr(alphas),
+                            decays=arr(decays)),
+                       sigmas.device, n // _TRANSMIT_COST)
     return alphas, decays
 
 
@@ -77,9 +79,12 @@ def _volume_render_forward(t_starts: Tensor, t_ends: Tensor, sigmas: Tensor, rgb
     alphas, decays = _transmit(t_starts, t_ends, sigmas, weights, covers_all)
     launch(
         K.volume_render_fwd_kernel, n_rays,
-        [arr(packed_info.reshape(-1)), stride, arr(t_starts), arr(t_ends), arr(rgbs, vec=3), arr(alphas), arr(decays),
-         scalar(early_stop_eps, sigmas.dtype), arr(colors, vec=3), arr(opacities), arr(depths), arr(weights),
-         arr(n_used)],
+        dict(packed_info=arr(packed_info.reshape(-1)), stride=stride, t_starts=arr(t_starts), t_ends=arr(t_ends),
+             rgbs=arr(rgbs, vec=3), alphas=arr(alphas), decays=arr(decays),
+             early_stop_eps=scalar(early_stop_eps, sigmas.dtype),
+             # outputs
+             colors=arr(colors, vec=3), opacities=arr(opacities), depths=arr(depths), weights=arr(weights),
+             n_used=arr(n_used)),
         sigmas.device, sigmas.shape[0] // _SCAN_COST,
     )
     return colors, opacities, depths, weights, n_used
@@ -87,6 +92,11 @@ def _volume_render_forward(t_starts: Tensor, t_ends: Tensor, sigmas: Tensor, rgb
 
 def _volume_render_backward(saved, grads, needs) -> dict:
     """One kernel for every output's cotangent; the weights' is optional (empty when unused)."""
+    with small_call_threads(saved.sigmas.shape[0], saved.sigmas.device):
+        return _volume_render_backward_body(saved, grads, needs)
+
+
+def _volume_render_backward_body(saved, grads, needs) -> dict:
     sigmas, covers_all = saved.sigmas, saved.covers_all
     need_t = needs.t_starts or needs.t_ends
     grad_sigmas = per_sample_like(sigmas, covers_all)
@@ -98,10 +108,15 @@ def _volume_render_backward(saved, grads, needs) -> dict:
     alphas, decays = _transmit(saved.t_starts, saved.t_ends, sigmas, grad_sigmas, covers_all)
     launch(
         K.volume_render_bwd_kernel, saved.n_used.shape[0],
-        [arr(saved.packed_info.reshape(-1)), saved.stride, arr(saved.t_starts), arr(saved.t_ends), arr(sigmas),
-         arr(saved.rgbs, vec=3), arr(alphas), arr(saved.n_used), arr(grads.colors, vec=3), arr(grads.opacities),
-         arr(grads.depths), arr(g_w), int(g_w.shape[0] == sigmas.shape[0] and sigmas.shape[0] > 0), int(need_t),
-         arr(decays), arr(grad_sigmas), arr(grad_rgbs, vec=3), arr(grad_t_starts), arr(grad_t_ends)],
+        dict(packed_info=arr(saved.packed_info.reshape(-1)), stride=saved.stride, t_starts=arr(saved.t_starts),
+             t_ends=arr(saved.t_ends), sigmas=arr(sigmas), rgbs=arr(saved.rgbs, vec=3), alphas=arr(alphas),
+             n_used=arr(saved.n_used), grad_colors=arr(grads.colors, vec=3), grad_opacities=arr(grads.opacities),
+             grad_depths=arr(grads.depths), grad_weights=arr(g_w),
+             has_grad_weights=int(g_w.shape[0] == sigmas.shape[0] and sigmas.shape[0] > 0), need_t_grad=int(need_t),
+             decays=arr(decays),
+             # outputs
+             grad_sigmas=arr(grad_sigmas), grad_rgbs=arr(grad_rgbs, vec=3), grad_t_starts=arr(grad_t_starts),
+             grad_t_ends=arr(grad_t_ends)),
         sigmas.device, sigmas.shape[0] // _SCAN_BWD_COST,
     )
     out = {"sigmas": grad_sigmas, "rgbs": grad_rgbs}
@@ -178,14 +193,16 @@ def volume_render(
     C.check_same_shape("sigmas", sigmas, t_starts=t_starts, t_ends=t_ends)
     if rgbs.shape != (*sigmas.shape, 3):
         raise ValueError(f"rgbs must have shape {list(sigmas.shape) + [3]} (sigmas' shape + [3]), got {list(rgbs.shape)}")
-    checks = C.ValueChecks()
-    layout = resolve_layout("sigmas", sigmas, packed_info, ray_indices, n_rays, checks=checks, batched_dims=2)
-    eps = C.check_real("early_stop_eps", early_stop_eps, ge=0.0)
-    if background is not None and background.shape not in ((3,), (layout.n_rays, 3)):
-        raise ValueError(f"background must have shape [3] or [n_rays={layout.n_rays}, 3], got {list(background.shape)}")
-    _check_intervals(checks, t_starts, t_ends, sigmas)
-    checks.run()
-    return _render(t_starts, t_ends, sigmas, rgbs, layout, background, eps)
+    with small_call_threads(sigmas.numel(), sigmas.device):  # the launches stay on one thread too
+        checks = C.ValueChecks()
+        layout = resolve_layout("sigmas", sigmas, packed_info, ray_indices, n_rays, checks=checks, batched_dims=2)
+        eps = C.check_real("early_stop_eps", early_stop_eps, ge=0.0)
+        if background is not None and background.shape not in ((3,), (layout.n_rays, 3)):
+            raise ValueError(f"background must have shape [3] or [n_rays={layout.n_rays}, 3], "
+                             f"got {list(background.shape)}")
+        _check_intervals(checks, t_starts, t_ends, sigmas)
+        checks.run()
+        return _render(t_starts, t_ends, sigmas, rgbs, layout, background, eps)
 
 
 def _render(t_starts: Tensor, t_ends: Tensor, sigmas: Tensor, rgbs: Tensor, layout: Layout, background, eps: float
@@ -444,7 +461,8 @@ def _accumulate_forward(weights: Tensor, values: Tensor, packed_info: Tensor, st
     n_rays = _n_rays(weights, packed_info, stride)
     out = weights.new_empty((n_rays, values.shape[1]))
     launch(K.accumulate_along_rays_fwd_kernel, n_rays,
-           [arr(packed_info), stride, arr(weights), arr(values), int(has_values), arr(out)],
+           dict(packed_info=arr(packed_info), stride=stride, weights=arr(weights), values=arr(values),
+                has_values=int(has_values), out=arr(out)),
            weights.device, weights.shape[0] * values.shape[1])
     return out
 
@@ -454,8 +472,9 @@ def _accumulate_backward(saved, grads, needs) -> dict:
     grad_weights = per_sample_like(weights, saved.covers_all)
     grad_values = per_sample_like(values if has_values else values.new_empty((0, values.shape[1])), saved.covers_all)
     launch(K.accumulate_along_rays_bwd_kernel, grads.out.shape[0],
-           [arr(saved.packed_info), saved.stride, arr(weights), arr(values), int(has_values), arr(grads.out),
-            arr(grad_weights), arr(grad_values)],
+           dict(packed_info=arr(saved.packed_info), stride=saved.stride, weights=arr(weights), values=arr(values),
+                has_values=int(has_values), grad_out=arr(grads.out), grad_weights=arr(grad_weights),
+                grad_values=arr(grad_values)),
            weights.device, weights.shape[0] * values.shape[1])
     return {"weights": grad_weights, "values": grad_values if has_values else None}
 

@@ -36,10 +36,11 @@ from nerfkern._launch.plan import LaunchPlan, launch_plan
 
 __all__ = ["HUGE_PAGE_MIN_BYTES", "LaunchPlan", "MIN_SAMPLES_PER_CHUNK", "VecArray", "arr", "empty_output",
            "fake_mode", "in_fake_mode", "kernel_params", "launch", "launch_elementwise", "launch_plan",
-           "per_sample_like", "scalar"]
+           "per_sample_like", "scalar", "small_call_threads"]
 
 #: The OpenMP team (None where chunks run on the thread pool); the name other modules' tests use.
 _get_team = cpu.get_team
+small_call_threads = cpu.small_call_threads
 
 
 def _plan(device: torch.device, n_rays: int, n_samples: int) -> LaunchPlan:
@@ -93,7 +94,7 @@ def launch_elementwise(kernel, n: int, args, device: torch.device, work: int | N
 # nerfkern._launch, "MIN_SAMPLES_PER_CHUNK", 1)``, ``_team = None`` for the thread pool):
 # reads and writes of these names go to the module that uses them (properties of the
 # package's module type, so a monkeypatch restores them through the same route).
-_FORWARDED = {"MIN_SAMPLES_PER_CHUNK": plan, "_team": cpu, "_cpu_entries": cpu, "_launchers": cpu}
+_FORWARDED = {"MIN_SAMPLES_PER_CHUNK": plan, "SERIAL_BELOW_SAMPLES": cpu, "_team": cpu, "_cpu_entries": cpu, "_launchers": cpu}
 
 
 def _forward(name: str, module) -> property:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import mmap
+import operator
 import os
 import sys
 import threading
@@ -24,6 +25,7 @@ _WP_ELEMENT = {torch.float32: wp.float32, torch.float64: wp.float64, torch.int64
 _array_types: dict = {}
 _overloads: dict = {}
 _param_names: dict = {}
+_getters: dict = {}
 _local = threading.local()
 
 
@@ -80,12 +82,19 @@ def ordered_args(kernel, args, skip: int) -> list:
     """
     if not isinstance(args, Mapping):
         return args
-    names = kernel_params(kernel)[skip:]
+    key = (kernel, skip)
+    getter = _getters.get(key)
+    if getter is None:
+        names = kernel_params(kernel)[skip:]
+        getter = _getters[key] = (operator.itemgetter(*names) if len(names) > 1 else
+                                  (lambda d, n=names: tuple(d[k] for k in n)), len(names))
+    get, count = getter
     try:
-        values = [args[n] for n in names]
+        values = list(get(args))
     except KeyError:
         values = None
-    if values is None or len(args) != len(names):
+    if values is None or len(args) != count:
+        names = kernel_params(kernel)[skip:]
         missing = [n for n in names if n not in args]
         unknown = [n for n in args if n not in names]
         raise TypeError(f"{kernel.key}: arguments do not match its parameters"

@@ -20,6 +20,7 @@ bench/README.md (*Measurements behind implementation choices*) has the figures.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import itertools
 import logging
@@ -143,6 +144,40 @@ def run_chunks(run, n_chunks: int) -> None:
     run(0)
     for f in futures:
         f.result()
+
+
+# --------------------------------------------------------------------- torch's threads for small calls
+
+#: Below this many samples an op runs its own torch work (value checks, element-wise
+#: passes) on one thread: the launcher keeps such launches on one thread already, and a
+#: torch parallel region of a few tens of thousands of elements gains less than waking the
+#: second thread costs, or waits long for it when another process holds the core
+#: (bench/README.md, *Measurements behind implementation choices*). Read at call time.
+SERIAL_BELOW_SAMPLES = 65536
+
+
+class _OneThread:
+    """Context: torch on one thread (its OpenMP setting for the calling thread) until exit."""
+
+    __slots__ = ("old",)
+
+    def __enter__(self):
+        self.old = torch.get_num_threads()
+        torch.set_num_threads(1)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        torch.set_num_threads(self.old)
+
+
+def small_call_threads(n_samples: int, device: torch.device):
+    """A context for the torch work of one op call of ``n_samples`` samples: one torch thread
+    on the CPU below :data:`SERIAL_BELOW_SAMPLES` (when torch has more), else nothing (CUDA,
+    large calls, one thread already, inside ``torch.compile``'s tracing)."""
+    if (torch.compiler.is_compiling() or device.type != "cpu" or n_samples >= SERIAL_BELOW_SAMPLES
+            or torch.get_num_threads() <= 1):
+        return contextlib.nullcontext()  # the one context torch.compile traces through
+    return _OneThread()
 
 
 # --------------------------------------------------------------------- direct entry points
