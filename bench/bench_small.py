@@ -71,18 +71,22 @@ def inputs(kind, n_rays, n_samples, seed=0):
 
 def make_runner(fn, args, layout, mode, cots):
     run = _make_runner(fn, args, layout, mode, cots)
-    if not getattr(fn, "split_all", False):
+    settings = getattr(fn, "launch_settings", None)
+    if not settings:
         return run
     from nerfkern import _launch
 
-    def split_run():
-        old, _launch.MIN_SAMPLES_PER_CHUNK = _launch.MIN_SAMPLES_PER_CHUNK, 1
+    def run_with_settings():
+        old = {k: getattr(_launch, k) for k in settings}
+        for k, v in settings.items():
+            setattr(_launch, k, v)
         try:
             run()
         finally:
-            _launch.MIN_SAMPLES_PER_CHUNK = old
+            for k, v in old.items():
+                setattr(_launch, k, v)
 
-    return split_run
+    return run_with_settings
 
 
 def _make_runner(fn, args, layout, mode, cots):
@@ -164,15 +168,20 @@ def print_rows(rows, variants):
         print(f"{name:>13} {mode:>4} {n:>8} " + " ".join(f"{c:>14}" for c in cells), flush=True)
 
 
-def always_split(fn):
-    """``fn`` marked to run (forward and backward) with every CPU launch split over torch's
-    threads (``MIN_SAMPLES_PER_CHUNK = 1``; see ``make_runner``)."""
+def with_launch_settings(fn, **settings):
+    """``fn`` marked to run (forward and backward) with launcher settings changed, e.g.
+    ``MIN_SAMPLES_PER_CHUNK=1`` (every CPU launch split over torch's threads) or
+    ``SERIAL_BELOW_SAMPLES=0`` (small calls' torch work on every thread; see ``make_runner``)."""
 
     def run(*args, **kwargs):
         return fn(*args, **kwargs)
 
-    run.split_all = True
+    run.launch_settings = settings
     return run
+
+
+def always_split(fn):
+    return with_launch_settings(fn, MIN_SAMPLES_PER_CHUNK=1)
 
 
 def baseline_variant(rev: str):
@@ -218,6 +227,11 @@ def main(argv=None):
     p.add_argument("--split", action="store_true",
                    help="add 'warp split': every launch split over the threads (MIN_SAMPLES_PER_CHUNK = 1), to "
                         "check the split thresholds on a quiet machine")
+    p.add_argument("--parallel-torch", action="store_true",
+                   help="add 'warp 2thr': small calls' own torch work on torch's threads too "
+                        "(SERIAL_BELOW_SAMPLES = 0, as before that setting)")
+    p.add_argument("--competitor", action="store_true",
+                   help="run a busy Python loop in another process while measuring (a user's other job)")
     p.add_argument("--baseline", nargs="*", default=[], metavar="REV",
                    help="add the fused op as of these git revisions (e.g. ba998db, the code before issue 7)")
     p.add_argument("--threads", type=int, default=None)
@@ -242,16 +256,30 @@ def main(argv=None):
         variants.update(importlib.import_module(m).VARIANTS)
     if a.split:
         variants["warp split"] = always_split(nerfkern.volume_render)
+    if a.parallel_torch:
+        variants["warp 2thr"] = with_launch_settings(nerfkern.volume_render, SERIAL_BELOW_SAMPLES=0)
     for rev in a.baseline:
         variants[f"warp {rev}"] = baseline_variant(rev)
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {a.clock} clock; {a.stat} ms over "
-          f"interleaved rounds, ratio = time / torch eager")
-    print_header(variants)
-    for name in a.sizes:
-        clock = time.perf_counter if a.clock == "wall" else time.thread_time
-        stat = statistics.median if a.stat == "median" else min
-        rows = bench_size(name, variants, a.modes, a.reps, clock=clock, stat=stat)
-        print_rows(rows, variants)
+    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if a.competitor else None
+    try:
+        print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {a.clock} clock; {a.stat} ms over "
+              f"interleaved rounds, ratio = time / torch eager; load average {_load()}"
+              + ("; a busy loop in another process" if busy else ""))
+        print_header(variants)
+        for name in a.sizes:
+            clock = time.perf_counter if a.clock == "wall" else time.thread_time
+            stat = statistics.median if a.stat == "median" else min
+            rows = bench_size(name, variants, a.modes, a.reps, clock=clock, stat=stat)
+            print_rows(rows, variants)
+        print(f"load average {_load()}")
+    finally:
+        if busy is not None:
+            busy.kill()
+            busy.wait()
+
+
+def _load() -> str:
+    return " ".join(f"{x:.2f}" for x in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
 
 
 if __name__ == "__main__":

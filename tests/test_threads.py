@@ -52,3 +52,66 @@ def test_openmp_team_runs_every_chunk_once_and_reraises():
         team.run(fail, 5)
     team.run(seen.append, 1)  # still usable afterwards
 
+
+
+# --------------------------------------------------------------------- small calls
+
+
+def _threads_seen_by_launches(monkeypatch, n_rays, n_samples, threads):
+    """``torch.get_num_threads()`` at every CPU launch of a ``volume_render`` forward+backward
+    run at ``threads`` torch threads, the results, and the thread count after the call."""
+    seen = []
+    for name in ("run_rays", "run_elementwise"):
+        real = getattr(_launch.cpu, name)
+
+        def spy(*args, _real=real):
+            seen.append(torch.get_num_threads())
+            return _real(*args)
+
+        monkeypatch.setattr(_launch.cpu, name, spy)
+    b = ragged_batch([n_samples] * n_rays, dtype=torch.float32, seed=5)
+    ts, te, s, rgb = b.batched()
+    s.requires_grad_()
+    old = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        out = nerfkern.volume_render(ts, te, s, rgb)
+        (g,) = torch.autograd.grad(out.colors.sum() + out.weights.sum(), s)
+        after = torch.get_num_threads()
+    finally:
+        torch.set_num_threads(old)
+    return seen, [*out, g], after
+
+
+def test_small_calls_run_on_one_thread_and_restore_the_count(monkeypatch):
+    """Below SERIAL_BELOW_SAMPLES the whole call (checks, launches, backward) sees one torch
+    thread and hands the caller's count back; at or above it, the caller's count; the results
+    are the same bits either way."""
+    monkeypatch.setattr(_launch, "SERIAL_BELOW_SAMPLES", 64 * 8)
+    small, small_out, after = _threads_seen_by_launches(monkeypatch, 63, 8, 2)  # 504 samples
+    assert small and set(small) == {1} and after == 2
+    large, _, after = _threads_seen_by_launches(monkeypatch, 64, 8, 2)  # 512 samples
+    assert large and set(large) == {2} and after == 2
+    monkeypatch.setattr(_launch, "SERIAL_BELOW_SAMPLES", 0)
+    plain, plain_out, _ = _threads_seen_by_launches(monkeypatch, 63, 8, 2)
+    assert set(plain) == {2}
+    for x, y in zip(small_out, plain_out):
+        assert torch.equal(x, y)
+
+
+def test_small_calls_leave_one_thread_alone(monkeypatch):
+    seen, _, after = _threads_seen_by_launches(monkeypatch, 4, 8, 1)
+    assert set(seen) == {1} and after == 1
+
+
+def test_a_failed_check_in_a_small_call_restores_the_thread_count():
+    b = ragged_batch([8] * 4, dtype=torch.float32, seed=6)
+    ts, te, s, rgb = b.batched()
+    old = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with pytest.raises(ValueError, match="sigmas must be >= 0"):
+            nerfkern.volume_render(ts, te, -1.0 - s, rgb)
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(old)
