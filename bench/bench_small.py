@@ -154,6 +154,44 @@ def bench_size(name, variants, modes, reps, seed=0, clock=time.perf_counter, sta
     return rows
 
 
+def _thread_cpu() -> dict:
+    """CPU seconds used so far by each thread of this process (Linux ``/proc``)."""
+    out, tick = {}, os.sysconf("SC_CLK_TCK")
+    for tid in os.listdir("/proc/self/task"):
+        with open(f"/proc/self/task/{tid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        out[int(tid)] = (int(fields[11]) + int(fields[12])) / tick
+    return out
+
+
+def thread_cpu(name, variants, calls=300, seed=0):
+    """Per variant, ``calls`` forward+backward calls in a row: wall ms per call, and the CPU
+    ms per call of this thread and of every other thread of the process (torch's OpenMP
+    workers: their time is parallel work or spin-waiting, which a busy machine turns into
+    waits). A load-robust view of whether a call uses the second thread at all."""
+    import threading
+
+    kind, n_rays, n_samples = SIZES[name]
+    ts, te, s, rgb, layout, n = inputs(kind, n_rays, n_samples, seed)
+    ref = reference.volume_render(ts, te, s, rgb, **layout)
+    g = torch.Generator().manual_seed(seed + 7)
+    cots = [torch.randn(o.shape, generator=g, dtype=o.dtype) for o in ref]
+    me = threading.get_native_id()
+    for v, f in variants.items():
+        run = make_runner(f, (ts, te, s, rgb), layout, "fb", cots)
+        for _ in range(20):
+            run()
+        time.sleep(0.3)  # let the workers go idle
+        before, t0 = _thread_cpu(), time.perf_counter()
+        for _ in range(calls):
+            run()
+        wall, after = time.perf_counter() - t0, _thread_cpu()
+        own = after.get(me, 0.0) - before.get(me, 0.0)
+        others = sum(t - before.get(k, 0.0) for k, t in after.items() if k != me)
+        print(f"{name:>13} {v:>14}: wall {wall / calls * 1e3:7.3f} ms/call, this thread {own / calls * 1e3:7.3f} ms "
+              f"CPU, other threads {others / calls * 1e3:7.3f} ms CPU", flush=True)
+
+
 def print_header(variants):
     print(f"{'size':>13} {'mode':>4} {'samples':>8} " + " ".join(f"{v:>14}" for v in variants))
 
@@ -230,6 +268,9 @@ def main(argv=None):
     p.add_argument("--parallel-torch", action="store_true",
                    help="add 'warp 2thr': small calls' own torch work on torch's threads too "
                         "(SERIAL_BELOW_SAMPLES = 0, as before that setting)")
+    p.add_argument("--thread-cpu", action="store_true",
+                   help="instead of the interleaved table: CPU time per call of this thread and of the others "
+                        "(fb, each variant's calls in a row)")
     p.add_argument("--competitor", action="store_true",
                    help="run a busy Python loop in another process while measuring (a user's other job)")
     p.add_argument("--baseline", nargs="*", default=[], metavar="REV",
@@ -265,6 +306,10 @@ def main(argv=None):
         print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {a.clock} clock; {a.stat} ms over "
               f"interleaved rounds, ratio = time / torch eager; load average {_load()}"
               + ("; a busy loop in another process" if busy else ""))
+        if a.thread_cpu:
+            for name in a.sizes:
+                thread_cpu(name, variants, calls=a.reps or 300)
+            return
         print_header(variants)
         for name in a.sizes:
             clock = time.perf_counter if a.clock == "wall" else time.thread_time
