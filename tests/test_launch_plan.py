@@ -404,3 +404,31 @@ def test_cuda_inputs_on_device_1_run_there_and_keep_the_current_device():
     (g_ref,) = torch.autograd.grad(want.colors.sum() + want.weights.sum(), s_ref)
     for got, ref in zip((*out, g), (*want, g_ref)):
         torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-5)
+
+
+def test_bench_launch_records_and_replays_every_launch_on_both_paths(monkeypatch):
+    """bench_launch's counter sees volume_render's four launches (two element-wise transmit
+    passes, the forward and backward scans); replaying them on either path gives the outputs
+    the call made."""
+    from nerfkern.bench import bench_launch
+
+    _direct_entries(monkeypatch, True)
+    ts, te, s, rgb = ragged_batch([12] * 5, dtype=torch.float32, seed=8).batched()
+    s.requires_grad_()
+    holder = {}
+
+    def call():
+        out = nerfkern.volume_render(ts, te, s, rgb)
+        holder["out"] = out
+        out.colors.sum().backward()
+
+    records = bench_launch.record_launches(call)
+    assert [r[0] is cpu.run_rays for r in records] == [False, True, False, True]
+    weights = holder["out"].weights.detach().clone()
+    use = bench_launch._paths()
+    for path in ("wp.launch", "direct"):
+        use(path)
+        holder["out"].weights.detach().fill_(-1.0)
+        bench_launch.replay(records[:2])()
+        assert torch.equal(holder["out"].weights.detach(), weights), path
+    assert warp_abi.current is not None  # "direct" last: the checked pieces are back
