@@ -15,6 +15,7 @@ OpenMP team. After each parallel region libgomp's idle workers spin-wait for a w
 thread pool of ours would fight them for the cores, so the chunks run on torch's own team
 (``GOMP_parallel`` of the libgomp torch loaded, with a callback that launches chunks) where
 torch runs on GNU OpenMP; elsewhere (or ``NERFKERN_OPENMP=0``) on a thread pool.
+:func:`small_call_threads` keeps a small op call's own torch work on one thread.
 bench/README.md (*Measurements behind implementation choices*) has the figures.
 """
 
@@ -149,10 +150,11 @@ def run_chunks(run, n_chunks: int) -> None:
 # --------------------------------------------------------------------- torch's threads for small calls
 
 #: Below this many samples an op runs its own torch work (value checks, element-wise
-#: passes) on one thread: the launcher keeps such launches on one thread already, and a
-#: torch parallel region of a few tens of thousands of elements gains less than waking the
-#: second thread costs, or waits long for it when another process holds the core
-#: (bench/README.md, *Measurements behind implementation choices*). Read at call time.
+#: passes) on one thread: its launches stay on one thread there anyway (``volume_render``'s
+#: first split is its backward scan's, from 65536 samples), and a torch parallel region of a
+#: few tens of thousands of elements gains a few microseconds but waits long for the second
+#: thread when another process holds the core (bench/README.md, *Measurements behind
+#: implementation choices*). Read at call time.
 SERIAL_BELOW_SAMPLES = 65536
 
 
