@@ -71,18 +71,22 @@ def inputs(kind, n_rays, n_samples, seed=0):
 
 def make_runner(fn, args, layout, mode, cots):
     run = _make_runner(fn, args, layout, mode, cots)
-    if not getattr(fn, "split_all", False):
+    settings = getattr(fn, "launch_settings", None)
+    if not settings:
         return run
     from nerfkern import _launch
 
-    def split_run():
-        old, _launch.MIN_SAMPLES_PER_CHUNK = _launch.MIN_SAMPLES_PER_CHUNK, 1
+    def run_with_settings():
+        old = {k: getattr(_launch, k) for k in settings}
+        for k, v in settings.items():
+            setattr(_launch, k, v)
         try:
             run()
         finally:
-            _launch.MIN_SAMPLES_PER_CHUNK = old
+            for k, v in old.items():
+                setattr(_launch, k, v)
 
-    return split_run
+    return run_with_settings
 
 
 def _make_runner(fn, args, layout, mode, cots):
@@ -150,6 +154,44 @@ def bench_size(name, variants, modes, reps, seed=0, clock=time.perf_counter, sta
     return rows
 
 
+def _thread_cpu() -> dict:
+    """CPU seconds used so far by each thread of this process (Linux ``/proc``)."""
+    out, tick = {}, os.sysconf("SC_CLK_TCK")
+    for tid in os.listdir("/proc/self/task"):
+        with open(f"/proc/self/task/{tid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        out[int(tid)] = (int(fields[11]) + int(fields[12])) / tick
+    return out
+
+
+def thread_cpu(name, variants, calls=300, seed=0):
+    """Per variant, ``calls`` forward+backward calls in a row: wall ms per call, and the CPU
+    ms per call of this thread and of every other thread of the process (torch's OpenMP
+    workers: their time is parallel work or spin-waiting, which a busy machine turns into
+    waits). A load-robust view of whether a call uses the second thread at all."""
+    import threading
+
+    kind, n_rays, n_samples = SIZES[name]
+    ts, te, s, rgb, layout, n = inputs(kind, n_rays, n_samples, seed)
+    ref = reference.volume_render(ts, te, s, rgb, **layout)
+    g = torch.Generator().manual_seed(seed + 7)
+    cots = [torch.randn(o.shape, generator=g, dtype=o.dtype) for o in ref]
+    me = threading.get_native_id()
+    for v, f in variants.items():
+        run = make_runner(f, (ts, te, s, rgb), layout, "fb", cots)
+        for _ in range(20):
+            run()
+        time.sleep(0.3)  # let the workers go idle
+        before, t0 = _thread_cpu(), time.perf_counter()
+        for _ in range(calls):
+            run()
+        wall, after = time.perf_counter() - t0, _thread_cpu()
+        own = after.get(me, 0.0) - before.get(me, 0.0)
+        others = sum(t - before.get(k, 0.0) for k, t in after.items() if k != me)
+        print(f"{name:>13} {v:>14}: wall {wall / calls * 1e3:7.3f} ms/call, this thread {own / calls * 1e3:7.3f} ms "
+              f"CPU, other threads {others / calls * 1e3:7.3f} ms CPU", flush=True)
+
+
 def print_header(variants):
     print(f"{'size':>13} {'mode':>4} {'samples':>8} " + " ".join(f"{v:>14}" for v in variants))
 
@@ -164,15 +206,20 @@ def print_rows(rows, variants):
         print(f"{name:>13} {mode:>4} {n:>8} " + " ".join(f"{c:>14}" for c in cells), flush=True)
 
 
-def always_split(fn):
-    """``fn`` marked to run (forward and backward) with every CPU launch split over torch's
-    threads (``MIN_SAMPLES_PER_CHUNK = 1``; see ``make_runner``)."""
+def with_launch_settings(fn, **settings):
+    """``fn`` marked to run (forward and backward) with launcher settings changed, e.g.
+    ``MIN_SAMPLES_PER_CHUNK=1`` (every CPU launch split over torch's threads) or
+    ``SERIAL_BELOW_SAMPLES=0`` (small calls' torch work on every thread; see ``make_runner``)."""
 
     def run(*args, **kwargs):
         return fn(*args, **kwargs)
 
-    run.split_all = True
+    run.launch_settings = settings
     return run
+
+
+def always_split(fn):
+    return with_launch_settings(fn, MIN_SAMPLES_PER_CHUNK=1)
 
 
 def baseline_variant(rev: str):
@@ -218,11 +265,19 @@ def main(argv=None):
     p.add_argument("--split", action="store_true",
                    help="add 'warp split': every launch split over the threads (MIN_SAMPLES_PER_CHUNK = 1), to "
                         "check the split thresholds on a quiet machine")
+    p.add_argument("--parallel-torch", action="store_true",
+                   help="add 'warp 2thr': small calls' own torch work on torch's threads too "
+                        "(SERIAL_BELOW_SAMPLES = 0, as before that setting)")
+    p.add_argument("--thread-cpu", action="store_true",
+                   help="instead of the interleaved table: CPU time per call of this thread and of the others "
+                        "(fb, each variant's calls in a row)")
+    p.add_argument("--competitor", action="store_true",
+                   help="run a busy Python loop in another process while measuring (a user's other job)")
     p.add_argument("--baseline", nargs="*", default=[], metavar="REV",
                    help="add the fused op as of these git revisions (e.g. ba998db, the single-pass kernels)")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--tune-malloc", action="store_true",
-                   help="keep freed blocks in glibc's heap (nerfkern.nerf.train.tune_allocator, as the CLI does)")
+                   help="keep freed blocks in glibc's heap (nerfkern.nerf.runtime.tune_allocator, as the CLI does)")
     p.add_argument("--stat", choices=["median", "min"], default="median",
                    help="statistic over the rounds (min: the least disturbed round)")
     p.add_argument("--clock", choices=["wall", "cpu"], default="wall",
@@ -232,7 +287,7 @@ def main(argv=None):
     if a.threads:
         torch.set_num_threads(a.threads)
     if a.tune_malloc:
-        from nerfkern.nerf.train import tune_allocator
+        from nerfkern.nerf.runtime import tune_allocator
 
         print("tune_allocator:", tune_allocator())
     variants = {"torch eager": reference.volume_render}
@@ -242,16 +297,34 @@ def main(argv=None):
         variants.update(importlib.import_module(m).VARIANTS)
     if a.split:
         variants["warp split"] = always_split(nerfkern.volume_render)
+    if a.parallel_torch:
+        variants["warp 2thr"] = with_launch_settings(nerfkern.volume_render, SERIAL_BELOW_SAMPLES=0)
     for rev in a.baseline:
         variants[f"warp {rev}"] = baseline_variant(rev)
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {a.clock} clock; {a.stat} ms over "
-          f"interleaved rounds, ratio = time / torch eager")
-    print_header(variants)
-    for name in a.sizes:
-        clock = time.perf_counter if a.clock == "wall" else time.thread_time
-        stat = statistics.median if a.stat == "median" else min
-        rows = bench_size(name, variants, a.modes, a.reps, clock=clock, stat=stat)
-        print_rows(rows, variants)
+    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if a.competitor else None
+    try:
+        print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {a.clock} clock; {a.stat} ms over "
+              f"interleaved rounds, ratio = time / torch eager; load average {_load()}"
+              + ("; a busy loop in another process" if busy else ""))
+        if a.thread_cpu:
+            for name in a.sizes:
+                thread_cpu(name, variants, calls=a.reps or 300)
+            return
+        print_header(variants)
+        for name in a.sizes:
+            clock = time.perf_counter if a.clock == "wall" else time.thread_time
+            stat = statistics.median if a.stat == "median" else min
+            rows = bench_size(name, variants, a.modes, a.reps, clock=clock, stat=stat)
+            print_rows(rows, variants)
+        print(f"load average {_load()}")
+    finally:
+        if busy is not None:
+            busy.kill()
+            busy.wait()
+
+
+def _load() -> str:
+    return " ".join(f"{x:.2f}" for x in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
 
 
 if __name__ == "__main__":
