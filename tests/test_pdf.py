@@ -358,6 +358,73 @@ def test_interlevel_loss_matches_nerfstudio(device, dtype, trailing):
                                                                                    a[1].detach().requires_grad_()))
 
 
+def _info(counts):
+    c = torch.tensor(counts, dtype=torch.int64)
+    return torch.stack([torch.cumsum(c, 0) - c, c], -1)
+
+
+def definition_pdf_loss_packed(qs, qe, w, q_info, key, cdf, k_info, eps, nerfstudio):
+    """The kernel's packed rule per ray, as float64 loops on torch scalars (autograd gives the
+    backward): ``p`` = first of the ray's edges ``[0, last)`` above the value (``last`` if
+    none), ``lo = max(p_start - 1, 0)``, ``hi = p_end`` (nerfstudio: ``max(hi, min(1, last))``),
+    ``w_outer = C[hi] - C[lo]`` (0 for a ray without key edges)."""
+    out = []
+    for r in range(q_info.shape[0]):
+        qb, qc = (int(v) for v in q_info[r])
+        kb, kc = (int(v) for v in k_info[r])
+        k = key[kb:kb + kc].tolist()
+        last = kc - 1
+        for i in range(qb, qb + qc):
+            w_outer = torch.zeros((), dtype=torch.float64)
+            if kc > 0:
+                p_lo = next((j for j in range(last) if k[j] > float(qs[i])), last)
+                p_hi = next((j for j in range(last) if k[j] > float(qe[i])), last)
+                lo, hi = max(p_lo - 1, 0), p_hi
+                if nerfstudio:
+                    hi = max(hi, min(1, last))
+                w_outer = cdf[kb + hi] - cdf[kb + lo]
+            d = torch.clamp(w[i] - w_outer, min=0.0)
+            out.append(d * d / (w[i] + eps))
+    return torch.stack(out)
+
+
+@pytest.mark.parametrize("nerfstudio", [False, True], ids=["nerfacc", "nerfstudio"])
+@pytest.mark.parametrize("key_counts", [[1, 3, 0, 2, 1], [0, 1, 4, 1, 0], [1, 1, 1, 1, 1]])
+def test_pdf_loss_degenerate_keys(device, dtype, nerfstudio, key_counts):
+    """Keys of 0 and 1 edges (first, middle and last ray) in both search modes, forward and
+    backward, against the packed definition: a one-edge key has no mass (``lo == hi``), and
+    no ray's search or gradient reaches into its neighbour's key edges."""
+    g = torch.Generator().manual_seed(11)
+    q_counts = [3, 4, 2, 5, 3]
+    qi = _info(q_counts)
+    ki = _info(key_counts)
+    edges = [_sorted((c + 1,), torch.float64, "cpu", g, -0.2, 1.2) for c in q_counts]
+    qs = torch.cat([e[:-1] for e in edges])
+    qe = torch.cat([e[1:] for e in edges])
+    w = torch.rand((qs.shape[0],), generator=g, dtype=torch.float64) * 0.6 + 0.05
+    key = torch.cat([_sorted((c,), torch.float64, "cpu", g) for c in key_counts])
+    cdf = torch.cat([_sorted((c,), torch.float64, "cpu", g, 0.1, 0.9) for c in key_counts])
+    cot = torch.randn(qs.shape, generator=g, dtype=torch.float64)
+    w_d, cdf_d = w.clone().requires_grad_(), cdf.clone().requires_grad_()
+    want = definition_pdf_loss_packed(qs, qe, w_d, qi, key, cdf_d, ki, 1e-7, nerfstudio)
+    want_gw, want_gc = torch.autograd.grad(want, (w_d, cdf_d), cot)
+    assert (want > 0).any()
+    assert (want_gc.abs().sum() > 0) == (max(key_counts) > 1)  # key gradients where a key has mass
+
+    conv = dict(dtype=dtype, device=device)
+    w_k = w.to(**conv).requires_grad_()
+    cdf_k = cdf.to(**conv).requires_grad_()
+    got = nerfkern.pdf._pdf_loss_checked(qs.to(**conv), qe.to(**conv), w_k, key.to(**conv), cdf_k, qi.to(device),
+                                         ki.to(device), 1e-7, nerfstudio)
+    assert_close(got.cpu(), want.detach().to(dtype), dtype, name="loss")
+    gw, gc = torch.autograd.grad(got, (w_k, cdf_k), cot.to(**conv))
+    assert_close(gw.cpu(), want_gw.to(dtype), dtype, name="grad weights")
+    assert_close(gc.cpu(), want_gc.to(dtype), dtype, name="grad key_cdfs")
+    for kb, kc in ki.tolist():
+        if kc == 1:  # one edge: no key mass, so no gradient into it either (+g then -g)
+            assert gc[kb] == 0
+
+
 # --------------------------------------------------------------------------- properties
 
 
