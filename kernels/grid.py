@@ -10,7 +10,7 @@ NaN comparisons are false, exactly as in nerfacc). A pair hits when the slabs ov
 (touching counts) and ``t_max > 0``; then ``t_min = fmax(t_min, near)``,
 ``t_max = fmin(t_max, far)`` (``fmin``/``fmax`` ignore a NaN argument, as C's do).
 
-**Marching** (``traverse_grids_kernel``), per ray, over the sorted box entries/exits
+**Marching** (the ``traverse_grids_*_kernel``s), per ray, over the sorted box entries/exits
 (``t_sorted``, ``t_indices``, ``hits``): each stretch between consecutive events inside some
 hit box is one segment ``[fmax(t_i, near), fmin(t_{i+1}, far)]`` of that box's level. Within
 a segment a 3-D DDA visits the voxels along the ray; ``t_last`` is the march position:
@@ -51,14 +51,23 @@ Speed without changing a bit of the result:
 * the count pass saves each ray's state at its first occupied voxel, and the fill pass
   starts there and stops after the ray's last counted sample.
 
-One kernel serves the count pass (``mode 0``: edge and sample counts and the termination
-plane of every ray), the fill pass (``mode 1``: writes a ray's edge values, edge flags and
-sample values at its ``starts``, never past its ``caps`` or the buffers; the ray indices and
-``is_valid`` are then the layout's, written by ``ray_indices_kernel`` and the caller) and the
-single over-allocated pass (``mode 2``: fill, ray indices and ``is_valid``
-included, plus counts and termination planes); ``mode 3`` is the fill pass writing each
-sample as its ``(start, end)`` pair instead of edges (what the estimator needs). The passes
-run the same code, so the fill pass writes exactly the counted entries.
+Four kernels, one per pass, over the same ``wp.func``s (``grid_segment``, ``skip_empty``,
+``flush_pending``, ``dda_setup`` / ``dda_axis``, ``next_step``, ``count_run``, ``fill_run``,
+``fill_step``), so the passes march alike and the fill passes write exactly the counted entries:
+
+* ``traverse_grids_count_kernel``: edge and sample counts and the termination plane of every
+  ray, and its state at its first occupied voxel;
+* ``traverse_grids_fill_kernel``: a ray's edge values, edge flags and sample values at its
+  ``starts``, never past its ``caps`` or the buffers, from the saved state; the ray indices and
+  ``is_valid`` are then the layout's (``ray_indices_kernel`` and the caller);
+* ``traverse_grids_single_pass_kernel``: the single over-allocated pass (the fill, ray
+  indices and ``is_valid`` included, plus counts and termination planes);
+* ``traverse_grids_samples_kernel``: the fill pass writing each sample as its ``(start, end)``
+  pair instead of edges (what the estimator needs).
+
+They share their first 18 parameters (the rays, the grids, the box events, the planes and the
+march settings: ``nerfkern.grid._march_args``). The DDA state stays in scalars: a ``wp.struct``
+of ``wp.vec3i`` for it made the CPU count pass 1.1-1.35x slower.
 """
 
 from typing import Any
@@ -388,8 +397,241 @@ def level_of(t_index: wp.int64, m: int):
     return int(level)
 
 
+NEVER = wp.constant(wp.int64(9223372036854775807))  # a march without a step limit
+
+
+@wp.func
+def ray_vectors(rays_o: wp.array2d(dtype=Any), rays_d: wp.array2d(dtype=Any), r: int):
+    """Origin, direction and inverse direction (``1 / d`` per axis) of ray ``r``."""
+    one = rays_o.dtype(1.0)
+    dx = rays_d[r, 0]
+    dy = rays_d[r, 1]
+    dz = rays_d[r, 2]
+    o = wp.vector(rays_o[r, 0], rays_o[r, 1], rays_o[r, 2])
+    return o, wp.vector(dx, dy, dz), wp.vector(one / dx, one / dy, one / dz)
+
+
+@wp.func
+def grid_segment(t_sorted: wp.array2d(dtype=Any), t_indices: wp.array2d(dtype=wp.int64),
+                 hits: wp.array2d(dtype=wp.bool), r: int, i: int, m: int, max_level: int, near: Any, far: Any):
+    """``(ok, level, seg_min, seg_max)`` of the stretch between events ``i`` and ``i + 1`` of
+    ray ``r``: ``ok`` where it lies inside a hit box of ``level`` (an exit counts when the
+    next event is an exit too: the ray is still inside that box) and ``[fmax(t_i, near),
+    fmin(t_{i+1}, far)]`` is non-empty and finite."""
+    t_index = t_indices[r, i]
+    level = wp.min(level_of(t_index, m), max_level)
+    if not hits[r, level]:
+        return 0, level, near, near
+    if t_index >= wp.int64(m):  # leaving this box: is the ray still inside the next one?
+        t_next_index = t_indices[r, i + 1]
+        if t_next_index < wp.int64(m):
+            return 0, level, near, near
+        level = wp.min(level_of(t_next_index, m), max_level)
+        if not hits[r, level]:
+            return 0, level, near, near
+    seg_min = fmax_(t_sorted[r, i], near)
+    seg_max = fmin_(t_sorted[r, i + 1], far)
+    ok = int(1)
+    if not (seg_min < seg_max):
+        ok = 0
+    if not (wp.isfinite(seg_min) and wp.isfinite(seg_max)):
+        ok = 0
+    return ok, level, seg_min, seg_max
+
+
+@wp.func
+def skip_empty(t_last: Any, pending: Any, target: Any, step_size: Any, cone_angle: Any, defer: int):
+    """``(t_last, pending, alive)`` after crossing empty space up to ``target``: with
+    ``step_size <= 0`` jump there; with deferred marches only raise ``pending``; else march
+    until the midpoint of the next step is past it (``alive = 0``: the march stalled)."""
+    if step_size <= type(t_last)(0.0):
+        return target, pending, 1
+    if defer != 0:
+        return t_last, fmax_(pending, target), 1
+    dt = calc_dt(t_last, cone_angle, step_size)
+    t, n_skip, stall = march_to(t_last, dt, target, NEVER)
+    return t, pending, 1 - stall
+
+
+@wp.func
+def flush_pending(t_last: Any, pending: Any, step_size: Any, cone_angle: Any, inf: Any):
+    """The deferred march over empty space: ``(t_last, pending, alive)``, ``pending`` reset to
+    ``-inf`` once marched."""
+    if pending > t_last:
+        dt = calc_dt(t_last, cone_angle, step_size)
+        t, n_skip, stall = march_to(t_last, dt, pending, NEVER)
+        return t, -inf, 1 - stall
+    return t_last, pending, 1
+
+
+@wp.func
+def dda_setup(o: Any, d: Any, inv: Any, seg_min: Any, seg_max: Any, aabbs: wp.array2d(dtype=Any), level: int,
+              res: wp.vec3i):
+    """nerfacc's ``setup_traversal`` for the segment in box ``level``: per axis the distance
+    to the next voxel boundary, the distance between boundaries, the step (+1, -1, or 0 for
+    an axis without direction), the voxel index and the exit index."""
+    eps = type(seg_min)(1e-6)
+    tdx, dlx, stx, cx, ovx = axis_setup(o[0], d[0], inv[0], seg_min, seg_max, aabbs[level, 0], aabbs[level, 3],
+                                        res[0], eps)
+    tdy, dly, sty, cy, ovy = axis_setup(o[1], d[1], inv[1], seg_min, seg_max, aabbs[level, 1], aabbs[level, 4],
+                                        res[1], eps)
+    tdz, dlz, stz, cz, ovz = axis_setup(o[2], d[2], inv[2], seg_min, seg_max, aabbs[level, 2], aabbs[level, 5],
+                                        res[2], eps)
+    return tdx, tdy, tdz, dlx, dly, dlz, stx, sty, stz, cx, cy, cz, ovx, ovy, ovz
+
+
+@wp.func
+def dda_axis(td: Any, dl: Any, step: int, c: int, stop: int):
+    """One step of the DDA along one axis: ``(tdist, index, done)``; an axis without direction
+    has index == exit index: stepping it ends the segment, as does reaching or passing the
+    exit index."""
+    if step == 0:
+        return td, c, 1
+    ci = c + step
+    done = int(0)
+    if (step > 0 and ci >= stop) or (step < 0 and ci <= stop):
+        done = 1
+    return td + dl, ci, done
+
+
+@wp.func
+def voxel_index(level: int, cx: int, cy: int, cz: int, res: wp.vec3i, n_cells: int):
+    """The flat index of voxel ``(cx, cy, cz)`` in the grid of ``level`` (clamped into the grids)."""
+    cell = level * (res[0] * res[1] * res[2]) + (cx * res[1] + cy) * res[2] + cz
+    return wp.clamp(cell, 0, n_cells - 1)
+
+
+@wp.func
+def next_step(t_last: Any, t_traverse: Any, step_size: Any, cone_angle: Any):
+    """``(t_next, go, alive)`` of the per-step march in an occupied voxel: the interval
+    ``[t_last, t_next]`` is emitted when ``go``. With ``step_size <= 0`` it is the rest of the
+    voxel (not emitted when of zero length); else one step ``dt`` whose midpoint is before the
+    voxel's exit (a step that does not increase ``t`` ends the ray: ``alive = 0``)."""
+    t_next = t_traverse
+    if step_size <= type(t_last)(0.0):
+        if not (t_next > t_last):
+            return t_next, 0, 1  # zero-length interval: not emitted
+        return t_next, 1, 1
+    dt = calc_dt(t_last, cone_angle, step_size)
+    if t_last + dt * type(t_last)(0.5) >= t_traverse:
+        return t_next, 0, 1
+    t_next = t_last + dt
+    if not (t_next > t_last):
+        return t_next, 0, 0
+    return t_next, 1, 1
+
+
+@wp.func
+def count_run(t_last: Any, t_traverse: Any, continuous: int, n_edges: wp.int64, n_samples: wp.int64,
+              limit: wp.int64, step_size: Any, cone_angle: Any):
+    """The count pass with constant steps: a voxel's run of equal steps counted with one
+    ``march_to``. Returns ``(t_last, continuous, n_edges, n_samples, alive)``."""
+    room = NEVER
+    if limit > wp.int64(0):
+        room = limit - n_samples
+    dt = calc_dt(t_last, cone_angle, step_size)
+    t, n_run, stall = march_to(t_last, dt, t_traverse, room)
+    c = continuous
+    ne = n_edges
+    if n_run > wp.int64(0):
+        if c == 0:
+            ne += wp.int64(1)
+        ne += n_run
+        c = 1
+    return t, c, ne, n_samples + n_run, 1 - stall
+
+
+@wp.func
+def fill_run(t_last: Any, t_traverse: Any, continuous: int, n_edges: wp.int64, n_samples: wp.int64,
+             edge_start: wp.int64, edge_cap: wp.int64, sample_start: wp.int64, sample_cap: wp.int64,
+             limit: wp.int64, step_size: Any, cone_angle: Any, edge_vals: wp.array(dtype=Any),
+             is_left: wp.array(dtype=wp.bool), is_right: wp.array(dtype=wp.bool), sample_vals: wp.array(dtype=Any)):
+    """The fill pass with constant steps: a voxel's run of equal steps written as edges and
+    midpoints, the capacity (the ray's caps, the buffers) checked once. Returns ``(t_last,
+    continuous, n_edges, n_samples, alive, e0, k0)``: the run wrote the edges ``[e0,
+    edge_start + n_edges)`` and the samples ``[k0, sample_start + n_samples)``."""
+    half = type(t_last)(0.5)
+    room = sample_cap - n_samples
+    if limit > wp.int64(0):
+        room = wp.min(room, limit - n_samples)
+    ge = edge_start + n_edges
+    gs = sample_start + n_samples
+    first = wp.int64(1)
+    if continuous == 0:
+        first = wp.int64(2)
+    room = wp.min(room, wp.min(edge_cap - n_edges, wp.int64(edge_vals.shape[0]) - ge) - first + wp.int64(1))
+    room = wp.min(room, wp.int64(sample_vals.shape[0]) - gs)
+    if gs < wp.int64(0) or ge < wp.int64(0) or (continuous != 0 and (ge < wp.int64(1) or n_edges < wp.int64(1))):
+        room = wp.int64(0)
+    dt = calc_dt(t_last, cone_angle, step_size)
+    h = dt * half
+    t = t_last
+    c = continuous
+    alive = int(1)
+    e = int(ge)
+    k = int(gs)
+    k_end = k + int(wp.max(room, wp.int64(0)))
+    while k < k_end:
+        if not (t + h < t_traverse):
+            break
+        t_next = t + dt
+        if not (t_next > t):
+            alive = 0
+            break
+        if c == 0:
+            edge_vals[e] = t
+            is_left[e] = True
+            e += 1
+            c = 1
+        else:
+            is_left[e - 1] = True
+        edge_vals[e] = t_next
+        is_right[e] = True
+        sample_vals[k] = (t_next + t) * half
+        e += 1
+        k += 1
+        t = t_next
+    return t, c, wp.int64(e) - edge_start, n_samples + (wp.int64(k) - gs), alive, int(ge), int(gs)
+
+
+@wp.func
+def fill_step(t_last: Any, t_next: Any, continuous: int, n_edges: wp.int64, n_samples: wp.int64,
+              edge_start: wp.int64, edge_cap: wp.int64, sample_start: wp.int64, sample_cap: wp.int64,
+              edge_vals: wp.array(dtype=Any), is_left: wp.array(dtype=wp.bool), is_right: wp.array(dtype=wp.bool),
+              sample_vals: wp.array(dtype=Any)):
+    """Write one interval ``[t_last, t_next]`` of the per-step march (its edges, the first one
+    too after a gap, and its midpoint) where the ray's caps and the buffers have room.
+    Returns the ranges written, ``(e0, e1, k0, k1)``: edges ``[e0, e1)``, samples ``[k0, k1)``."""
+    e0 = int(0)
+    e1 = int(0)
+    k0 = int(0)
+    k1 = int(0)
+    g = edge_start + n_edges
+    if continuous == 0:
+        if n_edges + wp.int64(1) < edge_cap and g >= wp.int64(0) and g + wp.int64(1) < wp.int64(edge_vals.shape[0]):
+            e0 = int(g)
+            edge_vals[e0] = t_last
+            is_left[e0] = True
+            edge_vals[e0 + 1] = t_next
+            is_right[e0 + 1] = True
+            e1 = e0 + 2
+    else:
+        if n_edges >= wp.int64(1) and n_edges < edge_cap and g >= wp.int64(1) and g < wp.int64(edge_vals.shape[0]):
+            e0 = int(g)
+            edge_vals[e0] = t_next
+            is_right[e0] = True
+            is_left[e0 - 1] = True
+            e1 = e0 + 1
+    gs = sample_start + n_samples
+    if n_samples < sample_cap and gs >= wp.int64(0) and gs < wp.int64(sample_vals.shape[0]):
+        k0 = int(gs)
+        sample_vals[k0] = (t_next + t_last) * type(t_last)(0.5)
+        k1 = k0 + 1
+    return e0, e1, k0, k1
+
+
 @wp.kernel(enable_backward=False)
-def traverse_grids_kernel(
+def traverse_grids_count_kernel(
     ray_offset: int,
     rays_o: wp.array2d(dtype=Any),
     rays_d: wp.array2d(dtype=Any),
@@ -409,78 +651,29 @@ def traverse_grids_kernel(
     cone_angle: Any,
     steps_limit: int,
     inf: Any,
-    mode: int,
-    edge_starts: wp.array(dtype=wp.int64),
-    edge_caps: wp.array(dtype=wp.int64),
-    sample_starts: wp.array(dtype=wp.int64),
-    sample_caps: wp.array(dtype=wp.int64),
-    use_resume: int,
-    resume_f: wp.array2d(dtype=Any),
-    resume_i: wp.array2d(dtype=wp.int32),
     # outputs
     edge_counts: wp.array(dtype=wp.int64),
     sample_counts: wp.array(dtype=wp.int64),
     termination: wp.array(dtype=Any),
-    edge_vals: wp.array(dtype=Any),
-    edge_rays: wp.array(dtype=wp.int64),
-    is_left: wp.array(dtype=wp.bool),
-    is_right: wp.array(dtype=wp.bool),
-    sample_vals: wp.array(dtype=Any),
-    sample_rays: wp.array(dtype=wp.int64),
-    is_valid: wp.array(dtype=wp.bool),
+    resume_f: wp.array2d(dtype=Any),
+    resume_i: wp.array2d(dtype=wp.int32),
 ):
-    """March one ray through the grids (see the module docstring). ``mode`` 0 counts, 1 fills,
-    2 fills and counts, 3 fills samples as ``(start, end)`` pairs (into ``edge_vals`` and
-    ``sample_vals``, indexed by sample); ``steps_limit > 0`` caps the samples of the ray."""
+    """The count pass: ray ``r``'s edge and sample counts and its termination plane (the march
+    position at its end), and its state at its first occupied voxel (``resume_f`` = t_last,
+    pending, tdist; ``resume_i`` = event, voxel), where the fill passes start."""
     r = wp.tid() + ray_offset
     near = near_planes[r]
     far = far_planes[r]
-    counting = mode == 0 or mode == 2
-    filling = mode != 0
-    if has_mask != 0:
-        if not rays_mask[r]:
-            if counting:
-                edge_counts[r] = wp.int64(0)
-                sample_counts[r] = wp.int64(0)
-                termination[r] = near
-            return
-    edge_start = wp.int64(0)
-    edge_cap = wp.int64(0)
-    sample_start = wp.int64(0)
-    sample_cap = wp.int64(0)
-    if filling:
-        sample_cap = sample_caps[r]
-        if (mode == 1 or mode == 3) and sample_cap <= wp.int64(0):
-            return  # a ray without samples: nothing to write
-        edge_start = edge_starts[r]
-        edge_cap = edge_caps[r]
-        sample_start = sample_starts[r]
-    if m_cells_empty(aabbs.shape[0], binaries.shape[0]):
-        if counting:
-            edge_counts[r] = wp.int64(0)
-            sample_counts[r] = wp.int64(0)
-            termination[r] = near
+    if (has_mask != 0 and not rays_mask[r]) or m_cells_empty(aabbs.shape[0], binaries.shape[0]):
+        edge_counts[r] = wp.int64(0)
+        sample_counts[r] = wp.int64(0)
+        termination[r] = near
         return
-    n_edge_buf = wp.int64(edge_vals.shape[0])
-    n_sample_buf = wp.int64(sample_vals.shape[0])
-
     zero = rays_o.dtype(0.0)
-    one = rays_o.dtype(1.0)
-    half = rays_o.dtype(0.5)
-    eps = rays_o.dtype(1e-6)
-    ox = rays_o[r, 0]
-    oy = rays_o[r, 1]
-    oz = rays_o[r, 2]
-    dx = rays_d[r, 0]
-    dy = rays_d[r, 1]
-    dz = rays_d[r, 2]
-    ix = one / dx
-    iy = one / dy
-    iz = one / dz
+    o, d, inv = ray_vectors(rays_o, rays_d, r)
+    res = wp.vec3i(res_x, res_y, res_z)
     m = aabbs.shape[0]
     max_level = wp.min(m, hits.shape[1]) - 1
-    cells = res_x * res_y * res_z
-    n_cells = binaries.shape[0]
     limit = wp.int64(steps_limit)
     n_edges = wp.int64(0)
     n_samples = wp.int64(0)
@@ -493,59 +686,168 @@ def traverse_grids_kernel(
     if step_size > zero and cone_angle == zero:
         defer = 1
     pending = -inf
-    never = wp.int64(9223372036854775807)
-
-    # The count pass saves each ray's state at its first occupied voxel (resume_f, resume_i);
-    # the fill pass starts there instead of marching the empty stretch before it again.
     saved = int(0)
+    for i in range(t_sorted.shape[1] - 1):
+        if alive == 0:
+            break
+        if limit > wp.int64(0) and n_samples >= limit:
+            break  # (the ray ended inside an occupied voxel: nothing below changes t_last)
+        ok, level, seg_min, seg_max = grid_segment(t_sorted, t_indices, hits, r, i, m, max_level, near, far)
+        if ok == 0:
+            continue
+        if continuous == 0:
+            t_last, pending, alive = skip_empty(t_last, pending, seg_min, step_size, cone_angle, defer)
+            if alive == 0:
+                break
+        tdx, tdy, tdz, dlx, dly, dlz, stx, sty, stz, cx, cy, cz, ovx, ovy, ovz = dda_setup(o, d, inv, seg_min, seg_max,
+                                                                                  aabbs, level, res)
+        while True:
+            if limit > wp.int64(0) and n_samples >= limit:
+                break
+            t_traverse = fmin_(fmin_(tdx, fmin_(tdy, tdz)), seg_max)
+            if not binaries[voxel_index(level, cx, cy, cz, res, binaries.shape[0])]:  # empty voxel: move to its exit
+                t_last, pending, alive = skip_empty(t_last, pending, t_traverse, step_size, cone_angle, defer)
+                if alive == 0:
+                    break
+                continuous = 0
+            else:  # occupied voxel: count its samples
+                if saved == 0:
+                    saved = 1
+                    resume_f[r, 0] = t_last
+                    resume_f[r, 1] = pending
+                    resume_f[r, 2] = tdx
+                    resume_f[r, 3] = tdy
+                    resume_f[r, 4] = tdz
+                    resume_i[r, 0] = wp.int32(i)
+                    resume_i[r, 1] = wp.int32(cx)
+                    resume_i[r, 2] = wp.int32(cy)
+                    resume_i[r, 3] = wp.int32(cz)
+                if defer != 0:  # the deferred march over the empty space before it, then its run of steps
+                    t_last, pending, alive = flush_pending(t_last, pending, step_size, cone_angle, inf)
+                    if alive == 0:
+                        break
+                    t_last, continuous, n_edges, n_samples, alive = count_run(t_last, t_traverse, continuous,
+                                                                             n_edges, n_samples, limit, step_size,
+                                                                             cone_angle)
+                    if alive == 0:
+                        break
+                while defer == 0:
+                    if limit > wp.int64(0) and n_samples >= limit:
+                        break
+                    t_next, go, alive = next_step(t_last, t_traverse, step_size, cone_angle)
+                    if go == 0:
+                        break
+                    n_edges += wp.int64(2 - continuous)
+                    n_samples += wp.int64(1)
+                    continuous = 1
+                    t_last = t_next
+                    if t_next >= t_traverse:
+                        break
+                if alive == 0:
+                    break
+            # step to the next voxel (nerfacc's single_traversal; ties go to the later axis)
+            done = int(0)
+            if tdx < tdy and tdx < tdz:
+                tdx, cx, done = dda_axis(tdx, dlx, stx, cx, ovx)
+            elif tdy < tdz:
+                tdy, cy, done = dda_axis(tdy, dly, sty, cy, ovy)
+            else:
+                tdz, cz, done = dda_axis(tdz, dlz, stz, cz, ovz)
+            if done != 0:
+                break
+    if defer != 0 and alive != 0:
+        t_last, pending, alive = flush_pending(t_last, pending, step_size, cone_angle, inf)
+    edge_counts[r] = n_edges
+    sample_counts[r] = n_samples
+    termination[r] = t_last
+
+
+@wp.kernel(enable_backward=False)
+def traverse_grids_fill_kernel(
+    ray_offset: int,
+    rays_o: wp.array2d(dtype=Any),
+    rays_d: wp.array2d(dtype=Any),
+    rays_mask: wp.array(dtype=wp.bool),
+    has_mask: int,
+    binaries: wp.array(dtype=wp.bool),
+    res_x: int,
+    res_y: int,
+    res_z: int,
+    aabbs: wp.array2d(dtype=Any),
+    t_sorted: wp.array2d(dtype=Any),
+    t_indices: wp.array2d(dtype=wp.int64),
+    hits: wp.array2d(dtype=wp.bool),
+    near_planes: wp.array(dtype=Any),
+    far_planes: wp.array(dtype=Any),
+    step_size: Any,
+    cone_angle: Any,
+    steps_limit: int,
+    inf: Any,
+    edge_starts: wp.array(dtype=wp.int64),
+    edge_caps: wp.array(dtype=wp.int64),
+    sample_starts: wp.array(dtype=wp.int64),
+    sample_caps: wp.array(dtype=wp.int64),
+    use_resume: int,
+    resume_f: wp.array2d(dtype=Any),
+    resume_i: wp.array2d(dtype=wp.int32),
+    # outputs
+    edge_vals: wp.array(dtype=Any),
+    is_left: wp.array(dtype=wp.bool),
+    is_right: wp.array(dtype=wp.bool),
+    sample_vals: wp.array(dtype=Any),
+):
+    """The fill pass: ray ``r``'s edge values and flags from ``edge_starts[r]`` and its sample
+    midpoints from ``sample_starts[r]``, never past its caps or the buffers, from its saved
+    state (``use_resume``) to its last counted sample. The ray indices and ``is_valid`` are
+    the layout's (``ray_indices_kernel`` and the caller)."""
+    r = wp.tid() + ray_offset
+    near = near_planes[r]
+    far = far_planes[r]
+    if has_mask != 0 and not rays_mask[r]:
+        return
+    sample_cap = sample_caps[r]
+    if sample_cap <= wp.int64(0) or m_cells_empty(aabbs.shape[0], binaries.shape[0]):
+        return  # a ray without samples: nothing to write
+    edge_start = edge_starts[r]
+    edge_cap = edge_caps[r]
+    sample_start = sample_starts[r]
+    zero = rays_o.dtype(0.0)
+    o, d, inv = ray_vectors(rays_o, rays_d, r)
+    res = wp.vec3i(res_x, res_y, res_z)
+    m = aabbs.shape[0]
+    max_level = wp.min(m, hits.shape[1]) - 1
+    limit = wp.int64(steps_limit)
+    n_edges = wp.int64(0)
+    n_samples = wp.int64(0)
+    t_last = near
+    continuous = int(0)
+    alive = int(1)
+    defer = int(0)
+    if step_size > zero and cone_angle == zero:
+        defer = 1
+    pending = -inf
     resumed = int(0)
     i_first = int(0)
-    if use_resume != 0 and (mode == 1 or mode == 3):
+    if use_resume != 0:
         resumed = 1
         i_first = wp.clamp(int(resume_i[r, 0]), 0, wp.max(t_sorted.shape[1] - 1, 0))
     for i in range(i_first, t_sorted.shape[1] - 1):
         if alive == 0:
             break
         if limit > wp.int64(0) and n_samples >= limit:
-            break  # (the ray ended inside an occupied voxel: nothing below changes t_last)
-        t_index = t_indices[r, i]
-        level = wp.min(level_of(t_index, m), max_level)
-        if not hits[r, level]:
-            continue
-        if t_index >= wp.int64(m):  # leaving this box: is the ray still inside the next one?
-            t_next_index = t_indices[r, i + 1]
-            if t_next_index < wp.int64(m):
-                continue
-            level = wp.min(level_of(t_next_index, m), max_level)
-            if not hits[r, level]:
-                continue
-        seg_min = fmax_(t_sorted[r, i], near)
-        seg_max = fmin_(t_sorted[r, i + 1], far)
-        if not (seg_min < seg_max):
-            continue
-        if not (wp.isfinite(seg_min) and wp.isfinite(seg_max)):
+            break
+        ok, level, seg_min, seg_max = grid_segment(t_sorted, t_indices, hits, r, i, m, max_level, near, far)
+        if ok == 0:
             continue
         if resumed != 0:
             t_last = resume_f[r, 0]
             pending = resume_f[r, 1]
         elif continuous == 0:
-            if step_size <= zero:
-                t_last = seg_min
-            elif defer != 0:  # march until the midpoint is past the segment start (deferred)
-                pending = fmax_(pending, seg_min)
-            else:
-                dt = calc_dt(t_last, cone_angle, step_size)
-                t_last, n_skip, stall = march_to(t_last, dt, seg_min, never)
-                if stall != 0:
-                    alive = 0
-                    break
-
-        tdx, dlx, stx, cx, ovx = axis_setup(ox, dx, ix, seg_min, seg_max, aabbs[level, 0], aabbs[level, 3], res_x,
-                                            eps)
-        tdy, dly, sty, cy, ovy = axis_setup(oy, dy, iy, seg_min, seg_max, aabbs[level, 1], aabbs[level, 4], res_y,
-                                            eps)
-        tdz, dlz, stz, cz, ovz = axis_setup(oz, dz, iz, seg_min, seg_max, aabbs[level, 2], aabbs[level, 5], res_z,
-                                            eps)
+            t_last, pending, alive = skip_empty(t_last, pending, seg_min, step_size, cone_angle, defer)
+            if alive == 0:
+                break
+        tdx, tdy, tdz, dlx, dly, dlz, stx, sty, stz, cx, cy, cz, ovx, ovy, ovz = dda_setup(o, d, inv, seg_min, seg_max,
+                                                                                  aabbs, level, res)
         if resumed != 0:
             tdx = resume_f[r, 2]
             tdy = resume_f[r, 3]
@@ -558,64 +860,309 @@ def traverse_grids_kernel(
             if limit > wp.int64(0) and n_samples >= limit:
                 break
             t_traverse = fmin_(fmin_(tdx, fmin_(tdy, tdz)), seg_max)
-            cell = level * cells + (cx * res_y + cy) * res_z + cz
-            cell = wp.clamp(cell, 0, n_cells - 1)
-            if not binaries[cell]:  # empty voxel: move to its exit
-                if step_size <= zero:
-                    t_last = t_traverse
-                elif defer != 0:
-                    pending = fmax_(pending, t_traverse)
-                else:
-                    dt = calc_dt(t_last, cone_angle, step_size)
-                    t_last, n_skip, stall = march_to(t_last, dt, t_traverse, never)
-                    if stall != 0:
-                        alive = 0
-                        break
+            if not binaries[voxel_index(level, cx, cy, cz, res, binaries.shape[0])]:  # empty voxel: move to its exit
+                t_last, pending, alive = skip_empty(t_last, pending, t_traverse, step_size, cone_angle, defer)
+                if alive == 0:
+                    break
                 continuous = 0
-            else:  # occupied voxel: emit its samples
-                if use_resume != 0 and mode == 0 and saved == 0:
-                    saved = 1
-                    resume_f[r, 0] = t_last
-                    resume_f[r, 1] = pending
-                    resume_f[r, 2] = tdx
-                    resume_f[r, 3] = tdy
-                    resume_f[r, 4] = tdz
-                    resume_i[r, 0] = wp.int32(i)
-                    resume_i[r, 1] = wp.int32(cx)
-                    resume_i[r, 2] = wp.int32(cy)
-                    resume_i[r, 3] = wp.int32(cz)
-                if defer != 0 and pending > t_last:  # the deferred march over the empty space before it
-                    dt = calc_dt(t_last, cone_angle, step_size)
-                    t_last, n_skip, stall = march_to(t_last, dt, pending, never)
-                    pending = -inf
-                    if stall != 0:
-                        alive = 0
+            else:  # occupied voxel: write its samples
+                if defer != 0:
+                    t_last, pending, alive = flush_pending(t_last, pending, step_size, cone_angle, inf)
+                    if alive == 0:
                         break
-                if defer != 0 and not filling:  # count a run of equal steps at once
-                    room = never
-                    if limit > wp.int64(0):
-                        room = limit - n_samples
-                    dt = calc_dt(t_last, cone_angle, step_size)
-                    t_last, n_run, stall = march_to(t_last, dt, t_traverse, room)
-                    if n_run > wp.int64(0):
-                        if continuous == 0:
-                            n_edges += wp.int64(1)
-                        n_edges += n_run
-                        n_samples += n_run
-                        continuous = 1
-                    if stall != 0:
-                        alive = 0
+                    t_last, continuous, n_edges, n_samples, alive, e0, k0 = fill_run(
+                        t_last, t_traverse, continuous, n_edges, n_samples, edge_start, edge_cap, sample_start,
+                        sample_cap, limit, step_size, cone_angle, edge_vals, is_left, is_right, sample_vals)
+                    if alive == 0:
                         break
-                if defer != 0 and mode == 3:  # a run of equal steps as (start, end) pairs
+                    if n_samples >= sample_cap:
+                        alive = 0  # the ray's last counted sample is written
+                        break
+                while defer == 0:
+                    if limit > wp.int64(0) and n_samples >= limit:
+                        break
+                    t_next, go, alive = next_step(t_last, t_traverse, step_size, cone_angle)
+                    if go == 0:
+                        break
+                    e0, e1, k0, k1 = fill_step(t_last, t_next, continuous, n_edges, n_samples, edge_start,
+                                               edge_cap, sample_start, sample_cap, edge_vals, is_left, is_right,
+                                               sample_vals)
+                    n_edges += wp.int64(2 - continuous)
+                    n_samples += wp.int64(1)
+                    continuous = 1
+                    t_last = t_next
+                    if n_samples >= sample_cap:
+                        alive = 0  # the ray's last counted sample is written: nothing more to do
+                        break
+                    if t_next >= t_traverse:
+                        break
+                if alive == 0:
+                    break
+            # step to the next voxel (nerfacc's single_traversal; ties go to the later axis)
+            done = int(0)
+            if tdx < tdy and tdx < tdz:
+                tdx, cx, done = dda_axis(tdx, dlx, stx, cx, ovx)
+            elif tdy < tdz:
+                tdy, cy, done = dda_axis(tdy, dly, sty, cy, ovy)
+            else:
+                tdz, cz, done = dda_axis(tdz, dlz, stz, cz, ovz)
+            if done != 0:
+                break
+
+
+@wp.kernel(enable_backward=False)
+def traverse_grids_single_pass_kernel(
+    ray_offset: int,
+    rays_o: wp.array2d(dtype=Any),
+    rays_d: wp.array2d(dtype=Any),
+    rays_mask: wp.array(dtype=wp.bool),
+    has_mask: int,
+    binaries: wp.array(dtype=wp.bool),
+    res_x: int,
+    res_y: int,
+    res_z: int,
+    aabbs: wp.array2d(dtype=Any),
+    t_sorted: wp.array2d(dtype=Any),
+    t_indices: wp.array2d(dtype=wp.int64),
+    hits: wp.array2d(dtype=wp.bool),
+    near_planes: wp.array(dtype=Any),
+    far_planes: wp.array(dtype=Any),
+    step_size: Any,
+    cone_angle: Any,
+    steps_limit: int,
+    inf: Any,
+    edge_starts: wp.array(dtype=wp.int64),
+    edge_caps: wp.array(dtype=wp.int64),
+    sample_starts: wp.array(dtype=wp.int64),
+    sample_caps: wp.array(dtype=wp.int64),
+    # outputs
+    edge_counts: wp.array(dtype=wp.int64),
+    sample_counts: wp.array(dtype=wp.int64),
+    termination: wp.array(dtype=Any),
+    edge_vals: wp.array(dtype=Any),
+    edge_rays: wp.array(dtype=wp.int64),
+    is_left: wp.array(dtype=wp.bool),
+    is_right: wp.array(dtype=wp.bool),
+    sample_vals: wp.array(dtype=Any),
+    sample_rays: wp.array(dtype=wp.int64),
+    is_valid: wp.array(dtype=wp.bool),
+):
+    """The single over-allocated pass (nerfacc's): the fill pass over the whole ray, with the
+    ray index of every entry it writes and ``is_valid``, and the count pass's counts and
+    termination plane (the counts may exceed the caps: entries past them are not written)."""
+    r = wp.tid() + ray_offset
+    near = near_planes[r]
+    far = far_planes[r]
+    if (has_mask != 0 and not rays_mask[r]) or m_cells_empty(aabbs.shape[0], binaries.shape[0]):
+        edge_counts[r] = wp.int64(0)
+        sample_counts[r] = wp.int64(0)
+        termination[r] = near
+        return
+    sample_cap = sample_caps[r]
+    edge_start = edge_starts[r]
+    edge_cap = edge_caps[r]
+    sample_start = sample_starts[r]
+    zero = rays_o.dtype(0.0)
+    o, d, inv = ray_vectors(rays_o, rays_d, r)
+    res = wp.vec3i(res_x, res_y, res_z)
+    m = aabbs.shape[0]
+    max_level = wp.min(m, hits.shape[1]) - 1
+    limit = wp.int64(steps_limit)
+    n_edges = wp.int64(0)
+    n_samples = wp.int64(0)
+    t_last = near
+    continuous = int(0)
+    alive = int(1)
+    defer = int(0)
+    if step_size > zero and cone_angle == zero:
+        defer = 1
+    pending = -inf
+    for i in range(t_sorted.shape[1] - 1):
+        if alive == 0:
+            break
+        if limit > wp.int64(0) and n_samples >= limit:
+            break
+        ok, level, seg_min, seg_max = grid_segment(t_sorted, t_indices, hits, r, i, m, max_level, near, far)
+        if ok == 0:
+            continue
+        if continuous == 0:
+            t_last, pending, alive = skip_empty(t_last, pending, seg_min, step_size, cone_angle, defer)
+            if alive == 0:
+                break
+        tdx, tdy, tdz, dlx, dly, dlz, stx, sty, stz, cx, cy, cz, ovx, ovy, ovz = dda_setup(o, d, inv, seg_min, seg_max,
+                                                                                  aabbs, level, res)
+        while True:
+            if limit > wp.int64(0) and n_samples >= limit:
+                break
+            t_traverse = fmin_(fmin_(tdx, fmin_(tdy, tdz)), seg_max)
+            if not binaries[voxel_index(level, cx, cy, cz, res, binaries.shape[0])]:  # empty voxel: move to its exit
+                t_last, pending, alive = skip_empty(t_last, pending, t_traverse, step_size, cone_angle, defer)
+                if alive == 0:
+                    break
+                continuous = 0
+            else:  # occupied voxel: write its samples and their ray indices
+                if defer != 0:
+                    t_last, pending, alive = flush_pending(t_last, pending, step_size, cone_angle, inf)
+                    if alive == 0:
+                        break
+                    t_last, continuous, n_edges, n_samples, alive, e0, k0 = fill_run(
+                        t_last, t_traverse, continuous, n_edges, n_samples, edge_start, edge_cap, sample_start,
+                        sample_cap, limit, step_size, cone_angle, edge_vals, is_left, is_right, sample_vals)
+                    for e in range(e0, int(edge_start + n_edges)):
+                        edge_rays[e] = wp.int64(r)
+                    for k in range(k0, int(sample_start + n_samples)):
+                        sample_rays[k] = wp.int64(r)
+                        is_valid[k] = True
+                    if alive == 0:
+                        break
+                while defer == 0:
+                    if limit > wp.int64(0) and n_samples >= limit:
+                        break
+                    t_next, go, alive = next_step(t_last, t_traverse, step_size, cone_angle)
+                    if go == 0:
+                        break
+                    e0, e1, k0, k1 = fill_step(t_last, t_next, continuous, n_edges, n_samples, edge_start,
+                                               edge_cap, sample_start, sample_cap, edge_vals, is_left, is_right,
+                                               sample_vals)
+                    for e in range(e0, e1):
+                        edge_rays[e] = wp.int64(r)
+                    for k in range(k0, k1):
+                        sample_rays[k] = wp.int64(r)
+                        is_valid[k] = True
+                    n_edges += wp.int64(2 - continuous)
+                    n_samples += wp.int64(1)
+                    continuous = 1
+                    t_last = t_next
+                    if t_next >= t_traverse:
+                        break
+                if alive == 0:
+                    break
+            # step to the next voxel (nerfacc's single_traversal; ties go to the later axis)
+            done = int(0)
+            if tdx < tdy and tdx < tdz:
+                tdx, cx, done = dda_axis(tdx, dlx, stx, cx, ovx)
+            elif tdy < tdz:
+                tdy, cy, done = dda_axis(tdy, dly, sty, cy, ovy)
+            else:
+                tdz, cz, done = dda_axis(tdz, dlz, stz, cz, ovz)
+            if done != 0:
+                break
+    if defer != 0 and alive != 0:
+        t_last, pending, alive = flush_pending(t_last, pending, step_size, cone_angle, inf)
+    edge_counts[r] = n_edges
+    sample_counts[r] = n_samples
+    termination[r] = t_last
+
+
+@wp.kernel(enable_backward=False)
+def traverse_grids_samples_kernel(
+    ray_offset: int,
+    rays_o: wp.array2d(dtype=Any),
+    rays_d: wp.array2d(dtype=Any),
+    rays_mask: wp.array(dtype=wp.bool),
+    has_mask: int,
+    binaries: wp.array(dtype=wp.bool),
+    res_x: int,
+    res_y: int,
+    res_z: int,
+    aabbs: wp.array2d(dtype=Any),
+    t_sorted: wp.array2d(dtype=Any),
+    t_indices: wp.array2d(dtype=wp.int64),
+    hits: wp.array2d(dtype=wp.bool),
+    near_planes: wp.array(dtype=Any),
+    far_planes: wp.array(dtype=Any),
+    step_size: Any,
+    cone_angle: Any,
+    steps_limit: int,
+    inf: Any,
+    sample_starts: wp.array(dtype=wp.int64),
+    sample_caps: wp.array(dtype=wp.int64),
+    use_resume: int,
+    resume_f: wp.array2d(dtype=Any),
+    resume_i: wp.array2d(dtype=wp.int32),
+    # outputs
+    t_starts: wp.array(dtype=Any),
+    t_ends: wp.array(dtype=Any),
+):
+    """The fill pass writing each sample as its ``(start, end)`` pair from ``sample_starts[r]``
+    (what the estimator needs), never past the ray's cap or the buffers."""
+    r = wp.tid() + ray_offset
+    near = near_planes[r]
+    far = far_planes[r]
+    if has_mask != 0 and not rays_mask[r]:
+        return
+    sample_cap = sample_caps[r]
+    if sample_cap <= wp.int64(0) or m_cells_empty(aabbs.shape[0], binaries.shape[0]):
+        return  # a ray without samples: nothing to write
+    sample_start = sample_starts[r]
+    n_buf = wp.int64(wp.min(t_starts.shape[0], t_ends.shape[0]))
+    zero = rays_o.dtype(0.0)
+    o, d, inv = ray_vectors(rays_o, rays_d, r)
+    res = wp.vec3i(res_x, res_y, res_z)
+    m = aabbs.shape[0]
+    max_level = wp.min(m, hits.shape[1]) - 1
+    limit = wp.int64(steps_limit)
+    n_samples = wp.int64(0)
+    t_last = near
+    continuous = int(0)
+    alive = int(1)
+    defer = int(0)
+    if step_size > zero and cone_angle == zero:
+        defer = 1
+    pending = -inf
+    resumed = int(0)
+    i_first = int(0)
+    if use_resume != 0:
+        resumed = 1
+        i_first = wp.clamp(int(resume_i[r, 0]), 0, wp.max(t_sorted.shape[1] - 1, 0))
+    for i in range(i_first, t_sorted.shape[1] - 1):
+        if alive == 0:
+            break
+        if limit > wp.int64(0) and n_samples >= limit:
+            break
+        ok, level, seg_min, seg_max = grid_segment(t_sorted, t_indices, hits, r, i, m, max_level, near, far)
+        if ok == 0:
+            continue
+        if resumed != 0:
+            t_last = resume_f[r, 0]
+            pending = resume_f[r, 1]
+        elif continuous == 0:
+            t_last, pending, alive = skip_empty(t_last, pending, seg_min, step_size, cone_angle, defer)
+            if alive == 0:
+                break
+        tdx, tdy, tdz, dlx, dly, dlz, stx, sty, stz, cx, cy, cz, ovx, ovy, ovz = dda_setup(o, d, inv, seg_min, seg_max,
+                                                                                  aabbs, level, res)
+        if resumed != 0:
+            tdx = resume_f[r, 2]
+            tdy = resume_f[r, 3]
+            tdz = resume_f[r, 4]
+            cx = int(resume_i[r, 1])
+            cy = int(resume_i[r, 2])
+            cz = int(resume_i[r, 3])
+            resumed = 0
+        while True:
+            if limit > wp.int64(0) and n_samples >= limit:
+                break
+            t_traverse = fmin_(fmin_(tdx, fmin_(tdy, tdz)), seg_max)
+            if not binaries[voxel_index(level, cx, cy, cz, res, binaries.shape[0])]:  # empty voxel: move to its exit
+                t_last, pending, alive = skip_empty(t_last, pending, t_traverse, step_size, cone_angle, defer)
+                if alive == 0:
+                    break
+                continuous = 0
+            else:  # occupied voxel: write its samples
+                if defer != 0:  # a run of equal steps as (start, end) pairs
+                    t_last, pending, alive = flush_pending(t_last, pending, step_size, cone_angle, inf)
+                    if alive == 0:
+                        break
                     room = sample_cap - n_samples
                     if limit > wp.int64(0):
                         room = wp.min(room, limit - n_samples)
                     gs = sample_start + n_samples
-                    room = wp.min(room, wp.min(n_sample_buf, n_edge_buf) - gs)
+                    room = wp.min(room, n_buf - gs)
                     if gs < wp.int64(0):
                         room = wp.int64(0)
                     dt = calc_dt(t_last, cone_angle, step_size)
-                    h = dt * half
+                    h = dt * rays_o.dtype(0.5)
                     k = int(gs)
                     k_end = k + int(wp.max(room, wp.int64(0)))
                     while k < k_end:
@@ -625,8 +1172,8 @@ def traverse_grids_kernel(
                         if not (t_next > t_last):
                             alive = 0
                             break
-                        edge_vals[k] = t_last
-                        sample_vals[k] = t_next
+                        t_starts[k] = t_last
+                        t_ends[k] = t_next
                         k += 1
                         t_last = t_next
                     if wp.int64(k) > gs:
@@ -637,151 +1184,36 @@ def traverse_grids_kernel(
                     if n_samples >= sample_cap:
                         alive = 0  # the ray's last counted sample is written
                         break
-                elif defer != 0 and filling:  # write a run of equal steps, capacity checked once
-                    room = sample_cap - n_samples
-                    if limit > wp.int64(0):
-                        room = wp.min(room, limit - n_samples)
-                    ge = edge_start + n_edges
-                    gs = sample_start + n_samples
-                    first = wp.int64(1)
-                    if continuous == 0:
-                        first = wp.int64(2)
-                    room = wp.min(room, wp.min(edge_cap - n_edges, n_edge_buf - ge) - first + wp.int64(1))
-                    room = wp.min(room, n_sample_buf - gs)
-                    if gs < wp.int64(0) or ge < wp.int64(0) or (continuous != 0 and (ge < wp.int64(1) or
-                                                                                   n_edges < wp.int64(1))):
-                        room = wp.int64(0)
-                    dt = calc_dt(t_last, cone_angle, step_size)
-                    h = dt * half
-                    e = int(ge)
-                    k = int(gs)
-                    k_end = k + int(wp.max(room, wp.int64(0)))
-                    while k < k_end:
-                        if not (t_last + h < t_traverse):
-                            break
-                        t_next = t_last + dt
-                        if not (t_next > t_last):
-                            alive = 0
-                            break
-                        if continuous == 0:
-                            edge_vals[e] = t_last
-                            is_left[e] = True
-                            if mode == 2:
-                                edge_rays[e] = wp.int64(r)
-                            e += 1
-                            continuous = 1
-                        else:
-                            is_left[e - 1] = True
-                        edge_vals[e] = t_next
-                        is_right[e] = True
-                        sample_vals[k] = (t_next + t_last) * half
-                        if mode == 2:
-                            edge_rays[e] = wp.int64(r)
-                            sample_rays[k] = wp.int64(r)
-                            is_valid[k] = True
-                        e += 1
-                        k += 1
-                        t_last = t_next
-                    n_samples += wp.int64(k) - gs
-                    n_edges = wp.int64(e) - edge_start
-                    if alive == 0:
-                        break
-                    if mode == 1 and n_samples >= sample_cap:
-                        alive = 0  # the ray's last counted sample is written
-                        break
                 while defer == 0:
                     if limit > wp.int64(0) and n_samples >= limit:
                         break
-                    t_next = t_traverse
-                    if step_size <= zero:
-                        if not (t_next > t_last):
-                            break  # zero-length interval: not emitted
-                    else:
-                        dt = calc_dt(t_last, cone_angle, step_size)
-                        if t_last + dt * half >= t_traverse:
-                            break
-                        t_next = t_last + dt
-                        if not (t_next > t_last):
-                            alive = 0
-                            break
-                    if mode == 3:
-                        gs = sample_start + n_samples
-                        if n_samples < sample_cap and gs >= wp.int64(0) and gs < wp.min(n_sample_buf, n_edge_buf):
-                            edge_vals[int(gs)] = t_last
-                            sample_vals[int(gs)] = t_next
-                    elif filling:
-                        if continuous == 0:
-                            g = edge_start + n_edges
-                            if n_edges + wp.int64(1) < edge_cap and g >= wp.int64(0) and g + wp.int64(1) < n_edge_buf:
-                                gi = int(g)
-                                edge_vals[gi] = t_last
-                                is_left[gi] = True
-                                edge_vals[gi + 1] = t_next
-                                is_right[gi + 1] = True
-                                if mode == 2:
-                                    edge_rays[gi] = wp.int64(r)
-                                    edge_rays[gi + 1] = wp.int64(r)
-                        else:
-                            g = edge_start + n_edges
-                            if n_edges >= wp.int64(1) and n_edges < edge_cap and g >= wp.int64(1) and g < n_edge_buf:
-                                gi = int(g)
-                                edge_vals[gi] = t_next
-                                is_right[gi] = True
-                                is_left[gi - 1] = True
-                                if mode == 2:
-                                    edge_rays[gi] = wp.int64(r)
-                        gs = sample_start + n_samples
-                        if n_samples < sample_cap and gs >= wp.int64(0) and gs < n_sample_buf:
-                            gi = int(gs)
-                            sample_vals[gi] = (t_next + t_last) * half
-                            if mode == 2:
-                                sample_rays[gi] = wp.int64(r)
-                                is_valid[gi] = True
-                    if continuous == 0:
-                        n_edges += wp.int64(2)
-                    else:
-                        n_edges += wp.int64(1)
+                    t_next, go, alive = next_step(t_last, t_traverse, step_size, cone_angle)
+                    if go == 0:
+                        break
+                    gs = sample_start + n_samples
+                    if n_samples < sample_cap and gs >= wp.int64(0) and gs < n_buf:
+                        t_starts[int(gs)] = t_last
+                        t_ends[int(gs)] = t_next
                     n_samples += wp.int64(1)
                     continuous = 1
                     t_last = t_next
-                    if (mode == 1 or mode == 3) and n_samples >= sample_cap:
+                    if n_samples >= sample_cap:
                         alive = 0  # the ray's last counted sample is written: nothing more to do
                         break
                     if t_next >= t_traverse:
                         break
                 if alive == 0:
                     break
-            # step to the next voxel (nerfacc's single_traversal; ties go to the later axis). An
-            # axis without direction has index == exit index: stepping it ends the segment.
+            # step to the next voxel (nerfacc's single_traversal; ties go to the later axis)
+            done = int(0)
             if tdx < tdy and tdx < tdz:
-                if stx == 0:
-                    break
-                cx += stx
-                tdx += dlx
-                if (stx > 0 and cx >= ovx) or (stx < 0 and cx <= ovx):
-                    break
+                tdx, cx, done = dda_axis(tdx, dlx, stx, cx, ovx)
             elif tdy < tdz:
-                if sty == 0:
-                    break
-                cy += sty
-                tdy += dly
-                if (sty > 0 and cy >= ovy) or (sty < 0 and cy <= ovy):
-                    break
+                tdy, cy, done = dda_axis(tdy, dly, sty, cy, ovy)
             else:
-                if stz == 0:
-                    break
-                cz += stz
-                tdz += dlz
-                if (stz > 0 and cz >= ovz) or (stz < 0 and cz <= ovz):
-                    break
-
-    if defer != 0 and alive != 0:
-        dt = calc_dt(t_last, cone_angle, step_size)
-        t_last, n_skip, stall = march_to(t_last, dt, pending, never)
-    if counting:
-        edge_counts[r] = n_edges
-        sample_counts[r] = n_samples
-        termination[r] = t_last
+                tdz, cz, done = dda_axis(tdz, dlz, stz, cz, ovz)
+            if done != 0:
+                break
 
 
 for _T in FLOAT_TYPES:
@@ -791,7 +1223,9 @@ for _T in FLOAT_TYPES:
                                             "miss": _T, "t_mins": _a2, "t_maxs": _a2})
     wp.overload(compact_samples_kernel, {"t_starts": _a, "t_ends": _a, "kept_starts": _a, "kept_ends": _a})
     wp.overload(grid_intersections_kernel, {"rays_o": _a2, "rays_d": _a2, "aabbs": _a2, "inf": _T, "t_sorted": _a2})
-    wp.overload(traverse_grids_kernel, {"rays_o": _a2, "rays_d": _a2, "aabbs": _a2, "t_sorted": _a2,
-                                        "near_planes": _a, "far_planes": _a, "step_size": _T, "cone_angle": _T,
-                                        "resume_f": _a2,
-                                        "inf": _T, "termination": _a, "edge_vals": _a, "sample_vals": _a})
+    _march = dict(rays_o=_a2, rays_d=_a2, aabbs=_a2, t_sorted=_a2, near_planes=_a, far_planes=_a, step_size=_T,
+                  cone_angle=_T, inf=_T)
+    wp.overload(traverse_grids_count_kernel, {**_march, "termination": _a, "resume_f": _a2})
+    wp.overload(traverse_grids_fill_kernel, {**_march, "resume_f": _a2, "edge_vals": _a, "sample_vals": _a})
+    wp.overload(traverse_grids_single_pass_kernel, {**_march, "termination": _a, "edge_vals": _a, "sample_vals": _a})
+    wp.overload(traverse_grids_samples_kernel, {**_march, "resume_f": _a2, "t_starts": _a, "t_ends": _a})

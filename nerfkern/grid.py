@@ -70,12 +70,13 @@ _grid_intersections = KernelOp("grid_intersections", _grid_intersections_forward
 
 
 def _march_args(rays_o, rays_d, rays_mask, binaries, aabbs, t_sorted, t_indices, hits, near_planes, far_planes,
-                step_size, cone_angle, steps_limit, mode):
+                step_size, cone_angle, steps_limit):
+    """The arguments every march kernel starts with (after ``ray_offset``)."""
     dt = rays_o.dtype
     return [arr(rays_o), arr(rays_d), arr(rays_mask), int(rays_mask.shape[0] > 0), arr(binaries.reshape(-1)),
             binaries.shape[1], binaries.shape[2], binaries.shape[3], arr(aabbs), arr(t_sorted), arr(t_indices),
             arr(hits), arr(near_planes), arr(far_planes), scalar(step_size, dt), scalar(cone_angle, dt), steps_limit,
-            scalar(_INF, dt), mode]
+            scalar(_INF, dt)]
 
 
 def _traverse_count_forward(rays_o: Tensor, rays_d: Tensor, rays_mask: Tensor, binaries: Tensor, aabbs: Tensor,
@@ -89,14 +90,10 @@ def _traverse_count_forward(rays_o: Tensor, rays_d: Tensor, rays_mask: Tensor, b
     # each ray's march state at its first occupied voxel (written for rays that have one)
     resume_f = rays_o.new_zeros((n, 5))
     resume_i = torch.zeros((n, 4), dtype=torch.int32, device=rays_o.device)
-    i64 = torch.empty((0,), dtype=torch.int64, device=rays_o.device)
-    f = rays_o.new_empty((0,))
-    b = torch.empty((0,), dtype=torch.bool, device=rays_o.device)
-    launch(K.traverse_grids_kernel, n,
+    launch(K.traverse_grids_count_kernel, n,
            _march_args(rays_o, rays_d, rays_mask, binaries, aabbs, t_sorted, t_indices, hits, near_planes, far_planes,
-                       step_size, cone_angle, steps_limit, 0)
-           + [arr(i64), arr(i64), arr(i64), arr(i64), 1, arr(resume_f), arr(resume_i), arr(edge_counts),
-              arr(sample_counts), arr(termination), arr(f), arr(i64), arr(b), arr(b), arr(f), arr(i64), arr(b)],
+                       step_size, cone_angle, steps_limit)
+           + [arr(edge_counts), arr(sample_counts), arr(termination), arr(resume_f), arr(resume_i)],
            rays_o.device, _work(n))
     return edge_counts, sample_counts, termination, resume_f, resume_i
 
@@ -131,15 +128,19 @@ def _traverse_fill_forward(rays_o: Tensor, rays_d: Tensor, rays_mask: Tensor, bi
     edge_counts = torch.empty((n,), dtype=torch.int64, device=device)
     sample_counts = torch.empty((n,), dtype=torch.int64, device=device)
     termination = rays_o.new_empty((n,))
-    launch(K.traverse_grids_kernel, rays_o.shape[0],
-           _march_args(rays_o, rays_d, rays_mask, binaries, aabbs, t_sorted, t_indices, hits, near_planes, far_planes,
-                       step_size, cone_angle, steps_limit, 2 if over_allocate else 1)
-           + [arr(edge_starts), arr(edge_caps), arr(sample_starts), arr(sample_caps),
-              int(resume_f.shape[0] == rays_o.shape[0] and not over_allocate), arr(resume_f), arr(resume_i),
-              arr(edge_counts),
-              arr(sample_counts), arr(termination), arr(edge_vals), arr(edge_rays), arr(is_left), arr(is_right),
-              arr(sample_vals), arr(sample_rays), arr(is_valid)],
-           device, _work(rays_o.shape[0]))
+    march = _march_args(rays_o, rays_d, rays_mask, binaries, aabbs, t_sorted, t_indices, hits, near_planes,
+                        far_planes, step_size, cone_angle, steps_limit)
+    caps = [arr(edge_starts), arr(edge_caps), arr(sample_starts), arr(sample_caps)]
+    if over_allocate:
+        launch(K.traverse_grids_single_pass_kernel, rays_o.shape[0],
+               march + caps + [arr(edge_counts), arr(sample_counts), arr(termination), arr(edge_vals), arr(edge_rays),
+                               arr(is_left), arr(is_right), arr(sample_vals), arr(sample_rays), arr(is_valid)],
+               device, _work(rays_o.shape[0]))
+    else:
+        launch(K.traverse_grids_fill_kernel, rays_o.shape[0],
+               march + caps + [int(resume_f.shape[0] == rays_o.shape[0]), arr(resume_f), arr(resume_i), arr(edge_vals),
+                               arr(is_left), arr(is_right), arr(sample_vals)],
+               device, _work(rays_o.shape[0]))
     return (edge_vals, edge_rays, is_left, is_right, sample_vals, sample_rays, is_valid, edge_counts, sample_counts,
             termination)
 
@@ -158,14 +159,11 @@ def _traverse_samples_forward(rays_o: Tensor, rays_d: Tensor, rays_mask: Tensor,
     t_starts = empty_output((n_samples,), rays_o.dtype, device)
     t_ends = empty_output((n_samples,), rays_o.dtype, device)
     ray_indices = empty_output((n_samples,), torch.int64, device)
-    i64 = torch.empty((0,), dtype=torch.int64, device=device)
-    b = torch.empty((0,), dtype=torch.bool, device=device)
-    launch(K.traverse_grids_kernel, rays_o.shape[0],
+    launch(K.traverse_grids_samples_kernel, rays_o.shape[0],
            _march_args(rays_o, rays_d, rays_mask, binaries, aabbs, t_sorted, t_indices, hits, near_planes, far_planes,
-                       step_size, cone_angle, steps_limit, 3)
-           + [arr(sample_starts), arr(sample_caps), arr(sample_starts), arr(sample_caps),
-              int(resume_f.shape[0] == rays_o.shape[0]), arr(resume_f), arr(resume_i), arr(i64), arr(i64),
-              arr(rays_o.new_empty((0,))), arr(t_starts), arr(i64), arr(b), arr(b), arr(t_ends), arr(i64), arr(b)],
+                       step_size, cone_angle, steps_limit)
+           + [arr(sample_starts), arr(sample_caps), int(resume_f.shape[0] == rays_o.shape[0]), arr(resume_f),
+              arr(resume_i), arr(t_starts), arr(t_ends)],
            device, _work(rays_o.shape[0]))
     launch(K.ray_indices_kernel, rays_o.shape[0], [arr(sample_starts), arr(sample_caps), arr(ray_indices)], device,
            n_samples)

@@ -872,9 +872,10 @@ def test_march_intervals_is_traverse_grids_as_intervals(dtype, step, cone):
 
 
 def _march_kernel(mode, o, d, b, a, step, near, caps, n_buf, sentinel=-7, cone=0.0, limit=-1):
-    """One launch of ``traverse_grids_kernel`` in ``mode`` with every output pre-filled
-    (``sentinel``, False), ``caps`` samples (twice as many edges) per ray from ``r * caps``:
-    the outputs as the kernel left them."""
+    """One launch of the march kernel of pass ``mode`` (0 count, 1 fill, 2 single over-allocated
+    pass, 3 ``(start, end)`` pairs) with every output pre-filled (``sentinel``, False), ``caps``
+    samples (twice as many edges) per ray from ``r * caps``: the outputs as the kernel left
+    them, each pass given those it has (the others stay as filled)."""
     n = o.shape[0]
     t_sorted, t_indices, hits = nerfkern.grid._grid_intersections(o, d, a)
     i64 = dict(dtype=torch.int64)
@@ -887,19 +888,32 @@ def _march_kernel(mode, o, d, b, a, step, near, caps, n_buf, sentinel=-7, cone=0
                 sample_vals=torch.full((n_buf,), sentinel, dtype=o.dtype),
                 sample_rays=torch.full((n_buf,), sentinel, **i64), is_valid=torch.zeros(n_buf, dtype=torch.bool))
     args = nerfkern.grid._march_args(o, d, torch.empty((0,), dtype=torch.bool), b, a, t_sorted, t_indices, hits,
-                                     near, torch.full((n,), math.inf, dtype=o.dtype), step, cone, limit, mode)
-    args += [_launch.arr(x) for x in (2 * sample_starts, 2 * sample_caps, sample_starts, sample_caps)]
-    args += [0, _launch.arr(o.new_empty((0, 5))), _launch.arr(torch.empty((0, 4), dtype=torch.int32))]
-    args += [_launch.arr(x) for x in outs.values()]
-    _launch.launch(nerfkern.kernels.grid.traverse_grids_kernel, n, args, o.device, 64 * n)
+                                     near, torch.full((n,), math.inf, dtype=o.dtype), step, cone, limit)
+    caps_args = [_launch.arr(x) for x in (2 * sample_starts, 2 * sample_caps, sample_starts, sample_caps)]
+    no_resume = [0, _launch.arr(o.new_empty((0, 5))), _launch.arr(torch.empty((0, 4), dtype=torch.int32))]
+    G = nerfkern.kernels.grid
+    if mode == 0:
+        kernel, names = G.traverse_grids_count_kernel, ("edge_counts", "sample_counts", "termination")
+        args += [_launch.arr(outs[k]) for k in names]
+        args += [_launch.arr(o.new_zeros((n, 5))), _launch.arr(torch.zeros((n, 4), dtype=torch.int32))]
+    elif mode == 1:
+        kernel = G.traverse_grids_fill_kernel
+        args += caps_args + no_resume + [_launch.arr(outs[k]) for k in ("edge_vals", "is_left", "is_right",
+                                                                         "sample_vals")]
+    elif mode == 2:
+        kernel = G.traverse_grids_single_pass_kernel
+        args += caps_args + [_launch.arr(x) for x in outs.values()]
+    else:
+        kernel = G.traverse_grids_samples_kernel
+        args += caps_args[2:] + no_resume + [_launch.arr(outs["edge_vals"]), _launch.arr(outs["sample_vals"])]
+    _launch.launch(kernel, n, args, o.device, 64 * n)
     return outs
 
 
 def test_march_kernel_modes_write_only_their_outputs():
-    """The march kernel's passes, launched directly: the count pass (mode 0) and the single pass
-    (mode 2) write every ray's edge and sample counts and termination plane; the fill passes
-    (modes 1 and 3, whose count outputs ``traverse_grids`` passes as empty arrays) never
-    write them. Without grids (no boxes, or no cells: the public ops refuse both, the kernel
+    """The march kernels, launched directly: the count pass (mode 0) and the single pass (mode 2)
+    write every ray's edge and sample counts and termination plane, equal to each other; the
+    fill passes (modes 1 and 3) have no such outputs. Without grids (no boxes, or no cells: the public ops refuse both, the kernel
     must still stay in bounds) every ray has no samples and ends at its near plane, and the
     fill passes write nothing at all, even where they are given room."""
     o, d = _rays(6, 36, torch.float64, kind="aimed")
