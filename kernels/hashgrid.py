@@ -19,6 +19,9 @@ Layout: ``x`` flat ``[N * 3]``, ``table`` flat ``[L * T * F]`` (row-major ``[L, 
 ``out`` and ``grad_out`` flat ``[N * L * F]`` (row-major ``[N, L, F]``), ``resolutions``
 ``int32 [L]``.
 
+Every kernel sets up a point's cell with one function, ``grid_cell`` (the three ``grid_axis``
+and ``grid_rows``) or ``grid_corners`` (that and the eight weights, rounded to the table's type).
+
 Kernels (all bounds-safe for any finite or non-finite ``x``: NaN coordinates index cell 0 and
 give NaN weights):
 
@@ -157,10 +160,7 @@ def grid_prefetch(x: wp.array(dtype=Any), a: wp.array(dtype=Any), q: int, res: i
                   mask: wp.uint32, base: int, n_features: int, write: bool):
     """Prefetch the rows of the dx = 0 corners of point ``q`` (their dx = 1 neighbours mostly
     share the cache line) in ``a`` (the table, or its gradient when ``write``)."""
-    ix, fx = grid_axis(x[3 * q], res)
-    iy, fy = grid_axis(x[3 * q + 1], res)
-    iz, fz = grid_axis(x[3 * q + 2], res)
-    r0, r1, r2, r3, r4, r5, r6, r7 = grid_rows(ix, iy, iz, dense, s, mask)
+    fx, fy, fz, r0, r1, r2, r3, r4, r5, r6, r7 = grid_cell(x, q, res, dense, s, mask)
     if write:
         prefetch_write(a, base + r0 * n_features)
         prefetch_write(a, base + r2 * n_features)
@@ -193,6 +193,35 @@ def grid_weights(fx: wp.float64, fy: wp.float64, fz: wp.float64):
     a2 = gy * fz
     a3 = fy * fz
     return gx * a0, fx * a0, gx * a1, fx * a1, gx * a2, fx * a2, gx * a3, fx * a3
+
+
+
+@wp.func
+def grid_point(x: wp.array(dtype=Any), q: int, res: int):
+    """``(ix, iy, iz, fx, fy, fz)`` of point ``q`` at resolution ``res`` (:func:`grid_axis` per axis)."""
+    ix, fx = grid_axis(x[3 * q], res)
+    iy, fy = grid_axis(x[3 * q + 1], res)
+    iz, fz = grid_axis(x[3 * q + 2], res)
+    return ix, iy, iz, fx, fy, fz
+
+
+@wp.func
+def grid_cell(x: wp.array(dtype=Any), q: int, res: int, dense: bool, s: int, mask: wp.uint32):
+    """The cell of point ``q`` in a level (``res``, ``dense``, ``s``, ``mask`` as for
+    :func:`grid_rows`): ``(fx, fy, fz, r0, .., r7)``, the fractions and the eight corner rows."""
+    ix, iy, iz, fx, fy, fz = grid_point(x, q, res)
+    r0, r1, r2, r3, r4, r5, r6, r7 = grid_rows(ix, iy, iz, dense, s, mask)
+    return fx, fy, fz, r0, r1, r2, r3, r4, r5, r6, r7
+
+
+@wp.func
+def grid_corners(x: wp.array(dtype=Any), q: int, res: int, dense: bool, s: int, mask: wp.uint32):
+    """``(r0, .., r7, w0, .., w7)``: the eight corner rows of point ``q``'s cell and their
+    weights, computed in float64 and rounded once to the type of ``x``."""
+    fx, fy, fz, r0, r1, r2, r3, r4, r5, r6, r7 = grid_cell(x, q, res, dense, s, mask)
+    v0, v1, v2, v3, v4, v5, v6, v7 = grid_weights(fx, fy, fz)
+    return (r0, r1, r2, r3, r4, r5, r6, r7, x.dtype(v0), x.dtype(v1), x.dtype(v2), x.dtype(v3), x.dtype(v4),
+            x.dtype(v5), x.dtype(v6), x.dtype(v7))
 
 
 # ------------------------------------------------------------------------------- forward
@@ -229,19 +258,7 @@ def hash_grid_encoding_fwd_kernel(
     for p in range(b * block, wp.min((b + 1) * block, n_points)):
         if prefetch > 0:
             grid_prefetch(x, table, wp.min(p + prefetch, n_points - 1), res, dense, s, mask, base, n_features, False)
-        ix, fx = grid_axis(x[3 * p], res)
-        iy, fy = grid_axis(x[3 * p + 1], res)
-        iz, fz = grid_axis(x[3 * p + 2], res)
-        r0, r1, r2, r3, r4, r5, r6, r7 = grid_rows(ix, iy, iz, dense, s, mask)
-        v0, v1, v2, v3, v4, v5, v6, v7 = grid_weights(fx, fy, fz)
-        w0 = x.dtype(v0)
-        w1 = x.dtype(v1)
-        w2 = x.dtype(v2)
-        w3 = x.dtype(v3)
-        w4 = x.dtype(v4)
-        w5 = x.dtype(v5)
-        w6 = x.dtype(v6)
-        w7 = x.dtype(v7)
+        r0, r1, r2, r3, r4, r5, r6, r7, w0, w1, w2, w3, w4, w5, w6, w7 = grid_corners(x, p, res, dense, s, mask)
         col = (p * n_levels + l) * n_features
         if n_features == 2:  # the common case, unrolled
             q0 = base + 2 * r0
@@ -322,19 +339,7 @@ def hash_grid_encoding_bwd_table_kernel(
         if prefetch > 0:
             grid_prefetch(x, grad_table, wp.min(p + prefetch, n_points - 1), res, dense, s, mask, base, n_features,
                           True)
-        ix, fx = grid_axis(x[3 * p], res)
-        iy, fy = grid_axis(x[3 * p + 1], res)
-        iz, fz = grid_axis(x[3 * p + 2], res)
-        r0, r1, r2, r3, r4, r5, r6, r7 = grid_rows(ix, iy, iz, dense, s, mask)
-        v0, v1, v2, v3, v4, v5, v6, v7 = grid_weights(fx, fy, fz)
-        w0 = x.dtype(v0)
-        w1 = x.dtype(v1)
-        w2 = x.dtype(v2)
-        w3 = x.dtype(v3)
-        w4 = x.dtype(v4)
-        w5 = x.dtype(v5)
-        w6 = x.dtype(v6)
-        w7 = x.dtype(v7)
+        r0, r1, r2, r3, r4, r5, r6, r7, w0, w1, w2, w3, w4, w5, w6, w7 = grid_corners(x, p, res, dense, s, mask)
         q0 = base + r0 * n_features
         q1 = base + r1 * n_features
         q2 = base + r2 * n_features
@@ -395,24 +400,20 @@ def hash_grid_encoding_bwd_table_atomic_kernel(
     l = t / n_points
     p = t - l * n_points
     res = int(resolutions[l])
-    ix, fx = grid_axis(x[3 * p], res)
-    iy, fy = grid_axis(x[3 * p + 1], res)
-    iz, fz = grid_axis(x[3 * p + 2], res)
-    r0, r1, r2, r3, r4, r5, r6, r7 = grid_rows(ix, iy, iz, grid_is_dense(res, table_size), res + 1,
-                                               wp.uint32(table_size - 1))
-    v0, v1, v2, v3, v4, v5, v6, v7 = grid_weights(fx, fy, fz)
+    r0, r1, r2, r3, r4, r5, r6, r7, w0, w1, w2, w3, w4, w5, w6, w7 = grid_corners(
+        x, p, res, grid_is_dense(res, table_size), res + 1, wp.uint32(table_size - 1))
     base = l * table_size * n_features
     col = (p * n_levels + l) * n_features
     for f in range(n_features):
         g = grad_out[col + f]
-        wp.atomic_add(grad_table, base + r0 * n_features + f, x.dtype(v0) * g)
-        wp.atomic_add(grad_table, base + r1 * n_features + f, x.dtype(v1) * g)
-        wp.atomic_add(grad_table, base + r2 * n_features + f, x.dtype(v2) * g)
-        wp.atomic_add(grad_table, base + r3 * n_features + f, x.dtype(v3) * g)
-        wp.atomic_add(grad_table, base + r4 * n_features + f, x.dtype(v4) * g)
-        wp.atomic_add(grad_table, base + r5 * n_features + f, x.dtype(v5) * g)
-        wp.atomic_add(grad_table, base + r6 * n_features + f, x.dtype(v6) * g)
-        wp.atomic_add(grad_table, base + r7 * n_features + f, x.dtype(v7) * g)
+        wp.atomic_add(grad_table, base + r0 * n_features + f, w0 * g)
+        wp.atomic_add(grad_table, base + r1 * n_features + f, w1 * g)
+        wp.atomic_add(grad_table, base + r2 * n_features + f, w2 * g)
+        wp.atomic_add(grad_table, base + r3 * n_features + f, w3 * g)
+        wp.atomic_add(grad_table, base + r4 * n_features + f, w4 * g)
+        wp.atomic_add(grad_table, base + r5 * n_features + f, w5 * g)
+        wp.atomic_add(grad_table, base + r6 * n_features + f, w6 * g)
+        wp.atomic_add(grad_table, base + r7 * n_features + f, w7 * g)
 
 
 @wp.kernel(enable_backward=False)
@@ -430,11 +431,8 @@ def hash_grid_encoding_bwd_keys_kernel(
     l = t / n_points
     p = t - l * n_points
     res = int(resolutions[l])
-    ix, fx = grid_axis(x[3 * p], res)
-    iy, fy = grid_axis(x[3 * p + 1], res)
-    iz, fz = grid_axis(x[3 * p + 2], res)
-    r0, r1, r2, r3, r4, r5, r6, r7 = grid_rows(ix, iy, iz, grid_is_dense(res, table_size), res + 1,
-                                               wp.uint32(table_size - 1))
+    fx, fy, fz, r0, r1, r2, r3, r4, r5, r6, r7 = grid_cell(x, p, res, grid_is_dense(res, table_size), res + 1,
+                                                           wp.uint32(table_size - 1))
     base = l * table_size
     keys[8 * t] = base + r0
     keys[8 * t + 1] = base + r1
@@ -481,9 +479,7 @@ def hash_grid_encoding_bwd_segments_kernel(
         l = t / n_points
         p = t - l * n_points
         res = int(resolutions[l])
-        ix, fx = grid_axis(x[3 * p], res)
-        iy, fy = grid_axis(x[3 * p + 1], res)
-        iz, fz = grid_axis(x[3 * p + 2], res)
+        ix, iy, iz, fx, fy, fz = grid_point(x, p, res)
         w = x.dtype(grid_weight(fx, fy, fz, c))
         col = (p * n_levels + l) * n_features
         for f in range(n_features):
@@ -517,10 +513,8 @@ def hash_grid_encoding_bwd_x_kernel(
     mask = wp.uint32(table_size - 1)
     for l in range(n_levels):
         res = int(resolutions[l])
-        ix, fx = grid_axis(v0, res)
-        iy, fy = grid_axis(v1, res)
-        iz, fz = grid_axis(v2, res)
-        r0, r1, r2, r3, r4, r5, r6, r7 = grid_rows(ix, iy, iz, grid_is_dense(res, table_size), res + 1, mask)
+        fx, fy, fz, r0, r1, r2, r3, r4, r5, r6, r7 = grid_cell(x, p, res, grid_is_dense(res, table_size), res + 1,
+                                                               mask)
         gx = one - fx
         gy = one - fy
         gz = one - fz
