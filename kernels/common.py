@@ -169,3 +169,31 @@ def smallest_normal(x: wp.float64):
 def flush(x: Any):
     """``x`` with subnormal magnitudes replaced by 0 (a select; keeps long scans off the slow path)."""
     return wp.where(wp.abs(x) < smallest_normal(x), type(x)(0.0), x)
+
+
+@wp.func
+def upper_bound(x: wp.array(dtype=Any), lo_in: int, hi_in: int, v: Any):
+    """First ``i`` in ``[lo, hi)`` with ``x[i] > v`` (``hi`` if none; NaN ``v`` gives ``hi``),
+    by nerfacc's (and torch's) bisection."""
+    lo = lo_in
+    hi = hi_in
+    while lo < hi:
+        mid = lo + (hi - lo) // 2
+        up = x[mid] > v
+        hi = wp.where(up, mid, hi)
+        lo = wp.where(up, lo, mid + 1)
+    return lo
+
+
+@wp.func
+def lower_bound(x: wp.array(dtype=Any), lo_in: int, hi_in: int, v: Any):
+    """First ``i`` in ``[lo, hi)`` with ``x[i] >= v`` (``hi`` if none; NaN ``v`` gives ``hi``),
+    by the same bisection as :func:`upper_bound`."""
+    lo = lo_in
+    hi = hi_in
+    while lo < hi:
+        mid = lo + (hi - lo) // 2
+        up = x[mid] >= v
+        hi = wp.where(up, mid, hi)
+        lo = wp.where(up, lo, mid + 1)
+    return lo

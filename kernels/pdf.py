@@ -24,21 +24,7 @@ from typing import Any
 
 import warp as wp
 
-from .common import FLOAT_TYPES, ray_span
-
-
-@wp.func
-def upper_bound(x: wp.array(dtype=Any), lo_in: int, hi_in: int, v: Any):
-    """First ``i`` in ``[lo, hi)`` with ``x[i] > v`` (``hi`` if none; NaN ``v`` gives ``hi``),
-    by nerfacc's (and torch's) bisection."""
-    lo = lo_in
-    hi = hi_in
-    while lo < hi:
-        mid = lo + (hi - lo) // 2
-        up = x[mid] > v
-        hi = wp.where(up, mid, hi)
-        lo = wp.where(up, lo, mid + 1)
-    return lo
+from .common import FLOAT_TYPES, ray_span, upper_bound
 
 
 @wp.kernel(enable_backward=False)

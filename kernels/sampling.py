@@ -1,9 +1,9 @@
 """Sampling kernels: per-ray binary search, inverse-CDF sampling, and a two-pointer merge.
 
 * ``searchsorted_kernel``: one thread per ray; each of the ray's values is located by a
-  binary search over the ray's sorted sequence, with exactly ``torch.searchsorted``'s
-  comparisons and bisection order (``left``: advance while ``!(s[mid] >= v)``; ``right``:
-  while ``!(s[mid] > v)``), so the result matches torch element for element, NaN included.
+  binary search over the ray's sorted sequence (``common.lower_bound`` / ``upper_bound``), with
+  exactly ``torch.searchsorted``'s comparisons and bisection order (``left``: advance while
+  ``!(s[mid] >= v)``; ``right``: while ``!(s[mid] > v)``), so the result matches torch element for element, NaN included.
   Indices are ray-relative, in ``[0, count]``.
 * ``sample_pdf_kernel``: one thread per ray, batched ``[n_rays, .]`` rows. One pass sums the
   (padded, clamped) weights; a second, merge-like pass walks the bins and the sorted ``u``
@@ -21,7 +21,7 @@ from typing import Any
 
 import warp as wp
 
-from .common import FLOAT_TYPES, ray_span
+from .common import FLOAT_TYPES, lower_bound, ray_span, upper_bound
 
 
 @wp.kernel(enable_backward=False)
@@ -42,20 +42,11 @@ def searchsorted_kernel(
     v0, v1 = ray_span(values_packed_info, values_stride, ray, values.shape[0])
     for j in range(v0, v1):
         v = values[j]
-        lo = s0
-        hi = s1
+        lo = int(0)
         if right != 0:
-            while lo < hi:
-                mid = lo + (hi - lo) // 2
-                up = sorted_sequence[mid] > v
-                hi = wp.where(up, mid, hi)
-                lo = wp.where(up, lo, mid + 1)
+            lo = upper_bound(sorted_sequence, s0, s1, v)
         else:
-            while lo < hi:
-                mid = lo + (hi - lo) // 2
-                up = sorted_sequence[mid] >= v
-                hi = wp.where(up, mid, hi)
-                lo = wp.where(up, lo, mid + 1)
+            lo = lower_bound(sorted_sequence, s0, s1, v)
         indices[j] = wp.int64(lo - s0)
 
 
