@@ -63,7 +63,7 @@ FAMILY_TESTS: dict[str, list[str]] = {
     "harmonics": ["tests/test_harmonics.py", "tests/test_tcnn.py"],
     "grid": ["tests/test_grid.py", "tests/test_occ_grid.py"],
     "pdf": ["tests/test_pdf.py"],
-    "common": ["tests/test_rendering.py", "tests/test_scan.py", "tests/test_sampling.py", "tests/test_pdf.py", _VALIDATION,
+    "common": ["tests/test_sampling.py", "tests/test_pdf.py", "tests/test_rendering.py", "tests/test_scan.py", _VALIDATION,
                _THREADS],
 }
 
