@@ -871,7 +871,7 @@ def test_march_intervals_is_traverse_grids_as_intervals(dtype, step, cone):
             assert all(torch.equal(x, y) for x, y in zip(got_c, want))
 
 
-def _march_kernel(mode, o, d, b, a, step, near, caps, n_buf, sentinel=-7, cone=0.0, limit=-1):
+def _march_kernel(mode, o, d, b, a, step, near, caps, n_buf, sentinel=-7, cone=0.0, limit=-1, edge_shift=None):
     """One launch of the march kernel of pass ``mode`` (0 count, 1 fill, 2 single over-allocated
     pass, 3 ``(start, end)`` pairs) with every output pre-filled (``sentinel``, False), ``caps``
     samples (twice as many edges) per ray from ``r * caps``: the outputs as the kernel left
@@ -889,7 +889,8 @@ def _march_kernel(mode, o, d, b, a, step, near, caps, n_buf, sentinel=-7, cone=0
                 sample_rays=torch.full((n_buf,), sentinel, **i64), is_valid=torch.zeros(n_buf, dtype=torch.bool))
     args = nerfkern.grid._march_args(o, d, torch.empty((0,), dtype=torch.bool), b, a, t_sorted, t_indices, hits,
                                      near, torch.full((n,), math.inf, dtype=o.dtype), step, cone, limit)
-    caps_args = [_launch.arr(x) for x in (2 * sample_starts, 2 * sample_caps, sample_starts, sample_caps)]
+    edge_starts = 2 * sample_starts if edge_shift is None else 2 * sample_starts + edge_shift
+    caps_args = [_launch.arr(x) for x in (edge_starts, 2 * sample_caps, sample_starts, sample_caps)]
     no_resume = [0, _launch.arr(o.new_empty((0, 5))), _launch.arr(torch.empty((0, 4), dtype=torch.int32))]
     G = nerfkern.kernels.grid
     if mode == 0:
@@ -943,6 +944,29 @@ def test_march_kernel_modes_write_only_their_outputs():
                 assert bool((got[name] == -7).all()), (mode, name)
             for name in ("is_left", "is_right", "is_valid"):
                 assert not bool(got[name].any()), (mode, name)
+
+
+@pytest.mark.parametrize("mode", [1, 2])
+@pytest.mark.parametrize("step", [0.05, 0.0])
+def test_fill_passes_skip_edges_before_the_buffer(mode, step):
+    """A ray whose edge start is negative (malformed caps, with value checks off the kernels must
+    stay in bounds), in the per-step march (``cone_angle > 0``, or one interval per voxel):
+    edges that would land before index 0 are dropped, the first one in the buffer included
+    (its left neighbour, which a continuing sample flags, is outside), and no index wraps
+    around to the end of the buffers."""
+    o, d = _rays(6, 36, torch.float64, kind="aimed")
+    near = torch.linspace(0.0, 0.5, 6, dtype=torch.float64)
+    b, a = torch.ones(1, 4, 4, 4, dtype=torch.bool), _levels(1)
+    shift = torch.zeros(6, dtype=torch.int64)
+    shift[0] = -2  # ray 0's first interval lies at edges -2, -1; its second would start at 0
+    base = _march_kernel(mode, o, d, b, a, step, near, 16, 96, cone=0.1)
+    got = _march_kernel(mode, o, d, b, a, step, near, 16, 96, cone=0.1, edge_shift=shift)
+    assert int(base["edge_vals"].ne(-7).sum()) > 4  # (ray 0 has several intervals)
+    assert got["edge_vals"][0] == -7 and not got["is_right"][0]
+    assert torch.equal(got["edge_vals"][1:30], base["edge_vals"][3:32])
+    assert not got["is_left"][-1] and not got["is_right"][-1] and got["edge_vals"][-1] == -7
+    for name in ("edge_vals", "is_left", "is_right"):
+        assert torch.equal(got[name][32:], base[name][32:]), name  # the other rays as before
 
 
 @pytest.mark.parametrize("cone", [0.0, 0.1])
