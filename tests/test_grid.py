@@ -871,7 +871,8 @@ def test_march_intervals_is_traverse_grids_as_intervals(dtype, step, cone):
             assert all(torch.equal(x, y) for x, y in zip(got_c, want))
 
 
-def _march_kernel(mode, o, d, b, a, step, near, caps, n_buf, sentinel=-7, cone=0.0, limit=-1, edge_shift=None):
+def _march_kernel(mode, o, d, b, a, step, near, caps, n_buf, sentinel=-7, cone=0.0, limit=-1, edge_shift=None,
+                  mask=None):
     """One launch of the march kernel of pass ``mode`` (0 count, 1 fill, 2 single over-allocated
     pass, 3 ``(start, end)`` pairs) with every output pre-filled (``sentinel``, False), ``caps``
     samples (twice as many edges) per ray from ``r * caps``: the outputs as the kernel left
@@ -887,7 +888,8 @@ def _march_kernel(mode, o, d, b, a, step, near, caps, n_buf, sentinel=-7, cone=0
                 is_right=torch.zeros(2 * n_buf, dtype=torch.bool),
                 sample_vals=torch.full((n_buf,), sentinel, dtype=o.dtype),
                 sample_rays=torch.full((n_buf,), sentinel, **i64), is_valid=torch.zeros(n_buf, dtype=torch.bool))
-    args = nerfkern.grid._march_args(o, d, torch.empty((0,), dtype=torch.bool), b, a, t_sorted, t_indices, hits,
+    mask = torch.empty((0,), dtype=torch.bool) if mask is None else mask
+    args = nerfkern.grid._march_args(o, d, mask, b, a, t_sorted, t_indices, hits,
                                      near, torch.full((n,), math.inf, dtype=o.dtype), step, cone, limit)
     edge_starts = 2 * sample_starts if edge_shift is None else 2 * sample_starts + edge_shift
     caps_args = [_launch.arr(x) for x in (edge_starts, 2 * sample_caps, sample_starts, sample_caps)]
@@ -944,6 +946,35 @@ def test_march_kernel_modes_write_only_their_outputs():
                 assert bool((got[name] == -7).all()), (mode, name)
             for name in ("is_left", "is_right", "is_valid"):
                 assert not bool(got[name].any()), (mode, name)
+
+
+@pytest.mark.parametrize("mode", [0, 1, 2, 3])
+def test_march_kernels_skip_masked_rays(mode):
+    """Every pass, launched directly with room for every ray: a ray masked out writes nothing
+    (the count passes count it empty, ending at its near plane), the others as without a mask."""
+    o, d = _rays(6, 36, torch.float64, kind="aimed")
+    near = torch.linspace(0.0, 0.5, 6, dtype=torch.float64)
+    b, a = torch.ones(1, 2, 2, 2, dtype=torch.bool), _levels(1)
+    mask = torch.tensor([False, True, True, False, True, True])
+    base = _march_kernel(mode, o, d, b, a, 0.25, near, 16, 96)
+    got = _march_kernel(mode, o, d, b, a, 0.25, near, 16, 96, mask=mask)
+    for r in range(6):
+        for name, per in (("edge_vals", 32), ("is_left", 32), ("is_right", 32), ("edge_rays", 32), ("sample_vals", 16),
+                          ("sample_rays", 16), ("is_valid", 16), ("edge_counts", 1), ("sample_counts", 1)):
+            if mode == 3 and name == "edge_vals":
+                per = 16  # the pairs pass writes starts at the sample index
+            want = base[name][r * per:(r + 1) * per]
+            if not mask[r]:
+                if name.endswith("counts") and mode in (0, 2):
+                    want = torch.zeros_like(want)
+                elif want.dtype == torch.bool:
+                    want = torch.zeros_like(want)
+                else:
+                    want = torch.full_like(want, -7)
+            assert torch.equal(got[name][r * per:(r + 1) * per], want), (mode, r, name)
+        if mode in (0, 2):
+            assert got["termination"][r] == (base["termination"][r] if mask[r] else near[r]), (mode, r)
+    assert bool((base["sample_vals"] != -7).any()) or mode == 0
 
 
 @pytest.mark.parametrize("mode", [1, 2])
