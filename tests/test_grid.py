@@ -1158,3 +1158,18 @@ def test_far_from_the_origin_and_tie_steps_kernel_equals_twin():
             got = nerfkern.traverse_grids(o, d, b, a, **kw)
             _assert_equal_outputs(got, reference.traverse_grids(o, d, b, a, **kw))
             assert got[1].vals.numel() > 100
+
+
+@pytest.mark.parametrize("cone", [0.0, 0.05])
+def test_fewer_rays_than_levels(cone):
+    """Each ray's intervals do not depend on the batch: one ray alone through three grid levels
+    (fewer rays than levels) gets what it gets among six."""
+    o, d = _rays(6, 41, torch.float64, kind="aimed")
+    b, a = _grid(3, 8, 42, p=0.6), _levels(3)
+    o, d = o * 4, d  # start outside the largest level
+    together, _, _ = nerfkern.traverse_grids(o, d, b, a, step_size=0.05, cone_angle=cone)
+    for r in range(6):
+        alone, _, _ = nerfkern.traverse_grids(o[r:r + 1], d[r:r + 1], b, a, step_size=0.05, cone_angle=cone)
+        t0, t1 = _intervals(together, r)
+        assert t0.numel() > 0 or r > 0
+        assert torch.equal(_intervals(alone, 0)[0], t0) and torch.equal(_intervals(alone, 0)[1], t1), r
