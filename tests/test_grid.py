@@ -871,10 +871,12 @@ def test_march_intervals_is_traverse_grids_as_intervals(dtype, step, cone):
             assert all(torch.equal(x, y) for x, y in zip(got_c, want))
 
 
-def _march_kernel(mode, o, d, b, a, step, near, caps, n_buf, sentinel=-7, cone=0.0, limit=-1):
-    """One launch of ``traverse_grids_kernel`` in ``mode`` with every output pre-filled
-    (``sentinel``, False), ``caps`` samples (twice as many edges) per ray from ``r * caps``:
-    the outputs as the kernel left them."""
+def _march_kernel(mode, o, d, b, a, step, near, caps, n_buf, sentinel=-7, cone=0.0, limit=-1, edge_shift=None,
+                  mask=None):
+    """One launch of the march kernel of pass ``mode`` (0 count, 1 fill, 2 single over-allocated
+    pass, 3 ``(start, end)`` pairs) with every output pre-filled (``sentinel``, False), ``caps``
+    samples (twice as many edges) per ray from ``r * caps``: the outputs as the kernel left
+    them, each pass given those it has (the others stay as filled)."""
     n = o.shape[0]
     t_sorted, t_indices, hits = nerfkern.grid._grid_intersections(o, d, a)
     i64 = dict(dtype=torch.int64)
@@ -886,20 +888,35 @@ def _march_kernel(mode, o, d, b, a, step, near, caps, n_buf, sentinel=-7, cone=0
                 is_right=torch.zeros(2 * n_buf, dtype=torch.bool),
                 sample_vals=torch.full((n_buf,), sentinel, dtype=o.dtype),
                 sample_rays=torch.full((n_buf,), sentinel, **i64), is_valid=torch.zeros(n_buf, dtype=torch.bool))
-    args = nerfkern.grid._march_args(o, d, torch.empty((0,), dtype=torch.bool), b, a, t_sorted, t_indices, hits,
-                                     near, torch.full((n,), math.inf, dtype=o.dtype), step, cone, limit, mode)
-    args += [_launch.arr(x) for x in (2 * sample_starts, 2 * sample_caps, sample_starts, sample_caps)]
-    args += [0, _launch.arr(o.new_empty((0, 5))), _launch.arr(torch.empty((0, 4), dtype=torch.int32))]
-    args += [_launch.arr(x) for x in outs.values()]
-    _launch.launch(nerfkern.kernels.grid.traverse_grids_kernel, n, args, o.device, 64 * n)
+    mask = torch.empty((0,), dtype=torch.bool) if mask is None else mask
+    args = nerfkern.grid._march_args(o, d, mask, b, a, t_sorted, t_indices, hits,
+                                     near, torch.full((n,), math.inf, dtype=o.dtype), step, cone, limit)
+    edge_starts = 2 * sample_starts if edge_shift is None else 2 * sample_starts + edge_shift
+    caps_args = [_launch.arr(x) for x in (edge_starts, 2 * sample_caps, sample_starts, sample_caps)]
+    no_resume = [0, _launch.arr(o.new_empty((0, 5))), _launch.arr(torch.empty((0, 4), dtype=torch.int32))]
+    G = nerfkern.kernels.grid
+    if mode == 0:
+        kernel, names = G.traverse_grids_count_kernel, ("edge_counts", "sample_counts", "termination")
+        args += [_launch.arr(outs[k]) for k in names]
+        args += [_launch.arr(o.new_zeros((n, 5))), _launch.arr(torch.zeros((n, 4), dtype=torch.int32))]
+    elif mode == 1:
+        kernel = G.traverse_grids_fill_kernel
+        args += caps_args + no_resume + [_launch.arr(outs[k]) for k in ("edge_vals", "is_left", "is_right",
+                                                                         "sample_vals")]
+    elif mode == 2:
+        kernel = G.traverse_grids_single_pass_kernel
+        args += caps_args + [_launch.arr(x) for x in outs.values()]
+    else:
+        kernel = G.traverse_grids_samples_kernel
+        args += caps_args[2:] + no_resume + [_launch.arr(outs["edge_vals"]), _launch.arr(outs["sample_vals"])]
+    _launch.launch(kernel, n, args, o.device, 64 * n)
     return outs
 
 
 def test_march_kernel_modes_write_only_their_outputs():
-    """The march kernel's passes, launched directly: the count pass (mode 0) and the single pass
-    (mode 2) write every ray's edge and sample counts and termination plane; the fill passes
-    (modes 1 and 3, whose count outputs ``traverse_grids`` passes as empty arrays) never
-    write them. Without grids (no boxes, or no cells: the public ops refuse both, the kernel
+    """The march kernels, launched directly: the count pass (mode 0) and the single pass (mode 2)
+    write every ray's edge and sample counts and termination plane, equal to each other; the
+    fill passes (modes 1 and 3) have no such outputs. Without grids (no boxes, or no cells: the public ops refuse both, the kernel
     must still stay in bounds) every ray has no samples and ends at its near plane, and the
     fill passes write nothing at all, even where they are given room."""
     o, d = _rays(6, 36, torch.float64, kind="aimed")
@@ -929,6 +946,58 @@ def test_march_kernel_modes_write_only_their_outputs():
                 assert bool((got[name] == -7).all()), (mode, name)
             for name in ("is_left", "is_right", "is_valid"):
                 assert not bool(got[name].any()), (mode, name)
+
+
+@pytest.mark.parametrize("mode", [0, 1, 2, 3])
+def test_march_kernels_skip_masked_rays(mode):
+    """Every pass, launched directly with room for every ray: a ray masked out writes nothing
+    (the count passes count it empty, ending at its near plane), the others as without a mask."""
+    o, d = _rays(6, 36, torch.float64, kind="aimed")
+    near = torch.linspace(0.0, 0.5, 6, dtype=torch.float64)
+    b, a = torch.ones(1, 2, 2, 2, dtype=torch.bool), _levels(1)
+    mask = torch.tensor([False, True, True, False, True, True])
+    base = _march_kernel(mode, o, d, b, a, 0.25, near, 16, 96)
+    got = _march_kernel(mode, o, d, b, a, 0.25, near, 16, 96, mask=mask)
+    for r in range(6):
+        for name, per in (("edge_vals", 32), ("is_left", 32), ("is_right", 32), ("edge_rays", 32), ("sample_vals", 16),
+                          ("sample_rays", 16), ("is_valid", 16), ("edge_counts", 1), ("sample_counts", 1)):
+            if mode == 3 and name == "edge_vals":
+                per = 16  # the pairs pass writes starts at the sample index
+            want = base[name][r * per:(r + 1) * per]
+            if not mask[r]:
+                if name.endswith("counts") and mode in (0, 2):
+                    want = torch.zeros_like(want)
+                elif want.dtype == torch.bool:
+                    want = torch.zeros_like(want)
+                else:
+                    want = torch.full_like(want, -7)
+            assert torch.equal(got[name][r * per:(r + 1) * per], want), (mode, r, name)
+        if mode in (0, 2):
+            assert got["termination"][r] == (base["termination"][r] if mask[r] else near[r]), (mode, r)
+    assert bool((base["sample_vals"] != -7).any()) or mode == 0
+
+
+@pytest.mark.parametrize("mode", [1, 2])
+@pytest.mark.parametrize("step", [0.05, 0.0])
+def test_fill_passes_skip_edges_before_the_buffer(mode, step):
+    """A ray whose edge start is negative (malformed caps, with value checks off the kernels must
+    stay in bounds), in the per-step march (``cone_angle > 0``, or one interval per voxel):
+    edges that would land before index 0 are dropped, the first one in the buffer included
+    (its left neighbour, which a continuing sample flags, is outside), and no index wraps
+    around to the end of the buffers."""
+    o, d = _rays(6, 36, torch.float64, kind="aimed")
+    near = torch.linspace(0.0, 0.5, 6, dtype=torch.float64)
+    b, a = torch.ones(1, 4, 4, 4, dtype=torch.bool), _levels(1)
+    shift = torch.zeros(6, dtype=torch.int64)
+    shift[0] = -2  # ray 0's first interval lies at edges -2, -1; its second would start at 0
+    base = _march_kernel(mode, o, d, b, a, step, near, 16, 96, cone=0.1)
+    got = _march_kernel(mode, o, d, b, a, step, near, 16, 96, cone=0.1, edge_shift=shift)
+    assert int(base["edge_vals"].ne(-7).sum()) > 4  # (ray 0 has several intervals)
+    assert got["edge_vals"][0] == -7 and not got["is_right"][0]
+    assert torch.equal(got["edge_vals"][1:30], base["edge_vals"][3:32])
+    assert not got["is_left"][-1] and not got["is_right"][-1] and got["edge_vals"][-1] == -7
+    for name in ("edge_vals", "is_left", "is_right"):
+        assert torch.equal(got[name][32:], base[name][32:]), name  # the other rays as before
 
 
 @pytest.mark.parametrize("cone", [0.0, 0.1])
@@ -1089,3 +1158,18 @@ def test_far_from_the_origin_and_tie_steps_kernel_equals_twin():
             got = nerfkern.traverse_grids(o, d, b, a, **kw)
             _assert_equal_outputs(got, reference.traverse_grids(o, d, b, a, **kw))
             assert got[1].vals.numel() > 100
+
+
+@pytest.mark.parametrize("cone", [0.0, 0.05])
+def test_fewer_rays_than_levels(cone):
+    """Each ray's intervals do not depend on the batch: one ray alone through three grid levels
+    (fewer rays than levels) gets what it gets among six."""
+    o, d = _rays(6, 41, torch.float64, kind="aimed")
+    b, a = _grid(3, 8, 42, p=0.6), _levels(3)
+    o, d = o * 4, d  # start outside the largest level
+    together, _, _ = nerfkern.traverse_grids(o, d, b, a, step_size=0.05, cone_angle=cone)
+    for r in range(6):
+        alone, _, _ = nerfkern.traverse_grids(o[r:r + 1], d[r:r + 1], b, a, step_size=0.05, cone_angle=cone)
+        t0, t1 = _intervals(together, r)
+        assert t0.numel() > 0 or r > 0
+        assert torch.equal(_intervals(alone, 0)[0], t0) and torch.equal(_intervals(alone, 0)[1], t1), r
