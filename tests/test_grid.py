@@ -1173,3 +1173,26 @@ def test_fewer_rays_than_levels(cone):
         t0, t1 = _intervals(together, r)
         assert t0.numel() > 0 or r > 0
         assert torch.equal(_intervals(alone, 0)[0], t0) and torch.equal(_intervals(alone, 0)[1], t1), r
+
+
+@pytest.mark.parametrize("res", [(4, 6, 9), (9, 2, 5), (3, 7, 1)])
+def test_non_cubic_grids_equal_nerfaccs_march(res, dtype):
+    """Grids with a different resolution on each axis (nerfacc allows them): the kernel, the twin
+    and the transcription of nerfacc's CUDA march agree bitwise, so every axis' resolution is
+    read where it belongs (a cubic grid cannot tell the axes apart)."""
+    g = torch.Generator().manual_seed(11)
+    b = torch.rand((2, *res), generator=g) < 0.5
+    o, d = _rays(40, 5, dtype, kind="random")
+    a = _levels(2, dtype)
+    kw = dict(step_size=0.02, cone_angle=0.0)
+    got = nerfkern.traverse_grids(o, d, b, a, **kw)
+    _assert_equal_outputs(got, reference.traverse_grids(o, d, b, a, **kw))
+    iv, samples, term = got
+    total = 0
+    for r, (edges, mids, t_end) in enumerate(O.march_all(o, d, b, a, None, None, kw["step_size"], kw["cone_angle"])):
+        edges = O.without_zero_length(edges)
+        v, _, _ = _ray_edges(iv, r)
+        assert v.tolist() == [float(e[0]) for e in edges], r
+        assert term[r].item() == float(t_end), r
+        total += len(edges)
+    assert total > 0 and samples.vals.numel() > 0
