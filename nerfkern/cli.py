@@ -1,8 +1,9 @@
-"""The ``nerfkern`` command: ``train``, ``demo`` and ``bench``.
+"""The ``nerfkern`` command: ``train``, ``demo``, ``bench`` and ``run``.
 
     nerfkern demo [--preset ngp|demo|...] [--backend warp|torch] [...]   built-in scene (made if missing), train, evaluate
     nerfkern train --data DIR [--preset demo|ngp|vanilla|tiny] [--backend warp|torch] [...]
     nerfkern bench [--quick] [--only NAME] [--device cpu|cuda] [...]   the benchmark suite (python -m nerfkern.bench)
+    nerfkern run [--nerfacc] [--tcnn] -- PROGRAM [ARGS...]   a program with nerfacc/tinycudann on nerfkern (nerfkern.run)
 
 ``python -m nerfkern ...`` is the same command. Building the parser, ``--help`` and argument
 errors import neither torch nor the NeRF modules; ``train`` and ``demo`` import them once
@@ -122,7 +123,7 @@ def _add_training_options(p: argparse.ArgumentParser, demo: bool) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="nerfkern", description="NeRF on nerfkern's Warp kernels: train, demo, bench.")
-    sub = parser.add_subparsers(dest="command", metavar="{train,demo,bench}")
+    sub = parser.add_subparsers(dest="command", metavar="{train,demo,bench,run}")
     sub.required = True
     p_train = sub.add_parser("train", help="train a NeRF on a Blender-format dataset and evaluate it")
     p_train.add_argument("--data", required=True, help="dataset root (transforms_train.json, transforms_test.json, images)")
@@ -135,6 +136,9 @@ def build_parser() -> argparse.ArgumentParser:
     p_demo.set_defaults(subparser=p_demo)
     p_bench = sub.add_parser("bench", help="run the benchmark suite (python -m nerfkern.bench)", add_help=False)
     p_bench.add_argument("bench_args", nargs=argparse.REMAINDER, help="arguments of the benchmark suite (try --help)")
+    p_run = sub.add_parser("run", help="run a program with nerfacc and tinycudann resolving to nerfkern's fronts "
+                                       "(nerfkern run -- PROGRAM [ARGS...]; python -m nerfkern.run)", add_help=False)
+    p_run.add_argument("run_args", nargs=argparse.REMAINDER, help="the fronts and the program (try --help)")
     return parser
 
 
@@ -221,12 +225,20 @@ def _bench(args) -> int:
     return int(bench_main(list(args.bench_args), prog="nerfkern bench") or 0)
 
 
+def _run(args) -> int:
+    from nerfkern.run import main as run_main  # no torch: the program imports it, if at all
+
+    return int(run_main(list(args.run_args), prog="nerfkern run") or 0)
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     """Entry point of the ``nerfkern`` command; returns the exit status."""
     parser = build_parser()
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv and argv[0] == "bench":
         return _bench(argparse.Namespace(bench_args=argv[1:]))
+    if argv and argv[0] == "run":
+        return _run(argparse.Namespace(run_args=argv[1:]))
     args = parser.parse_args(argv)
     if args.command == "train":
         _check_options(args, args.subparser)  # these two before _config, which imports the NeRF modules
