@@ -1,4 +1,4 @@
-"""nerfacc 0.5.3's examples/utils.py (tests/nerfacc_examples, unchanged) renders with
+"""nerfacc 0.5.3's examples/utils.py (vendored unchanged in bench/nerfacc_examples/examples) renders with
 ``render_image_with_occgrid`` and ``render_image_with_propnet`` on ``nerfkern.nerfacc``
 (``sys.modules["nerfacc"]`` aliased), on the CPU, with a small analytic field, in training
 (gradients reach the field) and eval mode; the proposal networks train through
@@ -14,7 +14,7 @@ import torch
 
 import nerfkern.nerfacc
 
-HERE = os.path.join(os.path.dirname(__file__), "nerfacc_examples")
+HERE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "bench", "nerfacc_examples", "examples")
 
 
 @pytest.fixture
@@ -114,3 +114,60 @@ def test_render_image_with_propnet(example_utils):
                                                              num_samples_per_prop=[32, 16], near_plane=0.5,
                                                              far_plane=4.0, test_chunk_size=10)
     assert torch.isfinite(rgb2).all() and ((depth2 > 0.5) & (depth2 < 4.0)).all()
+
+
+# ------------------------------------------------ the three training scripts, through nerfkern run
+
+from nerfkern.bench import nerfacc_examples as examples  # noqa: E402
+
+#: (script, steps): a few steps each on a 16x16 scene, CPU-sized batches (the runs are seeded,
+#: so the losses are the same on every run).
+RUNS = [("train_ngp_nerf_occ.py", 5), ("train_ngp_nerf_prop.py", 5), ("train_mlp_nerf.py", 5)]
+SIZE = 16
+
+
+@pytest.fixture(scope="module")
+def small_scene(tmp_path_factory):
+    from nerfkern.nerf.scene import make_scene
+
+    root = tmp_path_factory.mktemp("nerfacc_scene")
+    make_scene(root / examples.SCENE, n_train=4, n_val=1, n_test=1, size=SIZE, supersample=1, write_depth=False)
+    return root
+
+
+@pytest.mark.parametrize("script", [s for s, _ in RUNS])
+def test_edits_apply_each_exactly_as_often_as_listed(script, tmp_path):
+    kwargs = dict(steps=7, size=SIZE, rays=64, samples=1 << 10, log_every=3, grid_resolution=16, warmup=2,
+                  test_views=1)
+    path = examples.prepare(tmp_path, script, **kwargs)
+    for edit in examples.edits(script, **kwargs):
+        original = (examples.EXAMPLES_DIR / edit.file).read_text()
+        edited = (tmp_path / "examples" / edit.file).read_text()
+        assert original.count(edit.old) == edit.count and edit.old not in edited, edit
+        assert edit.new in edited, edit
+    text = path.read_text()
+    assert "cuda" not in text.replace("torch.cuda.amp", "") and "LPIPS(" not in text and "max_steps = 7" in text
+
+
+def test_an_edit_that_no_longer_matches_is_an_error(tmp_path, monkeypatch):
+    broken = [examples.Edit("train_mlp_nerf.py", "max_steps = 50000", "max_steps = 1", 2, "the step count")]
+    monkeypatch.setattr(examples, "edits", lambda *a, **k: broken)
+    with pytest.raises(ValueError, match=r"edit of train_mlp_nerf.py \(the step count\): 'max_steps = 50000' occurs 1 times, expected 2"):
+        examples.prepare(tmp_path, "train_mlp_nerf.py", steps=1, size=SIZE, rays=1, samples=1)
+    with pytest.raises(ValueError, match="script: expected one of"):
+        examples.edits("train_mlp_tnerf.py", steps=1, size=SIZE, rays=1, samples=1)
+    with pytest.raises(ValueError, match="steps: expected an integer >= 1, got 0"):
+        examples.edits("train_mlp_nerf.py", steps=0, size=SIZE, rays=1, samples=1)
+
+
+@pytest.mark.parametrize("script,steps", RUNS)
+def test_example_script_trains_through_nerfkern_run(script, steps, small_scene, tmp_path):
+    """The script, unmodified but for the listed edits, finishes on the CPU with nerfacc and
+    tinycudann on nerfkern's fronts; its loss falls and it evaluates the test view."""
+    run = examples.run_example(script, small_scene, tmp_path, steps=steps, size=SIZE, rays=64, samples=1 << 10,
+                               grid_resolution=16, warmup=2, timeout=900)
+    assert run.returncode == 0, run.output[-4000:]
+    assert run.steps == list(range(steps + 1)), run.output[-2000:]  # a log line for every step
+    assert all(0 < loss < 1 for loss in run.losses) and min(run.losses[1:]) < run.losses[0], run.losses
+    assert run.test_psnr is not None and run.test_psnr > 5.0, run.output[-2000:]
+    assert "Please install tinycudann" not in run.output
