@@ -150,14 +150,15 @@ def test_edits_apply_each_exactly_as_often_as_listed(script, tmp_path):
 
 
 def test_an_edit_that_no_longer_matches_is_an_error(tmp_path, monkeypatch):
+    real_edits = examples.edits
     broken = [examples.Edit("train_mlp_nerf.py", "max_steps = 50000", "max_steps = 1", 2, "the step count")]
     monkeypatch.setattr(examples, "edits", lambda *a, **k: broken)
     with pytest.raises(ValueError, match=r"edit of train_mlp_nerf.py \(the step count\): 'max_steps = 50000' occurs 1 times, expected 2"):
         examples.prepare(tmp_path, "train_mlp_nerf.py", steps=1, size=SIZE, rays=1, samples=1)
     with pytest.raises(ValueError, match="script: expected one of"):
-        examples.edits("train_mlp_tnerf.py", steps=1, size=SIZE, rays=1, samples=1)
+        real_edits("train_mlp_tnerf.py", steps=1, size=SIZE, rays=1, samples=1)
     with pytest.raises(ValueError, match="steps: expected an integer >= 1, got 0"):
-        examples.edits("train_mlp_nerf.py", steps=0, size=SIZE, rays=1, samples=1)
+        real_edits("train_mlp_nerf.py", steps=0, size=SIZE, rays=1, samples=1)
 
 
 @pytest.mark.parametrize("script,steps", RUNS)
