@@ -30,6 +30,7 @@ OPS = {
     "positional_encoding": "encoding",
     "hash_grid_encoding": "hashgrid",
     "spherical_harmonics_encoding": "harmonics",
+    "contract": "contraction",
     "ray_aabb_intersect": "grid",
     "traverse_grids": "grid",
     "OccGridEstimator": "estimators.occ_grid",
@@ -46,6 +47,7 @@ EXTRAS = {
     "set_value_checks": "_checks",
     "value_checks_enabled": "_checks",
     "HashGridEncoding": "hashgrid",
+    "SceneContraction": "contraction",
     "RayIntervals": "data_specs",
     "RaySamples": "data_specs",
 }

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 import nerfkern as nk
-from nerfkern import _op, encoding, grid, harmonics, hashgrid, losses, pack, pdf, rendering, sampling, scan
+from nerfkern import _op, contraction, encoding, grid, harmonics, hashgrid, losses, pack, pdf, rendering, sampling, scan
 from nerfkern.pack import empty_layout
 from nerfkern.testing import ragged_batch
 
@@ -80,6 +80,14 @@ def _cases():
             yield f"spherical_harmonics_encoding/{dtype}/{degree}", sh.forward_op, (rq(d), degree)
             yield f"spherical_harmonics_encoding_backward/{dtype}/{degree}", sh.backward_op, (
                 d, degree, torch.randn(7, degree * degree, dtype=dtype), [True])
+    ct = contraction._contract
+    for dtype in (torch.float32, torch.float64):
+        x = torch.randn(10, 3, dtype=dtype) * 2
+        x[0, 0] = float("inf")
+        for inf_norm in (0, 1):
+            yield f"contract/{dtype}/{inf_norm}", ct.forward_op, (rq(x), inf_norm)
+            yield f"contract_backward/{dtype}/{inf_norm}", ct.backward_op, (x, inf_norm, torch.randn(10, 3, dtype=dtype),
+                                                                            [True])
     empty = empty_layout(cpu)
     seq = torch.sort(torch.rand(12, dtype=torch.float64), -1).values
     vals = torch.rand(9, dtype=torch.float64)

@@ -117,6 +117,7 @@ def _float_types_of_overload(generic, overload) -> frozenset:
         if getattr(g.type, "dtype", g.type) is not Any:
             continue  # a concrete parameter (packed_info, an int flag, a float64 accumulator)
         t = getattr(o.type, "dtype", o.type)
+        t = getattr(t, "_wp_scalar_type_", t)  # an array of vectors: their scalar type
         if t in (wp.float16, wp.float32, wp.float64):
             bound.add(t)
     return frozenset(bound)

@@ -74,6 +74,8 @@ def _calls():
         "hash_grid_encoding atomic": (nerfkern.hash_grid_encoding, (torch.rand(6, 3), torch.rand(2, 16, 1), 4, 2.0),
                                       dict(deterministic=False)),
         "spherical_harmonics_encoding": (nerfkern.spherical_harmonics_encoding, (torch.rand(5, 3), 4), {}),
+        "contract": (nerfkern.contract, (torch.randn(2, 5, 3) * 2,), {}),
+        "contract L2": (nerfkern.contract, (torch.randn(5, 3) * 2,), dict(order=2)),
     }
 
 
@@ -241,6 +243,8 @@ SYNC_BUDGET = {
     "hash_grid_encoding": 0,
     "hash_grid_encoding atomic": 0,
     "spherical_harmonics_encoding": 0,
+    "contract": 0,
+    "contract L2": 0,
     "ray_aabb_intersect": 0,
     "traverse_grids": 2,
     "traverse_grids over_allocate": 2,

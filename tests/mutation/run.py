@@ -61,6 +61,7 @@ FAMILY_TESTS: dict[str, list[str]] = {
     "encoding": ["tests/test_encoding.py", "tests/test_nerf_model.py"],
     "hashgrid": ["tests/test_hashgrid.py", "tests/test_tcnn.py"],
     "harmonics": ["tests/test_harmonics.py", "tests/test_tcnn.py"],
+    "contraction": ["tests/test_contraction.py"],
     "grid": ["tests/test_grid.py", "tests/test_occ_grid.py"],
     "pdf": ["tests/test_pdf.py"],
     "common": ["tests/test_rendering.py", "tests/test_scan.py", _VALIDATION, _THREADS],
