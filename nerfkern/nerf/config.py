@@ -242,7 +242,7 @@ class ProposalConfig(_Component):
         for name in ("nerf_samples", "depth", "width", "update_steps"):
             C.check_int(f"proposal_{name}", getattr(self, name), ge=1)
         C.check_int("proposal_pos_freqs", self.pos_freqs, ge=0)
-        C.check_choice("proposal_sampling_type", self.sampling_type, ("uniform", "lindisp"))
+        C.check_choice("proposal_sampling_type", self.sampling_type, ("uniform", "lindisp", "piecewise"))
         C.check_real("proposal_update_target", self.update_target, ge=0, finite=True)
 
 

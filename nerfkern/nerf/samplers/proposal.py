@@ -7,7 +7,10 @@ level and a :class:`~nerfkern.PropNetEstimator` (or its reference twin on the to
 <nerfkern.PropNetEstimator.sampling>`: from the uniform CDF on ``s in [0, 1]``, level ``i``
 importance-samples ``samples[i]`` intervals of ``s``, maps them to the ray's ``t`` (z-depth,
 :meth:`ProposalSampler.s_to_t`: ``"uniform"``: ``t = near + s (far - near)``; ``"lindisp"``:
-linear in ``1/t``) between the ray's own ``near`` and ``far``, evaluates network ``i``'s
+linear in ``1/t``; ``"piecewise"``: nerfstudio's uniform-then-disparity spacing, linear in
+:func:`piecewise_spacing` ``(t)``: uniform in ``t`` up to ``t = 1``, then linear in ``1/t``)
+between the ray's own ``near`` and ``far`` (``far = inf`` allowed for ``"lindisp"`` and
+``"piecewise"``: rays to infinity), evaluates network ``i``'s
 density at the midpoints and takes the CDF ``1 - [T, 0]`` of the transmittance ``T`` of the
 optical depths ``sigma |d| (t_end - t_start)`` (the estimator runs in ``s``: it is given
 ``sigma |d| dt / ds``); the last CDF is importance-sampled for the ``num_samples`` intervals of
@@ -37,10 +40,26 @@ from ..fields.density import DensityMLP
 from ..rays import Rays, Samples
 from .base import SampleStats, SamplerOutput
 
-__all__ = ["ProposalSampler", "SAMPLING_TYPES", "proposal_requires_grad_fn"]
+__all__ = ["ProposalSampler", "SAMPLING_TYPES", "proposal_requires_grad_fn", "piecewise_spacing",
+           "piecewise_spacing_inv"]
 
-#: How a proposal level maps ``s in [0, 1]`` to ``t``: ``PropNetEstimator.sampling``'s ``sampling_type``.
-SAMPLING_TYPES = ("uniform", "lindisp")
+#: How a proposal level maps ``s in [0, 1]`` to ``t``: ``PropNetEstimator.sampling``'s ``sampling_type``,
+#: and nerfstudio's uniform-then-disparity ``"piecewise"`` spacing.
+SAMPLING_TYPES = ("uniform", "lindisp", "piecewise")
+
+
+def piecewise_spacing(t: Tensor) -> Tensor:
+    """nerfstudio's uniform-then-disparity spacing function (``UniformLinDispPiecewiseSampler``):
+    ``t / 2`` for ``t < 1``, ``1 - 1 / (2 t)`` beyond (``inf -> 1``); continuous and increasing,
+    ``[0, inf] -> [0, 1]``."""
+    return torch.where(t < 1, t / 2, 1 - 1 / (2 * t))
+
+
+def piecewise_spacing_inv(y: Tensor) -> Tensor:
+    """The inverse of :func:`piecewise_spacing`: ``2 y`` for ``y < 1/2``, ``1 / (2 - 2 y)`` beyond
+    (``1 -> inf``); non-decreasing in ``y`` under rounding (``2 y < 1 <= 1 / (2 - 2 y)`` across
+    the switch), and ``piecewise_spacing_inv(piecewise_spacing(t)) == t`` to a few ulps."""
+    return torch.where(y < 0.5, 2 * y, 1 / (2 - 2 * y))
 
 
 class ProposalSampler(B.UsesOps, nn.Module):
@@ -50,7 +69,9 @@ class ProposalSampler(B.UsesOps, nn.Module):
         nets: one :class:`~nerfkern.nerf.fields.DensityMLP` per proposal level (>= 1).
         samples: intervals per ray at each level (``len(samples) == len(nets)``, each >= 1).
         num_samples: intervals per ray of the final (radiance) pass (>= 1).
-        sampling_type: ``"uniform"`` or ``"lindisp"`` (needs ``near > 0``).
+        sampling_type: ``"uniform"``, ``"lindisp"`` (needs ``near > 0``) or ``"piecewise"``
+            (uniform up to ``t = 1``, then disparity). Rays with ``far = inf`` need one of the
+            last two (uniform spacing gives non-finite edges there).
         near: the scene's near plane (checked against ``sampling_type``).
         update_target, update_steps: the proposal networks' update schedule (nerfacc's
             ``get_proposal_requires_grad_fn(target, num_steps)``).
@@ -142,8 +163,13 @@ class ProposalSampler(B.UsesOps, nn.Module):
                     t_mid = near + (s_starts + s_ends) * (0.5 * span)
                     return net(rays_o[:, None, :] + t_mid[..., None] * rays_d[:, None, :]) * scale
                 t_starts, t_ends = self.s_to_t(s_starts, near, far), self.s_to_t(s_ends, near, far)
-                x = rays_o[:, None, :] + ((t_starts + t_ends) * 0.5)[..., None] * rays_d[:, None, :]
-                tau = net(x) * dnorm * (t_ends - t_starts)  # the interval's optical depth
+                t_mid = (t_starts + t_ends) * 0.5
+                # an interval to infinity (far = inf): its density at the point of its middle s
+                t_mid = torch.where(torch.isinf(t_mid), self.s_to_t((s_starts + s_ends) * 0.5, near, far), t_mid)
+                x = rays_o[:, None, :] + t_mid[..., None] * rays_d[:, None, :]
+                sigma = net(x)
+                tau = sigma * dnorm * (t_ends - t_starts)  # the interval's optical depth
+                tau = torch.where(sigma > 0, tau, torch.zeros_like(tau))  # zero density over an infinite interval: 0
                 ds = s_ends - s_starts
                 return torch.where(ds > 0, tau / ds.clamp_min(1e-30), torch.zeros_like(tau))
 
@@ -159,12 +185,28 @@ class ProposalSampler(B.UsesOps, nn.Module):
 
     def s_to_t(self, s: Tensor, near: Tensor, far: Tensor) -> Tensor:
         """``s in [0, 1]`` to z-depths (``near, far [R, 1]``): ``"uniform"``: ``near + s (far - near)``;
-        ``"lindisp"``: ``1 / (1/near + s (1/far - 1/near))``. Both written so that rounding keeps
-        them non-decreasing in ``s`` (nerfacc's ``s t_max + (1 - s) t_min`` is not: on a short
-        interval two sorted ``s`` can map to decreasing ``t``)."""
+        ``"lindisp"``: ``1 / (1/near + s (1/far - 1/near))``; ``"piecewise"``:
+        ``g^-1(g(near) + s (g(far) - g(near)))`` with ``g`` :func:`piecewise_spacing` (its inverse's
+        ``1 - y`` computed as ``(1 - g(far)) + (1 - s) (g(far) - g(near))``), clamped into
+        ``[near, far]``, ``s = 0 -> near`` and ``s = 1 -> far`` exactly. All written so that
+        rounding keeps them non-decreasing in ``s`` (nerfacc's ``s t_max + (1 - s) t_min`` is
+        not: on a short interval two sorted ``s`` can map to decreasing ``t``). ``far = inf``:
+        ``"lindisp"`` and ``"piecewise"`` map ``s = 1`` to ``inf``; ``"piecewise"`` maps every
+        ``s < 1`` to a finite ``t``, ``"lindisp"`` every ``s`` below ``1 - `` a few ulps (its
+        ``1/near + s (0 - 1/near)`` rounds to 0 just below ``s = 1``)."""
         if self.sampling_type == "uniform":
             return near + s * (far - near)
-        return 1.0 / (1.0 / near + s * (1.0 / far - 1.0 / near))
+        if self.sampling_type == "lindisp":
+            return 1.0 / (1.0 / near + s * (1.0 / far - 1.0 / near))
+        g_near, g_far = piecewise_spacing(near), piecewise_spacing(far)
+        span = g_far - g_near
+        y = g_near + s * span
+        # beyond t = 1, piecewise_spacing_inv(y) = 1 / (2 (1 - y)), with 1 - y written without the
+        # cancellation: non-increasing in s, and > 0 for every s < 1 even when far = inf (g_far = 1)
+        rest = (1 - g_far) + (1 - s) * span
+        t = torch.where(y < 0.5, 2 * y, (1 / (2 * rest)).clamp_min(1.0))
+        t = torch.minimum(torch.maximum(t, near), far)
+        return torch.where(s <= 0, near.expand_as(t), torch.where(s >= 1, far.expand_as(t), t))
 
 
 def proposal_requires_grad_fn(target: float, num_steps: int, start_step: int = 0):
