@@ -233,6 +233,8 @@ class ProposalConfig(_Component):
     sampling_type: str = "uniform"
     update_target: float = 5.0
     update_steps: int = 1000
+    #: "mlp" (DensityMLP: depth, width, pos_freqs) or "hashgrid" (nerfacto's HashDensityField)
+    network: str = "mlp"
 
     def validate(self) -> None:
         C = _checks()
@@ -244,6 +246,7 @@ class ProposalConfig(_Component):
         C.check_int("proposal_pos_freqs", self.pos_freqs, ge=0)
         C.check_choice("proposal_sampling_type", self.sampling_type, ("uniform", "lindisp", "piecewise"))
         C.check_real("proposal_update_target", self.update_target, ge=0, finite=True)
+        C.check_choice("proposal_network", self.network, ("mlp", "hashgrid"))
 
 
 @dataclass
@@ -356,6 +359,7 @@ _RENAMED = {
     "proposal_depth": ("sampler", "depth"), "proposal_width": ("sampler", "width"),
     "proposal_pos_freqs": ("sampler", "pos_freqs"), "proposal_sampling_type": ("sampler", "sampling_type"),
     "proposal_update_target": ("sampler", "update_target"), "proposal_update_steps": ("sampler", "update_steps"),
+    "proposal_network": ("sampler", "network"),
 }
 #: Format-1 names that this release calls otherwise.
 _FORMAT1_NAMES = {"proposal_loss_weight": "interlevel_weight"}

@@ -9,8 +9,8 @@ Two protocols, structural (``typing.Protocol``), so that any module with these m
   ``d`` broadcast against ``x``'s, and ``field(x, d)[1] == field.density(x)``.
 
 The fields here: :class:`NeRFMLP` (the article's MLP), :class:`NGPField` (Instant-NGP's hash
-grid and spherical harmonics) and :class:`DensityMLP` (a density-only MLP: the proposal
-sampler's networks). :func:`make_field` builds a :class:`Field` from its configuration.
+grid and spherical harmonics), :class:`DensityMLP` (a density-only MLP: the proposal
+sampler's networks) and :class:`HashDensityField` (nerfacto's hash-grid proposal network). :func:`make_field` builds a :class:`Field` from its configuration.
 """
 
 from __future__ import annotations
@@ -21,10 +21,11 @@ from torch import Tensor, nn
 
 from ..config import NeRFFieldConfig, NGPFieldConfig
 from .density import DensityMLP
+from .hash_density import HashDensityField
 from .nerf_mlp import NeRFMLP
 from .ngp import NGPField, trunc_exp
 
-__all__ = ["DensityField", "Field", "NeRFMLP", "NGPField", "DensityMLP", "trunc_exp", "make_field",
+__all__ = ["DensityField", "Field", "NeRFMLP", "NGPField", "DensityMLP", "HashDensityField", "trunc_exp", "make_field",
            "count_parameters"]
 
 

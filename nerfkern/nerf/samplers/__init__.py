@@ -50,10 +50,13 @@ def make_sampler(cfg, *, near: float, box: Optional[Sequence[float]], backend: s
                               update_every=cfg.update_every, warmup_steps=cfg.warmup_steps, occ_thre=cfg.occ_thre,
                               ema_decay=cfg.ema_decay, backend=backend)
     if isinstance(cfg, ProposalConfig):
-        from ..fields import DensityMLP
+        from ..fields import DensityMLP, HashDensityField
 
-        nets = [DensityMLP(depth=cfg.depth, width=cfg.width, pos_freqs=cfg.pos_freqs, backend=backend)
-                for _ in cfg.samples]
+        if cfg.network == "hashgrid":  # nerfacto's: the i-th network's finest resolution 128 * 2^i
+            nets = [HashDensityField(box, max_resolution=128 * 2**i, backend=backend) for i in range(len(cfg.samples))]
+        else:
+            nets = [DensityMLP(depth=cfg.depth, width=cfg.width, pos_freqs=cfg.pos_freqs, backend=backend)
+                    for _ in cfg.samples]
         return ProposalSampler(nets, cfg.samples, cfg.nerf_samples, sampling_type=cfg.sampling_type, near=near,
                                update_target=cfg.update_target, update_steps=cfg.update_steps, backend=backend)
     raise TypeError(f"cfg must be a HierarchicalConfig, an OccGridConfig or a ProposalConfig, got {type(cfg).__name__}")

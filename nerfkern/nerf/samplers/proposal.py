@@ -37,6 +37,7 @@ from nerfkern._checks import check_choice, check_int, check_real
 
 from .. import backend as B
 from ..fields.density import DensityMLP
+from ..fields.hash_density import HashDensityField
 from ..rays import Rays, Samples
 from .base import SampleStats, SamplerOutput
 
@@ -66,7 +67,8 @@ class ProposalSampler(B.UsesOps, nn.Module):
     """Proposal networks + :class:`~nerfkern.PropNetEstimator` (module docstring).
 
     Args:
-        nets: one :class:`~nerfkern.nerf.fields.DensityMLP` per proposal level (>= 1).
+        nets: one :class:`~nerfkern.nerf.fields.DensityMLP` (or nerfacto's hash-grid
+            :class:`~nerfkern.nerf.fields.HashDensityField`) per proposal level (>= 1).
         samples: intervals per ray at each level (``len(samples) == len(nets)``, each >= 1).
         num_samples: intervals per ray of the final (radiance) pass (>= 1).
         sampling_type: ``"uniform"``, ``"lindisp"`` (needs ``near > 0``) or ``"piecewise"``
@@ -89,8 +91,8 @@ class ProposalSampler(B.UsesOps, nn.Module):
         if isinstance(nets, nn.Module) or not isinstance(nets, (list, tuple, nn.ModuleList)):
             raise TypeError(f"nets must be a sequence of DensityMLP, got {type(nets).__name__}")
         for i, net in enumerate(nets):
-            if not isinstance(net, DensityMLP):
-                raise TypeError(f"nets[{i}] must be a DensityMLP, got {type(net).__name__}")
+            if not isinstance(net, (DensityMLP, HashDensityField)):
+                raise TypeError(f"nets[{i}] must be a DensityMLP or a HashDensityField, got {type(net).__name__}")
         if isinstance(samples, (str, bytes)) or not isinstance(samples, (list, tuple)):
             raise TypeError(f"samples must be a sequence of ints, got {type(samples).__name__}")
         samples = tuple(check_int(f"samples[{i}]", n, ge=1) for i, n in enumerate(samples))
