@@ -34,7 +34,8 @@ CASES = {
     "positional_encoding forward+backward", "NeRF training step (demo preset)",
     "hash_grid_encoding forward", "hash_grid_encoding forward+backward", "spherical_harmonics_encoding forward",
     "spherical_harmonics_encoding forward+backward", "traverse_grids", "OccGridEstimator.sampling (sigma_fn)",
-    "importance_sampling", "pdf_loss forward+backward",
+    "importance_sampling", "pdf_loss forward+backward", "contract forward (order=inf)",
+    "contract forward+backward (order=inf)", "contract forward+backward (order=2)",
 }
 
 
