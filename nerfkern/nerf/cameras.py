@@ -56,6 +56,7 @@ __all__ = [
     "look_at",
     "world_to_pixel",
     "near_far_from_poses",
+    "ndc_rays",
 ]
 
 #: Near bound (z-depth) used for the Blender synthetic scenes (cameras at radius ~4).
@@ -424,3 +425,40 @@ def near_far_from_poses(
         tan2 = (0.5 * w / fx) ** 2 + (0.5 * h / fy) ** 2
         near = near / math.sqrt(1.0 + tan2)
     return max(near, min_near), far
+
+
+def ndc_rays(height: int, width: int, focal: float, near: float, rays_o: torch.Tensor,
+             rays_d: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    """The original NeRF code's normalised device coordinates for forward-facing scenes.
+
+    The cameras look down -z (OpenGL axes, poses recentred so the mean camera is the
+    identity); space between the plane ``z = -near`` and infinity maps onto the NDC cube
+    ``[-1, 1]^3``. Each ray is first moved to the plane ``z = -near``
+    (``o <- o + t_n d`` with ``t_n = -(near + o_z) / d_z``), then::
+
+        o' = (-f / (W / 2) * o_x / o_z,  -f / (H / 2) * o_y / o_z,  1 + 2 near / o_z)
+        d' = (-f / (W / 2) * (d_x / d_z - o_x / o_z),
+              -f / (H / 2) * (d_y / d_z - o_y / o_z),  -2 near / o_z)
+
+    so that ``t`` in ``[0, 1]`` along ``d'`` spans the plane at ``near`` to infinity.
+
+    Args:
+        height, width, focal: the camera (pixels).
+        near: the near plane (> 0), 1 in the original code after its scene scaling.
+        rays_o, rays_d: ``[..., 3]`` world rays.
+
+    Returns:
+        ``(rays_o, rays_d)`` in NDC, same shape and dtype.
+    """
+    height = check_int("height", height, ge=1)
+    width = check_int("width", width, ge=1)
+    focal = check_real("focal", focal, gt=0, finite=True)
+    near = check_real("near", near, gt=0, finite=True)
+    t = -(near + rays_o[..., 2]) / rays_d[..., 2]
+    o = rays_o + t[..., None] * rays_d
+    ax, ay = -focal / (0.5 * width), -focal / (0.5 * height)
+    o_new = torch.stack([ax * o[..., 0] / o[..., 2], ay * o[..., 1] / o[..., 2], 1.0 + 2.0 * near / o[..., 2]], -1)
+    d_new = torch.stack([ax * (rays_d[..., 0] / rays_d[..., 2] - o[..., 0] / o[..., 2]),
+                         ay * (rays_d[..., 1] / rays_d[..., 2] - o[..., 1] / o[..., 2]),
+                         -2.0 * near / o[..., 2]], -1)
+    return o_new.contiguous(), d_new.contiguous()

@@ -40,12 +40,15 @@ from nerfkern._checks import check_bool, check_int, check_real
 from .bounds import check_aabb
 from .cameras import BLENDER_FAR, BLENDER_NEAR, focal_from_fov, get_rays
 
-__all__ = ["BlenderDataset", "load_blender", "resolve_image_path", "depth_path", "has_depth_maps"]
+__all__ = ["NeRFDataset", "BlenderDataset", "load_blender", "resolve_image_path", "depth_path", "has_depth_maps",
+           "distorted_rays"]
 
 
 @dataclass
-class BlenderDataset:
-    """One split of a Blender-format dataset, fully loaded in memory.
+class NeRFDataset:
+    """One split of a dataset, fully loaded in memory: what the trainer and the evaluation
+    consume, whatever the format on disk (Blender, COLMAP, nerfstudio, LLFF; see
+    :mod:`nerfkern.nerf.formats`).
 
     Attributes:
         images: ``[N, H, W, 3]`` RGB in ``[0, 1]`` (``dtype`` of :func:`load_blender`),
@@ -54,7 +57,8 @@ class BlenderDataset:
         poses: ``[N, 4, 4]`` OpenGL camera-to-world matrices (same dtype as ``images``).
         height, width: image size in pixels after downscaling.
         focal: focal length in pixels after downscaling (``0.5 * width / tan(0.5 *
-            camera_angle_x)``); the principal point is the image centre.
+            camera_angle_x)``); the principal point is the image centre. For datasets with
+            per-image intrinsics, the first image's ``fx``.
         near, far: z-depth bounds for ray sampling (``near``/``far`` keys of the JSON if
             present, else 2 and 6, the customary Blender values).
         file_names: the image file of each frame, relative to the root (as resolved).
@@ -66,6 +70,20 @@ class BlenderDataset:
             :func:`nerfkern.nerf.scene.make_scene`), else ``None``.
         aabb: the scene's axis-aligned box ``(xmin, ymin, zmin, xmax, ymax, zmax)`` from
             the JSON's ``aabb`` key, ``None`` when it has none.
+        intrinsics: ``[N, 4]`` float64 ``(fx, fy, cx, cy)`` per image in pixels (after
+            downscaling), or None: ``(focal, focal, width / 2, height / 2)`` for all.
+        distortion: ``[N, 8]`` float64 lens parameters per image, or None (pinhole): OpenCV's
+            ``k1, k2, p1, p2, k3, k4, k5, k6`` (radial-tangential), or, where ``fisheye`` is
+            True, ``k1, k2, k3, k4`` (OpenCV's fisheye model) followed by zeros.
+        fisheye: ``[N]`` bool (with ``distortion``), or None (no fisheye image).
+        masks: ``[N, H, W]`` in ``[0, 1]`` (0: the pixel is not trained on), or None.
+        points: ``[P, 3]`` float64 sparse points (world coordinates, after normalisation),
+            or None; ``point_colors`` ``[P, 3]`` uint8 beside them.
+        ndc: the rays are the original NeRF code's normalised device coordinates
+            (forward-facing scenes; ``near = 0``, ``far = 1``).
+        transform: the normalisation applied to the format's world (12 numbers: the rows of
+            a ``[3, 4]`` similarity ``x -> A x + b``, ``A = s R``), or None (none applied).
+        format: the format read (``"blender"``, ``"colmap"``, ``"nerfstudio"``, ``"llff"``).
     """
 
     images: torch.Tensor
@@ -82,6 +100,15 @@ class BlenderDataset:
     root: Path
     depths: Optional[torch.Tensor] = field(default=None)
     aabb: Optional[Tuple[float, ...]] = None
+    intrinsics: Optional[torch.Tensor] = None
+    distortion: Optional[torch.Tensor] = None
+    fisheye: Optional[torch.Tensor] = None
+    masks: Optional[torch.Tensor] = None
+    points: Optional[torch.Tensor] = None
+    point_colors: Optional[torch.Tensor] = None
+    ndc: bool = False
+    transform: Optional[Tuple[float, ...]] = None
+    format: str = "blender"
 
     def __len__(self) -> int:
         return int(self.images.shape[0])
@@ -89,11 +116,75 @@ class BlenderDataset:
     def rays(self, index: int | None = None, *, normalize: bool = False) -> Tuple[torch.Tensor, torch.Tensor]:
         """Rays of frame ``index`` (``[H*W, 3]`` each) or of all frames (``[N, H*W, 3]``).
 
-        Thin wrapper around :func:`nerfkern.nerf.cameras.get_rays` with this split's
-        intrinsics; see there for the direction convention (un-normalised by default).
+        Pinhole cameras with one shared focal length go through
+        :func:`nerfkern.nerf.cameras.get_rays` (see there for the direction convention,
+        un-normalised by default); per-image intrinsics pass ``(fx, fy)`` and ``(cx, cy)``
+        to it per image. Distorted cameras cast the ray of each pixel centre through the lens
+        undistortion of :mod:`nerfkern.nerfacc.cameras` (Newton's method, float64): the
+        pixel's normalised OpenCV coordinates ``((u - cx) / fx, (v - cy) / fy)`` are
+        undistorted to ``(x, y)`` and the OpenGL camera-space direction is ``(x, -y, -1)``.
+        With ``ndc``, the rays are then mapped by :func:`nerfkern.nerf.cameras.ndc_rays`.
         """
-        pose = self.poses if index is None else self.poses[index]
-        return get_rays(self.height, self.width, self.focal, pose, normalize=normalize)
+        if index is not None:
+            return self._rays_of(int(index), normalize)
+        if self.intrinsics is None and self.distortion is None and not self.ndc:
+            return get_rays(self.height, self.width, self.focal, self.poses, normalize=normalize)
+        pairs = [self._rays_of(k, normalize) for k in range(len(self))]
+        return torch.stack([p[0] for p in pairs]), torch.stack([p[1] for p in pairs])
+
+    def _rays_of(self, k: int, normalize: bool) -> Tuple[torch.Tensor, torch.Tensor]:
+        pose = self.poses[k]
+        if self.intrinsics is None:
+            fx = fy = self.focal
+            cx, cy = self.width / 2.0, self.height / 2.0
+        else:
+            fx, fy, cx, cy = (float(v) for v in self.intrinsics[k])
+        dist = None if self.distortion is None else self.distortion[k]
+        if dist is None or not bool(dist.abs().max() > 0):
+            o, d = get_rays(self.height, self.width, (fx, fy), pose, cx, cy)
+        else:
+            fish = self.fisheye is not None and bool(self.fisheye[k])
+            o, d = distorted_rays(self.height, self.width, (fx, fy, cx, cy), dist, pose, fisheye=fish)
+        if self.ndc:
+            from .cameras import ndc_rays
+
+            o, d = ndc_rays(self.height, self.width, fx, 1.0, o, d)
+        if normalize:
+            d = d / torch.linalg.vector_norm(d, dim=-1, keepdim=True)
+        return o, d
+
+
+#: The Blender loader's name for :class:`NeRFDataset` (the one dataset type of every format).
+BlenderDataset = NeRFDataset
+
+
+def distorted_rays(height: int, width: int, intrinsics, distortion: torch.Tensor, c2w: torch.Tensor, *,
+                   fisheye: bool = False) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Rays ``([H*W, 3], [H*W, 3])`` of the pixel centres of a distorted camera (OpenGL axes,
+    camera-space z = -1, row-major like :func:`~nerfkern.nerf.cameras.get_rays`).
+
+    ``intrinsics`` is ``(fx, fy, cx, cy)``; ``distortion`` holds OpenCV's ``k1, k2, p1, p2,
+    k3, k4, k5, k6`` (``fisheye=False``) or ``k1, k2, k3, k4`` (``fisheye=True``, further
+    entries ignored). The distorted normalised coordinates of each pixel are undistorted with
+    :func:`nerfkern.nerfacc.cameras.opencv_lens_undistortion` (or its fisheye twin) in
+    float64; the result has ``c2w``'s dtype.
+    """
+    from nerfkern.nerfacc.cameras import opencv_lens_undistortion, opencv_lens_undistortion_fisheye
+
+    fx, fy, cx, cy = (float(v) for v in intrinsics)
+    j, i = torch.meshgrid(torch.arange(height, dtype=torch.float64), torch.arange(width, dtype=torch.float64),
+                          indexing="ij")
+    uv = torch.stack([(i + 0.5 - cx) / fx, (j + 0.5 - cy) / fy], dim=-1).reshape(-1, 2)
+    params = distortion.to(torch.float64)
+    if fisheye:
+        xy = opencv_lens_undistortion_fisheye(uv, params[:4].contiguous(), eps=1e-12, iters=50)
+    else:
+        xy = opencv_lens_undistortion(uv, params[:8].contiguous(), eps=1e-12, iters=50)
+    dirs = torch.stack([xy[:, 0], -xy[:, 1], -torch.ones_like(xy[:, 0])], dim=-1)
+    pose = c2w.to(torch.float64)
+    rays_d = dirs @ pose[:3, :3].T
+    rays_o = pose[:3, 3].expand(rays_d.shape)
+    return rays_o.to(c2w.dtype).contiguous(), rays_d.to(c2w.dtype).contiguous()
 
 
 def resolve_image_path(root: Path, file_path: str) -> Path:
@@ -341,7 +432,7 @@ def load_blender(
                 depth = _block_mean_finite(depth, downscale)
             depths[idx] = torch.from_numpy(depth)
 
-    return BlenderDataset(
+    return NeRFDataset(
         images=images,
         alphas=alphas,
         poses=torch.from_numpy(np.stack(poses)).to(dtype),
