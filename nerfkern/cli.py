@@ -1,7 +1,8 @@
-"""The ``nerfkern`` command: ``train``, ``demo``, ``bench`` and ``run``.
+"""The ``nerfkern`` command: ``train``, ``eval``, ``demo``, ``bench`` and ``run``.
 
     nerfkern demo [--preset ngp|demo|...] [--backend warp|torch] [...]   built-in scene (made if missing), train, evaluate
-    nerfkern train --data DIR [--preset demo|ngp|vanilla|tiny] [--backend warp|torch] [...]
+    nerfkern train --data DIR [--format auto|blender|nerfstudio|colmap|llff] [--preset ...] [...]
+    nerfkern eval --run RUN_DIR --data DIR [--format ...]   evaluate a trained run on the test split
     nerfkern bench [--quick] [--only NAME] [--device cpu|cuda] [...]   the benchmark suite (python -m nerfkern.bench)
     nerfkern run [--nerfacc] [--tcnn] -- PROGRAM [ARGS...]   a program with nerfacc/tinycudann on nerfkern (nerfkern.run)
 
@@ -65,6 +66,10 @@ def _samples_list(text: str):
 PRESET_NAMES = ("demo", "ngp", "tiny", "vanilla")
 #: The samplers (``nerfkern.nerf.config.SAMPLERS``, checked by the test suite).
 SAMPLER_NAMES = ("hierarchical", "occgrid", "proposal")
+#: The dataset formats (``nerfkern.nerf.config.DATA_FORMATS``, checked by the test suite).
+FORMAT_NAMES = ("auto", "blender", "nerfstudio", "colmap", "llff")
+#: The scene normalisations (``nerfkern.nerf.config.NORMALIZATIONS``).
+NORMALIZE_NAMES = ("auto", "none", "poses", "llff")
 #: What ``nerfkern demo`` trains without ``--preset``: ``ngp``, which beats ``demo`` on a
 #: 2-core CPU in both test PSNR and training time (README, "The NeRF demo").
 DEMO_PRESET = "ngp"
@@ -118,17 +123,34 @@ def _add_training_options(p: argparse.ArgumentParser, demo: bool) -> None:
     g.add_argument("--checkpoint-every", type=_number(int, "checkpoint_every", ge=0),
                    help="save a checkpoint every N steps (0: at the end)")
     g.add_argument("--downscale", type=_number(int, "downscale", ge=1), help="image downscale factor")
+    if not demo:
+        g.add_argument("--format", choices=FORMAT_NAMES, default=None,
+                       help="dataset format (default: auto, detected from the folder: transforms_train.json = "
+                            "blender, transforms.json = nerfstudio, sparse/0 = colmap, poses_bounds.npy = llff)")
+        g.add_argument("--normalize", choices=NORMALIZE_NAMES, default=None,
+                       help="scene normalisation (default auto: none for blender, llff for llff, poses otherwise: "
+                            "centre and scale from the cameras, mean camera up = +z)")
+        g.add_argument("--ndc", action="store_true", default=None,
+                       help="LLFF forward-facing scenes: the original NeRF code's NDC rays")
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="nerfkern", description="NeRF on nerfkern's Warp kernels: train, demo, bench.")
-    sub = parser.add_subparsers(dest="command", metavar="{train,demo,bench,run}")
+    sub = parser.add_subparsers(dest="command", metavar="{train,eval,demo,bench,run}")
     sub.required = True
     p_train = sub.add_parser("train", help="train a NeRF on a Blender-format dataset and evaluate it")
     p_train.add_argument("--data", required=True, help="dataset root (transforms_train.json, transforms_test.json, images)")
     _add_training_options(p_train, demo=False)
     p_train.set_defaults(subparser=p_train)
+    p_eval = sub.add_parser("eval", help="evaluate a trained run on the test split of a dataset")
+    p_eval.add_argument("--run", required=True, help="the run folder (holding checkpoint.pt and config.json)")
+    p_eval.add_argument("--data", required=True, help="dataset root (read as the run read it)")
+    p_eval.add_argument("--format", choices=FORMAT_NAMES, default=None,
+                        help="dataset format (default: the run's, from its config.json)")
+    p_eval.add_argument("--eval-views", type=_number(int, "eval_views", ge=1), help="evaluate only the first N views")
+    p_eval.add_argument("--backend", choices=["warp", "torch"], default=None, help="default: the run's")
+    p_eval.set_defaults(subparser=p_eval)
     p_demo = sub.add_parser("demo", help="make the built-in scene if missing, train, evaluate, render")
     p_demo.add_argument("--data", default=None,
                         help=f"where the built-in scene lives (default: {DEFAULT_DEMO_DATA}, or $NERFKERN_DEMO_DATA)")
@@ -145,6 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
 _OVERRIDES = ["sampler", "grid_resolution", "steps", "batch_rays", "lr", "lr_final", "n_coarse", "n_fine", "depth", "width", "distortion_weight",
               "opacity_weight", "seed", "threads", "max_train_seconds", "eval_views", "checkpoint_every", "downscale"]
 _OVERRIDES += ["proposal_samples", "proposal_nerf_samples"]  # the proposal sampler's
+_DATA_OVERRIDES = ["format", "normalize", "ndc"]  # train only
 
 
 def _check_options(args, parser: argparse.ArgumentParser) -> None:
@@ -160,7 +183,7 @@ def _config(args, parser: argparse.ArgumentParser):
     _check_options(args, parser)
     from nerfkern.nerf.config import make_config
 
-    overrides = {k: getattr(args, k) for k in _OVERRIDES}
+    overrides = {k: getattr(args, k) for k in _OVERRIDES + _DATA_OVERRIDES if hasattr(args, k)}
     try:
         cfg = make_config(args.preset, backend=args.backend, **overrides)
     except (TypeError, ValueError) as exc:
@@ -172,15 +195,31 @@ def _config(args, parser: argparse.ArgumentParser):
     return cfg
 
 
-def _check_data(parser: argparse.ArgumentParser, data: Path) -> None:
+def _check_data(parser: argparse.ArgumentParser, data: Path, fmt: Optional[str] = None) -> None:
     if not data.is_dir():
         parser.error(f"--data {data}: not a directory")
-    if not (data / "transforms_train.json").is_file():
-        parser.error(f"--data {data}: no transforms_train.json (expected a Blender-format dataset)")
+    if fmt in (None, "auto") and _detect_format(data) is None:
+        parser.error(f"--data {data}: no dataset found: expected transforms_train.json (Blender), transforms.json "
+                     "(nerfstudio), sparse/0/cameras.bin|txt (COLMAP) or poses_bounds.npy (LLFF)")
+
+
+def _detect_format(data: Path) -> Optional[str]:
+    """``nerfkern.nerf.formats.detect_format`` without importing it (no torch while parsing;
+    the test suite checks that the two agree); None where it finds no dataset."""
+    if (data / "transforms_train.json").is_file():
+        return "blender"
+    if (data / "transforms.json").is_file():
+        return "nerfstudio"
+    for cand in (data, data / "sparse" / "0", data / "sparse", data / "colmap" / "sparse" / "0"):
+        if (cand / "cameras.bin").is_file() or (cand / "cameras.txt").is_file():
+            return "colmap"
+    if (data / "poses_bounds.npy").is_file():
+        return "llff"
+    return None
 
 
 def _run_training(args, parser: argparse.ArgumentParser, cfg, data: Path, scene_s: float = 0.0) -> int:
-    _check_data(parser, data)
+    _check_data(parser, data, getattr(args, "format", None))
     from nerfkern.nerf.runtime import tune_allocator
     from nerfkern.nerf.train import train
 
@@ -219,6 +258,19 @@ def _demo(args, parser) -> int:
     return _run_training(args, parser, cfg, data, scene_s)
 
 
+def _eval(args, parser) -> int:
+    _check_data(parser, Path(args.data), args.format)
+    from nerfkern.nerf.train import evaluate_run
+
+    try:
+        evaluate_run(args.run, Path(args.data), format=args.format, eval_views=args.eval_views, backend=args.backend,
+                     log=lambda s: print(s, flush=True))
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"nerfkern: error: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def _bench(args) -> int:
     from nerfkern.bench.run import main as bench_main  # imports torch only after parsing its arguments
 
@@ -242,8 +294,10 @@ def main(argv: Optional[List[str]] = None) -> int:
     args = parser.parse_args(argv)
     if args.command == "train":
         _check_options(args, args.subparser)  # these two before _config, which imports the NeRF modules
-        _check_data(args.subparser, Path(args.data))
+        _check_data(args.subparser, Path(args.data), args.format)
         return _run_training(args, args.subparser, _config(args, args.subparser), Path(args.data))
+    if args.command == "eval":
+        return _eval(args, args.subparser)
     if args.command == "demo":
         return _demo(args, args.subparser)
     return _bench(args)  # pragma: no cover - handled above

@@ -174,7 +174,7 @@ def _cli_error(argv, capsys):
 def test_cli_argument_errors(capsys, tmp_path):
     assert "required: --data" in _cli_error(["train"], capsys)
     assert "not a directory" in _cli_error(["train", "--data", str(tmp_path / "missing")], capsys)
-    assert "no transforms_train.json" in _cli_error(["train", "--data", str(tmp_path)], capsys)
+    assert "no dataset found" in _cli_error(["train", "--data", str(tmp_path)], capsys)
     assert "steps must be >= 1, got 0" in _cli_error(["train", "--data", str(tmp_path), "--steps", "0"], capsys)
     assert "invalid choice: 'cuda'" in _cli_error(["demo", "--backend", "cuda"], capsys)
     assert "invalid choice: 'huge'" in _cli_error(["demo", "--preset", "huge"], capsys)

@@ -38,10 +38,14 @@ from typing import ClassVar, Dict, Optional, Tuple, Union
 
 __all__ = ["DataConfig", "NeRFFieldConfig", "NGPFieldConfig", "HierarchicalConfig", "OccGridConfig", "ProposalConfig",
            "OptimConfig", "LossConfig", "RuntimeConfig", "TrainConfig", "PRESETS", "FIELDS", "SAMPLERS",
-           "FLAT_NAMES", "CONFIG_FORMAT", "DENSITY_ACTIVATIONS", "make_config", "validate_config"]
+           "FLAT_NAMES", "CONFIG_FORMAT", "DENSITY_ACTIVATIONS", "DATA_FORMATS", "NORMALIZATIONS", "make_config", "validate_config"]
 
 #: The format of :meth:`TrainConfig.to_dict` (1: the flat dictionary of earlier releases).
 CONFIG_FORMAT = 2
+#: The dataset formats (:mod:`nerfkern.nerf.formats`; "auto": detected from the folder).
+DATA_FORMATS = ("auto", "blender", "nerfstudio", "colmap", "llff")
+#: The scene normalisations (:func:`nerfkern.nerf.formats.normalization_transform`).
+NORMALIZATIONS = ("auto", "none", "poses", "llff")
 #: The NeRF MLP's density activations (:class:`~nerfkern.nerf.fields.NeRFMLP`).
 DENSITY_ACTIVATIONS = ("relu", "softplus")
 
@@ -83,13 +87,26 @@ class _Component:
 
 @dataclass
 class DataConfig(_Component):
-    """The dataset side: ``aabb`` the scene box, ``"auto"`` (the dataset's, when its transforms
-    JSON records one), 6 numbers ``(xmin, ymin, zmin, xmax, ymax, zmax)`` or None (the
-    dataset's near/far only; fields and samplers that need a box then take the dataset's);
-    ``downscale`` of the images."""
+    """The dataset side: ``aabb`` the scene box, ``"auto"`` (the dataset's, when it records one:
+    a Blender transforms JSON's ``aabb``, a COLMAP capture's sparse points), 6 numbers
+    ``(xmin, ymin, zmin, xmax, ymax, zmax)`` or None (the dataset's near/far only; fields and
+    samplers that need a box then take the dataset's); ``downscale`` of the images;
+    ``format`` of the dataset folder (``"auto"``: detected; ``"blender"``, ``"nerfstudio"``,
+    ``"colmap"``, ``"llff"``); ``normalize`` the scene normalisation (``"auto"``, ``"none"``,
+    ``"poses"``, ``"llff"``, see :mod:`nerfkern.nerf.formats`); ``transform`` the
+    normalisation itself (12 numbers, the rows of a 3x4 similarity; None: computed from the
+    cameras; a run stores the one it used, so evaluation and resumed runs reuse it); ``ndc``
+    the original NeRF code's NDC rays (LLFF); ``near`` / ``far`` override the dataset's
+    z-depth bounds (None: the dataset's)."""
 
     aabb: Optional[object] = "auto"
     downscale: int = 1
+    format: str = "auto"
+    normalize: str = "auto"
+    transform: Optional[Tuple[float, ...]] = None
+    ndc: bool = False
+    near: Optional[float] = None
+    far: Optional[float] = None
 
     def validate(self) -> None:
         C = _checks()
@@ -101,6 +118,20 @@ class DataConfig(_Component):
             from .bounds import check_aabb
 
             check_aabb("aabb", self.aabb)
+        C.check_choice("format", self.format, DATA_FORMATS)
+        C.check_choice("normalize", self.normalize, NORMALIZATIONS)
+        C.check_bool("ndc", self.ndc)
+        if self.transform is not None:
+            if isinstance(self.transform, (str, bytes)) or not isinstance(self.transform, (tuple, list)) \
+                    or len(self.transform) != 12:
+                raise TypeError(f"transform must be 12 numbers (the rows of a 3x4 similarity), got {self.transform!r}")
+            for k, v in enumerate(self.transform):
+                C.check_real(f"transform[{k}]", v, finite=True)
+        for name in ("near", "far"):
+            if getattr(self, name) is not None:
+                C.check_real(name, getattr(self, name), ge=0, finite=True)
+        if self.near is not None and self.far is not None and not self.near < self.far:
+            raise ValueError(f"near ({self.near}) must be smaller than far ({self.far})")
 
 
 @dataclass

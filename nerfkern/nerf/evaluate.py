@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Callable
 
@@ -27,8 +28,11 @@ def evaluate(model: NeRFModel, ds: BlenderDataset, run_dir, cfg: TrainConfig,
     z-depth error over pixels that both the ground truth and the prediction (opacity > 0.5)
     cover, with the predicted depth ``depth / opacity``.
 
-    Returns ``{"psnr_mean", "psnr_min", "ssim_mean", "n_views", "views"[, "depth_mae_mean"]}``
-    with one dict per view (``view``, ``psnr``, ``ssim``[, ``depth_mae``]).
+    Returns ``{"psnr_mean", "psnr_min", "ssim_mean", "n_views", "views", "render_s", "fps",
+    "resolution"[, "depth_mae_mean"]}`` with one dict per view (``view``, ``psnr``, ``ssim``[,
+    ``depth_mae``]): ``render_s`` is the time spent rendering the views (the model's forward
+    passes, not the ray generation, scoring or image writing), ``fps`` the views rendered per
+    second of it at ``resolution`` ``[width, height]``.
     """
     from .viz import colorize_depth, save_png, side_by_side
 
@@ -36,9 +40,12 @@ def evaluate(model: NeRFModel, ds: BlenderDataset, run_dir, cfg: TrainConfig,
     run_dir = Path(run_dir)
     n = len(ds) if cfg.run.eval_views is None else min(cfg.run.eval_views, len(ds))
     views = []
+    render_s = 0.0
     for k in range(n):
         rays_o, rays_d = ds.rays(k)
+        t0 = time.perf_counter()
         out = model.render_rays_chunked(rays_o, rays_d, chunk=cfg.run.eval_chunk)
+        render_s += time.perf_counter() - t0
         h, w = ds.height, ds.width
         pred = out.rgb.reshape(h, w, 3).clamp(0.0, 1.0)
         acc = out.acc.reshape(h, w)
@@ -57,7 +64,9 @@ def evaluate(model: NeRFModel, ds: BlenderDataset, run_dir, cfg: TrainConfig,
     ps = [v["psnr"] for v in views]
     ss = [v["ssim"] for v in views if v["ssim"] is not None]
     res = {"psnr_mean": float(np.mean(ps)), "psnr_min": float(np.min(ps)),
-           "ssim_mean": float(np.mean(ss)) if ss else None, "n_views": n, "views": views}
+           "ssim_mean": float(np.mean(ss)) if ss else None, "n_views": n, "views": views,
+           "render_s": render_s, "fps": n / render_s if render_s > 0 else None,
+           "resolution": [ds.width, ds.height]}
     dm = [v["depth_mae"] for v in views if v.get("depth_mae") is not None]
     if dm:
         res["depth_mae_mean"] = float(np.mean(dm))

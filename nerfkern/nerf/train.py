@@ -1,4 +1,5 @@
-"""Training of a NeRF on a Blender-format dataset, on nerfkern's ops.
+"""Training of a NeRF on a dataset of any supported format (:mod:`nerfkern.nerf.formats`:
+Blender, nerfstudio, COLMAP, LLFF), on nerfkern's ops.
 
 :func:`train` runs the whole job into a run folder::
 
@@ -8,7 +9,7 @@
         history.json         training curve: step, loss, PSNR, learning rate, wall time
         training_curve.png   loss and PSNR against the step
         metrics.json         per-view and mean PSNR / SSIM (and depth error) on the test split,
-                             timings (s) and iteration speed
+                             timings (s), iteration speed and rendering speed (fps)
         test/r_<k>.png       ground truth | prediction | depth, side by side
 
 It is a :class:`Trainer` in three phases: setup (``Trainer(...)``: run folder, dataset, the
@@ -31,6 +32,10 @@ pixels whose ray meets the scene box (chosen once at setup; the others render as
 background whatever the networks do, so they add a constant to the loss and nothing to its
 gradient); the loss of :mod:`nerfkern.nerf.losses`. A step reads nothing back to the host;
 the loss is read every ``log_every`` steps.
+
+The dataset's format and normalisation are resolved at setup and stored in ``config.json``
+(``data.format``, ``data.transform``), so evaluation (:func:`evaluate_run`) and resumed runs
+read the data exactly as training did.
 
 The scene box comes with the dataset (``data.aabb == "auto"``:
 :attr:`BlenderDataset.aabb <nerfkern.nerf.data.BlenderDataset>`) or from the
@@ -56,15 +61,17 @@ import torch
 from torch import Tensor
 
 from .config import TrainConfig, make_config, validate_config
-from .data import BlenderDataset, has_depth_maps, load_blender
+from .data import BlenderDataset, has_depth_maps
 from .evaluate import evaluate
+from .formats import load_dataset
 from .fields import count_parameters
 from .io import save_torch, write_json
 from .metrics import mse_to_psnr
 from .model import NeRFModel, build_model
 from .runtime import ThreadGovernor
 
-__all__ = ["RayBatch", "Trainer", "TrainResult", "train", "CHECKPOINT_FORMAT"]
+__all__ = ["RayBatch", "Trainer", "TrainResult", "train", "evaluate_run", "load_split", "data_bounds",
+           "CHECKPOINT_FORMAT"]
 
 #: The format of ``checkpoint.pt`` (1: earlier releases, whose ``"renderer"`` state is renamed on load).
 CHECKPOINT_FORMAT = 2
@@ -100,11 +107,37 @@ def _training_rays(ds: BlenderDataset, model: NeRFModel) -> Tuple[Tensor, Tensor
     (every ray without a box). Setup, once: the selection reads the hit mask on the host."""
     rays_o, rays_d = ds.rays()
     rays_o, rays_d, rgb = rays_o.reshape(-1, 3), rays_d.reshape(-1, 3), ds.images.reshape(-1, 3)
+    if ds.masks is not None:  # masked-out pixels (mask < 0.5) are not trained on
+        keep = (ds.masks.reshape(-1) >= 0.5).nonzero()[:, 0]
+        rays_o, rays_d, rgb = rays_o[keep], rays_d[keep], rgb[keep]
     if model.aabb is not None:
         idx = model.rays(rays_o, rays_d).hit.nonzero()[:, 0]
         if idx.numel() < rays_o.shape[0]:
             rays_o, rays_d, rgb = rays_o[idx], rays_d[idx], rgb[idx]
     return rays_o.contiguous(), rays_d.contiguous(), rgb.contiguous()
+
+
+def load_split(data, split: str, cfg: TrainConfig) -> BlenderDataset:
+    """One split of the dataset at ``data`` as ``cfg.data`` reads it (format, downscale,
+    normalisation or the stored transform, NDC); Blender depth maps when they are there."""
+    d = cfg.data
+    fmt = d.format
+    if fmt == "auto":
+        from .formats import detect_format
+
+        fmt = detect_format(data)
+    depth = fmt == "blender" and split == "test" and has_depth_maps(data)
+    return load_dataset(data, split, format=fmt, downscale=d.downscale, normalize=d.normalize,
+                        transform=d.transform, ndc=d.ndc, load_depth=depth)
+
+
+def data_bounds(ds: BlenderDataset, cfg: TrainConfig) -> Tuple[float, float]:
+    """The z-depth bounds of the run: ``cfg.data.near`` / ``far`` where set, else the dataset's."""
+    near = ds.near if cfg.data.near is None else cfg.data.near
+    far = ds.far if cfg.data.far is None else cfg.data.far
+    if not near < far:
+        raise ValueError(f"near ({near}) must be smaller than far ({far}) (the dataset's bounds: {ds.near}, {ds.far})")
+    return near, far
 
 
 def _model_state(ckpt: dict) -> dict:
@@ -185,12 +218,17 @@ class Trainer:
         random.seed(cfg.run.seed)
 
         t0 = time.perf_counter()
-        self.train_ds = load_blender(self.data, "train", downscale=cfg.data.downscale)
+        self.train_ds = load_split(self.data, "train", cfg)
         self.t_load = time.perf_counter() - t0
+        # the format read and the normalisation applied travel with the run (config.json, checkpoint)
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, format=self.train_ds.format,
+                                                                transform=self.train_ds.transform))
+        self.cfg = cfg
         aabb = self.train_ds.aabb if isinstance(cfg.data.aabb, str) else cfg.data.aabb
         if aabb is None and _needs_box(cfg):  # these parts need a box: the dataset's
             aabb = self.train_ds.aabb
-        self.model = build_model(cfg, self.train_ds.near, self.train_ds.far, aabb)
+        near, far = data_bounds(self.train_ds, cfg)
+        self.model = build_model(cfg, near, far, aabb)
         o = cfg.optim
         self.optimizer = torch.optim.Adam(list(self.model.parameters()), lr=o.lr, eps=o.adam_eps,
                                           betas=tuple(o.adam_betas), fused=o.adam_fused or None)
@@ -222,7 +260,7 @@ class Trainer:
         ds, m = self.train_ds, self.model
         log(f"run folder: {run_dir}")
         if isinstance(cfg.data.aabb, str) and ds.aabb is None:
-            log(f"{self.data / 'transforms_train.json'} records no scene box (aabb): sampling [near, far]")
+            log(f"the {ds.format} dataset {self.data} records no scene box (aabb): sampling [near, far]")
         log(f"training {cfg.preset} on {self.data}: {len(ds)} views {ds.width}x{ds.height}, "
             f"{self.rays_o.shape[0]} rays in the scene box, {type(m.field).__name__}({m.field.extra_repr()}), "
             f"{self.n_params} parameters, backend={cfg.backend}, {type(m.sampler).__name__}({m.sampler.extra_repr()}), "
@@ -340,8 +378,7 @@ class Trainer:
                                          "median_step_ms": {str(t): governor.median_ms(t) for t in governor.options}}
         metrics = {"config": cfg.to_dict(), "parameters": self.n_params, "timing": timing}
         if evaluate_after:
-            test_ds = load_blender(self.data, "test", downscale=cfg.data.downscale,
-                                   load_depth=has_depth_maps(self.data))
+            test_ds = load_split(self.data, "test", cfg)
             t0 = time.perf_counter()
             metrics.update(evaluate(self.model, test_ds, run_dir, cfg, log=log))
             timing["eval_s"] = time.perf_counter() - t0
@@ -351,7 +388,8 @@ class Trainer:
         write_json(run_dir / "metrics.json", metrics)
         if evaluate_after:
             log(f"test PSNR {metrics['psnr_mean']:.2f} dB, SSIM {metrics['ssim_mean']:.4f} over {metrics['n_views']} "
-                f"views; train {loop_time:.1f} s ({timing['step_ms_mean']:.0f} ms/step), eval {timing['eval_s']:.1f} s")
+                f"views; train {loop_time:.1f} s ({timing['step_ms_mean']:.0f} ms/step), eval {timing['eval_s']:.1f} s, "
+                f"rendering {metrics['fps']:.2f} fps at {ds_res(metrics)}")
         log(f"results in {run_dir}")
         return TrainResult(run_dir, metrics, self.history, self.model)
 
@@ -401,3 +439,53 @@ def train(
     trainer = Trainer(data, cfg, out_dir=out_dir, name=name, resume=resume, log=log)
     trainer.run(stop_at=stop_at, progress=progress)
     return trainer.finish(evaluate_after=evaluate_after)
+
+
+def ds_res(metrics: dict) -> str:
+    w, h = metrics.get("resolution", (0, 0))
+    return f"{w}x{h}"
+
+
+def evaluate_run(run_dir, data, *, format: Optional[str] = None, eval_views: Optional[int] = None,
+                 backend: Optional[str] = None, log: Callable[[str], None] = print) -> dict:
+    """Evaluate the trained run in ``run_dir`` (its ``checkpoint.pt``) on the test split of the
+    dataset at ``data``, read as the run read it (``config.json``'s format and normalisation
+    transform; ``format`` overrides the format). Writes ``eval/metrics.json`` and
+    ``eval/test/r_<k>.png`` under ``run_dir`` and returns the metrics."""
+    run_dir = Path(run_dir)
+    ckpt_path = run_dir / "checkpoint.pt"
+    if not ckpt_path.is_file():
+        raise FileNotFoundError(f"cannot evaluate: {ckpt_path} does not exist")
+    ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    try:
+        cfg = TrainConfig.from_dict(ckpt["config"])
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"cannot evaluate {run_dir}: its configuration cannot be read ({exc})") from None
+    changes = {}
+    if format is not None:
+        changes["data"] = dataclasses.replace(cfg.data, format=format)
+    if eval_views is not None:
+        changes["run"] = dataclasses.replace(cfg.run, eval_views=eval_views)
+    if backend is not None:
+        changes["backend"] = backend
+    cfg = dataclasses.replace(cfg, **changes)
+    validate_config(cfg)
+    if cfg.run.threads is not None:
+        torch.set_num_threads(cfg.run.threads)
+    test_ds = load_split(data, "test", cfg)
+    aabb = test_ds.aabb if isinstance(cfg.data.aabb, str) else cfg.data.aabb
+    if aabb is None and _needs_box(cfg):
+        aabb = test_ds.aabb
+    near, far = data_bounds(test_ds, cfg)
+    model = build_model(cfg, near, far, aabb)
+    try:
+        model.load_state_dict(_model_state(ckpt))
+    except (KeyError, RuntimeError, ValueError) as exc:
+        raise ValueError(f"cannot evaluate {run_dir}: its checkpoint does not fit this release's model ({exc})") from None
+    out = run_dir / "eval"
+    metrics = evaluate(model, test_ds, out, cfg, log=log)
+    metrics["step"] = ckpt["step"]
+    write_json(out / "metrics.json", metrics)
+    log(f"test PSNR {metrics['psnr_mean']:.2f} dB over {metrics['n_views']} views at step {ckpt['step']}, "
+        f"rendering {metrics['fps']:.2f} fps at {ds_res(metrics)}; results in {out}")
+    return metrics
