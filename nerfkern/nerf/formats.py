@@ -394,7 +394,7 @@ def load_colmap(root, split: str = "train", downscale: int = 1, white_background
                 images: str = "images", model: Optional[str] = None) -> NeRFDataset:
     """Load a COLMAP capture: the sparse model (:func:`nerfkern.nerf.colmap.find_model`, or
     ``root / model``) and the images under ``root / images`` (``images_{downscale}/`` when it
-    exists, else box-averaged in memory).
+    exists, else box-averaged in memory), in image-id order.
 
     Each image's world-to-camera ``(q, t)`` becomes the camera-to-world ``[R^T | -R^T t]``,
     converted from OpenCV to OpenGL axes (``c2w @ diag(1, -1, -1, 1)``). Camera models:
@@ -417,7 +417,7 @@ def load_colmap(root, split: str = "train", downscale: int = 1, white_background
     fr = _Frames(root, "colmap")
     id_to_row = {int(pid): row for row, pid in enumerate(m.points.ids)}
     observed = []
-    for im in sorted(m.images.values(), key=lambda im: im.name):
+    for im in sorted(m.images.values(), key=lambda im: im.id):
         cam = m.cameras[im.camera_id]
         where = f"{folder / ('images' + ext)}: image {im.id} ({im.name}), camera {cam.id}"
         try:
