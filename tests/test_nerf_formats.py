@@ -167,7 +167,10 @@ def test_pycolmap_agrees_where_installed(tmp_path, binary):
         assert im.name == ours.images[iid].name
     for cid, cam in rec.cameras.items():
         np.testing.assert_allclose(np.asarray(cam.params), ours.cameras[cid].params)
-    assert len(expected) == len(rec.images)
+    assert len(expected) == len(rec.images) and sorted(rec.points3D) == ours.points.ids.tolist()
+    for row, pid in enumerate(ours.points.ids.tolist()):
+        np.testing.assert_allclose(np.asarray(rec.points3D[pid].xyz), ours.points.xyz[row])
+        assert np.asarray(rec.points3D[pid].color).tolist() == ours.points.rgb[row].tolist()
 
 
 def _error(tmp_path, exc, match, binary=False, **kw):
