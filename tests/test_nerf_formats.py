@@ -435,3 +435,28 @@ def test_llff_bad_input(tmp_path):
     np.save(tmp_path / "poses_bounds.npy", row[None])
     with pytest.raises(ValueError, match=r"row 0 \(a\.png\): the rotation block of the pose is not a rotation"):
         load_llff(tmp_path, "all")
+
+
+def test_unbounded_360_scene_is_deterministic_cached_and_exported(tmp_path):
+    from nerfkern.nerf.scene360 import GROUND_Z, SKY_RADIUS, ensure_unbounded_scene, make_unbounded_scene
+
+    kw = dict(n_train=6, n_val=1, n_test=1, size=24, supersample=1)
+    a = make_unbounded_scene(tmp_path / "a", **kw)
+    b = ensure_unbounded_scene(tmp_path / "b", **kw)
+    files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file()) and len(files) > 20
+    assert all((a / f).read_bytes() == (b / f).read_bytes() for f in files)
+    stamp = (b / "nerfkern_scene.json").stat().st_mtime_ns
+    ensure_unbounded_scene(tmp_path / "b", **kw)  # current: nothing is rendered again
+    assert (b / "nerfkern_scene.json").stat().st_mtime_ns == stamp
+    ds = load_dataset(a, "train", load_depth=True)
+    assert ds.aabb is None and bool(torch.isfinite(ds.depths).all()), "every pixel hits something"
+    assert float(ds.alphas.min()) == 1.0
+    cm = load_dataset(a, "train", format="colmap", normalize="none")
+    assert torch.equal(cm.images, ds.images)
+    torch.testing.assert_close(cm.rays()[1], ds.rays()[1], atol=1e-6, rtol=0)
+    pts = cm.points.numpy()
+    assert np.linalg.norm(pts, axis=1).max() < SKY_RADIUS and np.any(np.abs(pts[:, 2] - GROUND_Z) < 1e-6)
+    # the views see the sky (blue above) and the ground (below)
+    img = ds.images[0]
+    assert float(img[0, :, 2].mean()) > float(img[0, :, 0].mean()) and float(img[-1].std()) > 0

@@ -12,8 +12,11 @@ tested (and demonstrated) without a download.
   radial-tangential distortion model (every sub-pixel ray cast from its distorted image
   position through the undistortion), written as COLMAP (``OPENCV`` camera) and
   nerfstudio captures;
-* :func:`make_forward_facing_scene` - the built-in scene seen from cameras on a small plane
-  facing it, written as an LLFF capture (``poses_bounds.npy`` + ``images/``).
+* :func:`make_forward_facing_scene` - the built-in scene (on the ground, under the sky of
+  :mod:`nerfkern.nerf.scene360`) seen from cameras on a small plane facing it, written as an
+  LLFF capture (``poses_bounds.npy`` + ``images/``).
+
+The unbounded 360-degree scene has its own module, :mod:`nerfkern.nerf.scene360`.
 
 Every writer is deterministic (identical arguments, identical bytes).
 """
@@ -314,11 +317,15 @@ def forward_facing_cameras(n: int = 20, distance: float = 4.0, spread: Tuple[flo
 
 
 def make_forward_facing_scene(out_dir, n_views: int = 20, size: int = 64, supersample: int = 2,
-                              seed: int = 0, workers: Optional[int] = None) -> Path:
+                              seed: int = 0, workers: Optional[int] = None, environment: bool = True) -> Path:
     """The built-in scene seen from :func:`forward_facing_cameras`, written as an LLFF capture::
 
-        images/img_{k:03d}.png     RGB, composited on white
+        images/img_{k:03d}.png     RGB
         poses_bounds.npy           [n_views, 17] float64
+
+    With ``environment`` (default) the objects stand on the ground plane under the sky of
+    :mod:`nerfkern.nerf.scene360`, so every pixel sees something, as in a real capture;
+    otherwise they are composited on white.
 
     Each row of ``poses_bounds.npy`` is the ``[3, 5]`` matrix ``[down, right, backward, centre,
     (height, width, focal)]`` flattened row-major, then the view's near and far z-depths (the
@@ -332,9 +339,17 @@ def make_forward_facing_scene(out_dir, n_views: int = 20, size: int = 64, supers
     focal = focal_from_fov(size, CAMERA_ANGLE_X * 1.3)
     (out / "images").mkdir(parents=True, exist_ok=True)
     rows = []
+    if environment:
+        from .scene360 import _render_view as render_env
+
+        def render(c):
+            rgb, depth = render_env(c, size, focal, supersample)
+            return rgb, np.ones(depth.shape), depth
+    else:
+        def render(c):
+            return render_view(c, size, size, focal, supersample)
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        for k, (rgb, alpha, depth) in enumerate(pool.map(lambda c: render_view(c, size, size, focal, supersample),
-                                                         poses)):
+        for k, (rgb, alpha, depth) in enumerate(pool.map(render, poses)):
             img = rgb * alpha[..., None] + (1.0 - alpha[..., None])
             PILImage.fromarray(_to_uint8(img)).save(out / "images" / f"img_{k:03d}.png", format="PNG")
             fin = depth[np.isfinite(depth)]
