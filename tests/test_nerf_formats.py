@@ -18,7 +18,7 @@ from PIL import Image
 
 from nerfkern import cli
 from nerfkern.nerf import colmap
-from nerfkern.nerf.cameras import get_rays, ndc_rays, opengl_to_opencv
+from nerfkern.nerf.cameras import opengl_to_opencv
 from nerfkern.nerf.config import make_config
 from nerfkern.nerf.data import load_blender
 from nerfkern.nerf.export import (export_colmap, export_nerfstudio, forward_facing_cameras, make_distorted_scene,

@@ -32,12 +32,12 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import BinaryIO, Dict, List, Optional, Tuple
+from typing import BinaryIO, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
 __all__ = ["CAMERA_MODELS", "SUPPORTED_MODELS", "Camera", "Image", "Points3D", "ColmapModel", "read_model",
-           "write_model", "find_model", "qvec_to_rotmat", "rotmat_to_qvec", "camera_distortion"]
+           "write_model", "find_model", "qvec_to_rotmat", "rotmat_to_qvec", "camera_distortion", "model_from_cameras"]
 
 #: COLMAP camera models: name -> (model id, parameter names), from COLMAP's ``models.h``.
 CAMERA_MODELS: Dict[str, Tuple[int, Tuple[str, ...]]] = {
@@ -504,3 +504,48 @@ def write_model(model: ColmapModel, folder, ext: str = ".bin") -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     (_write_binary if ext == ".bin" else _write_text)(model, folder)
     return folder
+
+
+def _w2c_opencv(c2w_gl: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """``(qvec, tvec)`` of COLMAP's world-to-camera transform of an OpenGL camera-to-world pose."""
+    c2w = np.asarray(c2w_gl, dtype=np.float64) @ np.diag([1.0, -1.0, -1.0, 1.0])  # OpenGL -> OpenCV axes
+    rot = c2w[:3, :3].T
+    return rotmat_to_qvec(rot), -rot @ c2w[:3, 3]
+
+
+def model_from_cameras(names: Sequence[str], poses: Sequence[np.ndarray], width: int, height: int,
+                              params: Sequence[float], model: str = "PINHOLE", points=None) -> ColmapModel:
+    """A :class:`ColmapModel` of one shared camera (``model``,
+    ``params``) and images ``names`` at OpenGL camera-to-world ``poses`` (ids from 1 in this
+    order); ``points`` ``(xyz [P, 3], rgb [P, 3] uint8, tracks)``
+    (each point's track a list of ``(image index, uv)``; points without one are dropped) become ``points3D`` and each image's 2-D points."""
+    cam = Camera(1, model, int(width), int(height), np.asarray(params, dtype=np.float64))
+    obs: Dict[int, List[Tuple[np.ndarray, int]]] = {k: [] for k in range(len(names))}
+    ids, xyz_l, rgb_l, tracks_l = [], [], [], []
+    if points is not None:
+        xyz, rgb, tracks = points
+        pid = 0
+        for p in range(len(xyz)):
+            if not tracks[p]:
+                continue
+            pid += 1
+            tr = []
+            for k, uv in tracks[p]:
+                tr.append((k + 1, len(obs[k])))
+                obs[k].append((uv, pid))
+            ids.append(pid)
+            xyz_l.append(xyz[p])
+            rgb_l.append(rgb[p])
+            tracks_l.append(np.array(tr, dtype=np.int64).reshape(-1, 2))
+    images = {}
+    for k, (name, c2w) in enumerate(zip(names, poses)):
+        q, t = _w2c_opencv(np.asarray(c2w, dtype=np.float64))
+        xys = np.array([uv for uv, _ in obs[k]]).reshape(-1, 2)
+        pids = np.array([p for _, p in obs[k]], dtype=np.int64)
+        images[k + 1] = Image(k + 1, q, t, 1, name, xys, pids)
+    if ids:
+        pts = Points3D(np.array(ids, np.int64), np.array(xyz_l), np.array(rgb_l, np.uint8),
+                               np.full(len(ids), 0.5), tracks_l)
+    else:
+        pts = Points3D.empty()
+    return ColmapModel({1: cam}, images, pts)

@@ -27,7 +27,7 @@ import os
 import shutil
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -36,10 +36,12 @@ from PIL import Image as PILImage
 from nerfkern._checks import check_int, check_real
 
 from . import colmap as _colmap
-from .cameras import focal_from_fov, get_rays, look_at, opengl_to_opencv
+from .colmap import model_from_cameras as colmap_model_from_cameras
+from .cameras import focal_from_fov, get_rays, look_at
 from .data import _read_json, distorted_rays, resolve_image_path
 from .io import write_json
 from .scene import CAMERA_ANGLE_X, scene_cameras
+from .scene360 import _render_view as render_env
 from .tracing import intersect_objects, render_analytic, render_view
 
 __all__ = ["export_colmap", "export_nerfstudio", "make_distorted_scene", "make_forward_facing_scene",
@@ -65,13 +67,6 @@ def _blender_frames(src: Path):
     if not out:
         raise FileNotFoundError(f"{src}: no transforms_{{train,val,test}}.json (expected a Blender-format scene)")
     return out
-
-
-def _w2c_opencv(c2w_gl: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-    """``(qvec, tvec)`` of COLMAP's world-to-camera transform of an OpenGL camera-to-world pose."""
-    c2w = opengl_to_opencv(c2w_gl)
-    rot = c2w[:3, :3].T
-    return _colmap.rotmat_to_qvec(rot), -rot @ c2w[:3, 3]
 
 
 def _surface_points(poses: Sequence[np.ndarray], size: int, focal: float, stride: int, intrinsics=None,
@@ -110,44 +105,6 @@ def _surface_points(poses: Sequence[np.ndarray], size: int, focal: float, stride
         for p in seen:
             tracks[p].append((k, np.array([u[p], v[p]])))
     return xyz, rgb, tracks
-
-
-def colmap_model_from_cameras(names: Sequence[str], poses: Sequence[np.ndarray], width: int, height: int,
-                              params: Sequence[float], model: str = "PINHOLE", points=None) -> _colmap.ColmapModel:
-    """A :class:`~nerfkern.nerf.colmap.ColmapModel` of one shared camera (``model``,
-    ``params``) and images ``names`` at OpenGL camera-to-world ``poses`` (ids from 1 in this
-    order); ``points`` ``(xyz, rgb, tracks)`` as from :func:`_surface_points` (track entries
-    ``(image index, uv)``) become ``points3D`` and each image's 2-D points."""
-    cam = _colmap.Camera(1, model, int(width), int(height), np.asarray(params, dtype=np.float64))
-    obs: Dict[int, List[Tuple[np.ndarray, int]]] = {k: [] for k in range(len(names))}
-    ids, xyz_l, rgb_l, tracks_l = [], [], [], []
-    if points is not None:
-        xyz, rgb, tracks = points
-        pid = 0
-        for p in range(len(xyz)):
-            if not tracks[p]:
-                continue
-            pid += 1
-            tr = []
-            for k, uv in tracks[p]:
-                tr.append((k + 1, len(obs[k])))
-                obs[k].append((uv, pid))
-            ids.append(pid)
-            xyz_l.append(xyz[p])
-            rgb_l.append(rgb[p])
-            tracks_l.append(np.array(tr, dtype=np.int64).reshape(-1, 2))
-    images = {}
-    for k, (name, c2w) in enumerate(zip(names, poses)):
-        q, t = _w2c_opencv(np.asarray(c2w, dtype=np.float64))
-        xys = np.array([uv for uv, _ in obs[k]]).reshape(-1, 2)
-        pids = np.array([p for _, p in obs[k]], dtype=np.int64)
-        images[k + 1] = _colmap.Image(k + 1, q, t, 1, name, xys, pids)
-    if ids:
-        pts = _colmap.Points3D(np.array(ids, np.int64), np.array(xyz_l), np.array(rgb_l, np.uint8),
-                               np.full(len(ids), 0.5), tracks_l)
-    else:
-        pts = _colmap.Points3D.empty()
-    return _colmap.ColmapModel({1: cam}, images, pts)
 
 
 def _copy(src: Path, dst: Path) -> None:
@@ -340,8 +297,6 @@ def make_forward_facing_scene(out_dir, n_views: int = 20, size: int = 64, supers
     (out / "images").mkdir(parents=True, exist_ok=True)
     rows = []
     if environment:
-        from .scene360 import _render_view as render_env
-
         def render(c):
             rgb, depth = render_env(c, size, focal, supersample)
             return rgb, np.ones(depth.shape), depth

@@ -39,10 +39,9 @@ distance from the origin after normalisation. All scale with the normalisation.
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -549,7 +548,7 @@ def load_nerfstudio(root, split: str = "train", downscale: int = 1, white_backgr
         for k, frame in enumerate(frames):
             by_name[str(Path(frame["file_path"]))] = k
 
-        def split_of(s):
+        def _split_of(s):
             if s == "all":
                 return list(range(len(frames)))
             names = lists.get(s if s != "val" or lists.get("val") is not None else "test")
@@ -562,6 +561,8 @@ def load_nerfstudio(root, split: str = "train", downscale: int = 1, white_backgr
                     raise ValueError(f"{json_path}: '{s}_filenames' names {nm!r}, which no frame's file_path is")
                 out.append(by_name[key])
             return out
+
+        split_of = _split_of
     images_dir = image_dirs.pop() if len(image_dirs) == 1 else None
     return _assemble(fr, split, downscale, white_background, dtype, normalize, transform, False, images_dir,
                      split_of)

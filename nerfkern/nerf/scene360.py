@@ -175,8 +175,6 @@ def make_unbounded_scene(out_dir, n_train: int = 60, n_val: int = 5, n_test: int
     ``point_stride``: every that-many-th pixel of the training views gives a sparse point
     (objects and ground; the sky gives none, as in real captures). Returns ``Path(out_dir)``.
     Use :func:`ensure_unbounded_scene` to regenerate only when the parameters change."""
-    from .export import colmap_model_from_cameras
-
     n_train, n_val, n_test = (check_int(k, v, ge=1) for k, v in (("n_train", n_train), ("n_val", n_val),
                                                                   ("n_test", n_test)))
     size = check_int("size", size, ge=1)
@@ -223,7 +221,7 @@ def make_unbounded_scene(out_dir, n_train: int = 60, n_val: int = 5, n_test: int
             tracks.append([(k, _project(poses[k], q, size, focal))])
     pts = (np.array(xyz).reshape(-1, 3), np.round(np.clip(np.array(rgb).reshape(-1, 3), 0, 1) * 255).astype(np.uint8),
            tracks)
-    model = colmap_model_from_cameras(names, poses, size, size, [focal, focal, size / 2.0, size / 2.0], "PINHOLE", pts)
+    model = _colmap.model_from_cameras(names, poses, size, size, [focal, focal, size / 2.0, size / 2.0], "PINHOLE", pts)
     _colmap.write_model(model, root / "sparse" / "0", ".bin")
     write_json(marker, {"generator": "nerfkern.nerf.scene360", "version": _VERSION,
                         "params": _params(n_train=n_train, n_val=n_val, n_test=n_test, size=size, seed=seed,
