@@ -10,7 +10,11 @@ Modules, each importing only those listed before it (and :mod:`nerfkern`):
 * :mod:`~nerfkern.nerf.config` - one configuration per component (data, field, sampler,
   optimiser, losses, runtime), the presets composed of them, ``make_config`` (importing it
   imports no torch; its checks import the two modules above);
-* :mod:`~nerfkern.nerf.data` - the Blender-format loader (``load_blender``, the box as ``aabb``);
+* :mod:`~nerfkern.nerf.data` - the one dataset type (``NeRFDataset``: per-image intrinsics, lens
+  distortion, masks, points) and the Blender-format loader (``load_blender``, the box as ``aabb``);
+* :mod:`~nerfkern.nerf.colmap` - COLMAP's sparse-model files, text and binary (numpy only);
+* :mod:`~nerfkern.nerf.formats` - nerfstudio, COLMAP and LLFF captures, format detection, scene
+  normalisation (``load_dataset``);
 * :mod:`~nerfkern.nerf.metrics`, :mod:`~nerfkern.nerf.viz` - PSNR/SSIM; PNGs, depth colours, plots;
 * :mod:`~nerfkern.nerf.rays` - ``Rays`` and ``Samples``, what flows from the rays to the renderer;
 * :mod:`~nerfkern.nerf.fields` - the ``Field`` protocol: the NeRF MLP, the Instant-NGP field,
@@ -26,5 +30,7 @@ Modules, each importing only those listed before it (and :mod:`nerfkern`):
 * :mod:`~nerfkern.nerf.train` - the ``Trainer`` (setup, ``next_batch``, ``step(batch)``, run,
   finish) and ``train``;
 * :mod:`~nerfkern.nerf.shapes`, :mod:`~nerfkern.nerf.tracing`, :mod:`~nerfkern.nerf.scene` -
-  the built-in scene: its objects, its ray tracer, its Blender-format writer.
+  the built-in scene: its objects, its ray tracer, its Blender-format writer;
+  :mod:`~nerfkern.nerf.scene360` - the unbounded 360-degree scene; :mod:`~nerfkern.nerf.export` -
+  the built-in scenes as COLMAP, nerfstudio and LLFF captures (also distorted).
 """
