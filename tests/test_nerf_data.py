@@ -165,6 +165,8 @@ def test_bad_json_content(tmp_path, text, match):
         ([["a"] * 4] * 4, "4x4"),
         ((np.eye(4) * np.nan).tolist(), "non-finite"),
         ([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 1, 1]], "last row"),
+        ((np.diag([1.0, 1.0, 2.0, 1.0])).tolist(), "not a rotation"),
+        ((np.diag([1.0, -1.0, 1.0, 1.0])).tolist(), "not a rotation"),
     ],
 )
 def test_bad_matrices(tmp_path, matrix, match):

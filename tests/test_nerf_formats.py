@@ -244,7 +244,7 @@ def test_nerfstudio_intrinsics_masks_and_bad_frames(tmp_path):
     assert dn.poses[:, :3, 3].mean(0).abs().max() < 1e-6 and dn.poses[:, :3, 3].abs().max() == pytest.approx(1.0)
     for change, match in [
         (lambda m: m["frames"][1].update(transform_matrix=(np.diag([1.0, 2.0, 1.0, 1.0])).tolist()),
-         r"transforms\.json: frames\[1\] \(images/f1\.png\): the rotation block of the pose is not a rotation"),
+         r"transforms\.json: frames\[1\] \(images/f1\.png\): the rotation block of transform_matrix is not a rotation"),
         (lambda m: m["frames"][2].update(camera_model="EQUIDISTANT"), r"frames\[2\]: unknown camera_model"),
         (lambda m: m.pop("fl_x"), r"frames\[0\]: missing 'fl_x'"),
         (lambda m: m["frames"][1].update(file_path="images/nope.png"), r"frames\[1\].*nope\.png not found"),

@@ -258,6 +258,10 @@ def _read_matrix(value, where: str) -> np.ndarray:
         raise ValueError(f"{where}: transform_matrix contains non-finite values")
     if not np.allclose(mat[3], [0.0, 0.0, 0.0, 1.0], atol=1e-5):
         raise ValueError(f"{where}: transform_matrix last row must be [0, 0, 0, 1], got {mat[3].tolist()}")
+    rot = mat[:3, :3]
+    if not (np.allclose(rot.T @ rot, np.eye(3), atol=1e-3) and np.linalg.det(rot) > 0):
+        raise ValueError(f"{where}: the rotation block of transform_matrix is not a rotation (orthonormal with "
+                         f"det +1): {np.round(rot, 6).tolist()}")
     return mat
 
 
@@ -330,7 +334,7 @@ def load_blender(
             names the path).
         ValueError: invalid JSON, missing/invalid keys (``aabb``, if present, must be 6
             finite numbers with min < max per axis), a ``transform_matrix`` that is not
-            4x4 with last row ``[0, 0, 0, 1]``, unreadable images, images of different
+            4x4 with last row ``[0, 0, 0, 1]`` and a rotation block, unreadable images, images of different
             sizes, or a ``downscale`` that does not divide the image size (the message
             names the file and what is wrong).
         TypeError: arguments of the wrong type.

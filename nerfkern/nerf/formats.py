@@ -522,8 +522,7 @@ def load_nerfstudio(root, split: str = "train", downscale: int = 1, white_backgr
             raise ValueError(f"{json_path}: {where}: missing key 'transform_matrix'")
         from .data import _read_matrix
 
-        c2w = _read_matrix(frame["transform_matrix"], f"{json_path}: {where}")
-        _check_rotation(c2w[:3, :3], f"{json_path}: {where} ({fp})")
+        c2w = _read_matrix(frame["transform_matrix"], f"{json_path}: {where} ({fp})")
         mp = frame.get("mask_path")
         if mp is not None and (not isinstance(mp, str) or not mp):
             raise ValueError(f"{json_path}: {where}: 'mask_path' must be a non-empty string, got {mp!r}")
