@@ -18,7 +18,7 @@ from PIL import Image
 
 from nerfkern import cli
 from nerfkern.nerf import colmap
-from nerfkern.nerf.cameras import opengl_to_opencv
+from nerfkern.nerf.cameras import get_rays, opengl_to_opencv
 from nerfkern.nerf.config import make_config
 from nerfkern.nerf.data import load_blender
 from nerfkern.nerf.export import (export_colmap, export_nerfstudio, forward_facing_cameras, make_distorted_scene,
@@ -180,6 +180,15 @@ def _error(tmp_path, exc, match, binary=False, **kw):
         load_colmap(expected_dir, "all")
 
 
+def test_cli_names_match_the_configuration():
+    from nerfkern.nerf.config import DATA_FORMATS, NORMALIZATIONS
+    from nerfkern.nerf.formats import FORMATS
+    from nerfkern.nerf.formats import NORMALIZATIONS as LOADER_NORMALIZATIONS
+
+    assert cli.FORMAT_NAMES == DATA_FORMATS == ("auto",) + FORMATS
+    assert cli.NORMALIZE_NAMES == NORMALIZATIONS == LOADER_NORMALIZATIONS
+
+
 def test_colmap_bad_input_names_the_file_and_the_entry(tmp_path):
     cams = [list(c) for c in _CAMERAS]
     cams[2][1] = "FANCY"
@@ -230,7 +239,7 @@ def test_nerfstudio_intrinsics_masks_and_bad_frames(tmp_path):
             "k1": 0.01, "k2": 0.0, "k3": 0.0, "k4": 0.001,
             "applied_transform": [[1, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 0]],
             "frames": [{"file_path": f"images/f{k}.png", "transform_matrix": poses[k].tolist()} for k in range(3)]}
-    meta["frames"][0]["mask_path"] = "mask0.png"
+    meta["frames"][1]["mask_path"] = "mask0.png"
     meta["frames"][2].update({"fl_x": 20.0, "camera_model": "PINHOLE"})
     (tmp_path / "transforms.json").write_text(json.dumps(meta))
     assert detect_format(tmp_path) == "nerfstudio" == cli._detect_format(tmp_path)
@@ -238,7 +247,17 @@ def test_nerfstudio_intrinsics_masks_and_bad_frames(tmp_path):
     assert ds.intrinsics[:, 0].tolist() == [14.0, 14.0, 20.0] and ds.intrinsics[2, 1] == 15.0
     assert ds.fisheye.tolist() == [True, True, False] and ds.distortion[2].abs().max() == 0
     assert ds.distortion[0, :4].tolist() == pytest.approx([0.01, 0.0, 0.0, 0.001])
-    assert ds.masks is not None and ds.masks[0].mean() == pytest.approx(0.5) and ds.masks[1].min() == 1
+    assert ds.masks is not None and ds.masks[1].mean() == pytest.approx(0.5) and ds.masks[0].min() == 1
+    # the trainer leaves the masked-out pixels out (train split: frames 1 and 2; frame 0 is held out)
+    from nerfkern.nerf.train import Trainer
+
+    trainer = Trainer(tmp_path, make_config("tiny", steps=1, threads=1), out_dir=tmp_path / "runs", name="m",
+                      log=_quiet)
+    assert trainer.rays_o.shape[0] == 2 * _W * _H - _W * _H // 2
+    # a fisheye camera is no pinhole even without distortion: its rays bend away from the pinhole's
+    o, d = ds.rays(0)
+    o_p, d_p = get_rays(_H, _W, (14.0, 15.0), ds.poses[0], 8.0, 6.0)
+    assert float((d[:, :2] / -d[:, 2:] - d_p[:, :2] / -d_p[:, 2:]).abs().max()) > 1e-3
     # normalised: centred on the cameras, the largest camera coordinate 1
     dn = load_nerfstudio(tmp_path, "all")
     assert dn.poses[:, :3, 3].mean(0).abs().max() < 1e-6 and dn.poses[:, :3, 3].abs().max() == pytest.approx(1.0)

@@ -139,11 +139,11 @@ class NeRFDataset:
             cx, cy = self.width / 2.0, self.height / 2.0
         else:
             fx, fy, cx, cy = (float(v) for v in self.intrinsics[k])
-        dist = None if self.distortion is None else self.distortion[k]
-        if dist is None or not bool(dist.abs().max() > 0):
+        dist = torch.zeros(8, dtype=torch.float64) if self.distortion is None else self.distortion[k]
+        fish = self.fisheye is not None and bool(self.fisheye[k])
+        if not fish and not bool(dist.abs().max() > 0):
             o, d = get_rays(self.height, self.width, (fx, fy), pose, cx, cy)
-        else:
-            fish = self.fisheye is not None and bool(self.fisheye[k])
+        else:  # a fisheye lens is not a pinhole even with zero coefficients
             o, d = distorted_rays(self.height, self.width, (fx, fy, cx, cy), dist, pose, fisheye=fish)
         if self.ndc:
             from .cameras import ndc_rays
