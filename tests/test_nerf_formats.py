@@ -437,6 +437,8 @@ def test_llff_forward_facing_export_and_ndc(captures, tmp_path):
     assert rc == 0
     assert json.loads((tmp_path / "ndc" / "config.json").read_text())["data"]["ndc"] is True
     assert cli.main(["eval", "--run", str(tmp_path / "ndc"), "--data", str(root)]) == 0
+    with pytest.raises(ValueError, match="ndc=True needs the 'llff' normalisation"):
+        load_llff(root, ndc=True, normalize="poses")
     with pytest.raises(ValueError, match="ndc=True needs an LLFF"):
         load_dataset(captures["blender"], "train", ndc=True)
 

@@ -583,6 +583,9 @@ def load_llff(root, split: str = "train", downscale: int = 1, white_background: 
     """
     root = _common_args(root, split, downscale, white_background, dtype, normalize)
     check_bool("ndc", ndc)
+    if ndc and transform is None and normalize not in ("auto", "llff"):
+        raise ValueError(f"ndc=True needs the 'llff' normalisation (the mean camera looking down -z, the nearest "
+                         f"bound at 1 / 0.75), got normalize={normalize!r}")
     path = root / "poses_bounds.npy"
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found")
