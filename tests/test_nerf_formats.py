@@ -336,6 +336,13 @@ def test_normalisation_is_a_similarity_stored_and_reused(captures):
     assert test.transform == ds.transform
     assert load_colmap(captures["colmap_txt"], "test").transform == pytest.approx(ds.transform)
     assert load_colmap(captures["colmap_txt"], "train").transform == pytest.approx(ds.transform)
+    # a Blender dataset normalised the same way: the same similarity of its rays, bounds and box scaled
+    b_raw = load_dataset(captures["blender"], "train", dtype=torch.float64)
+    b = load_dataset(captures["blender"], "train", normalize="poses", dtype=torch.float64)
+    assert b_raw.transform is None and b.transform == pytest.approx(ds.transform, abs=1e-9)
+    tb = torch.tensor(b.transform, dtype=torch.float64).reshape(3, 4)
+    torch.testing.assert_close(b.rays()[0], b_raw.rays()[0] @ tb[:, :3].T + tb[:, 3], atol=1e-9, rtol=0)
+    assert (b.near, b.far) == pytest.approx((2.0 * s, 6.0 * s))
     with pytest.raises(ValueError, match="transform must be a similarity"):
         load_colmap(captures["colmap_txt"], "test", transform=[1, 0, 0, 0, 0, 2, 0, 0, 0, 0, 1, 0])
 

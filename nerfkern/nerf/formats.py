@@ -637,6 +637,9 @@ def load_dataset(root, split: str = "train", *, format: str = "auto", downscale:
     """
     if format not in ("auto",) + FORMATS:
         raise ValueError(f"format must be one of {['auto', *FORMATS]}, got {format!r}")
+    if normalize not in NORMALIZATIONS:
+        raise ValueError(f"normalize must be one of {list(NORMALIZATIONS)}, got {normalize!r}")
+    check_bool("ndc", ndc)
     fmt = detect_format(root) if format == "auto" else format
     if ndc and fmt != "llff":
         raise ValueError(f"ndc=True needs an LLFF (forward-facing) dataset, got format {fmt!r}")
@@ -646,8 +649,6 @@ def load_dataset(root, split: str = "train", *, format: str = "auto", downscale:
         method = "none" if normalize == "auto" else normalize
         if transform is None and method == "none":
             return ds
-        if normalize not in NORMALIZATIONS:
-            raise ValueError(f"normalize must be one of {list(NORMALIZATIONS)}, got {normalize!r}")
         t = _transform_matrix(transform) if transform is not None else _blender_transform(Path(root), method)
         poses, _, s = apply_transform(t, ds.poses.to(torch.float64).numpy(), None)
         ds.poses = torch.from_numpy(poses).to(dtype)
