@@ -1,4 +1,6 @@
-"""Loader for the Blender synthetic NeRF dataset format.
+"""The one dataset type of every format (:class:`NeRFDataset`: images, OpenGL poses, per-image
+intrinsics, lens distortion, masks, sparse points, bounds; the other formats' loaders are in
+:mod:`nerfkern.nerf.formats`) and the loader of the Blender synthetic NeRF dataset format.
 
 A dataset root contains ``transforms_{split}.json`` files (``split`` is usually
 ``train``, ``val`` or ``test``) of the form::
