@@ -1,6 +1,7 @@
 """Where one training step of a preset spends its time: a per-op table from torch.profiler.
 
     python -m nerfkern.bench.profile_step [--preset ngp] [--warmup 300] [--steps 50] [--threads 1]
+                                          [--set autocast_bf16=false ...]
 
 One :class:`~nerfkern.nerf.train.Trainer` on the built-in scene trains ``--warmup`` untimed
 steps (so the occupancy grid and the densities are those of a run in progress), then
@@ -66,7 +67,7 @@ def _group(name: str) -> str:
 
 
 def profile(preset: str = "ngp", warmup: int = 300, steps: int = 50, threads: int = 1, seed: int = 0,
-            data=None, device: str = "cpu"):
+            data=None, device: str = "cpu", overrides=None):
     """Profile ``steps`` training steps after ``warmup``; returns ``(ms_per_step, rows)`` with a
     row ``{"name", "calls", "self_ms", "total_ms"}`` per op, per step, sorted by self time."""
     import torch
@@ -82,7 +83,7 @@ def profile(preset: str = "ngp", warmup: int = 300, steps: int = 50, threads: in
     data = Path(data) if data else DEFAULT_DEMO_DATA
     ensure_scene(data)
     cfg = make_config(preset, threads=threads, adaptive_threads=False, max_train_seconds=None, seed=seed,
-                      steps=warmup + steps)
+                      steps=warmup + steps, **(overrides or {}))
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device == "cuda" else [])
     with tempfile.TemporaryDirectory() as tmp:
         trainer = Trainer(data, cfg, out_dir=tmp, name="profile", log=lambda s: None)
@@ -117,6 +118,19 @@ def grouped(rows):
     return sorted(({"name": g, "self_ms": ms} for g, ms in out.items()), key=lambda r: -r["self_ms"])
 
 
+def _value(text: str):
+    """A ``--set`` value: true/false, an int, a float, else the string."""
+    low = text.lower()
+    if low in ("true", "false"):
+        return low == "true"
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m nerfkern.bench.profile_step", description=__doc__.split("\n\n")[0])
     p.add_argument("--preset", default="ngp")
@@ -129,7 +143,15 @@ def main(argv=None) -> int:
     p.add_argument("--top", type=int, default=25, help="rows to print (0: all)")
     p.add_argument("--group", action="store_true", help="fold the rows into op families")
     p.add_argument("--json", help="write the rows (per step) to this file")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="a flat config name set on the preset (repeatable), e.g. autocast_bf16=false")
     args = p.parse_args(argv)
+    overrides = {}
+    for item in args.set:
+        name, sep, value = item.partition("=")
+        if not sep:
+            p.error(f"--set takes NAME=VALUE, got {item!r}")
+        overrides[name.strip()] = _value(value.strip())
     for name in ("warmup", "steps", "threads"):
         if getattr(args, name) < (0 if name == "warmup" else 1):
             p.error(f"--{name} must be >= {0 if name == 'warmup' else 1}, got {getattr(args, name)}")
@@ -138,9 +160,11 @@ def main(argv=None) -> int:
     if args.device == "cuda" and not torch.cuda.is_available():
         p.error("--device cuda: no CUDA device available (torch.cuda.is_available() is False)")
     load0 = os.getloadavg()
-    step_ms, rows = profile(args.preset, args.warmup, args.steps, args.threads, args.seed, args.data, args.device)
+    step_ms, rows = profile(args.preset, args.warmup, args.steps, args.threads, args.seed, args.data, args.device,
+                            overrides)
     load1 = os.getloadavg()
-    print(f"{args.preset} preset, built-in scene, {args.threads} thread(s), {args.warmup} steps first, then "
+    settings = "".join(f", {k}={v!r}" for k, v in overrides.items())
+    print(f"{args.preset} preset{settings}, built-in scene, {args.threads} thread(s), {args.warmup} steps first, then "
           f"{args.steps} profiled steps: {step_ms:.1f} ms/step (wall clock, under the profiler)")
     shown = grouped(rows) if args.group else rows
     top = shown if args.top == 0 else shown[:args.top]
