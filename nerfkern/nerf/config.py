@@ -137,7 +137,9 @@ class NGPFieldConfig(_Component):
     """Instant-NGP's field (:class:`~nerfkern.nerf.fields.NGPField`) over the scene box: a hash
     grid of ``hash_levels`` levels of ``2**hash_log2_size`` rows of ``hash_features``
     features, resolutions ``hash_base_resolution`` to ``hash_max_resolution``; ``sh_degree``
-    direction bands, hidden ``width``, ``density_bias``, ``autocast_bf16``."""
+    direction bands, hidden ``width``, ``density_bias``, ``autocast_bf16`` (True, False, or
+    ``"auto"``: bfloat16 linear layers only where the device multiplies bfloat16 natively,
+    :func:`~nerfkern.nerf.runtime.native_bf16`)."""
 
     kind: ClassVar[str] = "ngp"
     hash_levels: int = 16
@@ -148,7 +150,7 @@ class NGPFieldConfig(_Component):
     width: int = 64
     sh_degree: int = 4
     density_bias: float = -1.0
-    autocast_bf16: bool = True
+    autocast_bf16: Union[bool, str] = "auto"
 
     def validate(self) -> None:
         C = _checks()
@@ -160,7 +162,7 @@ class NGPFieldConfig(_Component):
         C.check_int("width", self.width, ge=1)
         C.check_int("sh_degree", self.sh_degree, ge=1, le=4)
         C.check_real("density_bias", self.density_bias, finite=True)
-        C.check_bool("autocast_bf16", self.autocast_bf16)
+        C.check_choice("autocast_bf16", self.autocast_bf16, (True, False, "auto"))
 
 
 @dataclass
@@ -497,7 +499,8 @@ PRESETS: Dict[str, TrainConfig] = {
     # Instant-NGP (Müller et al. 2022), sized for 2 CPU cores and the built-in scene: a hash
     # grid over the scene box (12 levels, F = 2, T = 2^16 rows per level, resolutions 16 to
     # 511, N_max = 512; 1,581,760 parameters in all), degree-4 spherical harmonics of the
-    # direction, a 1 x 64 density and a 2 x 64 colour MLP (no biases, bf16 autocast),
+    # direction, a 1 x 64 density and a 2 x 64 colour MLP (no biases; bf16 autocast where the
+    # CPU multiplies bf16 natively, float32 elsewhere: emulated bf16 was 18x slower),
     # trunc_exp density; the occupancy grid (64^3 over the box, marching step 0.025,
     # refreshed from the density every 32 steps, EMA decay 0.8) with early ray termination
     # (transmittance < 1e-3), on white; Adam betas (0.9, 0.99), eps 1e-15 (fused), lr 1e-2
@@ -506,7 +509,7 @@ PRESETS: Dict[str, TrainConfig] = {
     # thread count stays > 2x slower.
     "ngp": TrainConfig(
         preset="ngp",
-        field=NGPFieldConfig(hash_levels=12, hash_log2_size=16, width=64, autocast_bf16=True),
+        field=NGPFieldConfig(hash_levels=12, hash_log2_size=16, width=64, autocast_bf16="auto"),
         sampler=OccGridConfig(step_size=0.025, update_every=32, ema_decay=0.8, early_stop_eps=1e-3),
         optim=OptimConfig(steps=900, batch_rays=1024, lr=1e-2, lr_final=1e-3, lr_warmup_steps=100,
                           adam_betas=(0.9, 0.99), adam_eps=1e-15, adam_fused=True),

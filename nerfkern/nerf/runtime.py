@@ -8,7 +8,7 @@ import torch
 
 from nerfkern._checks import check_bool, check_int, env_flag
 
-__all__ = ["tune_allocator", "ThreadGovernor"]
+__all__ = ["tune_allocator", "native_bf16", "ThreadGovernor"]
 
 
 def tune_allocator() -> bool:
@@ -30,6 +30,29 @@ def tune_allocator() -> bool:
         return bool(libc.mallopt(m_mmap_threshold, 1 << 30)) and bool(libc.mallopt(m_trim_threshold, 1 << 30))
     except (OSError, AttributeError):
         return False
+
+
+_native_bf16: Dict[str, bool] = {}
+
+
+def native_bf16(device) -> bool:
+    """Whether bfloat16 matrix products run on native instructions on ``device``: a CUDA device
+    that supports bfloat16 (``torch.cuda.is_bf16_supported()``), a CPU with AVX512-BF16 or AMX
+    tiles (``torch.cpu``'s checks). Elsewhere torch emulates bfloat16 products (on an AVX2 CPU
+    the ``ngp`` preset's linear layers ran 18x slower than float32; docs/benchmarks.md).
+    Cached per device type."""
+    kind = torch.device(device).type
+    hit = _native_bf16.get(kind)
+    if hit is None:
+        if kind == "cuda":
+            hit = bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
+        elif kind == "cpu":
+            checks = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+            hit = any(bool(getattr(torch.cpu, name, lambda: False)()) for name in checks)
+        else:
+            hit = False
+        _native_bf16[kind] = hit
+    return hit
 
 
 class ThreadGovernor:

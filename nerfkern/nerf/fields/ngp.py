@@ -31,17 +31,18 @@ samples are encoded once per ray. The encodings come from :func:`nerfkern.nerf.b
 
 from __future__ import annotations
 
-from typing import Sequence, Tuple
+from typing import Sequence, Tuple, Union
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from nerfkern._checks import check_bool, check_int, check_real
+from nerfkern._checks import check_choice, check_int, check_real
 from nerfkern.hashgrid import HashGridEncoding
 
 from .. import backend as B
 from ..bounds import check_aabb
+from ..runtime import native_bf16
 
 __all__ = ["NGPField", "trunc_exp", "TRUNC_EXP_CLAMP"]
 
@@ -83,7 +84,9 @@ class NGPField(B.UsesOps, nn.Module):
         backend: ``"warp"`` or ``"torch"`` (:func:`nerfkern.nerf.backend.ops`; switched with
             :func:`~nerfkern.nerf.backend.set_backend`).
         autocast_bf16: run the linear layers under bfloat16 autocast (float32 inputs on
-            cpu/cuda); the encodings and the outputs stay float32.
+            cpu/cuda); the encodings and the outputs stay float32. ``"auto"``: only on a
+            device that multiplies bfloat16 natively (:func:`nerfkern.nerf.runtime.native_bf16`;
+            emulated bfloat16 products are many times slower than float32).
 
     Shapes: :meth:`forward` takes ``x [..., 3]`` and ``d [..., 3]`` whose leading dims
     broadcast against ``x``'s; it returns ``rgb [..., 3]`` in ``(0, 1)`` and ``sigma [...]``
@@ -97,7 +100,7 @@ class NGPField(B.UsesOps, nn.Module):
     def __init__(self, aabb: Sequence[float], *, n_levels: int = 16, n_features_per_level: int = 2,
                  log2_hashmap_size: int = 17, base_resolution: int = 16, max_resolution: float = 512,
                  width: int = 64, sh_degree: int = 4, density_bias: float = -1.0, backend: str = "warp",
-                 autocast_bf16: bool = False) -> None:
+                 autocast_bf16: Union[bool, str] = False) -> None:
         super().__init__()
         self.aabb = check_aabb("aabb", aabb)
         self.encoding = HashGridEncoding(n_levels, n_features_per_level, log2_hashmap_size, base_resolution,
@@ -105,7 +108,7 @@ class NGPField(B.UsesOps, nn.Module):
         self.width = check_int("width", width, ge=1)
         self.sh_degree = check_int("sh_degree", sh_degree, ge=1, le=4)
         self.density_bias = check_real("density_bias", density_bias, finite=True)
-        self.autocast_bf16 = check_bool("autocast_bf16", autocast_bf16)
+        self.autocast_bf16 = check_choice("autocast_bf16", autocast_bf16, (True, False, "auto"))
         lo, hi = self.aabb[:3], self.aabb[3:]
         self.register_buffer("box_min", torch.tensor(lo, dtype=torch.float32), persistent=False)
         self.register_buffer("box_size", torch.tensor([b - a for a, b in zip(lo, hi)], dtype=torch.float32),
@@ -128,7 +131,9 @@ class NGPField(B.UsesOps, nn.Module):
 
     # ------------------------------------------------------------------ pieces
     def _autocast(self, x: Tensor) -> bool:
-        return self.autocast_bf16 and x.device.type in ("cpu", "cuda") and x.dtype == torch.float32
+        if self.autocast_bf16 is False or x.device.type not in ("cpu", "cuda") or x.dtype != torch.float32:
+            return False
+        return self.autocast_bf16 is True or native_bf16(x.device)
 
     def _geo(self, x: Tensor) -> Tuple[Tensor, Tensor]:
         """``(h [..., 16], sigma [...])`` at points ``x [..., 3]``."""
