@@ -175,6 +175,29 @@ def test_bf16_autocast_is_close():
     assert (rgb16 - rgb).abs().max() < 0.05 and ((sigma16 - sigma).abs() / sigma).max() < 0.1
 
 
+def test_bf16_auto_follows_the_device(monkeypatch):
+    import nerfkern.nerf.fields.ngp as ngp_module
+
+    f = _field()
+    x, d = _points(64, seed=5), torch.randn(64, 3)
+    rgb, sigma = f(x, d)
+    f.autocast_bf16 = True
+    rgb16, _ = f(x, d)
+    f.autocast_bf16 = "auto"
+    for native, want in ((False, rgb), (True, rgb16)):
+        monkeypatch.setattr(ngp_module, "native_bf16", lambda device, native=native: native)
+        assert f._autocast(x) is native
+        assert torch.equal(f(x, d)[0], want)
+    assert not f._autocast(x.double())  # float64 inputs never autocast
+
+
+def test_native_bf16_is_a_cached_bool():
+    from nerfkern.nerf.runtime import native_bf16
+
+    assert native_bf16("cpu") in (True, False) and native_bf16(torch.device("cpu")) is native_bf16("cpu")
+    assert native_bf16("meta") is False
+
+
 def test_validation():
     with pytest.raises(ValueError, match="aabb"):
         NGPField((0, 0, 0, 1, 1))
@@ -192,6 +215,8 @@ def test_validation():
         NGPField(BOX, backend="jax")
     with pytest.raises(TypeError, match="autocast_bf16"):
         NGPField(BOX, autocast_bf16=1)
+    with pytest.raises(ValueError, match="autocast_bf16"):
+        NGPField(BOX, autocast_bf16="yes")
     f = _field()
     with pytest.raises(ValueError, match=r"x must have shape \[\.\.\., 3\]"):
         f(torch.rand(4, 2), torch.rand(4, 3))
@@ -231,7 +256,7 @@ def test_ngp_preset_is_instant_ngp(scene, tmp_path):
     assert (f.kind, cfg.sampler.kind, o.adam_betas, o.adam_eps, o.lr) == ("ngp", "occgrid", (0.9, 0.99), 1e-15, 1e-2)
     assert o.lr_final < o.lr and cfg.sampler.early_stop_eps > 0 and cfg.data.aabb == "auto"
     assert (f.hash_features, f.sh_degree, f.width) == (2, 4, 64) and f.hash_levels >= 8
-    assert f.hash_log2_size <= 17 and f.autocast_bf16 and o.adam_fused
+    assert f.hash_log2_size <= 17 and f.autocast_bf16 == "auto" and o.adam_fused
     assert TrainConfig.from_dict(cfg.to_dict()) == cfg  # the betas survive the JSON round trip as a tuple
     # the other presets keep torch's Adam defaults and the NeRF MLP
     for name in ("demo", "tiny", "vanilla"):
@@ -242,7 +267,7 @@ def test_ngp_preset_is_instant_ngp(scene, tmp_path):
     r = trainer.model
     assert isinstance(r.field, NGPField) and r.fine_field is None and type(r.sampler).__name__ == "OccGridSampler"
     assert r.field.aabb == r.aabb == r.sampler.aabb == trainer.train_ds.aabb  # the hash grid covers the dataset's box
-    assert r.field.encoding.table.shape == (4, 2**12, 2) and r.field.autocast_bf16
+    assert r.field.encoding.table.shape == (4, 2**12, 2) and r.field.autocast_bf16 == "auto"
     assert tuple(r.renderer.background.tolist()) == (1.0, 1.0, 1.0)  # the scene's images are composited on white
     group = trainer.optimizer.param_groups[0]
     assert group["betas"] == (0.9, 0.99) and group["eps"] == 1e-15 and group["fused"]
