@@ -126,3 +126,20 @@ def test_profile_step_reports_the_ops_of_a_training_step(tmp_path):
     assert json.loads(out.read_text())["rows"]
     with pytest.raises(SystemExit):
         profile_step.main(["--steps", "0"])
+    # --set: flat config names on the preset, values parsed as bool / int / float / str
+    assert profile_step.main(["--preset", "tiny", "--warmup", "0", "--steps", "1", "--data", str(scene),
+                              "--set", "autocast_bf16=false", "--set", "batch_rays=32", "--json", str(out)]) == 0
+    assert [profile_step._value(v) for v in ("True", "false", "3", "0.5", "auto")] == [True, False, 3, 0.5, "auto"]
+    with pytest.raises(SystemExit):
+        profile_step.main(["--set", "autocast_bf16"])
+
+
+def test_hash_grid_floor_counts_the_gathered_lines():
+    from nerfkern.bench.bench_hashgrid import LINES_PER_CORNER_SET, gather_bytes
+
+    # one point, one level of 8 rows of F = 2: x (12 B), 4.5 lines of 64 B, 2 outputs of 4 B
+    assert LINES_PER_CORNER_SET * 64 == 288
+    assert gather_bytes(1, 1, 8) == 12 + 288 + 8
+    # backward: x again, the lines read and written, the cotangent, the whole gradient written
+    assert gather_bytes(1, 1, 8, backward=True) == (12 + 288 + 8) + (12 + 2 * 288 + 8 + 4 * 8 * 2)
+    assert gather_bytes(2**14, 12, 2**16) == int(12 * 2**14 + 288 * 2**14 * 12 + 8 * 2**14 * 12)
