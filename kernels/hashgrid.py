@@ -76,7 +76,9 @@ def grid_axis(v: Any, res: int):
     p = wp.float64(a) * wp.float64(res)
     i0 = wp.min(int(p), res - 1)  # p >= 0: truncation is floor
     f = p - wp.float64(i0)
-    return i0, wp.where(wp.isnan(v), wp.float64(v), f)
+    # v != v is the NaN test (IEEE comparison, inlined): wp.isnan is an out-of-line call on the
+    # CPU, and three of them per point and level spilled the registers around each call
+    return i0, wp.where(v != v, wp.float64(v), f)
 
 
 @wp.func
