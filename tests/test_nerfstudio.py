@@ -142,17 +142,23 @@ def _check(result):
     return {row["class"] for row in rows}, {row["key"]: row["numel"] for row in rows}
 
 
+def _hash_tables(keys):
+    """The flat ``params`` of tcnn modules large enough to hold a hash grid (>= 2^17 rows of 2 features)."""
+    return [k for k, n in keys.items() if k.endswith(".params") and n >= 2 * 2**17]
+
+
 def test_ns_train_instant_ngp(ns_env):
     classes, keys = _check(_train(ns_env, "instant-ngp"))
-    assert "nerfkern.tcnn.NetworkWithInputEncoding" in classes  # the field's hash grid + MLP
-    assert "nerfkern.estimators.occ_grid.OccGridEstimator" in classes or any("OccGridEstimator" in c for c in classes)
-    assert any(k.endswith("occupancy_grid.occs") for k in keys)
-    assert any(k.endswith("mlp_base.params") and n > 1 << 20 for k, n in keys.items())
+    # the field's hash grid + MLP, its direction encoding and colour head, and the occupancy grid
+    assert {"nerfkern.tcnn.NetworkWithInputEncoding", "nerfkern.tcnn.Encoding", "nerfkern.tcnn.Network",
+            "nerfkern.estimators.occ_grid.OccGridEstimator"} <= classes, classes
+    assert "_model.occupancy_grid.occs" in keys and "_model.occupancy_grid.binaries" in keys, keys
+    assert keys["_model.field.mlp_base.model.params"] > 16 * 2**19 * 2  # MLP weights, then 16 levels of 2^19 x 2
+    assert len(_hash_tables(keys)) == 1
 
 
 def test_ns_train_nerfacto(ns_env):
     classes, keys = _check(_train(ns_env, "nerfacto"))
-    assert {"nerfkern.tcnn.Encoding", "nerfkern.tcnn.Network"} <= classes
+    assert {"nerfkern.tcnn.NetworkWithInputEncoding", "nerfkern.tcnn.Encoding", "nerfkern.tcnn.Network"} <= classes
     # the field's hash grid and the two proposal networks' hash grids
-    grids = [k for k in keys if k.endswith(".params") and "encoder" in k or "encoding" in k]
-    assert grids, keys
+    assert len(_hash_tables(keys)) == 3, keys
