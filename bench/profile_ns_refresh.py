@@ -46,7 +46,7 @@ class _Timer:
         return timed
 
 
-def build(seed: int = 0):
+def build(seed: int = 0, resolution: int = 128):
     """nerfstudio's instant-ngp field and estimator for a Blender scene (module docstring)."""
     import torch
     import nerfacc
@@ -60,11 +60,11 @@ def build(seed: int = 0):
                           max_res=2048, spatial_distortion=SceneContraction(order=float("inf")))
     scene_aabb = scene_box.aabb.flatten()
     render_step_size = ((scene_aabb[3:] - scene_aabb[:3]) ** 2).sum().sqrt().item() / 1000
-    estimator = nerfacc.OccGridEstimator(roi_aabb=scene_aabb, resolution=128, levels=4)
+    estimator = nerfacc.OccGridEstimator(roi_aabb=scene_aabb, resolution=resolution, levels=4)
     return field, estimator, render_step_size
 
 
-def profile_refresh(step: int = 0, threads: int = 2, top: int = 15):
+def profile_refresh(step: int = 0, threads: int = 2, top: int = 15, resolution: int = 128):
     import torch
     from torch.profiler import ProfilerActivity, profile as torch_profile
 
@@ -72,7 +72,7 @@ def profile_refresh(step: int = 0, threads: int = 2, top: int = 15):
     from nerfkern.bench.profile_step import label
 
     torch.set_num_threads(threads)
-    field, estimator, render_step_size = build()
+    field, estimator, render_step_size = build(resolution=resolution)
     field.train()
     estimator.train()
     if not any(type(m).__module__ == "nerfkern.tcnn" for m in field.mlp_base.modules()):
@@ -118,7 +118,7 @@ def profile_refresh(step: int = 0, threads: int = 2, top: int = 15):
     ]
     ops = sorted(({"name": label(e.key), "calls": e.count, "self_s": e.self_cpu_time_total / 1e6}
                   for e in prof.key_averages()), key=lambda r: -r["self_s"])[:top]
-    return {"step": step, "threads": threads, "points": sum(n_points), "evaluations": len(n_points), "wall_s": wall,
+    return {"step": step, "threads": threads, "resolution": resolution, "points": sum(n_points), "evaluations": len(n_points), "wall_s": wall,
             "parts": [{"part": p, "seconds": s, "share": s / wall, "owner": o} for p, s, o in parts],
             "ops": ops, "load_before": load0, "load_after": load1}
 
@@ -128,11 +128,14 @@ def main(argv=None) -> int:
     p.add_argument("--step", type=int, default=0, help="0: a warm-up refresh (every cell); >= 256: after warm-up")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--top", type=int, default=15, help="profiler rows to print")
+    p.add_argument("--resolution", type=int, default=128, help="occupancy-grid resolution (instant-ngp's 128)")
     p.add_argument("--json", help="write the result here")
     args = p.parse_args(argv)
     if args.step % 16 != 0 or args.step < 0:
         p.error("--step must be a non-negative multiple of 16 (the steps on which nerfstudio's callback refreshes)")
-    result = profile_refresh(args.step, args.threads, args.top)
+    if args.resolution < 1 or args.threads < 1:
+        p.error("--resolution and --threads must be >= 1")
+    result = profile_refresh(args.step, args.threads, args.top, args.resolution)
     print(f"instant-ngp occupancy-grid refresh at step {args.step}: {result['points']} points in "
           f"{result['evaluations']} occ_eval_fn calls, {result['wall_s']:.2f} s wall, {args.threads} thread(s)")
     print(f"{'part':<72} {'s':>7} {'share':>7}")

@@ -162,3 +162,23 @@ def test_ns_train_nerfacto(ns_env):
     assert {"nerfkern.tcnn.NetworkWithInputEncoding", "nerfkern.tcnn.Encoding", "nerfkern.tcnn.Network"} <= classes
     # the field's hash grid and the two proposal networks' hash grids
     assert len(_hash_tables(keys)) == 3, keys
+
+
+@pytest.mark.parametrize("step", [0, 256])
+def test_refresh_profiler(ns_env, step):
+    """``nerfkern.bench.profile_ns_refresh`` on a 16^3 grid: the parts add up to the refresh, the
+    warm-up refresh evaluates every cell of the 4 levels, a later one a quarter plus the occupied ones."""
+    out = ns_env["root"] / f"refresh-{step}.json"
+    proc = subprocess.run([PYTHON, "-m", "nerfkern.run", "--", "-m", "nerfkern.bench.profile_ns_refresh", "--step",
+                           str(step), "--resolution", "16", "--threads", "1", "--json", str(out)],
+                          capture_output=True, text=True, env=ns_env["env"], cwd=ns_env["root"], timeout=900)
+    assert proc.returncode == 0, proc.stderr[-6000:]
+    result = json.loads(out.read_text())
+    assert result["evaluations"] == 4
+    if step == 0:
+        assert result["points"] == 4 * 16**3
+    else:
+        assert 4 * (16**3 // 4) * 0.5 < result["points"] <= 4 * 2 * (16**3 // 4)
+    parts = result["parts"]
+    assert all(r["seconds"] >= 0 for r in parts[:2]) and abs(sum(r["seconds"] for r in parts) - result["wall_s"]) < 1e-6
+    assert any(r["name"] == "nerfkern::hash_grid_encoding" for r in result["ops"])
