@@ -170,7 +170,7 @@ def test_refresh_profiler(ns_env, step):
     warm-up refresh evaluates every cell of the 4 levels, a later one a quarter plus the occupied ones."""
     out = ns_env["root"] / f"refresh-{step}.json"
     proc = subprocess.run([PYTHON, "-m", "nerfkern.run", "--", "-m", "nerfkern.bench.profile_ns_refresh", "--step",
-                           str(step), "--resolution", "16", "--threads", "1", "--json", str(out)],
+                           str(step), "--resolution", "16", "--threads", "1", "--top", "1000", "--json", str(out)],
                           capture_output=True, text=True, env=ns_env["env"], cwd=ns_env["root"], timeout=900)
     assert proc.returncode == 0, proc.stderr[-6000:]
     result = json.loads(out.read_text())
