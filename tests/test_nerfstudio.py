@@ -3,8 +3,9 @@ on the CPU through ``nerfkern run``, on a small copy of the built-in scene (Blen
 ``blender-data``), and the checkpoint each writes holds the parameters of nerfkern's modules:
 the ``nerfkern.tcnn`` hash grids and MLPs (nerfstudio's ``implementation="tcnn"`` path) and, for
 instant-ngp, the ``nerfkern.nerfacc`` occupancy grid. The checkpoint is loaded back through
-nerfstudio's own ``eval_setup`` under ``nerfkern run`` and every tensor of every nerfkern module
-of the model is compared with it.
+nerfstudio's own ``eval_setup`` under ``nerfkern run`` and every parameter and persistent buffer
+of every nerfkern module of the model is compared with it (the estimator's ``grid_coords``,
+``grid_indices`` and ``_dummy`` are non-persistent, as in nerfacc).
 
 Where nerfstudio is found (CI installs none, so there these tests are skipped, with that reason):
 
@@ -96,7 +97,10 @@ _PROBE = textwrap.dedent(r"""
     for name, module in model.named_modules():
         if not type(module).__module__.startswith("nerfkern"):
             continue
-        for key, tensor in list(module.named_parameters(recurse=False)) + list(module.named_buffers(recurse=False)):
+        own = list(module.named_parameters(recurse=False)) + [
+            (key, buf) for key, buf in module.named_buffers(recurse=False)
+            if key not in module._non_persistent_buffers_set]  # what a state dict holds, as nerfacc's
+        for key, tensor in own:
             full = "_model." + (name + "." if name else "") + key
             saved = state.get(full)
             rows.append({"module": name, "class": type(module).__module__ + "." + type(module).__name__,
