@@ -32,10 +32,11 @@ __all__ = ["FRONTS", "FLAGS", "ENV_VAR", "BOOTSTRAP_DIR", "FrontFinder", "instal
 FRONTS: Dict[str, str] = {
     "nerfacc": "nerfkern.nerfacc",
     "tinycudann": "nerfkern.tcnn",
+    "gsplat": "nerfkern.gsplat",
 }
-#: ``nerfkern run``'s flag for each front (``--nerfacc``, ``--tcnn``); the flag's name is also
+#: ``nerfkern run``'s flag for each front (``--nerfacc``, ``--tcnn``, ``--gsplat``); the flag's name is also
 #: accepted wherever a front is named.
-FLAGS: Dict[str, str] = {"nerfacc": "nerfacc", "tcnn": "tinycudann"}
+FLAGS: Dict[str, str] = {"nerfacc": "nerfacc", "tcnn": "tinycudann", "gsplat": "gsplat"}
 #: The environment variable naming the fronts for child processes (comma-separated names).
 ENV_VAR = "NERFKERN_RUN_FRONTS"
 #: The folder put on a child's ``PYTHONPATH``: it holds the ``sitecustomize`` that installs the hook.

@@ -1,12 +1,13 @@
-"""``nerfkern run``: run an unmodified program with nerfacc and tiny-cuda-nn resolving to
-nerfkern's fronts.
+"""``nerfkern run``: run an unmodified program with nerfacc, tiny-cuda-nn and gsplat resolving
+to nerfkern's fronts.
 
-    nerfkern run [--nerfacc] [--tcnn] [--front NAME] -- PROGRAM [ARGS...]
+    nerfkern run [--nerfacc] [--tcnn] [--gsplat] [--front NAME] -- PROGRAM [ARGS...]
     python -m nerfkern.run [...] -- PROGRAM [ARGS...]
 
 ``PROGRAM`` is a console script on ``PATH`` (``ns-train``), a Python file (``train.py``), or
 ``-m MODULE``. Without a front option every front of :data:`nerfkern._hook.FRONTS` is on
-(``nerfacc`` -> ``nerfkern.nerfacc``, ``tinycudann`` -> ``nerfkern.tcnn``); with any, only
+(``nerfacc`` -> ``nerfkern.nerfacc``, ``tinycudann`` -> ``nerfkern.tcnn``, ``gsplat`` ->
+``nerfkern.gsplat``); with any, only
 those named. The program runs in a fresh interpreter (this process is replaced by it on POSIX)
 whose ``sitecustomize``, from :data:`nerfkern._hook.BOOTSTRAP_DIR` put first on
 ``PYTHONPATH``, installs the import hook; child interpreters inherit it through the
@@ -29,7 +30,7 @@ from nerfkern._hook import ENV_VAR, FLAGS, FRONTS, child_env, resolve_front_name
 
 __all__ = ["main", "build_parser", "command_for"]
 
-USAGE = "%(prog)s [--nerfacc] [--tcnn] [--front NAME] -- PROGRAM [ARGS...]"
+USAGE = "%(prog)s [--nerfacc] [--tcnn] [--gsplat] [--front NAME] -- PROGRAM [ARGS...]"
 
 
 def build_parser(prog: str = "nerfkern run") -> argparse.ArgumentParser:

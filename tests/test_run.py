@@ -205,7 +205,7 @@ def test_install_in_process_maps_every_submodule(clean_hook):
 
 
 def test_fronts_table_and_env():
-    assert _hook.FRONTS == {"nerfacc": "nerfkern.nerfacc", "tinycudann": "nerfkern.tcnn"}
+    assert _hook.FRONTS == {"nerfacc": "nerfkern.nerfacc", "tinycudann": "nerfkern.tcnn", "gsplat": "nerfkern.gsplat"}
     assert set(_hook.FLAGS.values()) == set(_hook.FRONTS)
     assert _hook.resolve_front_names(["tcnn", "nerfacc", "tinycudann"]) == ["nerfacc", "tinycudann"]
     with pytest.raises(ValueError, match="fronts: unknown front 'gsplat'"):
