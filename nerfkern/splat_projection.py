@@ -1,0 +1,373 @@
+"""3D Gaussian splatting projection ops with gsplat 1.5.3's names, arguments and returns
+(pinhole camera): covariances from quaternions and scales, the fused EWA projection (dense and
+packed layouts), and view-dependent colour from spherical harmonics. Torch custom ops over
+Warp kernels, with hand-written backward kernels."""
+
+from __future__ import annotations
+
+import math
+from typing import Optional, Tuple
+
+import torch
+from torch import Tensor
+
+from nerfkern import _checks as C
+from nerfkern._launch import arr, empty_output, launch, scalar
+from nerfkern._op import KernelOp
+from nerfkern.harmonics import spherical_harmonics_encoding
+from nerfkern.kernels import splat_projection as K
+
+__all__ = ["quat_scale_to_covar_preci", "fully_fused_projection", "spherical_harmonics"]
+
+_CAMERA_MODELS = ("pinhole", "ortho", "fisheye", "ftheta")
+
+
+def _flat(t: Tensor) -> Tensor:
+    return arr(t.reshape(-1))
+
+
+# ------------------------------------------------------------------ quat_scale_to_covar_preci
+
+
+def _qsc_forward(quats: Tensor, scales: Tensor, compute_covar: int, compute_preci: int,
+                 triu: int) -> Tuple[Tensor, Tensor]:
+    n = quats.shape[0]
+    k = 6 if triu else 9
+    covars = empty_output((n, k) if compute_covar else (0,), quats.dtype, quats.device)
+    precis = empty_output((n, k) if compute_preci else (0,), quats.dtype, quats.device)
+    launch(K.quat_scale_to_covar_preci_fwd_kernel, n,
+           [_flat(quats), _flat(scales), compute_covar, compute_preci, triu, _flat(covars), _flat(precis)],
+           quats.device, n)
+    return covars, precis
+
+
+def _qsc_backward(saved, grads, needs) -> dict:
+    quats, scales = saved.quats, saved.scales
+    n = quats.shape[0]
+    gq = empty_output(quats.shape, quats.dtype, quats.device)
+    gs = empty_output(scales.shape, scales.dtype, scales.device)
+    gc, gp = grads.covars, grads.precis
+    launch(K.quat_scale_to_covar_preci_bwd_kernel, n,
+           [_flat(quats), _flat(scales), _flat(gc), _flat(gp), int(gc.numel() > 0), int(gp.numel() > 0),
+            saved.triu, _flat(gq), _flat(gs)], quats.device, n)
+    return {"quats": gq, "scales": gs}
+
+
+_quat_scale_to_covar_preci = KernelOp(
+    "quat_scale_to_covar_preci", _qsc_forward, outputs=("covars", "precis"), backward=_qsc_backward,
+    differentiable=("quats", "scales"), save=("quats", "scales"), optional_grads=("covars", "precis"))
+
+
+def _check_quats_scales(quats: Tensor, scales: Tensor, batch: tuple, qname: str = "quats",
+                        sname: str = "scales", positive: bool = False) -> None:
+    if tuple(quats.shape) != batch + (4,):
+        raise ValueError(f"{qname} must have shape [..., 4] matching the batch, got {C.shape_str(quats)}")
+    if tuple(scales.shape) != batch + (3,):
+        raise ValueError(f"{sname} must have shape {list(batch + (3,))}, got {C.shape_str(scales)}")
+    checks = C.ValueChecks()
+    if quats.numel():
+        checks.require((quats.square().sum(-1) > 0).all(), f"{qname} must be non-zero quaternions (w, x, y, z)")
+        if positive:
+            checks.require((scales > 0).all(), f"{sname} must be positive (the precision divides by them)")
+        else:
+            checks.require((scales >= 0).all(), f"{sname} must be non-negative")
+    checks.run()
+
+
+def quat_scale_to_covar_preci(quats: Tensor, scales: Tensor, compute_covar: bool = True,
+                              compute_preci: bool = True, triu: bool = False
+                              ) -> Tuple[Optional[Tensor], Optional[Tensor]]:
+    """Covariance and precision matrices of Gaussians from quaternions and scales (gsplat's
+    ``quat_scale_to_covar_preci``)::
+
+        R = R(q / |q|)  (q = (w, x, y, z), not necessarily normalised)
+        covar = R diag(s)^2 R^T,   preci = R diag(s)^-2 R^T = covar^-1
+
+    Args:
+        quats: ``[..., 4]`` float32 or float64, non-zero (``w`` first). Differentiable.
+        scales: ``[..., 3]``, same dtype and device, non-negative (positive when
+            ``compute_preci``). Differentiable.
+        compute_covar, compute_preci: which outputs to compute (``None`` in place of the other).
+        triu: return the upper triangles ``[..., 6]`` (xx, xy, xz, yy, yz, zz) instead of ``[..., 3, 3]``.
+
+    Returns:
+        ``(covars, precis)``: each ``[..., 3, 3]`` (``[..., 6]`` with ``triu``) or ``None``.
+
+    Example:
+        >>> q = torch.tensor([[1.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
+        >>> s = torch.tensor([[1.0, 2.0, 3.0]], dtype=torch.float64)
+        >>> c, p = quat_scale_to_covar_preci(q, s, triu=True)
+        >>> c.tolist(), p.tolist()[0][3]
+        ([[1.0, 0.0, 0.0, 4.0, 0.0, 9.0]], 0.25)
+    """
+    C.check_floats(quats=quats, scales=scales)
+    compute_covar = C.check_bool("compute_covar", compute_covar)
+    compute_preci = C.check_bool("compute_preci", compute_preci)
+    triu = C.check_bool("triu", triu)
+    if quats.dim() < 1:
+        raise ValueError(f"quats must have shape [..., 4], got {C.shape_str(quats)}")
+    batch = tuple(quats.shape[:-1])
+    _check_quats_scales(quats, scales, batch, positive=compute_preci)
+    n = math.prod(batch)
+    if n > C.INT32_MAX // 9:
+        raise ValueError("quat_scale_to_covar_preci: too many Gaussians for one call; split it")
+    covars, precis = _quat_scale_to_covar_preci(quats.reshape(n, 4).contiguous(), scales.reshape(n, 3).contiguous(),
+                                                int(compute_covar), int(compute_preci), int(triu))
+    tail = (6,) if triu else (3, 3)
+    return (covars.reshape(batch + tail) if compute_covar else None,
+            precis.reshape(batch + tail) if compute_preci else None)
+
+
+# ------------------------------------------------------------------ fully_fused_projection
+
+
+def _proj_forward(means: Tensor, covars: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, viewmats: Tensor,
+                  Ks: Tensor, width: int, height: int, eps2d: float, near_plane: float, far_plane: float,
+                  radius_clip: float, calc_compensations: int) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    b, n = means.shape[0], means.shape[1]
+    c = viewmats.shape[1]
+    dt, dev = means.dtype, means.device
+    radii = empty_output((b, c, n, 2), torch.int32, dev)
+    means2d = empty_output((b, c, n, 2), dt, dev)
+    depths = empty_output((b, c, n), dt, dev)
+    conics = empty_output((b, c, n, 3), dt, dev)
+    comps = empty_output((b, c, n) if calc_compensations else (0,), dt, dev)
+    launch(K.fully_fused_projection_fwd_kernel, b * c * n,
+           [_flat(means), _flat(covars), _flat(quats), _flat(scales), _flat(opacities), _flat(viewmats), _flat(Ks),
+            c, n, width, height, scalar(eps2d, dt), scalar(near_plane, dt), scalar(far_plane, dt),
+            scalar(radius_clip, dt), int(covars.dim() > 1), int(opacities.dim() > 1), calc_compensations,
+            _flat(radii), _flat(means2d), _flat(depths), _flat(conics), _flat(comps)], dev, b * c * n)
+    return radii, means2d, depths, conics, comps
+
+
+def _proj_backward(saved, grads, needs) -> dict:
+    means, covars, quats, scales, viewmats = saved.means, saved.covars, saved.quats, saved.scales, saved.viewmats
+    b, n = means.shape[0], means.shape[1]
+    c = viewmats.shape[1]
+    dt, dev = means.dtype, means.device
+    use_covars = covars.dim() > 1
+    g_means = empty_output(means.shape, dt, dev)
+    g_covars = empty_output(covars.shape if use_covars else (0,), dt, dev)
+    g_quats = empty_output((0,) if use_covars else quats.shape, dt, dev)
+    g_scales = empty_output((0,) if use_covars else scales.shape, dt, dev)
+    want_vm = bool(needs.viewmats)
+    part = empty_output((b, c, n, 12) if want_vm else (0,), dt, dev)
+    gcomp = grads.compensations
+    launch(K.fully_fused_projection_bwd_kernel, b * n,
+           [_flat(means), _flat(covars), _flat(quats), _flat(scales), _flat(viewmats), _flat(saved.Ks),
+            _flat(saved.radii), _flat(saved.conics), _flat(saved.compensations), _flat(grads.means2d),
+            _flat(grads.depths), _flat(grads.conics), _flat(gcomp), c, n, saved.width, saved.height,
+            scalar(saved.eps2d, dt), int(use_covars), int(gcomp.numel() > 0 and saved.compensations.numel() > 0),
+            int(want_vm), _flat(g_means), _flat(g_covars), _flat(g_quats), _flat(g_scales), _flat(part)],
+           dev, b * c * n)
+    out = {"means": g_means}
+    if use_covars:
+        out["covars"] = g_covars
+    else:
+        out["quats"], out["scales"] = g_quats, g_scales
+    if want_vm:
+        g_vm = torch.zeros(viewmats.shape, dtype=dt, device=dev)
+        g_vm[:, :, :3, :] = part.reshape(b, c, n, 3, 4).sum(2)
+        out["viewmats"] = g_vm
+    return out
+
+
+_fully_fused_projection = KernelOp(
+    "fully_fused_projection", _proj_forward, outputs=("radii", "means2d", "depths", "conics", "compensations"),
+    backward=_proj_backward, differentiable=("means", "covars", "quats", "scales", "viewmats"),
+    differentiable_outputs=("means2d", "depths", "conics", "compensations"),
+    save=("means", "covars", "quats", "scales", "viewmats", "Ks", "radii", "conics", "compensations"),
+    optional_grads=("compensations",))
+
+
+def _check_camera_model(camera_model) -> None:
+    if not isinstance(camera_model, str):
+        raise TypeError(f"camera_model must be a str, got {type(camera_model).__name__}")
+    if camera_model not in _CAMERA_MODELS:
+        raise ValueError(f"camera_model must be one of {_CAMERA_MODELS}, got {camera_model!r}")
+    if camera_model != "pinhole":
+        raise NotImplementedError(f"camera_model={camera_model!r} is not implemented (only 'pinhole')")
+
+
+def fully_fused_projection(means: Tensor, covars: Optional[Tensor], quats: Optional[Tensor],
+                           scales: Optional[Tensor], viewmats: Tensor, Ks: Tensor, width: int, height: int,
+                           eps2d: float = 0.3, near_plane: float = 0.01, far_plane: float = 1e10,
+                           radius_clip: float = 0.0, packed: bool = False, sparse_grad: bool = False,
+                           calc_compensations: bool = False, camera_model: str = "pinhole",
+                           opacities: Optional[Tensor] = None) -> tuple:
+    """Project 3D Gaussians into pinhole cameras (gsplat 1.5.3's ``fully_fused_projection``).
+
+    For Gaussian ``n`` and camera ``c`` (``viewmats[c] = [[R, t], [0, 1]]`` world-to-camera,
+    ``Ks[c] = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]``)::
+
+        p = R mean + t,  V = R covar R^T,  depth = p_z
+        means2d = (fx p_x / p_z + cx, fy p_y / p_z + cy)
+        S = J V J^T + eps2d I   (J the EWA Jacobian at p, with p_x / p_z and p_y / p_z clamped
+                                 to 1.3x the field of view, as gsplat does)
+        conics = S^-1 as (a, b, c) of [[a, b], [b, c]]
+        compensations = sqrt(max(0, det(S - eps2d I) / det(S)))
+        radii = (ceil(e sqrt(S_00)), ceil(e sqrt(S_11))), e = 3.33, or with ``opacities``
+                min(3.33, sqrt(2 ln(o / (1/255)))) (o times the compensation when computed)
+
+    A Gaussian is culled in a camera (radii 0, and there every other output 0) when
+    ``depth < near_plane`` or ``depth > far_plane``, ``det(S) <= 0``, ``o < 1/255``, both radii
+    ``<= radius_clip``, or its box ``means2d +- radii`` lies outside ``[0, width] x [0, height]``.
+
+    Args:
+        means: ``[..., N, 3]`` float32 or float64. Differentiable.
+        covars: ``[..., N, 6]`` upper triangles (xx, xy, xz, yy, yz, zz), or ``None`` to use
+            ``quats`` and ``scales``. Differentiable.
+        quats, scales: ``[..., N, 4]`` (wxyz, non-zero) and ``[..., N, 3]`` (non-negative),
+            used when ``covars`` is ``None``. Differentiable.
+        viewmats: ``[..., C, 4, 4]``. Differentiable (rows 0-2; the last row gets gradient 0).
+        Ks: ``[..., C, 3, 3]`` (not differentiated).
+        width, height: image size in pixels (ints >= 1).
+        eps2d, near_plane, far_plane, radius_clip: as above.
+        packed: return the kept (camera, Gaussian) pairs only, in row-major order.
+        sparse_grad: not implemented (``NotImplementedError`` when True).
+        calc_compensations: compute ``compensations`` (``None`` otherwise).
+        camera_model: ``"pinhole"`` (others raise ``NotImplementedError``).
+        opacities: ``[..., N]`` or ``None`` (not differentiated).
+
+    Returns:
+        ``packed=False``: ``(radii, means2d, depths, conics, compensations)``: int32
+        ``[..., C, N, 2]``, ``[..., C, N, 2]``, ``[..., C, N]``, ``[..., C, N, 3]``,
+        ``[..., C, N]`` or ``None``.
+        ``packed=True``: ``(batch_ids, camera_ids, gaussian_ids, radii, means2d, depths, conics,
+        compensations)``: int64 ``[nnz]`` x3 (flattened batch index, camera, Gaussian),
+        int32 ``[nnz, 2]``, ``[nnz, 2]``, ``[nnz]``, ``[nnz, 3]``, ``[nnz]`` or ``None``.
+
+    Example:
+        >>> means = torch.tensor([[0.0, 0.0, 2.0]], dtype=torch.float64)
+        >>> quats = torch.tensor([[1.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
+        >>> scales = torch.full((1, 3), 0.1, dtype=torch.float64)
+        >>> K = torch.tensor([[[100.0, 0.0, 32.0], [0.0, 100.0, 32.0], [0.0, 0.0, 1.0]]], dtype=torch.float64)
+        >>> radii, m2d, depths, conics, _ = fully_fused_projection(
+        ...     means, None, quats, scales, torch.eye(4, dtype=torch.float64)[None], K, 64, 64)
+        >>> radii.tolist(), m2d.tolist(), depths.tolist(), round(conics[0, 0, 0].item(), 6)
+        ([[[17, 17]]], [[[32.0, 32.0]]], [[2.0]], 0.038462)
+    """
+    C.check_floats(means=means, covars=covars, quats=quats, scales=scales, viewmats=viewmats, Ks=Ks,
+                   opacities=opacities)
+    _check_camera_model(camera_model)
+    width = C.check_int("width", width, ge=1)
+    height = C.check_int("height", height, ge=1)
+    eps2d = C.check_real("eps2d", eps2d, ge=0.0)
+    near_plane = C.check_real("near_plane", near_plane)
+    far_plane = C.check_real("far_plane", far_plane)
+    radius_clip = C.check_real("radius_clip", radius_clip)
+    packed = C.check_bool("packed", packed)
+    sparse_grad = C.check_bool("sparse_grad", sparse_grad)
+    calc_compensations = C.check_bool("calc_compensations", calc_compensations)
+    if sparse_grad:
+        raise NotImplementedError("sparse_grad=True is not implemented (the gradients are dense)")
+    if means.dim() < 2 or means.shape[-1] != 3:
+        raise ValueError(f"means must have shape [..., N, 3], got {C.shape_str(means)}")
+    batch = tuple(means.shape[:-2])
+    n = means.shape[-2]
+    if viewmats.dim() != len(batch) + 3 or tuple(viewmats.shape[:len(batch)]) != batch or \
+            tuple(viewmats.shape[-2:]) != (4, 4):
+        raise ValueError(f"viewmats must have shape [..., C, 4, 4] (batch {list(batch)}), got "
+                         f"{C.shape_str(viewmats)}")
+    c = viewmats.shape[-3]
+    if tuple(Ks.shape) != batch + (c, 3, 3):
+        raise ValueError(f"Ks must have shape {list(batch + (c, 3, 3))} (3x3 per camera), got {C.shape_str(Ks)}")
+    b = math.prod(batch)
+    dev = means.device
+    none = means.new_empty((0,))
+    if covars is not None:
+        if tuple(covars.shape) != batch + (n, 6):
+            raise ValueError(f"covars must have shape {list(batch + (n, 6))} (upper triangles), got "
+                             f"{C.shape_str(covars)}")
+        covars_f, quats_f, scales_f = covars.reshape(b, n, 6).contiguous(), none, none
+    else:
+        if quats is None or scales is None:
+            raise ValueError("covars is None: quats and scales are both required")
+        _check_quats_scales(quats, scales, batch + (n,))
+        covars_f, quats_f, scales_f = none, quats.reshape(b, n, 4).contiguous(), scales.reshape(b, n, 3).contiguous()
+    if opacities is not None:
+        if tuple(opacities.shape) != batch + (n,):
+            raise ValueError(f"opacities must have shape {list(batch + (n,))}, got {C.shape_str(opacities)}")
+        opac_f = opacities.detach().reshape(b, n).contiguous()
+    else:
+        opac_f = none
+    for name, t in (("covars", covars), ("quats", quats), ("scales", scales), ("viewmats", viewmats), ("Ks", Ks),
+                    ("opacities", opacities)):
+        if t is not None:
+            C.check_device(name, t, dev, "means")
+    if b * c * n * 12 > C.INT32_MAX:
+        raise ValueError("fully_fused_projection: too many (camera, Gaussian) pairs for one call; split it")
+    radii, means2d, depths, conics, comps = _fully_fused_projection(
+        means.reshape(b, n, 3).contiguous(), covars_f, quats_f, scales_f, opac_f, viewmats.reshape(b, c, 4, 4)
+        .contiguous(), Ks.detach().reshape(b, c, 3, 3).contiguous(), width, height, eps2d, near_plane, far_plane,
+        radius_clip, int(calc_compensations))
+    if packed:
+        keep = (radii > 0).all(-1)
+        ids = keep.nonzero()
+        return (ids[:, 0], ids[:, 1], ids[:, 2], radii[keep], means2d[keep], depths[keep], conics[keep],
+                comps[keep] if calc_compensations else None)
+    out = batch + (c, n)
+    return (radii.reshape(out + (2,)), means2d.reshape(out + (2,)), depths.reshape(out), conics.reshape(out + (3,)),
+            comps.reshape(out) if calc_compensations else None)
+
+
+# ------------------------------------------------------------------ spherical_harmonics
+
+
+def spherical_harmonics(degrees_to_use: int, dirs: Tensor, coeffs: Tensor, masks: Optional[Tensor] = None) -> Tensor:
+    """View-dependent colour from real spherical harmonics (gsplat's ``spherical_harmonics``)::
+
+        colors[..., ch] = sum_{k < (d+1)^2} Y_k(dirs / |dirs|) coeffs[..., k, ch]
+
+    with ``d = degrees_to_use`` and gsplat's basis (that of :func:`spherical_harmonics_encoding`,
+    which evaluates it: ``Y_0 = 0.28209479177387814``, ``Y_1..3 = 0.4886025119029199 (-y, z,
+    -x)``, ...). No offset or clamp is applied (gsplat's rasterizer adds 0.5 and clamps later).
+    Where ``masks`` is False the colour is 0 and no gradient flows.
+
+    Args:
+        degrees_to_use: 0..3 (4 raises ``NotImplementedError``).
+        dirs: ``[..., 3]`` float32 or float64, non-zero (normalised here). Differentiable.
+        coeffs: ``[..., K, 3]`` with ``K >= (d+1)^2``. Differentiable.
+        masks: optional bool ``[...]``.
+
+    Returns:
+        ``[..., 3]``.
+
+    Example:
+        >>> coeffs = torch.zeros(1, 4, 3, dtype=torch.float64); coeffs[0, 2] = 1.0
+        >>> [round(v, 6) for v in spherical_harmonics(1, torch.tensor([[0.0, 0.0, 2.0]], dtype=torch.float64),
+        ...                                           coeffs)[0].tolist()]
+        [0.488603, 0.488603, 0.488603]
+    """
+    degree = C.check_int("degrees_to_use", degrees_to_use, ge=0)
+    if degree > 3:
+        raise NotImplementedError(f"degrees_to_use={degree} is not implemented (0..3)")
+    C.check_floats(dirs=dirs, coeffs=coeffs)
+    if dirs.dim() < 1 or dirs.shape[-1] != 3:
+        raise ValueError(f"dirs must have shape [..., 3], got {C.shape_str(dirs)}")
+    batch = tuple(dirs.shape[:-1])
+    nb = (degree + 1) ** 2
+    if coeffs.dim() != len(batch) + 2 or tuple(coeffs.shape[:-2]) != batch or coeffs.shape[-1] != 3 or \
+            coeffs.shape[-2] < nb:
+        raise ValueError(f"coeffs must have shape [..., K, 3] with batch {list(batch)} and K >= {nb}, got "
+                         f"{C.shape_str(coeffs)}")
+    if masks is not None:
+        C.check_tensor("masks", masks, dtype=torch.bool)
+        if tuple(masks.shape) != batch:
+            raise ValueError(f"masks must have shape {list(batch)}, got {C.shape_str(masks)}")
+    checks = C.ValueChecks()
+    if dirs.numel():
+        nonzero = dirs.square().sum(-1) > 0
+        checks.require((nonzero | ~masks).all() if masks is not None else nonzero.all(),
+                       "dirs must be non-zero vectors")
+    checks.run()
+    flat = dirs.reshape(-1, 3)
+    if masks is not None:
+        m = masks.reshape(-1, 1)
+        flat = torch.where(m, flat, torch.ones_like(flat))
+    unit = flat / flat.norm(dim=-1, keepdim=True)
+    bases = spherical_harmonics_encoding(unit, degree + 1)  # [M, nb]
+    colors = torch.einsum("mk,mkc->mc", bases, coeffs.reshape(-1, coeffs.shape[-2], 3)[:, :nb])
+    if masks is not None:
+        colors = torch.where(m, colors, torch.zeros_like(colors))
+    return colors.reshape(batch + (3,))
