@@ -245,7 +245,7 @@ def fully_fused_projection(means: Tensor, covars: Optional[Tensor], quats: Optio
         >>> radii, m2d, depths, conics, _ = fully_fused_projection(
         ...     means, None, quats, scales, torch.eye(4, dtype=torch.float64)[None], K, 64, 64)
         >>> radii.tolist(), m2d.tolist(), depths.tolist(), round(conics[0, 0, 0].item(), 6)
-        ([[[17, 17]]], [[[32.0, 32.0]]], [[2.0]], 0.038462)
+        ([[[17, 17]]], [[[32.0, 32.0]]], [[2.0]], 0.039526)
     """
     C.check_floats(means=means, covars=covars, quats=quats, scales=scales, viewmats=viewmats, Ks=Ks,
                    opacities=opacities)

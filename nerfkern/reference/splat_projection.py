@@ -4,6 +4,7 @@ validation), following gsplat 1.5.3's ``_torch_impl`` with its CUDA kernels' cul
 
 from __future__ import annotations
 
+import math
 from typing import Optional, Tuple
 
 import torch
@@ -110,7 +111,7 @@ def fully_fused_projection(means: Tensor, covars: Optional[Tensor], quats: Optio
     conics = torch.where(ok[..., None], torch.stack([d / dets, -s[..., 0, 1] / dets, a / dets], -1), zero[..., None])
     comps = torch.where(ok, comp, zero) if calc_compensations else None
     if packed:
-        ids = ok.reshape((-1,) + ok.shape[-2:]).nonzero()
+        ids = ok.reshape((math.prod(ok.shape[:-2]),) + ok.shape[-2:]).nonzero()
         return (ids[:, 0], ids[:, 1], ids[:, 2], radii[ok], means2d[ok], depths[ok], conics[ok],
                 comps[ok] if calc_compensations else None)
     return radii, means2d, depths, conics, comps
