@@ -124,6 +124,7 @@ def quat_scale_to_covar_preci(quats: Tensor, scales: Tensor, compute_covar: bool
 def _proj_forward(means: Tensor, covars: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, viewmats: Tensor,
                   Ks: Tensor, width: int, height: int, eps2d: float, near_plane: float, far_plane: float,
                   radius_clip: float, calc_compensations: int) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    # radii last: a float output first lets torch's opcheck sum the outputs
     b, n = means.shape[0], means.shape[1]
     c = viewmats.shape[1]
     dt, dev = means.dtype, means.device
@@ -137,7 +138,7 @@ def _proj_forward(means: Tensor, covars: Tensor, quats: Tensor, scales: Tensor, 
             c, n, width, height, scalar(eps2d, dt), scalar(near_plane, dt), scalar(far_plane, dt),
             scalar(radius_clip, dt), int(covars.dim() > 1), int(opacities.dim() > 1), calc_compensations,
             _flat(radii), _flat(means2d), _flat(depths), _flat(conics), _flat(comps)], dev, b * c * n)
-    return radii, means2d, depths, conics, comps
+    return means2d, depths, conics, comps, radii
 
 
 def _proj_backward(saved, grads, needs) -> dict:
@@ -173,7 +174,7 @@ def _proj_backward(saved, grads, needs) -> dict:
 
 
 _fully_fused_projection = KernelOp(
-    "fully_fused_projection", _proj_forward, outputs=("radii", "means2d", "depths", "conics", "compensations"),
+    "fully_fused_projection", _proj_forward, outputs=("means2d", "depths", "conics", "compensations", "radii"),
     backward=_proj_backward, differentiable=("means", "covars", "quats", "scales", "viewmats"),
     differentiable_outputs=("means2d", "depths", "conics", "compensations"),
     save=("means", "covars", "quats", "scales", "viewmats", "Ks", "radii", "conics", "compensations"),
@@ -297,7 +298,7 @@ def fully_fused_projection(means: Tensor, covars: Optional[Tensor], quats: Optio
             C.check_device(name, t, dev, "means")
     if b * c * n * 12 > C.INT32_MAX:
         raise ValueError("fully_fused_projection: too many (camera, Gaussian) pairs for one call; split it")
-    radii, means2d, depths, conics, comps = _fully_fused_projection(
+    means2d, depths, conics, comps, radii = _fully_fused_projection(
         means.reshape(b, n, 3).contiguous(), covars_f, quats_f, scales_f, opac_f, viewmats.reshape(b, c, 4, 4)
         .contiguous(), Ks.detach().reshape(b, c, 3, 3).contiguous(), width, height, eps2d, near_plane, far_plane,
         radius_clip, int(calc_compensations))

@@ -5,7 +5,8 @@ import pytest
 import torch
 
 import nerfkern as nk
-from nerfkern import _op, contraction, encoding, grid, harmonics, hashgrid, losses, pack, pdf, rendering, sampling, scan
+from nerfkern import (_op, contraction, encoding, grid, harmonics, hashgrid, losses, pack, pdf, rendering, sampling, scan,
+                      splat_projection)
 from nerfkern.pack import empty_layout
 from nerfkern.testing import ragged_batch
 
@@ -88,6 +89,36 @@ def _cases():
             yield f"contract/{dtype}/{inf_norm}", ct.forward_op, (rq(x), inf_norm)
             yield f"contract_backward/{dtype}/{inf_norm}", ct.backward_op, (x, inf_norm, torch.randn(10, 3, dtype=dtype),
                                                                             [True])
+    qs = splat_projection._quat_scale_to_covar_preci
+    for dtype in (torch.float32, torch.float64):
+        q, sc = torch.randn(6, 4, dtype=dtype), torch.rand(6, 3, dtype=dtype) + 0.2
+        for cc, cp, triu in ((1, 1, 0), (1, 0, 1), (0, 1, 1)):
+            k = 6 if triu else 9
+            yield f"quat_scale_to_covar_preci/{dtype}/{cc}{cp}{triu}", qs.forward_op, (rq(q), rq(sc), cc, cp, triu)
+            gc = torch.randn(6, k, dtype=dtype) if cc else torch.empty(0, dtype=dtype)
+            gp = torch.randn(6, k, dtype=dtype) if cp else torch.empty(0, dtype=dtype)
+            yield f"quat_scale_to_covar_preci_backward/{dtype}/{cc}{cp}{triu}", qs.backward_op, (
+                q, sc, cc, cp, triu, gc, gp, [True, True])
+    fp = splat_projection._fully_fused_projection
+    gen = torch.Generator().manual_seed(3)
+    means = torch.randn(1, 8, 3, generator=gen, dtype=torch.float64) + torch.tensor([0.0, 0.0, 4.0], dtype=torch.float64)
+    quats, scales = torch.randn(1, 8, 4, generator=gen, dtype=torch.float64), torch.full((1, 8, 3), 0.1, dtype=torch.float64)
+    cov6 = torch.rand(1, 8, 6, generator=gen, dtype=torch.float64) * 0.01 + torch.tensor([0.05, 0, 0, 0.05, 0, 0.05], dtype=torch.float64)
+    vm = torch.eye(4, dtype=torch.float64).repeat(1, 2, 1, 1)
+    ks = torch.tensor([[50.0, 0.0, 16.0], [0.0, 50.0, 16.0], [0.0, 0.0, 1.0]], dtype=torch.float64).repeat(1, 2, 1, 1)
+    none = torch.empty(0, dtype=torch.float64)
+    opac = torch.rand(1, 8, generator=gen, dtype=torch.float64)
+    for fused, comp, op_ in ((1, 1, none), (0, 0, opac)):
+        c_, q_, s_ = (none, quats, scales) if fused else (cov6, none, none)
+        args = (means, c_, q_, s_, op_, vm, ks, 32, 32, 0.3, 0.01, 1e10, 0.0, comp)
+        yield f"fully_fused_projection/{fused}{comp}", fp.forward_op, (
+            rq(means), rq(c_) if not fused else c_, rq(q_) if fused else q_, rq(s_) if fused else s_, op_, rq(vm),
+            ks, *args[7:])
+        _, _, conics, comps, radii = fp(*args)
+        grads = (torch.randn(1, 2, 8, 2, dtype=torch.float64), torch.randn(1, 2, 8, dtype=torch.float64),
+                 torch.randn(1, 2, 8, 3, dtype=torch.float64), torch.randn(comps.shape, dtype=torch.float64))
+        yield f"fully_fused_projection_backward/{fused}{comp}", fp.backward_op, (
+            means, c_, q_, s_, vm, ks, radii, conics, comps, *args[7:], *grads, [True, not fused, fused, fused, True])
     empty = empty_layout(cpu)
     seq = torch.sort(torch.rand(12, dtype=torch.float64), -1).values
     vals = torch.rand(9, dtype=torch.float64)
