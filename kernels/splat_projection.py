@@ -495,6 +495,122 @@ def fully_fused_projection_bwd_kernel(
             grad_scales[3 * g + j] = vsc[j]
 
 
+# gsplat's degree-4 band (Sloan's "Efficient Spherical Harmonic Evaluation"), its literals
+_S4A = wp.constant(wp.float64(0.6258357354491763))
+_S4B = wp.constant(wp.float64(-1.770130769779931))
+_S4C1 = wp.constant(wp.float64(3.31161143515146))
+_S4C0 = wp.constant(wp.float64(-0.47308734787878))
+_S4D1 = wp.constant(wp.float64(-4.683325804901025))
+_S4D0 = wp.constant(wp.float64(2.007139630671868))
+_S4K = wp.constant(wp.float64(1.984313483298443))
+_S4M = wp.constant(wp.float64(-1.006230589874905))
+_S3P1 = wp.constant(wp.float64(1.865881662950577))
+_S3P0 = wp.constant(wp.float64(-1.119528997770346))
+_S2Q1 = wp.constant(wp.float64(0.9461746957575601))
+_S2Q0 = wp.constant(wp.float64(-0.3153915652525201))
+
+
+@wp.kernel(enable_backward=False)
+def spherical_harmonics_band4_fwd_kernel(
+    ray_offset: int,
+    dirs: wp.array(dtype=Any),
+    # outputs
+    out: wp.array(dtype=Any),
+):
+    """Direction ``p`` (a unit vector ``dirs[3p:]``): the nine degree-4 bases ``Y_16 .. Y_24`` at
+    ``out[9p:]``; with ``c1 + i s1 = (x + i y)^2`` and likewise ``c2, s2`` (cube), ``c3, s3`` (4th power)::
+
+        Y16..24 = a s3, b z s2, (c1 z^2 + c0) s1, d(z) y, k z^2 (p1 z^2 + p0) + m (q1 z^2 + q0),
+                  d(z) x, (c1 z^2 + c0) c1, b z c2, a c3,     d(z) = z (d1 z^2 + d0)
+    """
+    p = wp.tid() + ray_offset
+    x = dirs[3 * p]
+    y = dirs[3 * p + 1]
+    z = dirs[3 * p + 2]
+    z2 = z * z
+    c1 = x * x - y * y
+    s1 = dirs.dtype(2.0) * x * y
+    c2 = x * c1 - y * s1
+    s2 = x * s1 + y * c1
+    c3 = x * c2 - y * s2
+    s3 = x * s2 + y * c2
+    ta = dirs.dtype(_S4A)
+    tb = dirs.dtype(_S4B) * z
+    tc = dirs.dtype(_S4C1) * z2 + dirs.dtype(_S4C0)
+    td = z * (dirs.dtype(_S4D1) * z2 + dirs.dtype(_S4D0))
+    o = 9 * p
+    out[o] = ta * s3
+    out[o + 1] = tb * s2
+    out[o + 2] = tc * s1
+    out[o + 3] = td * y
+    out[o + 4] = (dirs.dtype(_S4K) * z2 * (dirs.dtype(_S3P1) * z2 + dirs.dtype(_S3P0))
+                  + dirs.dtype(_S4M) * (dirs.dtype(_S2Q1) * z2 + dirs.dtype(_S2Q0)))
+    out[o + 5] = td * x
+    out[o + 6] = tc * c1
+    out[o + 7] = tb * c2
+    out[o + 8] = ta * c3
+
+
+@wp.kernel(enable_backward=False)
+def spherical_harmonics_band4_bwd_kernel(
+    ray_offset: int,
+    dirs: wp.array(dtype=Any),
+    grad_out: wp.array(dtype=Any),
+    # outputs
+    grad_dirs: wp.array(dtype=Any),
+):
+    """``grad_dirs[p] = sum_k grad_out[p, k] grad Y_{16+k}(dirs[p])`` (the polynomials' partials)."""
+    p = wp.tid() + ray_offset
+    x = dirs[3 * p]
+    y = dirs[3 * p + 1]
+    z = dirs[3 * p + 2]
+    two = dirs.dtype(2.0)
+    three = dirs.dtype(3.0)
+    z2 = z * z
+    x2 = x * x
+    y2 = y * y
+    c1 = x2 - y2
+    s1 = two * x * y
+    c2 = x * c1 - y * s1
+    s2 = x * s1 + y * c1
+    c3 = x * c2 - y * s2
+    s3 = x * s2 + y * c2
+    ta = dirs.dtype(_S4A)
+    cb = dirs.dtype(_S4B)
+    tb = cb * z
+    c1z = dirs.dtype(_S4C1)
+    tc = c1z * z2 + dirs.dtype(_S4C0)
+    d1 = dirs.dtype(_S4D1)
+    td = z * (d1 * z2 + dirs.dtype(_S4D0))
+    dtd = three * d1 * z2 + dirs.dtype(_S4D0)
+    dtc = two * c1z * z
+    p1 = dirs.dtype(_S3P1)
+    d20 = (dirs.dtype(_S4K) * (two * z * (p1 * z2 + dirs.dtype(_S3P0)) + two * p1 * z2 * z)
+           + dirs.dtype(_S4M) * two * dirs.dtype(_S2Q1) * z)
+    o = 9 * p
+    g0 = grad_out[o]
+    g1 = grad_out[o + 1]
+    g2 = grad_out[o + 2]
+    g3 = grad_out[o + 3]
+    g4 = grad_out[o + 4]
+    g5 = grad_out[o + 5]
+    g6 = grad_out[o + 6]
+    g7 = grad_out[o + 7]
+    g8 = grad_out[o + 8]
+    # partials of c2, s2, c3, s3 in x and y
+    dc2x = three * c1
+    dc2y = dirs.dtype(-6.0) * x * y
+    dc3x = dirs.dtype(4.0) * c2
+    dc3y = dirs.dtype(-4.0) * s2
+    dx = (ta * (g0 * dirs.dtype(4.0) * s2 + g8 * dc3x) + tb * (g1 * (-dc2y) + g7 * dc2x)
+          + tc * two * (g2 * y + g6 * x) + td * g5)
+    dy = (ta * (g0 * dc3x + g8 * dc3y) + tb * (g1 * dc2x + g7 * dc2y) + tc * two * (g2 * x - g6 * y) + td * g3)
+    dz = cb * (g1 * s2 + g7 * c2) + dtc * (g2 * s1 + g6 * c1) + dtd * (g3 * y + g5 * x) + d20 * g4
+    grad_dirs[3 * p] = dx
+    grad_dirs[3 * p + 1] = dy
+    grad_dirs[3 * p + 2] = dz
+
+
 for _T in FLOAT_TYPES:
     _a = wp.array(dtype=_T)
     wp.overload(quat_scale_to_covar_preci_fwd_kernel, {"quats": _a, "scales": _a, "covars": _a, "precis": _a})
@@ -509,3 +625,5 @@ for _T in FLOAT_TYPES:
         "compensations": _a, "grad_means2d": _a, "grad_depths": _a, "grad_conics": _a, "grad_compensations": _a,
         "eps2d": _T, "grad_means": _a, "grad_covars": _a, "grad_quats": _a, "grad_scales": _a,
         "grad_viewmats_part": _a})
+    wp.overload(spherical_harmonics_band4_fwd_kernel, {"dirs": _a, "out": _a})
+    wp.overload(spherical_harmonics_band4_bwd_kernel, {"dirs": _a, "grad_out": _a, "grad_dirs": _a})

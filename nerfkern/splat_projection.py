@@ -315,18 +315,41 @@ def fully_fused_projection(means: Tensor, covars: Optional[Tensor], quats: Optio
 # ------------------------------------------------------------------ spherical_harmonics
 
 
+def _band4_forward(dirs: Tensor) -> Tensor:
+    n = dirs.shape[0]
+    out = empty_output((n, 9), dirs.dtype, dirs.device)
+    launch(K.spherical_harmonics_band4_fwd_kernel, n, [_flat(dirs), _flat(out)], dirs.device, 9 * n)
+    return out
+
+
+def _band4_backward(saved, grads, needs) -> dict:
+    dirs = saved.dirs
+    grad = empty_output(dirs.shape, dirs.dtype, dirs.device)
+    launch(K.spherical_harmonics_band4_bwd_kernel, dirs.shape[0], [_flat(dirs), _flat(grads.out), _flat(grad)],
+           dirs.device, 9 * dirs.shape[0])
+    return {"dirs": grad}
+
+
+#: the nine degree-4 bases of unit directions ``[M, 3] -> [M, 9]`` (degrees 0-3 come from
+#: :func:`spherical_harmonics_encoding`)
+_sh_band4 = KernelOp("spherical_harmonics_band4", _band4_forward, outputs=("out",), backward=_band4_backward,
+                     differentiable=("dirs",), save=("dirs",))
+
+
 def spherical_harmonics(degrees_to_use: int, dirs: Tensor, coeffs: Tensor, masks: Optional[Tensor] = None) -> Tensor:
     """View-dependent colour from real spherical harmonics (gsplat's ``spherical_harmonics``)::
 
         colors[..., ch] = sum_{k < (d+1)^2} Y_k(dirs / |dirs|) coeffs[..., k, ch]
 
-    with ``d = degrees_to_use`` and gsplat's basis (that of :func:`spherical_harmonics_encoding`,
-    which evaluates it: ``Y_0 = 0.28209479177387814``, ``Y_1..3 = 0.4886025119029199 (-y, z,
-    -x)``, ...). No offset or clamp is applied (gsplat's rasterizer adds 0.5 and clamps later).
+    with ``d = degrees_to_use`` and gsplat's basis: for degrees 0-3 that of
+    :func:`spherical_harmonics_encoding`, which evaluates it (``Y_0 = 0.28209479177387814``,
+    ``Y_1..3 = 0.4886025119029199 (-y, z, -x)``, ...; the closed-form constants, within 3e-16
+    relative of gsplat's literals), for degree 4 gsplat's polynomials and literals (Sloan's
+    "Efficient Spherical Harmonic Evaluation"). No offset or clamp is applied (gsplat's rasterizer adds 0.5 and clamps later).
     Where ``masks`` is False the colour is 0 and no gradient flows.
 
     Args:
-        degrees_to_use: 0..3 (4 raises ``NotImplementedError``).
+        degrees_to_use: 0..4.
         dirs: ``[..., 3]`` float32 or float64, non-zero (normalised here). Differentiable.
         coeffs: ``[..., K, 3]`` with ``K >= (d+1)^2``. Differentiable.
         masks: optional bool ``[...]``.
@@ -340,9 +363,7 @@ def spherical_harmonics(degrees_to_use: int, dirs: Tensor, coeffs: Tensor, masks
         ...                                           coeffs)[0].tolist()]
         [0.488603, 0.488603, 0.488603]
     """
-    degree = C.check_int("degrees_to_use", degrees_to_use, ge=0)
-    if degree > 3:
-        raise NotImplementedError(f"degrees_to_use={degree} is not implemented (0..3)")
+    degree = C.check_int("degrees_to_use", degrees_to_use, ge=0, le=4)
     C.check_floats(dirs=dirs, coeffs=coeffs)
     if dirs.dim() < 1 or dirs.shape[-1] != 3:
         raise ValueError(f"dirs must have shape [..., 3], got {C.shape_str(dirs)}")
@@ -367,7 +388,9 @@ def spherical_harmonics(degrees_to_use: int, dirs: Tensor, coeffs: Tensor, masks
         m = masks.reshape(-1, 1)
         flat = torch.where(m, flat, torch.ones_like(flat))
     unit = flat / flat.norm(dim=-1, keepdim=True)
-    bases = spherical_harmonics_encoding(unit, degree + 1)  # [M, nb]
+    bases = spherical_harmonics_encoding(unit, min(degree + 1, 4))  # [M, min(nb, 16)]
+    if degree == 4:
+        bases = torch.cat([bases, _sh_band4(unit.contiguous())], -1)
     colors = torch.einsum("mk,mkc->mc", bases, coeffs.reshape(-1, coeffs.shape[-2], 3)[:, :nb])
     if masks is not None:
         colors = torch.where(m, colors, torch.zeros_like(colors))

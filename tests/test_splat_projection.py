@@ -7,7 +7,7 @@ here the Warp op against the twin, on a synthetic scene in place of its test_gar
 ``test_quat_scale_to_covar_preci`` -> :func:`test_gsplat_quat_scale_to_covar_preci`,
 ``test_projection`` (pinhole, fused and unfused) -> :func:`test_gsplat_projection`,
 ``test_fully_fused_projection_packed`` (pinhole, sparse_grad=False) -> :func:`test_gsplat_projection_packed`,
-``test_sh`` (degrees 0-3) -> :func:`test_gsplat_sh`.
+``test_sh`` -> :func:`test_gsplat_sh`.
 """
 
 import math
@@ -539,7 +539,7 @@ def test_projection_validation():
 # --------------------------------------------------------------------------- spherical_harmonics
 
 
-@pytest.mark.parametrize("sh_degree", [0, 1, 2, 3])
+@pytest.mark.parametrize("sh_degree", [0, 1, 2, 3, 4])
 @pytest.mark.parametrize("batch_dims", [(), (2,), (1, 2)])
 def test_gsplat_sh(sh_degree, batch_dims):
     g = torch.Generator().manual_seed(42)
@@ -566,10 +566,17 @@ def test_sh_golden_and_f32():
     want = torch.tensor([1.0, math.sqrt(3), math.sqrt(5)], dtype=F64) / (2 * math.sqrt(math.pi))
     assert_close(got, want, F64)
     g = torch.Generator().manual_seed(1)
-    d, c = torch.randn(500, 3, generator=g, dtype=F64), torch.randn(500, 16, 3, generator=g, dtype=F64)
-    assert_close(nerfkern.spherical_harmonics(3, d.float(), c.float()).double(),
-                 reference.spherical_harmonics(3, d.float().double(), c.float().double()), torch.float32,
-                 tol=Tolerance(rtol=2e-5, atol=2e-5))
+    d, c = torch.randn(500, 3, generator=g, dtype=F64), torch.randn(500, 25, 3, generator=g, dtype=F64)
+    for deg in (3, 4):
+        assert_close(nerfkern.spherical_harmonics(deg, d.float(), c.float()).double(),
+                     reference.spherical_harmonics(deg, d.float().double(), c.float().double()), torch.float32,
+                     tol=Tolerance(rtol=2e-5, atol=2e-5))
+    # the degree-4 band alone, against the closed form of Y_20 = 3/16 sqrt(1/pi) (35 z^4 - 30 z^2 + 3) on +z
+    c4 = torch.zeros(1, 25, 3, dtype=F64)
+    c4[0, 20] = 1.0
+    assert_close(nerfkern.spherical_harmonics(4, torch.tensor([[0.0, 0.0, 1.0]], dtype=F64), c4)[0],
+                 torch.full((3,), 3 / 16 * math.sqrt(1 / math.pi) * 8, dtype=F64), F64,
+                 tol=Tolerance(rtol=1e-14, atol=1e-14))
 
 
 def test_sh_masks_and_gradcheck():
@@ -584,16 +591,18 @@ def test_sh_masks_and_gradcheck():
     dd, cc = d.clone().requires_grad_(), c.clone().requires_grad_()
     gd, gc = torch.autograd.grad(nerfkern.spherical_harmonics(2, dd, cc, masks).sum(), (dd, cc))
     assert (gd[~masks] == 0).all() and (gc[~masks] == 0).all() and torch.isfinite(gd).all()
-    for deg in range(4):
+    for deg in range(5):
         dd = torch.randn(5, 3, generator=g, dtype=F64).requires_grad_()
-        cc = torch.randn(5, 17, 3, generator=g, dtype=F64).requires_grad_()
+        cc = torch.randn(5, 26, 3, generator=g, dtype=F64).requires_grad_()
         assert torch.autograd.gradcheck(lambda a, b: nerfkern.spherical_harmonics(deg, a, b), (dd, cc))
 
 
 def test_sh_validation():
     d, c = torch.randn(4, 3), torch.randn(4, 16, 3)
-    with pytest.raises(NotImplementedError, match="degrees_to_use"):
-        nerfkern.spherical_harmonics(4, d, torch.randn(4, 25, 3))
+    with pytest.raises(ValueError, match="degrees_to_use"):
+        nerfkern.spherical_harmonics(5, d, torch.randn(4, 36, 3))
+    with pytest.raises(ValueError, match="K >= 25"):
+        nerfkern.spherical_harmonics(4, d, c)
     with pytest.raises(ValueError, match="degrees_to_use"):
         nerfkern.spherical_harmonics(-1, d, c)
     with pytest.raises(ValueError, match="coeffs must have shape"):
