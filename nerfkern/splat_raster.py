@@ -1,0 +1,431 @@
+"""3D Gaussian splatting: tile intersection and rasterization (gsplat 1.5.3's ``isect_tiles``,
+``isect_offset_encode`` and ``rasterize_to_pixels``, same names, arguments, defaults, shapes
+and returns), torch custom ops over Warp kernels with a hand-written backward.
+
+The pipeline, for projected Gaussians (means, conics, opacities, radii, depths)::
+
+    tiles_per_gauss, isect_ids, flatten_ids = isect_tiles(means2d, radii, depths, tile_size, tw, th)
+    isect_offsets = isect_offset_encode(isect_ids, n_images, tw, th)
+    render_colors, render_alphas = rasterize_to_pixels(means2d, conics, colors, opacities, W, H,
+                                                       tile_size, isect_offsets, flatten_ids)
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional, Tuple
+
+import torch
+from torch import Tensor
+
+from nerfkern import _checks as C
+from nerfkern._launch import empty_output, launch
+from nerfkern._op import KernelOp
+from nerfkern.kernels import splat_raster as K
+
+__all__ = ["isect_tiles", "isect_offset_encode", "rasterize_to_pixels"]
+
+#: bits of an intersection id left for the image and tile ids (the sign bit stays clear)
+KEY_BITS = 31
+
+
+def key_bits(n_images: int, n_tiles: int) -> Tuple[int, int]:
+    """``(image_n_bits, tile_n_bits)``: gsplat's ``bit_length`` of the image count and of
+    the tile count; ``ValueError`` when they do not fit :data:`KEY_BITS`."""
+    image_bits, tile_bits = int(n_images).bit_length(), int(n_tiles).bit_length()
+    if image_bits + tile_bits > KEY_BITS:
+        raise ValueError(f"{n_images} images of {n_tiles} tiles need {image_bits} + {tile_bits} bits of the "
+                         f"intersection id; at most {KEY_BITS} fit")
+    return image_bits, tile_bits
+
+
+# ------------------------------------------------------------------------ isect_tiles
+
+
+def _isect_count(means2d: Tensor, radii: Tensor, tile_size: int, tile_width: int, tile_height: int) -> Tensor:
+    m = radii.shape[0] // 2
+    out = torch.empty((m,), dtype=torch.int32, device=means2d.device)
+    launch(K.isect_tiles_count_kernel, m, [means2d, radii, tile_size, tile_width, tile_height, out],
+           means2d.device, m)
+    return out
+
+
+def _isect_write(means2d: Tensor, radii: Tensor, depth_keys: Tensor, image_ids: Tensor, cum_tiles: Tensor,
+                 n_isects: int, n_per_image: int, tile_size: int, tile_width: int, tile_height: int,
+                 tile_n_bits: int) -> Tuple[Tensor, Tensor]:
+    m = depth_keys.shape[0]
+    isect_ids = torch.zeros((n_isects,), dtype=torch.int64, device=means2d.device)
+    flatten_ids = torch.zeros((n_isects,), dtype=torch.int32, device=means2d.device)
+    launch(K.isect_tiles_write_kernel, m,
+           [means2d, radii, depth_keys, image_ids, cum_tiles, n_per_image, tile_size, tile_width, tile_height,
+            tile_n_bits, isect_ids, flatten_ids], means2d.device, max(m, n_isects))
+    return isect_ids, flatten_ids
+
+
+_isect_count_op = KernelOp("isect_tiles_count", _isect_count, outputs=("tiles_per_gauss",))
+_isect_write_op = KernelOp("isect_tiles_write", _isect_write, outputs=("isect_ids", "flatten_ids"))
+
+
+def depth_keys(depths: Tensor) -> Tensor:
+    """The low 32 bits of an intersection id: the float32 bit pattern of each depth,
+    zero-extended to int64 (gsplat's; positive depths sort by value)."""
+    return depths.to(torch.float32).contiguous().view(torch.int32).to(torch.int64) & 0xFFFFFFFF
+
+
+def _check_tiles(tile_size, tile_width, tile_height) -> Tuple[int, int, int]:
+    return (C.check_int("tile_size", tile_size, ge=1, le=1024), C.check_int("tile_width", tile_width, ge=1),
+            C.check_int("tile_height", tile_height, ge=1))
+
+
+def _check_index(name: str, t, n: Optional[int]) -> Tensor:
+    C.check_tensor(name, t)
+    if t.dtype not in (torch.int32, torch.int64):
+        raise TypeError(f"{name} must be int32 or int64, got {t.dtype}")
+    if t.dim() != 1 or (n is not None and t.shape[0] != n):
+        raise ValueError(f"{name} must have shape [{'nnz' if n is None else n}], got {C.shape_str(t)}")
+    return t
+
+
+def isect_tiles(means2d: Tensor, radii: Tensor, depths: Tensor, tile_size: int, tile_width: int, tile_height: int,
+                sort: bool = True, segmented: bool = False, packed: bool = False, n_images: Optional[int] = None,
+                image_ids: Optional[Tensor] = None,
+                gaussian_ids: Optional[Tensor] = None) -> Tuple[Tensor, Tensor, Tensor]:
+    """Map projected Gaussians to the tiles their boxes touch (gsplat's ``isect_tiles``).
+
+    Gaussian ``i`` with radii ``(rx, ry)`` (both ``> 0``, else no tile) touches the tiles
+    ``[x0, x1) x [y0, y1)`` with ``x0 = clamp(floor(mx / s - rx / s), 0, tile_width)``,
+    ``x1 = clamp(ceil(mx / s + rx / s), 0, tile_width)`` (``y`` alike; ``s = tile_size``).
+    Each (Gaussian, tile) pair is one intersection with the int64 id
+    ``image_id << (32 + tile_n_bits) | tile_id << 32 | depth_bits`` (``tile_id = y
+    tile_width + x``, ``tile_n_bits = (tile_width tile_height).bit_length()``,
+    ``depth_bits`` the float32 bit pattern of the depth, zero-extended) and the flat
+    Gaussian index (``image N + i`` dense, ``i`` packed). Unsorted, intersections come
+    Gaussian by Gaussian, each box row-major; ``sort=True`` sorts them by id, stably
+    (equal ids keep that order: equal depths in a tile stay in Gaussian order).
+
+    Args:
+        means2d: ``[..., N, 2]`` (``[nnz, 2]`` packed) float32 or float64.
+        radii: ``[..., N, 2]`` (``[nnz, 2]``) int32 or int64, pixels.
+        depths: ``[..., N]`` (``[nnz]``), dtype of ``means2d``.
+        tile_size, tile_width, tile_height: ints ``>= 1``; ``image_n_bits + tile_n_bits
+            <= 31`` (``image_n_bits`` the image count's ``bit_length``).
+        sort: sort by id (default True).
+        segmented: accepted for gsplat's signature; the result is that of the full sort.
+        packed: ``means2d``, ``radii``, ``depths`` are ``[nnz, ...]`` and ``image_ids``
+            (``[nnz]``, values in ``[0, n_images)``), ``gaussian_ids`` (``[nnz]``) and
+            ``n_images`` are required.
+
+    Returns:
+        ``(tiles_per_gauss, isect_ids, flatten_ids)``: int32 ``[..., N]`` (``[nnz]``),
+        int64 ``[n_isects]``, int32 ``[n_isects]``. Not differentiable.
+
+    Example:
+        >>> means2d = torch.tensor([[[8.0, 8.0], [20.0, 4.0]]])
+        >>> radii = torch.tensor([[[3, 3], [6, 2]]], dtype=torch.int32)
+        >>> depths = torch.tensor([[2.0, 1.0]])
+        >>> tiles, ids, flat = isect_tiles(means2d, radii, depths, 16, 2, 2)
+        >>> tiles.tolist(), (ids >> 32).tolist(), flat.tolist()
+        ([[1, 2]], [0, 0, 1], [1, 0, 1])
+    """
+    C.check_floats(means2d=means2d, depths=depths)
+    C.check_tensor("radii", radii)
+    if radii.dtype not in (torch.int32, torch.int64):
+        raise TypeError(f"radii must be int32 or int64, got {radii.dtype}")
+    if radii.device != means2d.device:
+        raise ValueError(f"mixed devices: radii is on {radii.device} but means2d is on {means2d.device}")
+    tile_size, tile_width, tile_height = _check_tiles(tile_size, tile_width, tile_height)
+    sort, segmented, packed = C.check_bool("sort", sort), C.check_bool("segmented", segmented), C.check_bool(
+        "packed", packed)
+    device = means2d.device
+    checks = C.ValueChecks()
+    if packed:
+        if means2d.dim() != 2 or means2d.shape[-1] != 2:
+            raise ValueError(f"means2d must have shape [nnz, 2] when packed, got {C.shape_str(means2d)}")
+        nnz = means2d.shape[0]
+        if radii.shape != (nnz, 2):
+            raise ValueError(f"radii must have shape [{nnz}, 2] (that of means2d), got {C.shape_str(radii)}")
+        if depths.shape != (nnz,):
+            raise ValueError(f"depths must have shape [{nnz}], got {C.shape_str(depths)}")
+        if n_images is None or image_ids is None or gaussian_ids is None:
+            raise ValueError("n_images, image_ids and gaussian_ids are required when packed is True")
+        n_img = C.check_int("n_images", n_images, ge=1)
+        _check_index("image_ids", image_ids, nnz)
+        _check_index("gaussian_ids", gaussian_ids, nnz)
+        for name, t in (("image_ids", image_ids), ("gaussian_ids", gaussian_ids)):
+            if t.device != device:
+                raise ValueError(f"mixed devices: {name} is on {t.device} but means2d is on {device}")
+        checks.range(f"image_ids must lie in [0, n_images) = [0, {n_img})", image_ids, 0, n_img - 1)
+        lead, n_per_image = (nnz,), 0
+        img = image_ids.to(torch.int64).contiguous()
+    else:
+        if means2d.dim() < 2 or means2d.shape[-1] != 2:
+            raise ValueError(f"means2d must have shape [..., N, 2], got {C.shape_str(means2d)}")
+        lead = means2d.shape[:-1]
+        if radii.shape != means2d.shape:
+            raise ValueError(f"radii must have shape {list(means2d.shape)} (that of means2d), got "
+                             f"{C.shape_str(radii)}")
+        if depths.shape != lead:
+            raise ValueError(f"depths must have shape {list(lead)}, got {C.shape_str(depths)}")
+        n_img = math.prod(lead[:-1])
+        n_per_image = lead[-1]
+        img = torch.zeros((0,), dtype=torch.int64, device=device)
+    _, tile_bits = key_bits(max(n_img, 1), tile_width * tile_height)
+    checks.run()
+    m = means2d.numel() // 2
+    if m > C.INT32_MAX // 2:
+        raise ValueError("isect_tiles: more than 2**30 Gaussians; split the batch")
+    flat = means2d.reshape(-1).contiguous()
+    rad = radii.reshape(-1).clamp(-C.INT32_MAX, C.INT32_MAX).to(torch.int32).contiguous()
+    tiles = _isect_count_op(flat, rad, tile_size, tile_width, tile_height)
+    cum = torch.cumsum(tiles, 0, dtype=torch.int64)
+    n_isects = int(cum[-1].item()) if m > 0 else 0
+    if n_isects > C.INT32_MAX:
+        raise ValueError(f"isect_tiles: {n_isects} intersections; nerfkern supports at most 2**31 - 1")
+    isect_ids, flatten_ids = _isect_write_op(flat, rad, depth_keys(depths.reshape(-1)), img, cum, n_isects,
+                                             n_per_image, tile_size, tile_width, tile_height, tile_bits)
+    if sort and n_isects > 0:
+        isect_ids, order = torch.sort(isect_ids, stable=True)
+        flatten_ids = flatten_ids[order]
+    return tiles.reshape(lead), isect_ids, flatten_ids
+
+
+# ------------------------------------------------------------------ isect_offset_encode
+
+
+def _offset_encode(isect_ids: Tensor, n_images: int, tile_width: int, tile_height: int, tile_n_bits: int) -> Tensor:
+    n_tiles = tile_width * tile_height
+    out = torch.empty((n_images, tile_height, tile_width), dtype=torch.int32, device=isect_ids.device)
+    launch(K.isect_offset_encode_fwd_kernel, n_images * n_tiles, [isect_ids, n_tiles, tile_n_bits, out.view(-1)],
+           isect_ids.device, n_images * n_tiles * 16)
+    return out
+
+
+_offset_encode_op = KernelOp("isect_offset_encode", _offset_encode, outputs=("offsets",))
+
+
+def isect_offset_encode(isect_ids: Tensor, n_images: int, tile_width: int, tile_height: int) -> Tensor:
+    """Per-tile start offsets of sorted intersection ids (gsplat's ``isect_offset_encode``).
+
+    ``offsets[i, y, x]`` is the number of ids whose ``(image, tile)`` part ``id >> 32`` is
+    below ``i << tile_n_bits | (y tile_width + x)``: tile ``(i, y, x)``'s intersections are
+    ``offsets[i, y, x]`` up to the next tile's offset (``n_isects`` after the last).
+
+    Args:
+        isect_ids: ``[n_isects]`` int64, sorted (from :func:`isect_tiles` with ``sort=True``).
+        n_images: int ``>= 1``.
+        tile_width, tile_height: ints ``>= 1``.
+
+    Returns:
+        ``[n_images, tile_height, tile_width]`` int32.
+
+    Example:
+        >>> ids = torch.tensor([0, 2, 2, 3], dtype=torch.int64) << 32
+        >>> isect_offset_encode(ids, 1, 2, 2).tolist()
+        [[[0, 1], [1, 3]]]
+    """
+    C.check_tensor("isect_ids", isect_ids, dtype=torch.int64, dim=1)
+    n_images = C.check_int("n_images", n_images, ge=1)
+    tile_width, tile_height = C.check_int("tile_width", tile_width, ge=1), C.check_int("tile_height", tile_height,
+                                                                                     ge=1)
+    _, tile_bits = key_bits(n_images, tile_width * tile_height)
+    checks = C.ValueChecks()
+    if isect_ids.numel() > 1:
+        d = isect_ids.detach()
+        checks.require((d[1:] >= d[:-1]).all(), "isect_ids must be sorted (isect_tiles with sort=True)")
+    checks.run()
+    return _offset_encode_op(isect_ids.contiguous(), n_images, tile_width, tile_height, tile_bits)
+
+
+# ------------------------------------------------------------------ rasterize_to_pixels
+
+
+def _raster_forward(means2d: Tensor, conics: Tensor, colors: Tensor, opacities: Tensor, backgrounds: Tensor,
+                    absgrad_sink: Tensor, masks: Tensor, isect_offsets: Tensor, flatten_ids: Tensor,
+                    image_width: int, image_height: int, tile_size: int, tile_width: int,
+                    n_images: int) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+    channels = colors.shape[1]
+    device = means2d.device
+    n_pix = n_images * image_height * image_width
+    render_colors = empty_output((n_images, image_height, image_width, channels), colors.dtype, device)
+    render_alphas = empty_output((n_images, image_height, image_width, 1), colors.dtype, device)
+    final_ts = empty_output((n_images, image_height, image_width), colors.dtype, device)
+    ends = torch.empty((n_images, image_height, image_width), dtype=torch.int32, device=device)
+    n_rays = isect_offsets.shape[0]
+    launch(K.rasterize_to_pixels_fwd_kernel, n_rays,
+           [means2d.view(-1), conics.view(-1), colors.view(-1), opacities, backgrounds.view(-1), masks,
+            isect_offsets, flatten_ids, channels, image_width, image_height, tile_size, tile_width,
+            n_rays // max(n_images, 1), render_colors.view(-1), render_alphas.view(-1), final_ts.view(-1),
+            ends.view(-1)], device, max(n_pix, flatten_ids.shape[0] * tile_size))
+    return render_colors, render_alphas, final_ts, ends
+
+
+def _raster_backward(saved, grads, needs) -> dict:
+    means2d, colors, flatten_ids = saved.means2d, saved.colors, saved.flatten_ids
+    m, channels, n = means2d.shape[0], colors.shape[1], flatten_ids.shape[0]
+    dtype, device = means2d.dtype, means2d.device
+    n_images, n_rays = saved.n_images, saved.isect_offsets.shape[0]
+    absgrad = saved.absgrad_sink.numel() > 0
+    isect = [torch.zeros((n * k,), dtype=dtype, device=device) for k in (2, 3, channels, 1)]
+    isect_abs = torch.zeros((2 * n if absgrad else 0,), dtype=dtype, device=device)
+    launch(K.rasterize_to_pixels_bwd_kernel, n_rays,
+           [means2d.view(-1), saved.conics.view(-1), colors.view(-1), saved.opacities,
+            saved.backgrounds.view(-1), saved.masks, saved.isect_offsets, flatten_ids, saved.final_ts.view(-1),
+            saved.ends.view(-1), grads.render_colors.view(-1), grads.render_alphas.view(-1), channels,
+            saved.image_width, saved.image_height, saved.tile_size, saved.tile_width, n_rays // max(n_images, 1),
+            int(absgrad), *isect, isect_abs], device, n * saved.tile_size * saved.tile_size)
+    ids = flatten_ids.to(torch.int64)
+    ids = torch.where((ids >= 0) & (ids < m), ids, torch.zeros_like(ids))
+
+    def scatter(values: Tensor, k: int) -> Tensor:
+        return torch.zeros((m, k), dtype=dtype, device=device).index_add_(0, ids, values.view(n, k))
+
+    out = {"means2d": scatter(isect[0], 2) if needs.means2d else None,
+           "conics": scatter(isect[1], 3) if needs.conics else None,
+           "colors": scatter(isect[2], channels) if needs.colors else None,
+           "opacities": scatter(isect[3], 1).view(m) if needs.opacities else None,
+           "absgrad_sink": scatter(isect_abs, 2) if absgrad and needs.absgrad_sink else None}
+    if needs.backgrounds and saved.backgrounds.numel() > 0:
+        hw = saved.image_height * saved.image_width
+        out["backgrounds"] = (grads.render_colors.view(n_images, hw, channels)
+                              * saved.final_ts.view(n_images, hw, 1)).sum(1)
+    return out
+
+
+_raster_op = KernelOp("rasterize_to_pixels", _raster_forward,
+                      outputs=("render_colors", "render_alphas", "final_ts", "ends"), backward=_raster_backward,
+                      differentiable=("means2d", "conics", "colors", "opacities", "backgrounds", "absgrad_sink"),
+                      differentiable_outputs=("render_colors", "render_alphas"),
+                      save=("means2d", "conics", "colors", "opacities", "backgrounds", "absgrad_sink", "masks",
+                            "isect_offsets", "flatten_ids", "final_ts", "ends"))
+
+
+def rasterize_to_pixels(means2d: Tensor, conics: Tensor, colors: Tensor, opacities: Tensor, image_width: int,
+                        image_height: int, tile_size: int, isect_offsets: Tensor, flatten_ids: Tensor,
+                        backgrounds: Optional[Tensor] = None, masks: Optional[Tensor] = None, packed: bool = False,
+                        absgrad: bool = False) -> Tuple[Tensor, Tensor]:
+    """Front-to-back alpha blending of depth-sorted 2D Gaussians into pixels (gsplat's
+    ``rasterize_to_pixels``).
+
+    Pixel ``(x, y)`` of image ``i`` walks the list of its tile (``flatten_ids[isect_offsets
+    [i, ty, tx] :]`` up to the next tile's offset), with ``T = 1``: for Gaussian ``g``,
+    ``d = means2d[g] - (x + 0.5, y + 0.5)``, ``sigma = 0.5 (a dx^2 + c dy^2) + b dx dy``
+    (``conics[g] = (a, b, c)``), ``alpha = min(0.999, opacities[g] exp(-sigma))``; skip it if
+    ``sigma < 0`` or ``alpha < 1/255``; stop (without it) if ``T (1 - alpha) <= 1e-4``; else
+    add ``alpha T colors[g]`` and ``T *= 1 - alpha``. Then ``render_colors = sum +
+    T backgrounds[i]`` and ``render_alphas = 1 - T``. Pixels of a tile whose ``masks`` entry
+    is False get the background (zero without one) and alpha 0.
+
+    Any channel count ``>= 1`` works (depth can ride along as an extra channel). Gradients
+    (hand-written, float64 gradchecked) flow to ``means2d``, ``conics``, ``colors``,
+    ``opacities`` and ``backgrounds``; nothing flows where the 0.999 cap is active.
+    ``absgrad=True`` also sets ``means2d.absgrad`` during backward: the per-Gaussian sum over
+    pixels of ``|dL/dmean|`` (per pixel, per axis), as gsplat does.
+
+    Args:
+        means2d: ``[..., N, 2]`` (``[nnz, 2]`` packed) float32 or float64.
+        conics: ``[..., N, 3]`` (``[nnz, 3]``), same dtype.
+        colors: ``[..., N, channels]`` (``[nnz, channels]``), same dtype.
+        opacities: ``[..., N]`` (``[nnz]``), same dtype.
+        image_width, image_height: ints ``>= 1``.
+        tile_size: int ``>= 1``; ``tile_width tile_size >= image_width`` and
+            ``tile_height tile_size >= image_height``.
+        isect_offsets: ``[..., tile_height, tile_width]`` int32 or int64 (from
+            :func:`isect_offset_encode`); its leading dims are the image dims (those of
+            ``means2d`` when not packed).
+        flatten_ids: ``[n_isects]`` int32 or int64, values in ``[0, I N)`` (``[0, nnz)``).
+        backgrounds: ``[..., channels]`` (image dims), same dtype, or None.
+        masks: ``[..., tile_height, tile_width]`` bool, or None.
+        packed: the Gaussian inputs are ``[nnz, ...]``.
+        absgrad: compute ``means2d.absgrad`` in backward.
+
+    Returns:
+        ``(render_colors, render_alphas)``: ``[..., image_height, image_width, channels]`` and
+        ``[..., image_height, image_width, 1]``, dtype of ``colors``.
+
+    Example:
+        >>> means2d = torch.tensor([[[2.0, 2.0]]], dtype=torch.float64)
+        >>> conics = torch.tensor([[[1.0, 0.0, 1.0]]], dtype=torch.float64)
+        >>> colors = torch.tensor([[[1.0, 0.5]]], dtype=torch.float64)
+        >>> opacities = torch.tensor([[0.5]], dtype=torch.float64)
+        >>> offsets = torch.zeros((1, 1, 1), dtype=torch.int32)
+        >>> rgb, alpha = rasterize_to_pixels(means2d, conics, colors, opacities, 4, 4, 4, offsets,
+        ...                                  torch.zeros(1, dtype=torch.int32))
+        >>> round(alpha[0, 1, 1, 0].item(), 6) == round(0.5 * math.exp(-0.25), 6), rgb.shape
+        (True, torch.Size([1, 4, 4, 2]))
+    """
+    dtype, device = C.check_floats(means2d=means2d, conics=conics, colors=colors, opacities=opacities,
+                                   backgrounds=backgrounds)
+    image_width = C.check_int("image_width", image_width, ge=1)
+    image_height = C.check_int("image_height", image_height, ge=1)
+    tile_size = C.check_int("tile_size", tile_size, ge=1, le=1024)
+    packed, absgrad = C.check_bool("packed", packed), C.check_bool("absgrad", absgrad)
+    if packed:
+        if means2d.dim() != 2 or means2d.shape[-1] != 2:
+            raise ValueError(f"means2d must have shape [nnz, 2] when packed, got {C.shape_str(means2d)}")
+        gauss_dims = means2d.shape[:1]
+    else:
+        if means2d.dim() < 2 or means2d.shape[-1] != 2:
+            raise ValueError(f"means2d must have shape [..., N, 2], got {C.shape_str(means2d)}")
+        gauss_dims = means2d.shape[:-1]
+    if conics.shape != gauss_dims + (3,):
+        raise ValueError(f"conics must have shape {list(gauss_dims) + [3]}, got {C.shape_str(conics)}")
+    if colors.dim() != len(gauss_dims) + 1 or colors.shape[:-1] != gauss_dims:
+        raise ValueError(f"colors must have shape {list(gauss_dims) + ['channels']}, got {C.shape_str(colors)}")
+    channels = colors.shape[-1]
+    if channels < 1:
+        raise ValueError("colors must have at least one channel")
+    if opacities.shape != gauss_dims:
+        raise ValueError(f"opacities must have shape {list(gauss_dims)}, got {C.shape_str(opacities)}")
+    C.check_tensor("isect_offsets", isect_offsets)
+    if isect_offsets.dtype not in (torch.int32, torch.int64):
+        raise TypeError(f"isect_offsets must be int32 or int64, got {isect_offsets.dtype}")
+    if isect_offsets.dim() < 2:
+        raise ValueError(f"isect_offsets must have shape [..., tile_height, tile_width], got "
+                         f"{C.shape_str(isect_offsets)}")
+    image_dims = isect_offsets.shape[:-2]
+    tile_height, tile_width = isect_offsets.shape[-2:]
+    if not packed and image_dims != gauss_dims[:-1]:
+        raise ValueError(f"isect_offsets must have shape {list(gauss_dims[:-1])} + [tile_height, tile_width] "
+                         f"(the image dims of means2d), got {C.shape_str(isect_offsets)}")
+    if tile_width * tile_size < image_width or tile_height * tile_size < image_height:
+        raise ValueError(f"isect_offsets' {tile_height} x {tile_width} tiles of tile_size {tile_size} do not cover "
+                         f"a {image_height} x {image_width} image")
+    _check_index("flatten_ids", flatten_ids, None)
+    for name, t in (("isect_offsets", isect_offsets), ("flatten_ids", flatten_ids), ("masks", masks)):
+        if t is not None and t.device != device:
+            raise ValueError(f"mixed devices: {name} is on {t.device} but means2d is on {device}")
+    if backgrounds is not None and backgrounds.shape != image_dims + (channels,):
+        raise ValueError(f"backgrounds must have shape {list(image_dims) + [channels]}, got "
+                         f"{C.shape_str(backgrounds)}")
+    if masks is not None:
+        C.check_tensor("masks", masks, dtype=torch.bool)
+        if masks.shape != isect_offsets.shape:
+            raise ValueError(f"masks must have the shape of isect_offsets {C.shape_str(isect_offsets)}, got "
+                             f"{C.shape_str(masks)}")
+    n_images = math.prod(image_dims)
+    m = math.prod(gauss_dims)
+    n_isects = flatten_ids.shape[0]
+    if max(m * max(channels, 3), n_isects * max(channels, 3), n_images * image_height * image_width * channels,
+           n_images * tile_height * tile_width) > C.INT32_MAX:
+        raise ValueError("rasterize_to_pixels: the inputs or outputs exceed 2**31 - 1 elements; split the batch")
+    checks = C.ValueChecks()
+    checks.range(f"flatten_ids must lie in [0, {m})", flatten_ids, 0, m - 1)
+    offs = isect_offsets.detach().reshape(-1)
+    checks.range(f"isect_offsets must lie in [0, n_isects] = [0, {n_isects}]", offs, 0, n_isects)
+    if offs.numel() > 1:
+        checks.require((offs[1:] >= offs[:-1]).all(), "isect_offsets must be non-decreasing")
+    checks.run()
+    empty = means2d.new_zeros((0,))
+    sink = empty
+    if absgrad and means2d.requires_grad and torch.is_grad_enabled():
+        sink = torch.zeros((m, 2), dtype=dtype, device=device, requires_grad=True)
+        sink.register_hook(lambda g: setattr(means2d, "absgrad", g.reshape(means2d.shape)))
+    render_colors, render_alphas, _, _ = _raster_op(
+        means2d.reshape(m, 2).contiguous(), conics.reshape(m, 3).contiguous(),
+        colors.reshape(m, channels).contiguous(), opacities.reshape(m).contiguous(),
+        empty if backgrounds is None else backgrounds.reshape(n_images, channels).contiguous(), sink,
+        means2d.new_zeros((0,), dtype=torch.int32) if masks is None else masks.reshape(-1).to(torch.int32),
+        isect_offsets.reshape(-1).to(torch.int32).contiguous(), flatten_ids.to(torch.int32).contiguous(),
+        image_width, image_height, tile_size, tile_width, n_images)
+    return (render_colors.reshape(image_dims + (image_height, image_width, channels)),
+            render_alphas.reshape(image_dims + (image_height, image_width, 1)))
