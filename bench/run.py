@@ -22,7 +22,8 @@ import platform
 import sys
 from datetime import date
 
-MODULES = ["bench_render", "bench_sampling", "bench_encoding", "bench_hashgrid", "bench_contraction", "bench_grid", "bench_prop", "bench_nerf"]
+MODULES = ["bench_render", "bench_sampling", "bench_encoding", "bench_hashgrid", "bench_contraction", "bench_splat_raster",
+           "bench_grid", "bench_prop", "bench_nerf"]
 DEVICES = ["cpu", "cuda"]
 BEGIN, END = "<!-- bench:begin -->", "<!-- bench:end -->"
 PROG = "python -m nerfkern.bench"

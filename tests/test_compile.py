@@ -5,7 +5,8 @@ import pytest
 import torch
 
 import nerfkern as nk
-from nerfkern import _op, contraction, encoding, grid, harmonics, hashgrid, losses, pack, pdf, rendering, sampling, scan
+from nerfkern import (_op, contraction, encoding, grid, harmonics, hashgrid, losses, pack, pdf, rendering, sampling, scan,
+                      splat_raster)
 from nerfkern.pack import empty_layout
 from nerfkern.testing import ragged_batch
 
@@ -185,6 +186,45 @@ def _grid_cases():
     yield "traverse_grids_fill/over_allocate", grid._traverse_fill.forward_op, (
         o, d, mask, *common[3:], 0.05, 0.0, 4, caps.cumsum(0) * 2 - caps * 2, caps * 2, caps.cumsum(0) - caps, caps,
         torch.empty(0, 5), torch.empty(0, 4, dtype=torch.int32), int(caps.sum()) * 2, int(caps.sum()), True)
+
+    yield from _splat_cases()
+
+
+def _splat_cases():
+    sr = splat_raster
+    gen = torch.Generator().manual_seed(5)
+    m2 = torch.rand(6, 2, generator=gen, dtype=torch.float64) * 12
+    rad = torch.tensor([3, 3, 0, 2, 5, 1, 2, 2, 4, 4, 1, 6], dtype=torch.int32)
+    yield "isect_tiles_count", sr._isect_count_op.forward_op, (m2.reshape(-1), rad, 4, 3, 3)
+    tiles = sr._isect_count_op(m2.reshape(-1), rad, 4, 3, 3)
+    cum = tiles.cumsum(0, dtype=torch.int64)
+    keys = sr.depth_keys(torch.rand(6, generator=gen, dtype=torch.float64))
+    no_ids = torch.zeros(0, dtype=torch.int64)
+    yield "isect_tiles_write", sr._isect_write_op.forward_op, (m2.reshape(-1), rad, keys, no_ids, cum, int(cum[-1]), 3,
+                                                               4, 3, 3, 4)
+    ids = torch.sort(sr._isect_write_op(m2.reshape(-1), rad, keys, no_ids, cum, int(cum[-1]), 3, 4, 3, 3, 4)[0]).values
+    yield "isect_offset_encode", sr._offset_encode_op.forward_op, (ids, 2, 3, 3, 4)
+    n = 6
+    means = torch.rand(n, 2, generator=gen, dtype=torch.float64) * 8
+    conics = torch.tensor([0.5, 0.1, 0.4], dtype=torch.float64).repeat(n, 1)
+    colors = torch.rand(n, 2, generator=gen, dtype=torch.float64)
+    opac = torch.rand(n, generator=gen, dtype=torch.float64)
+    offsets = torch.tensor([0, 3, 5, 8], dtype=torch.int32)
+    flat = torch.tensor([0, 1, 2, 2, 3, 4, 5, 0], dtype=torch.int32)
+    rq = lambda x: x.clone().requires_grad_()  # noqa: E731
+    e = torch.zeros(0, dtype=torch.float64)
+    for bg, masks, sink in ((e, torch.zeros(0, dtype=torch.int32), e),
+                            (torch.rand(1, 2, dtype=torch.float64), torch.tensor([1, 0, 1, 1], dtype=torch.int32),
+                             torch.zeros(n, 2, dtype=torch.float64))):
+        args = (means, conics, colors, opac, bg, sink, masks, offsets, flat, 8, 7, 4, 2, 1)
+        yield f"rasterize_to_pixels/bg={bg.numel()}", sr._raster_op.forward_op, (
+            rq(means), rq(conics), rq(colors), rq(opac), rq(bg) if bg.numel() else bg, sink, *args[6:])
+        out = sr._raster_op(*args)
+        g = lambda *shape: torch.randn(*shape, generator=gen, dtype=torch.float64)  # noqa: E731
+        yield f"rasterize_to_pixels_backward/bg={bg.numel()}", sr._raster_op.backward_op, (
+            means, conics, colors, opac, bg, sink, masks, offsets, flat, out[2], out[3], 8, 7, 4, 2, 1,
+            g(1, 7, 8, 2), g(1, 7, 8, 1), [True, True, True, True, bool(bg.numel()), bool(sink.numel())])
+
 
 CASES = list(_cases())
 

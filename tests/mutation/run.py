@@ -62,6 +62,7 @@ FAMILY_TESTS: dict[str, list[str]] = {
     "hashgrid": ["tests/test_hashgrid.py", "tests/test_tcnn.py"],
     "harmonics": ["tests/test_harmonics.py", "tests/test_tcnn.py"],
     "contraction": ["tests/test_contraction.py"],
+    "splat_raster": ["tests/test_splat_raster.py"],
     "grid": ["tests/test_grid.py", "tests/test_occ_grid.py"],
     "pdf": ["tests/test_pdf.py"],
     "common": ["tests/test_sampling.py", "tests/test_pdf.py", "tests/test_rendering.py", "tests/test_scan.py", _VALIDATION,

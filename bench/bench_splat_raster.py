@@ -1,0 +1,77 @@
+"""Benchmark cases for Gaussian-splatting tile intersection and rasterization against their twins.
+
+The scene: 100k projected Gaussians on a 256 x 256 image, tile 16, three colour channels;
+means uniform over the image, covariances ``R diag(s^2) R^T`` with log-uniform ``s`` from 0.7 to
+10 pixels (radii ``ceil(3 s_max)``: 3 to 30 pixels), opacities ``sigmoid(N(0, 1))``, depths
+uniform, a background colour.
+
+* ``isect_tiles`` + ``isect_offset_encode`` (sorted): the tile lists;
+* ``rasterize_to_pixels`` forward, and forward+backward (fixed random cotangents on colours
+  and alphas; gradients to means, conics, colours, opacities, backgrounds).
+
+``torch.compile`` of the twins is not timed: the intersection twin has data-dependent shapes
+and the rasterization twin loops over groups of tiles in Python (one graph per group shape).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+import nerfkern
+import nerfkern.reference as reference
+
+from .common import backward_of, no_grad
+
+
+def scene(n: int, width: int, height: int, seed: int = 0, device: str = "cpu") -> dict:
+    """Projected Gaussians as described in the module docstring (float32)."""
+    g = torch.Generator().manual_seed(seed)
+    means2d = torch.rand(1, n, 2, generator=g) * torch.tensor([float(width), float(height)])
+    s = torch.exp(torch.empty(1, n, 2).uniform_(math.log(0.7), math.log(10.0), generator=g))
+    th = torch.rand(1, n, generator=g) * math.pi
+    c, si = torch.cos(th), torch.sin(th)
+    rot = torch.stack([c, -si, si, c], -1).reshape(1, n, 2, 2)
+    cov = rot @ torch.diag_embed(s * s) @ rot.transpose(-1, -2)
+    inv = torch.linalg.inv(cov)
+    conics = torch.stack([inv[..., 0, 0], inv[..., 0, 1], inv[..., 1, 1]], -1)
+    radius = torch.ceil(3.0 * s.amax(-1))
+    radii = torch.stack([radius, radius], -1).int()
+    out = dict(means2d=means2d, conics=conics, radii=radii, depths=torch.rand(1, n, generator=g) * 10 + 0.1,
+               colors=torch.rand(1, n, 3, generator=g), opacities=torch.sigmoid(torch.randn(1, n, generator=g)),
+               backgrounds=torch.rand(1, 3, generator=g))
+    return {k: v.to(device) for k, v in out.items()}
+
+
+def _lists(ops, sc, tile_size, tw, th):
+    _, ids, flat = ops.isect_tiles(sc["means2d"], sc["radii"], sc["depths"], tile_size, tw, th)
+    return ops.isect_offset_encode(ids, 1, tw, th), flat
+
+
+def cases(quick: bool = False, device: str = "cpu") -> list:
+    """The splatting cases (see the module docstring)."""
+    n, size, tile_size = (300, 32, 16) if quick else (100_000, 256, 16)
+    tw = th = math.ceil(size / tile_size)
+    sc = scene(n, size, size, device=device)
+    offsets, flat = _lists(nerfkern, sc, tile_size, tw, th)
+    label = f"{n} Gaussians, {size}x{size}, tile {tile_size}, {flat.numel()} isects"
+    isect = {"warp": no_grad(_lists, nerfkern, sc, tile_size, tw, th),
+             "torch eager": no_grad(_lists, reference, sc, tile_size, tw, th)}
+    out = [{"name": "isect_tiles + isect_offset_encode", "size": label, "fns": isect,
+            "targets": {"time vs torch eager": 0.1}}]
+    xs = [sc[k].clone().requires_grad_() for k in ("means2d", "conics", "colors", "opacities", "backgrounds")]
+
+    def raster(ops):
+        def run(m, c, col, o, bg):
+            return ops.rasterize_to_pixels(m, c, col, o, size, size, tile_size, offsets, flat, backgrounds=bg)
+
+        return run
+
+    fwd = {"warp": no_grad(raster(nerfkern), *xs), "torch eager": no_grad(raster(reference), *xs)}
+    out.append({"name": "rasterize_to_pixels forward", "size": label, "fns": fwd,
+                "targets": {"time vs torch eager": 0.1}})
+    fb = {"warp": backward_of(raster(nerfkern), xs), "torch eager": backward_of(raster(reference), xs)}
+    out.append({"name": "rasterize_to_pixels forward+backward", "size": label, "fns": fb,
+                "targets": {"time vs torch eager": 0.1}})
+    return out
