@@ -29,7 +29,8 @@ def test_unknown_attribute():
 
 
 @pytest.mark.parametrize("module", ["nerfkern.rendering", "nerfkern.scan", "nerfkern.pack", "nerfkern._scalars",
-                                    "nerfkern.testing", "nerfkern.nerf.config"])
+                                    "nerfkern.testing", "nerfkern.nerf.config", "nerfkern.contraction", "nerfkern.splat_projection", "nerfkern.splat_raster",
+                                    "nerfkern.gsplat.rendering"])
 def test_docstring_examples_run(module):
     mod = importlib.import_module(module)
     result = doctest.testmod(mod, extraglobs={"torch": torch, **{n: getattr(mod, n) for n in getattr(mod, "__all__", [])}},

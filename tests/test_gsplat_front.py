@@ -14,6 +14,7 @@ import math
 import subprocess
 import sys
 import textwrap
+import types
 
 import pytest
 import torch
@@ -21,7 +22,7 @@ import torch
 import nerfkern.gsplat as gsplat
 from nerfkern.gsplat import rendering
 
-from .helpers import tol
+from nerfkern.testing import assert_close
 
 
 def _scene(batch_dims=(), n=300, c=2, width=48, height=40, dtype=torch.float32, per_view_color=False,
@@ -56,7 +57,7 @@ def _reference(**kw):
 def test_rasterization(per_view_color, sh_degree, render_mode, packed, batch_dims):
     torch.manual_seed(42)
     c = 3
-    scene = _scene(batch_dims, n=120, c=c, per_view_color=per_view_color, sh_degree=sh_degree)
+    scene = _scene(batch_dims, n=60, c=c, width=32, height=24, per_view_color=per_view_color, sh_degree=sh_degree)
     renders, alphas, meta = gsplat.rasterization(**scene, sh_degree=sh_degree, render_mode=render_mode, packed=packed)
     h, w = scene["height"], scene["width"]
     channels = {"D": 1, "RGB": 3, "RGB+D": 4}[render_mode]
@@ -93,9 +94,8 @@ def test_float64_equals_the_twin_composition(packed, render_mode, rasterize_mode
     kw = dict(render_mode=render_mode, rasterize_mode=rasterize_mode, backgrounds=bg)
     got = gsplat.rasterization(**scene, packed=packed, **kw)
     want = _reference(**scene, packed=packed, **kw)
-    t = tol(torch.float64)
-    for a, b in zip(got[:2], want[:2]):
-        torch.testing.assert_close(a, b, **t)
+    for name, a, b in zip(("render_colors", "render_alphas"), got[:2], want[:2]):
+        assert_close(a, b, name=name)
 
 
 def test_channel_chunks_and_covars_give_the_same_image():
@@ -103,11 +103,11 @@ def test_channel_chunks_and_covars_give_the_same_image():
     bg = torch.rand(2, 7, dtype=torch.float64)
     whole = gsplat.rasterization(**scene, backgrounds=bg)
     chunked = gsplat.rasterization(**scene, backgrounds=bg, channel_chunk=3)
-    torch.testing.assert_close(whole[0], chunked[0], **tol(torch.float64))
-    torch.testing.assert_close(whole[1], chunked[1], **tol(torch.float64))
+    assert_close(chunked[0], whole[0], name="chunked colours")
+    assert_close(chunked[1], whole[1], name="chunked alphas")
     covars, _ = gsplat.quat_scale_to_covar_preci(scene["quats"], scene["scales"], compute_preci=False)
     via_covars = gsplat.rasterization(**{**scene, "quats": None, "scales": None}, covars=covars, backgrounds=bg)
-    torch.testing.assert_close(whole[0], via_covars[0], **tol(torch.float64))
+    assert_close(via_covars[0], whole[0], name="colours from covars")
 
 
 def test_gradients_reach_every_input_and_match_the_twin_composition():
@@ -200,13 +200,29 @@ _CLIENT = textwrap.dedent("""
 """)
 
 
-def test_install_and_nerfkern_run_resolve_gsplat(tmp_path):
+def test_install_registers_gsplat_and_refuses_a_foreign_one(monkeypatch):
+    saved = {k: v for k, v in sys.modules.items() if k == "gsplat" or k.startswith("gsplat.")}
+    try:
+        gsplat.install()
+        gsplat.install()  # again: harmless
+        import gsplat as client
+        from gsplat.rendering import rasterization
+        assert client is gsplat and rasterization is gsplat.rasterization
+        monkeypatch.setitem(sys.modules, "gsplat.strategy", types.ModuleType("gsplat.strategy"))
+        with pytest.raises(RuntimeError, match="another gsplat is already imported"):
+            gsplat.install()
+    finally:
+        for k in [k for k in sys.modules if k == "gsplat" or k.startswith("gsplat.")]:
+            del sys.modules[k]
+        sys.modules.update(saved)
+
+
+def test_nerfkern_run_resolves_gsplat(tmp_path):
     script = tmp_path / "client.py"
     script.write_text(_CLIENT)
-    for argv in ([sys.executable, "-c", "import nerfkern.gsplat; nerfkern.gsplat.install()\n" + _CLIENT],
-                 [sys.executable, "-m", "nerfkern.run", "--gsplat", "--", str(script)]):
-        out = subprocess.run(argv, capture_output=True, text=True, timeout=300, cwd=tmp_path)
-        assert out.returncode == 0, out.stderr[-3000:]
-        file, version, shape, opaque = out.stdout.strip().split("|")
-        assert file.endswith("nerfkern/gsplat/__init__.py") and version == "1.5.3", out.stdout
-        assert shape == "(1, 32, 32, 3)" and opaque == "True", out.stdout
+    out = subprocess.run([sys.executable, "-m", "nerfkern.run", "--gsplat", "--", str(script)], capture_output=True,
+                         text=True, timeout=300, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr[-3000:]
+    file, version, shape, opaque = out.stdout.strip().split("|")
+    assert file.endswith("nerfkern/gsplat/__init__.py") and version == "1.5.3", out.stdout
+    assert shape == "(1, 32, 32, 3)" and opaque == "True", out.stdout

@@ -133,7 +133,7 @@ def test_run_help_and_usage_errors_import_no_torch(tmp_path):
     assert out.returncode == 0, out.stdout + out.stderr
     line = [ln for ln in out.stdout.splitlines() if ln.startswith("@@ ")][0]
     assert line == "@@ " + str([0] + [2] * (len(argvs) - 1)) + " []", out.stdout
-    for message in ["no program given", "--front: unknown front 'pytorch3d' (known: nerfacc, tcnn, tinycudann)",
+    for message in ["no program given", "--front: unknown front 'pytorch3d' (known: gsplat, nerfacc, tcnn, tinycudann)",
                     "unrecognized arguments: --bogus", "-m needs a module name",
                     "program 'no-such-program-here': not found on PATH", "program 'missing/file.py': no such file"]:
         assert message in out.stderr, (message, out.stderr)
@@ -208,8 +208,9 @@ def test_fronts_table_and_env():
     assert _hook.FRONTS == {"nerfacc": "nerfkern.nerfacc", "tinycudann": "nerfkern.tcnn", "gsplat": "nerfkern.gsplat"}
     assert set(_hook.FLAGS.values()) == set(_hook.FRONTS)
     assert _hook.resolve_front_names(["tcnn", "nerfacc", "tinycudann"]) == ["nerfacc", "tinycudann"]
-    with pytest.raises(ValueError, match="fronts: unknown front 'gsplat'"):
-        _hook.resolve_front_names(["gsplat"])
+    assert _hook.resolve_front_names(["gsplat", "tcnn"]) == ["tinycudann", "gsplat"]
+    with pytest.raises(ValueError, match="fronts: unknown front 'pytorch3d'"):
+        _hook.resolve_front_names(["pytorch3d"])
     env = _hook.child_env(["nerfacc"], {"PYTHONPATH": os.pathsep.join(["/a", _hook.BOOTSTRAP_DIR, "/b"])})
     assert env["PYTHONPATH"].split(os.pathsep) == [_hook.BOOTSTRAP_DIR, "/a", "/b"]  # user's entries kept, ours once
     assert env[_hook.ENV_VAR] == "nerfacc"

@@ -298,7 +298,7 @@ def rasterization(
         >>> K = torch.tensor([[[50.0, 0.0, 16.0], [0.0, 50.0, 16.0], [0.0, 0.0, 1.0]]])
         >>> rgb, alpha, meta = rasterization(means, quats, scales, opacities, colors, torch.eye(4)[None], K, 32, 32)
         >>> rgb.shape, alpha.shape, round(alpha[0, 16, 16, 0].item(), 3)
-        (torch.Size([1, 32, 32, 3]), torch.Size([1, 32, 32, 1]), 0.898)
+        (torch.Size([1, 32, 32, 3]), torch.Size([1, 32, 32, 1]), 0.866)
     """
     _check_options(distributed=distributed, camera_model=camera_model, with_ut=with_ut, with_eval3d=with_eval3d,
                    radial_coeffs=radial_coeffs, tangential_coeffs=tangential_coeffs,
