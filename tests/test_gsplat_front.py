@@ -102,7 +102,7 @@ def test_channel_chunks_and_covars_give_the_same_image():
     scene = _scene(n=60, dtype=torch.float64, channels=7)
     bg = torch.rand(2, 7, dtype=torch.float64)
     whole = gsplat.rasterization(**scene, backgrounds=bg)
-    chunked = gsplat.rasterization(**scene, backgrounds=bg, channel_chunk=3)
+    chunked = gsplat.rasterization(**scene, backgrounds=bg, channel_chunk=3, segmented=True)
     assert_close(chunked[0], whole[0], name="chunked colours")
     assert_close(chunked[1], whole[1], name="chunked alphas")
     covars, _ = gsplat.quat_scale_to_covar_preci(scene["quats"], scene["scales"], compute_preci=False)
@@ -153,7 +153,6 @@ def test_gradcheck_through_the_front():
     ("radial_coeffs", torch.zeros(2, 6), "radial_coeffs"),
     ("rolling_shutter", rendering.RollingShutterType.ROLLING_TOP_TO_BOTTOM, "rolling_shutter="),
     ("sparse_grad", True, "sparse_grad=True"),
-    ("segmented", True, "segmented=True"),
 ])
 def test_options_not_built_raise_not_implemented_naming_them(option, value, message):
     with pytest.raises(NotImplementedError, match=message.replace("(", r"\(")):

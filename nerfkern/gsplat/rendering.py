@@ -63,7 +63,7 @@ def _unsupported(option: str, why: str = "") -> NotImplementedError:
 
 
 def _check_options(*, distributed, camera_model, with_ut, with_eval3d, radial_coeffs, tangential_coeffs,
-                   thin_prism_coeffs, ftheta_coeffs, rolling_shutter, viewmats_rs, sparse_grad, segmented,
+                   thin_prism_coeffs, ftheta_coeffs, rolling_shutter, viewmats_rs, sparse_grad,
                    render_mode, rasterize_mode, channel_chunk, tile_size, sh_degree) -> None:
     """Options gsplat has that nerfkern does not build raise ``NotImplementedError`` naming
     the option; bad values of supported ones raise ``ValueError``/``TypeError``."""
@@ -84,8 +84,6 @@ def _check_options(*, distributed, camera_model, with_ut, with_eval3d, radial_co
         raise _unsupported(f"rolling_shutter={rolling_shutter}", "rolling shutter")
     if sparse_grad:
         raise _unsupported("sparse_grad=True", "gradients are dense")
-    if segmented:
-        raise _unsupported("segmented=True", "the tile sort is one stable sort")
     if render_mode not in RENDER_MODES:
         raise ValueError(f"render_mode must be one of {', '.join(RENDER_MODES)}, got {render_mode!r}")
     if rasterize_mode not in RASTERIZE_MODES:
@@ -155,7 +153,7 @@ def rasterize_with(ops, means: Tensor, quats: Optional[Tensor], scales: Optional
                    near_plane: float = 0.01, far_plane: float = 1e10, radius_clip: float = 0.0, eps2d: float = 0.3,
                    sh_degree: Optional[int] = None, packed: bool = True, tile_size: int = 16,
                    backgrounds: Optional[Tensor] = None, render_mode: str = "RGB", absgrad: bool = False,
-                   rasterize_mode: str = "classic", channel_chunk: int = 32,
+                   rasterize_mode: str = "classic", channel_chunk: int = 32, segmented: bool = False,
                    covars: Optional[Tensor] = None) -> Tuple[Tensor, Tensor, Dict]:
     """:func:`rasterization`'s composition over ``ops`` (a namespace of the six ops:
     :func:`native_ops` or :func:`reference_ops`); the options are checked by the caller."""
@@ -217,7 +215,8 @@ def rasterize_with(ops, means: Tensor, quats: Optional[Tensor], scales: Optional
     tile_width = math.ceil(width / float(tile_size))
     tile_height = math.ceil(height / float(tile_size))
     tiles_per_gauss, isect_ids, flatten_ids = ops.isect_tiles(
-        means2d, radii, depths, tile_size, tile_width, tile_height, packed=packed, n_images=n_images,
+        means2d, radii, depths, tile_size, tile_width, tile_height, segmented=segmented, packed=packed,
+        n_images=n_images,
         image_ids=image_ids, gaussian_ids=gaussian_ids)
     isect_offsets = ops.isect_offset_encode(isect_ids, n_images, tile_width, tile_height)
     isect_offsets = isect_offsets.reshape(batch + (c, tile_height, tile_width))
@@ -282,7 +281,7 @@ def rasterization(
 
     Options gsplat has and nerfkern does not build (``distributed``, camera models other than
     ``"pinhole"``, ``with_ut``, ``with_eval3d``, lens distortion coefficients, rolling
-    shutter, ``sparse_grad``, ``segmented``) raise ``NotImplementedError`` naming the option.
+    shutter, ``sparse_grad``) raise ``NotImplementedError`` naming the option.
 
     Returns:
         ``(render_colors, render_alphas, meta)``: ``[..., C, height, width, D']`` (``D'`` the
@@ -304,10 +303,10 @@ def rasterization(
                    radial_coeffs=radial_coeffs, tangential_coeffs=tangential_coeffs,
                    thin_prism_coeffs=thin_prism_coeffs, ftheta_coeffs=ftheta_coeffs,
                    rolling_shutter=rolling_shutter, viewmats_rs=viewmats_rs, sparse_grad=sparse_grad,
-                   segmented=segmented, render_mode=render_mode, rasterize_mode=rasterize_mode,
+                   render_mode=render_mode, rasterize_mode=rasterize_mode,
                    channel_chunk=channel_chunk, tile_size=tile_size, sh_degree=sh_degree)
     return rasterize_with(native_ops(), means, quats, scales, opacities, colors, viewmats, Ks, width, height,
                           near_plane=near_plane, far_plane=far_plane, radius_clip=radius_clip, eps2d=eps2d,
                           sh_degree=sh_degree, packed=packed, tile_size=tile_size, backgrounds=backgrounds,
                           render_mode=render_mode, absgrad=absgrad, rasterize_mode=rasterize_mode,
-                          channel_chunk=channel_chunk, covars=covars)
+                          channel_chunk=channel_chunk, segmented=segmented, covars=covars)
