@@ -665,3 +665,38 @@ def test_docstring_examples_run():
 
     result = doctest.testmod(S, extraglobs={"torch": torch, "math": math, **{k: getattr(S, k) for k in S.__all__}})
     assert result.failed == 0 and result.attempted >= 3
+
+
+def test_indefinite_conics_and_opacities_above_one():
+    """gsplat's rules hold off the usual domain too: pixels where an indefinite conic gives
+    sigma < 0 are skipped, and opacities above 1 keep Gaussians out to sigma = ln(255 o) (the
+    kernel's shortcut past sigma = 5.6 only applies to o <= 1); the oracle, the twin and the
+    kernel agree, gradients too."""
+    means2d = torch.tensor([[[6.2, 5.1], [9.3, 8.7], [3.0, 10.5]]], dtype=F64)
+    conics = torch.tensor([[[0.3, 0.5, 0.2], [0.6, 0.0, 0.6], [0.2, -0.05, 0.3]]], dtype=F64)
+    colors = torch.tensor([[[1.0, 0.0], [0.0, 1.0], [0.5, 0.5]]], dtype=F64)
+    opac = torch.tensor([[0.8, 3.0, 0.9]], dtype=F64)
+    offsets = torch.zeros(1, 1, 1, dtype=torch.int32)
+    flat = torch.tensor([0, 1, 2], dtype=torch.int32)
+    args = (means2d, conics, colors, opac, 14, 13, 16, offsets, flat)
+    want = _oracle(*args)
+    got = nerfkern.rasterize_to_pixels(*args)
+    for a, b in zip(got, want):
+        assert_close(a, b, F64)
+    for a, b in zip(R.rasterize_to_pixels(*args), want):
+        assert_close(a, b, F64)
+    ys, xs = torch.meshgrid(torch.arange(13, dtype=F64) + 0.5, torch.arange(14, dtype=F64) + 0.5, indexing="ij")
+    dx, dy = 6.2 - xs, 5.1 - ys
+    neg = (0.5 * (0.3 * dx**2 + 0.2 * dy**2) + 0.5 * dx * dy) < 0
+    assert neg.any()
+    dx, dy = 9.3 - xs, 8.7 - ys
+    sig = 0.3 * (dx**2 + dy**2)
+    ring = (sig > 5.6) & (3.0 * torch.exp(-sig) >= 1 / 255)
+    assert ring.any() and (got[0][0, ..., 1][ring] > 0).all()
+    cot = torch.randn(got[0].shape, generator=torch.Generator().manual_seed(1), dtype=F64)
+    xs_k = [a.clone().requires_grad_() for a in args[:4]]
+    xs_r = [a.clone().requires_grad_() for a in args[:4]]
+    gk = torch.autograd.grad(nerfkern.rasterize_to_pixels(*xs_k, *args[4:])[0], xs_k, cot)
+    gr = torch.autograd.grad(R.rasterize_to_pixels(*xs_r, *args[4:])[0], xs_r, cot)
+    for a, b in zip(gk, gr):
+        assert_close(a, b, F64)
