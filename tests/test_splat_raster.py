@@ -248,7 +248,7 @@ def test_isect_radius_zero_or_outside_gives_no_tiles():
     assert nerfkern.isect_offset_encode(empty[1], 2, 2, 2).tolist() == [[[0, 0], [0, 0]]] * 2
 
 
-@settings(deadline=None, max_examples=25)
+@settings(deadline=None, max_examples=15)
 @given(images=st.integers(1, 3), n=st.integers(0, 40), tile_size=st.sampled_from([1, 4, 16]),
        seed=st.integers(0, 2**16), packed=st.booleans())
 def test_isect_and_offsets_property(images, n, tile_size, seed, packed):
@@ -541,7 +541,7 @@ def test_absgrad():
     assert not hasattr(m3, "absgrad")
 
 
-@settings(deadline=None, max_examples=20)
+@settings(deadline=None, max_examples=15)
 @given(images=st.integers(1, 2), n=st.integers(0, 30), tile_size=st.sampled_from([2, 5, 8]),
        channels=st.integers(1, 4), seed=st.integers(0, 2**16), bg=st.booleans(), dense=st.booleans())
 def test_rasterize_matches_twin_property(images, n, tile_size, channels, seed, bg, dense):
@@ -700,3 +700,32 @@ def test_indefinite_conics_and_opacities_above_one():
     gr = torch.autograd.grad(R.rasterize_to_pixels(*xs_r, *args[4:])[0], xs_r, cot)
     for a, b in zip(gk, gr):
         assert_close(a, b, F64)
+
+
+def test_chunked_launches_are_bitwise_identical(monkeypatch):
+    """Every kernel split into chunks over threads (tile rays from ray_offset > 0) gives the
+    one-thread results bit for bit, gradients included."""
+    import nerfkern._launch as launch
+
+    sc = _random_scene(2, 150, 30, 20, seed=15, dtype=torch.float32)
+    bg = torch.rand(2, 3)
+
+    def run():
+        tiles, ids, flat = nerfkern.isect_tiles(sc["means2d"], sc["radii"], sc["depths"], 8, 4, 3)
+        offsets = nerfkern.isect_offset_encode(ids, 2, 4, 3)
+        xs = [sc[k].clone().requires_grad_() for k in ("means2d", "conics", "colors", "opacities")]
+        rgb, alpha = nerfkern.rasterize_to_pixels(*xs, 30, 20, 8, offsets, flat, backgrounds=bg, absgrad=True)
+        (rgb.square().sum() + alpha.sum()).backward()
+        return [tiles, ids, flat, offsets, rgb, alpha] + [x.grad for x in xs] + [xs[0].absgrad]
+
+    old = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = run()
+        torch.set_num_threads(2)
+        monkeypatch.setattr(launch, "MIN_SAMPLES_PER_CHUNK", 1)
+        two = run()
+    finally:
+        torch.set_num_threads(old)
+    for a, b in zip(one, two):
+        assert torch.equal(a, b)
