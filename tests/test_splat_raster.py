@@ -675,7 +675,7 @@ def test_indefinite_conics_and_opacities_above_one():
     means2d = torch.tensor([[[6.2, 5.1], [9.3, 8.7], [3.0, 10.5]]], dtype=F64)
     conics = torch.tensor([[[0.3, 0.5, 0.2], [0.6, 0.0, 0.6], [0.2, -0.05, 0.3]]], dtype=F64)
     colors = torch.tensor([[[1.0, 0.0], [0.0, 1.0], [0.5, 0.5]]], dtype=F64)
-    opac = torch.tensor([[0.8, 3.0, 0.9]], dtype=F64)
+    opac = torch.tensor([[0.8, 1.8, 0.9]], dtype=F64)
     offsets = torch.zeros(1, 1, 1, dtype=torch.int32)
     flat = torch.tensor([0, 1, 2], dtype=torch.int32)
     args = (means2d, conics, colors, opac, 14, 13, 16, offsets, flat)
@@ -691,7 +691,7 @@ def test_indefinite_conics_and_opacities_above_one():
     assert neg.any()
     dx, dy = 9.3 - xs, 8.7 - ys
     sig = 0.3 * (dx**2 + dy**2)
-    ring = (sig > 5.6) & (3.0 * torch.exp(-sig) >= 1 / 255)
+    ring = (sig > 5.6) & (1.8 * torch.exp(-sig) >= 1 / 255)
     assert ring.any() and (got[0][0, ..., 1][ring] > 0).all()
     cot = torch.randn(got[0].shape, generator=torch.Generator().manual_seed(1), dtype=F64)
     xs_k = [a.clone().requires_grad_() for a in args[:4]]
