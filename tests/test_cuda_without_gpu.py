@@ -143,11 +143,32 @@ def _pdf_calls():
     }
 
 
+def _splat_calls():
+    g = torch.Generator().manual_seed(4)
+    means2d = torch.rand(2, 6, 2, generator=g) * 10
+    radii = torch.randint(1, 5, (2, 6, 2), generator=g, dtype=torch.int32)
+    depths = torch.rand(2, 6, generator=g)
+    _, ids, flat = nerfkern.isect_tiles(means2d, radii, depths, 4, 3, 3)
+    offsets = nerfkern.isect_offset_encode(ids, 2, 3, 3)
+    conics = torch.tensor([0.5, 0.1, 0.4]).repeat(2, 6, 1)
+    return {
+        "isect_tiles": (nerfkern.isect_tiles, (means2d, radii, depths, 4, 3, 3), {}),
+        "isect_tiles packed": (nerfkern.isect_tiles, (means2d.reshape(12, 2), radii.reshape(12, 2), depths.reshape(12),
+                                                      4, 3, 3), dict(packed=True, n_images=2,
+                                                                     image_ids=torch.arange(12) // 6,
+                                                                     gaussian_ids=torch.arange(12) % 6)),
+        "isect_offset_encode": (nerfkern.isect_offset_encode, (ids, 2, 3, 3), {}),
+        "rasterize_to_pixels": (nerfkern.rasterize_to_pixels, (means2d, conics, torch.rand(2, 6, 3, generator=g),
+                                                               torch.rand(2, 6, generator=g), 10, 9, 4, offsets, flat),
+                                dict(backgrounds=torch.rand(2, 3, generator=g))),
+    }
+
+
 _base_calls = _calls
 
 
 def _calls():  # noqa: F811  (the op calls above and the grid ops')
-    return {**_base_calls(), **_grid_calls(), **_pdf_calls()}
+    return {**_base_calls(), **_grid_calls(), **_pdf_calls(), **_splat_calls()}
 
 
 CALLS = sorted(_calls())
@@ -210,7 +231,8 @@ def test_fake_implementations_allocate_on_the_input_cuda_device(name):
 #: per march and compaction); ``OccGridEstimator.sampling`` also reads ``occs.mean()``.
 #: ``importance_sampling`` with per-ray counts reads its output sizes with its checks (one
 #: transfer; with checks off, one read); ``PropNetEstimator.sampling`` runs one
-#: ``importance_sampling`` per level (one transfer each).
+#: ``importance_sampling`` per level (one transfer each). ``isect_tiles`` reads its
+#: intersection count (one more read, with checks off too; packed, its image-id check adds one).
 SYNC_BUDGET = {
     "volume_render batched": 1,
     "volume_render packed_info": 1,
@@ -257,6 +279,10 @@ SYNC_BUDGET = {
     "pdf_loss packed": 1,
     "interlevel_loss": 1,
     "PropNetEstimator sampling": 3,
+    "isect_tiles": 1,
+    "isect_tiles packed": 2,
+    "isect_offset_encode": 1,
+    "rasterize_to_pixels": 1,
 }
 
 #: Syncs that remain with value checks off: the scans' ``indices`` form infers ``n_rays`` as
@@ -264,7 +290,8 @@ SYNC_BUDGET = {
 #: outputs from a counting pass (one read per march or compaction), and the estimator reads
 #: ``occs.mean()`` for its alpha threshold (nerfacc's ``min(alpha_thre, occs.mean())``).
 UNCHECKED_SYNCS = {"exclusive_prod": 1, "traverse_grids": 1, "traverse_grids over_allocate": 1,
-                   "OccGridEstimator sampling": 3, "importance_sampling packed": 1}
+                   "OccGridEstimator sampling": 3, "importance_sampling packed": 1, "isect_tiles": 1,
+                   "isect_tiles packed": 1}
 
 _READS = {"item", "tolist", "cpu", "numpy", "__bool__", "__int__", "__float__", "__index__"}
 _DATA_SHAPED = {"aten.nonzero.default", "aten.masked_select.default", "aten.unique_consecutive.default",
