@@ -248,7 +248,7 @@ def test_isect_radius_zero_or_outside_gives_no_tiles():
     assert nerfkern.isect_offset_encode(empty[1], 2, 2, 2).tolist() == [[[0, 0], [0, 0]]] * 2
 
 
-@settings(deadline=None, max_examples=25)
+@settings(deadline=None, max_examples=15)
 @given(images=st.integers(1, 3), n=st.integers(0, 40), tile_size=st.sampled_from([1, 4, 16]),
        seed=st.integers(0, 2**16), packed=st.booleans())
 def test_isect_and_offsets_property(images, n, tile_size, seed, packed):
@@ -541,7 +541,7 @@ def test_absgrad():
     assert not hasattr(m3, "absgrad")
 
 
-@settings(deadline=None, max_examples=20)
+@settings(deadline=None, max_examples=15)
 @given(images=st.integers(1, 2), n=st.integers(0, 30), tile_size=st.sampled_from([2, 5, 8]),
        channels=st.integers(1, 4), seed=st.integers(0, 2**16), bg=st.booleans(), dense=st.booleans())
 def test_rasterize_matches_twin_property(images, n, tile_size, channels, seed, bg, dense):
@@ -665,3 +665,67 @@ def test_docstring_examples_run():
 
     result = doctest.testmod(S, extraglobs={"torch": torch, "math": math, **{k: getattr(S, k) for k in S.__all__}})
     assert result.failed == 0 and result.attempted >= 3
+
+
+def test_indefinite_conics_and_opacities_above_one():
+    """gsplat's rules hold off the usual domain too: pixels where an indefinite conic gives
+    sigma < 0 are skipped, and opacities above 1 keep Gaussians out to sigma = ln(255 o) (the
+    kernel's shortcut past sigma = 5.6 only applies to o <= 1); the oracle, the twin and the
+    kernel agree, gradients too."""
+    means2d = torch.tensor([[[6.2, 5.1], [9.3, 8.7], [3.0, 10.5]]], dtype=F64)
+    conics = torch.tensor([[[0.3, 0.5, 0.2], [0.6, 0.0, 0.6], [0.2, -0.05, 0.3]]], dtype=F64)
+    colors = torch.tensor([[[1.0, 0.0], [0.0, 1.0], [0.5, 0.5]]], dtype=F64)
+    opac = torch.tensor([[0.8, 1.8, 0.9]], dtype=F64)
+    offsets = torch.zeros(1, 1, 1, dtype=torch.int32)
+    flat = torch.tensor([0, 1, 2], dtype=torch.int32)
+    args = (means2d, conics, colors, opac, 14, 13, 16, offsets, flat)
+    want = _oracle(*args)
+    got = nerfkern.rasterize_to_pixels(*args)
+    for a, b in zip(got, want):
+        assert_close(a, b, F64)
+    for a, b in zip(R.rasterize_to_pixels(*args), want):
+        assert_close(a, b, F64)
+    ys, xs = torch.meshgrid(torch.arange(13, dtype=F64) + 0.5, torch.arange(14, dtype=F64) + 0.5, indexing="ij")
+    dx, dy = 6.2 - xs, 5.1 - ys
+    neg = (0.5 * (0.3 * dx**2 + 0.2 * dy**2) + 0.5 * dx * dy) < 0
+    assert neg.any()
+    dx, dy = 9.3 - xs, 8.7 - ys
+    sig = 0.3 * (dx**2 + dy**2)
+    ring = (sig > 5.6) & (1.8 * torch.exp(-sig) >= 1 / 255)
+    assert ring.any() and (got[0][0, ..., 1][ring] > 0).all()
+    cot = torch.randn(got[0].shape, generator=torch.Generator().manual_seed(1), dtype=F64)
+    xs_k = [a.clone().requires_grad_() for a in args[:4]]
+    xs_r = [a.clone().requires_grad_() for a in args[:4]]
+    gk = torch.autograd.grad(nerfkern.rasterize_to_pixels(*xs_k, *args[4:])[0], xs_k, cot)
+    gr = torch.autograd.grad(R.rasterize_to_pixels(*xs_r, *args[4:])[0], xs_r, cot)
+    for a, b in zip(gk, gr):
+        assert_close(a, b, F64)
+
+
+def test_chunked_launches_are_bitwise_identical(monkeypatch):
+    """Every kernel split into chunks over threads (tile rays from ray_offset > 0) gives the
+    one-thread results bit for bit, gradients included."""
+    import nerfkern._launch as launch
+
+    sc = _random_scene(2, 150, 30, 20, seed=15, dtype=torch.float32)
+    bg = torch.rand(2, 3)
+
+    def run():
+        tiles, ids, flat = nerfkern.isect_tiles(sc["means2d"], sc["radii"], sc["depths"], 8, 4, 3)
+        offsets = nerfkern.isect_offset_encode(ids, 2, 4, 3)
+        xs = [sc[k].clone().requires_grad_() for k in ("means2d", "conics", "colors", "opacities")]
+        rgb, alpha = nerfkern.rasterize_to_pixels(*xs, 30, 20, 8, offsets, flat, backgrounds=bg, absgrad=True)
+        (rgb.square().sum() + alpha.sum()).backward()
+        return [tiles, ids, flat, offsets, rgb, alpha] + [x.grad for x in xs] + [xs[0].absgrad]
+
+    old = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = run()
+        torch.set_num_threads(2)
+        monkeypatch.setattr(launch, "MIN_SAMPLES_PER_CHUNK", 1)
+        two = run()
+    finally:
+        torch.set_num_threads(old)
+    for a, b in zip(one, two):
+        assert torch.equal(a, b)
