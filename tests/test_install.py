@@ -36,6 +36,7 @@ CASES = {
     "spherical_harmonics_encoding forward+backward", "traverse_grids", "OccGridEstimator.sampling (sigma_fn)",
     "importance_sampling", "pdf_loss forward+backward", "contract forward (order=inf)",
     "contract forward+backward (order=inf)", "contract forward+backward (order=2)",
+    "isect_tiles + isect_offset_encode", "rasterize_to_pixels forward", "rasterize_to_pixels forward+backward",
 }
 
 
