@@ -63,7 +63,13 @@ def _samples_list(text: str):
 
 #: The names of the training presets (the keys of ``nerfkern.nerf``'s ``PRESETS``, which the
 #: test suite checks against this list), here so that parsing imports no torch.
-PRESET_NAMES = ("demo", "ngp", "tiny", "vanilla")
+PRESET_NAMES = ("demo", "nerfacto", "ngp", "tiny", "vanilla")
+#: The built-in scenes of ``nerfkern demo --scene``: ``box`` (:mod:`nerfkern.nerf.scene`, bounded)
+#: and ``unbounded`` (:mod:`nerfkern.nerf.scene360`, a 360-degree capture with ground and sky).
+SCENE_NAMES = ("box", "unbounded")
+#: Where ``nerfkern demo --scene unbounded`` keeps its scene (override with --data or $NERFKERN_DEMO360_DATA).
+DEFAULT_DEMO360_DATA = Path(os.environ.get("NERFKERN_DEMO360_DATA",
+                                           Path.home() / ".cache" / "nerfkern" / "demo_scene360"))
 #: The samplers (``nerfkern.nerf.config.SAMPLERS``, checked by the test suite).
 SAMPLER_NAMES = ("hierarchical", "occgrid", "proposal")
 #: The dataset formats (``nerfkern.nerf.config.DATA_FORMATS``, checked by the test suite).
@@ -78,7 +84,9 @@ DEMO_PRESET = "ngp"
 def _add_training_options(p: argparse.ArgumentParser, demo: bool) -> None:
     p.add_argument("--preset", choices=PRESET_NAMES, default=DEMO_PRESET if demo else "demo",
                    help=f"configuration preset (default: {DEMO_PRESET if demo else 'demo'}; ngp: Instant-NGP's hash grid, "
-                        "spherical harmonics and occupancy grid, sized for a CPU; demo: the article's NeRF, sized for a "
+                        "spherical harmonics and occupancy grid, sized for a CPU; nerfacto: Mip-NeRF 360-style, for "
+                        "unbounded scenes: the hash grid over a contracted space, hash-grid proposal networks, "
+                        "interlevel and distortion losses; demo: the article's NeRF, sized for a "
                         "laptop CPU; vanilla: the paper's, for a GPU; tiny: seconds)")
     p.add_argument("--backend", choices=["warp", "torch"], default="warp",
                    help="nerfkern's Warp ops (default) or their pure-torch reference twins, in the same pipeline")
@@ -153,7 +161,11 @@ def build_parser() -> argparse.ArgumentParser:
     p_eval.set_defaults(subparser=p_eval)
     p_demo = sub.add_parser("demo", help="make the built-in scene if missing, train, evaluate, render")
     p_demo.add_argument("--data", default=None,
-                        help=f"where the built-in scene lives (default: {DEFAULT_DEMO_DATA}, or $NERFKERN_DEMO_DATA)")
+                        help=f"where the built-in scene lives (default: {DEFAULT_DEMO_DATA}, or $NERFKERN_DEMO_DATA; "
+                             f"--scene unbounded: {DEFAULT_DEMO360_DATA}, or $NERFKERN_DEMO360_DATA)")
+    p_demo.add_argument("--scene", choices=SCENE_NAMES, default=None,
+                        help="the built-in scene: box (bounded objects on white) or unbounded (a 360-degree capture "
+                             "with ground and sky); default: unbounded for --preset nerfacto, box otherwise")
     _add_training_options(p_demo, demo=True)
     p_demo.set_defaults(subparser=p_demo)
     p_bench = sub.add_parser("bench", help="run the benchmark suite (python -m nerfkern.bench)", add_help=False)
@@ -241,15 +253,25 @@ def _run_training(args, parser: argparse.ArgumentParser, cfg, data: Path, scene_
 
 def _demo(args, parser) -> int:
     cfg = _config(args, parser)  # bad options fail before the scene is made
-    from nerfkern.nerf.scene import ensure_scene, scene_is_current
+    scene = args.scene or ("unbounded" if args.preset == "nerfacto" else "box")
+    if scene == "unbounded":
+        from nerfkern.nerf.scene360 import ensure_unbounded_scene as ensure_scene
+        from nerfkern.nerf.scene360 import unbounded_scene_is_current as scene_is_current
 
-    data = Path(args.data) if args.data else DEFAULT_DEMO_DATA
+        data = Path(args.data) if args.data else DEFAULT_DEMO360_DATA
+    else:
+        from nerfkern.nerf.scene import ensure_scene, scene_is_current
+
+        data = Path(args.data) if args.data else DEFAULT_DEMO_DATA
+    if scene == "unbounded" and args.preset in ("ngp",) and cfg.data.aabb == "auto":
+        parser.error("the unbounded scene records no scene box, which --preset ngp needs: use --preset nerfacto "
+                     "(contraction), or --scene box")
     t0 = time.perf_counter()
     if scene_is_current(data):
         note = ""
     else:
         note = " (regenerating...)" if (data / "nerfkern_scene.json").is_file() else " (generating...)"
-    print(f"built-in scene: {data}{note}", flush=True)
+    print(f"built-in scene ({scene}): {data}{note}", flush=True)
     try:
         ensure_scene(data)
     except (OSError, ValueError) as exc:

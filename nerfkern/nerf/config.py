@@ -168,7 +168,12 @@ class NGPFieldConfig(_Component):
     """Instant-NGP's field (:class:`~nerfkern.nerf.fields.NGPField`) over the scene box: a hash
     grid of ``hash_levels`` levels of ``2**hash_log2_size`` rows of ``hash_features``
     features, resolutions ``hash_base_resolution`` to ``hash_max_resolution``; ``sh_degree``
-    direction bands, hidden ``width``, ``density_bias``, ``autocast_bf16``."""
+    direction bands, hidden ``width``, ``density_bias``, ``autocast_bf16``; ``contraction``
+    None (the grid covers the scene box; the model clips rays to it) or ``"inf"`` / ``"l2"``
+    (Mip-NeRF 360's contraction of the box's outside: the grid covers all space, rays run
+    over the dataset's ``[near, far]`` unclipped, and the box - the run's ``aabb``, else
+    ``[-1, 1]^3`` - is only the contraction's inner region; hash-grid proposal networks take
+    the same box and contraction)."""
 
     kind: ClassVar[str] = "ngp"
     hash_levels: int = 16
@@ -180,9 +185,11 @@ class NGPFieldConfig(_Component):
     sh_degree: int = 4
     density_bias: float = -1.0
     autocast_bf16: bool = True
+    contraction: Optional[str] = None
 
     def validate(self) -> None:
         C = _checks()
+        C.check_choice("contraction", self.contraction, (None, "inf", "l2"))
         C.check_int("hash_levels", self.hash_levels, ge=1)
         C.check_int("hash_features", self.hash_features, ge=1)
         C.check_int("hash_log2_size", self.hash_log2_size, ge=0, le=30)
@@ -542,6 +549,26 @@ PRESETS: Dict[str, TrainConfig] = {
         optim=OptimConfig(steps=900, batch_rays=1024, lr=1e-2, lr_final=1e-3, lr_warmup_steps=100,
                           adam_betas=(0.9, 0.99), adam_eps=1e-15, adam_fused=True),
         run=RuntimeConfig(thread_first_probe=4, thread_probe_backoff=True, max_train_seconds=240.0)),
+    # Mip-NeRF 360 / nerfstudio's nerfacto, sized for 2 CPU cores and unbounded scenes: the
+    # cameras normalised into [-1, 1]^3 (normalize "poses"), the Instant-NGP field over the
+    # L-inf contraction of that cube (12 levels, T = 2^16, resolutions 16 to 1024 over the
+    # contracted [-2, 2]^3; float32 linear layers: bfloat16 autocast was about 2x slower per
+    # step here on a CPU without bf16 units), the proposal sampler with two hash-grid
+    # proposal networks (32 and 16 intervals, then 16 for the field) in nerfstudio's
+    # uniform-then-disparity spacing over the dataset's [near, far], trained on nerfacc's
+    # schedule over 200 steps, the interlevel loss (weight 1) and the distortion loss
+    # (0.002); Adam as ngp's; training capped at 300 s.
+    "nerfacto": TrainConfig(
+        preset="nerfacto",
+        data=DataConfig(aabb=None, normalize="poses"),
+        field=NGPFieldConfig(hash_levels=12, hash_log2_size=16, hash_max_resolution=1024.0, width=64,
+                             autocast_bf16=False, contraction="inf"),
+        sampler=ProposalConfig(samples=(32, 16), nerf_samples=16, sampling_type="piecewise", network="hashgrid",
+                               update_steps=200),
+        optim=OptimConfig(steps=3000, batch_rays=1024, lr=1e-2, lr_final=1e-3, lr_warmup_steps=50,
+                          adam_betas=(0.9, 0.99), adam_eps=1e-15, adam_fused=True),
+        loss=LossConfig(coarse_weight=0.0, interlevel_weight=1.0, distortion_weight=0.002),
+        run=RuntimeConfig(thread_first_probe=4, thread_probe_backoff=True, max_train_seconds=300.0)),
     # Unit tests and smoke runs: 2x32 networks, 8 + 8 samples, 100 steps of 256 rays (fp32,
     # fixed threads: reproducible).
     "tiny": TrainConfig(

@@ -196,14 +196,27 @@ def build_model(cfg: TrainConfig, near: float, far: float, aabb=None) -> NeRFMod
     hierarchical sampler with ``fine_network``), its sampler and its loss.
 
     ``aabb`` overrides ``cfg.data.aabb`` (pass the resolved box when it is ``"auto"``, for
-    instance the dataset's); with neither, the model samples ``[near, far]``.
+    instance the dataset's); with neither, the model samples ``[near, far]``. A field with a
+    ``contraction`` takes the box (default ``[-1, 1]^3``) as the contraction's inner region and
+    the model samples ``[near, far]`` unclipped (except with the occupancy grid).
     """
     data_box = cfg.data.aabb
     box = aabb if aabb is not None else (None if isinstance(data_box, str) else data_box)
+    contraction = getattr(cfg.field, "contraction", None)
+    if contraction is not None and box is None:
+        from .fields import UNIT_BOX
+
+        box = UNIT_BOX
     field = make_field(cfg.field, box, cfg.backend)
     s = cfg.sampler
     two_fields = isinstance(s, HierarchicalConfig) and s.fine_network and s.n_fine > 0
     fine = make_field(cfg.field, box, cfg.backend) if two_fields else None
-    sampler = make_sampler(s, near=near, box=box, backend=cfg.backend)
-    return NeRFModel(field, sampler, fine_field=fine, near=near, far=far, aabb=box,
+    extra = {} if contraction is None else {"contraction": contraction}  # the proposal networks contract as the field
+    sampler = make_sampler(s, near=near, box=box, backend=cfg.backend, **extra)
+    # a contracting field covers all space: its box is the contraction's, the rays are not clipped to it
+    # (the occupancy grid, which covers the box only, keeps the clipping)
+    from .config import OccGridConfig
+
+    clip = box if contraction is None or isinstance(s, OccGridConfig) else None
+    return NeRFModel(field, sampler, fine_field=fine, near=near, far=far, aabb=clip,
                      loss=NeRFLoss(cfg.loss, cfg.backend), backend=cfg.backend)

@@ -39,7 +39,7 @@ from .shapes import dot_rows
 from .tracing import LIGHT_DIR, _all_t, _shade
 
 __all__ = ["GROUND_Z", "SKY_RADIUS", "CAMERA_ANGLE_X_360", "render_unbounded", "unbounded_cameras",
-           "make_unbounded_scene"]
+           "make_unbounded_scene", "ensure_unbounded_scene", "unbounded_scene_is_current"]
 
 #: Height of the ground plane (the lowest point of the objects).
 GROUND_Z: float = -0.79
@@ -235,23 +235,27 @@ def _project(c2w: np.ndarray, p: np.ndarray, size: int, focal: float) -> np.ndar
     return np.array([size / 2.0 + focal * cam[0] / -cam[2], size / 2.0 - focal * cam[1] / -cam[2]])
 
 
-def ensure_unbounded_scene(out_dir, **params) -> Path:
-    """``Path(out_dir)``, rendering the unbounded scene there first unless its marker records the
-    same parameters (those of :func:`make_unbounded_scene`, defaults filled in; ``workers``
-    excluded) and this module's version."""
+def unbounded_scene_is_current(out_dir, **params) -> bool:
+    """Whether ``out_dir`` holds the unbounded scene of these parameters (those of
+    :func:`make_unbounded_scene`, defaults filled in; ``workers`` excluded) and this module's version."""
     import inspect
     import json
 
     sig = inspect.signature(make_unbounded_scene)
     full = {k: v.default for k, v in sig.parameters.items() if k not in ("out_dir", "workers")}
     full.update({k: v for k, v in params.items() if k != "workers"})
-    root = Path(out_dir)
-    marker = root / _MARKER
+    marker = Path(out_dir) / _MARKER
     try:
         info = json.loads(marker.read_text(encoding="utf-8"))
     except (OSError, ValueError):
         info = None
-    wanted = {"generator": "nerfkern.nerf.scene360", "version": _VERSION, "params": full}
-    if info == wanted:
+    return info == {"generator": "nerfkern.nerf.scene360", "version": _VERSION, "params": full}
+
+
+def ensure_unbounded_scene(out_dir, **params) -> Path:
+    """``Path(out_dir)``, rendering the unbounded scene there first unless
+    :func:`unbounded_scene_is_current`."""
+    root = Path(out_dir)
+    if unbounded_scene_is_current(root, **params):
         return root
     return make_unbounded_scene(root, **params)

@@ -399,7 +399,10 @@ def _needs_box(cfg: TrainConfig) -> bool:
     the occupancy grid): then it takes the dataset's when ``aabb`` is None."""
     from .config import NGPFieldConfig, OccGridConfig
 
-    return isinstance(cfg.field, NGPFieldConfig) or isinstance(cfg.sampler, OccGridConfig)
+    if isinstance(cfg.sampler, OccGridConfig):
+        return True
+    # a contracting field covers all space: without a box it contracts [-1, 1]^3 (the normalised cameras')
+    return isinstance(cfg.field, NGPFieldConfig) and cfg.field.contraction is None
 
 
 def train(

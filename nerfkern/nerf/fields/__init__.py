@@ -25,7 +25,10 @@ from .hash_density import HashDensityField
 from .nerf_mlp import NeRFMLP
 from .ngp import NGPField, trunc_exp
 
-__all__ = ["DensityField", "Field", "NeRFMLP", "NGPField", "DensityMLP", "HashDensityField", "trunc_exp", "make_field",
+#: The contraction's inner region where a contracting field is given no box.
+UNIT_BOX = (-1.0, -1.0, -1.0, 1.0, 1.0, 1.0)
+
+__all__ = ["UNIT_BOX", "DensityField", "Field", "NeRFMLP", "NGPField", "DensityMLP", "HashDensityField", "trunc_exp", "make_field",
            "count_parameters"]
 
 
@@ -48,13 +51,16 @@ def make_field(cfg, box: Optional[Sequence[float]], backend: str = "warp") -> nn
     or :class:`~nerfkern.nerf.config.NGPFieldConfig`); ``box`` is the scene box, which the
     Instant-NGP field needs (its hash grid covers it)."""
     if isinstance(cfg, NGPFieldConfig):
+        if box is None and cfg.contraction is not None:
+            box = UNIT_BOX  # the contraction's inner region
         if box is None:
             raise ValueError("field 'ngp' needs a scene box: set aabb (6 numbers), or use a dataset whose "
                              "transforms JSON records one with aabb='auto'")
         return NGPField(box, n_levels=cfg.hash_levels, n_features_per_level=cfg.hash_features,
                         log2_hashmap_size=cfg.hash_log2_size, base_resolution=cfg.hash_base_resolution,
                         max_resolution=cfg.hash_max_resolution, width=cfg.width, sh_degree=cfg.sh_degree,
-                        density_bias=cfg.density_bias, backend=backend, autocast_bf16=cfg.autocast_bf16)
+                        density_bias=cfg.density_bias, backend=backend, autocast_bf16=cfg.autocast_bf16,
+                        contraction=cfg.contraction)
     if isinstance(cfg, NeRFFieldConfig):
         return NeRFMLP(depth=cfg.depth, width=cfg.width, skips=cfg.skips, pos_freqs=cfg.pos_freqs,
                        dir_freqs=cfg.dir_freqs, color_width=cfg.color_width,

@@ -3,10 +3,12 @@
 Architecture (the paper's NeRF network; the defaults are the ``ngp`` preset's sizes)::
 
     u      = (x - aabb_min) / (aabb_max - aabb_min)                 the scene box -> [0, 1]^3
+             (with ``contraction``: (contract((x - centre) / half) + 2) / 4, all space -> [0, 1]^3)
     e(x)   = hash_grid_encoding(u, table [L, T, F], N_0, b)          L * F values
     h      = W_d2 relu(W_d1 e(x))                                    density MLP: one hidden layer
                                                                      of ``width``, 16 outputs
-    sigma  = trunc_exp(h_0 + density_bias) * [u in [0, 1]^3]         density >= 0 (0 outside the box)
+    sigma  = trunc_exp(h_0 + density_bias) * [u in [0, 1]^3]         density >= 0 (0 outside the box,
+                                                                     without a contraction)
     s(d)   = spherical_harmonics_encoding(d / |d|, sh_degree)        16 values at degree 4
     c      = sigmoid(W_c3 relu(W_c2 relu(W_c1 [h, s(d)])))           colour MLP: two hidden layers
                                                                      of ``width``
@@ -31,13 +33,13 @@ samples are encoded once per ray. The encodings come from :func:`nerfkern.nerf.b
 
 from __future__ import annotations
 
-from typing import Sequence, Tuple
+from typing import Optional, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from nerfkern._checks import check_bool, check_int, check_real
+from nerfkern._checks import check_bool, check_choice, check_int, check_real
 from nerfkern.hashgrid import HashGridEncoding
 
 from .. import backend as B
@@ -73,6 +75,11 @@ class NGPField(B.UsesOps, nn.Module):
 
     Args:
         aabb: the scene box ``(xmin, ymin, zmin, xmax, ymax, zmax)`` the hash grid covers.
+        contraction: None (the hash grid covers the box; density 0 outside it), ``"inf"`` or
+            ``"l2"``: Mip-NeRF 360's contraction, as :class:`~nerfkern.nerf.fields.HashDensityField`
+            applies it (the box mapped onto ``[-1, 1]^3`` by its centre and half-size, then
+            :func:`nerfkern.contract` with that norm: every point out to infinity has a
+            density, the box keeps half of the grid's resolution per axis).
         n_levels, n_features_per_level, log2_hashmap_size, base_resolution, max_resolution:
             the hash grid's ``L``, ``F``, ``log2 T``, ``N_0`` and ``N_max``
             (:class:`nerfkern.HashGridEncoding`).
@@ -97,9 +104,12 @@ class NGPField(B.UsesOps, nn.Module):
     def __init__(self, aabb: Sequence[float], *, n_levels: int = 16, n_features_per_level: int = 2,
                  log2_hashmap_size: int = 17, base_resolution: int = 16, max_resolution: float = 512,
                  width: int = 64, sh_degree: int = 4, density_bias: float = -1.0, backend: str = "warp",
-                 autocast_bf16: bool = False) -> None:
+                 autocast_bf16: bool = False, contraction: Optional[str] = None) -> None:
         super().__init__()
+        from .hash_density import CONTRACTIONS
+
         self.aabb = check_aabb("aabb", aabb)
+        self.contraction = check_choice("contraction", contraction, CONTRACTIONS)
         self.encoding = HashGridEncoding(n_levels, n_features_per_level, log2_hashmap_size, base_resolution,
                                          max_resolution=max_resolution)
         self.width = check_int("width", width, ge=1)
@@ -109,6 +119,8 @@ class NGPField(B.UsesOps, nn.Module):
         lo, hi = self.aabb[:3], self.aabb[3:]
         self.register_buffer("box_min", torch.tensor(lo, dtype=torch.float32), persistent=False)
         self.register_buffer("box_size", torch.tensor([b - a for a, b in zip(lo, hi)], dtype=torch.float32),
+                             persistent=False)
+        self.register_buffer("box_center", torch.tensor([(a + b) / 2 for a, b in zip(lo, hi)], dtype=torch.float32),
                              persistent=False)
         enc_dim = self.encoding.n_output_dims
         self.density_mlp = nn.Sequential(nn.Linear(enc_dim, self.width, bias=False), nn.ReLU(),
@@ -120,11 +132,25 @@ class NGPField(B.UsesOps, nn.Module):
         self.backend_changed()
 
     def backend_changed(self) -> None:
+        from .hash_density import _contract_of
+
         self.encoding.backend = self.ops.name  # the HashGridEncoding module, called on its own, agrees
+        self._contract = _contract_of(self.ops.name)
 
     def extra_repr(self) -> str:
-        return (f"aabb={self.aabb}, width={self.width}, sh_degree={self.sh_degree}, "
+        c = f", contraction={self.contraction!r}" if self.contraction is not None else ""
+        return (f"aabb={self.aabb}{c}, width={self.width}, sh_degree={self.sh_degree}, "
                 f"density_bias={self.density_bias}, backend={self.backend}")
+
+    def unit_positions(self, x: Tensor) -> Tensor:
+        """``x [..., 3]`` in the hash grid's coordinates (``[0, 1]^3`` for the points it covers:
+        the box, or all space with a contraction)."""
+        if self.contraction is None:
+            return (x - self.box_min.to(x.dtype)) / self.box_size.to(x.dtype)
+        from .hash_density import _ORDERS
+
+        v = (x - self.box_center.to(x.dtype)) / (0.5 * self.box_size.to(x.dtype))  # the box -> [-1, 1]^3
+        return (self._contract(v, _ORDERS[self.contraction]) + 2.0) * 0.25
 
     # ------------------------------------------------------------------ pieces
     def _autocast(self, x: Tensor) -> bool:
@@ -135,8 +161,10 @@ class NGPField(B.UsesOps, nn.Module):
         if x.shape[-1] != 3:
             raise ValueError(f"x must have shape [..., 3], got {list(x.shape)}")
         lead = x.shape[:-1]
-        u = ((x - self.box_min.to(x.dtype)) / self.box_size.to(x.dtype)).reshape(-1, 3)
+        u = self.unit_positions(x).reshape(-1, 3)
         enc = self.encoding
+        if self.contraction is not None:  # rounding at infinity: keep the grid's input in the cube
+            u = u.clamp(0.0, 1.0)
         e = self.ops.hash_grid_encoding(u.contiguous(), enc.table, enc.base_resolution, enc.per_level_scale)
         if self._autocast(x):
             with torch.autocast(x.device.type, dtype=torch.bfloat16):

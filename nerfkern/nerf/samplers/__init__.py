@@ -36,10 +36,12 @@ __all__ = ["Sampler", "SamplerOutput", "SampleStats", "make_sampler", "Hierarchi
            "ProposalSampler"]
 
 
-def make_sampler(cfg, *, near: float, box: Optional[Sequence[float]], backend: str = "warp") -> nn.Module:
+def make_sampler(cfg, *, near: float, box: Optional[Sequence[float]], backend: str = "warp",
+                 contraction: Optional[str] = "inf") -> nn.Module:
     """The :class:`Sampler` of a sampler configuration. ``near`` is the dataset's near plane
     (the proposal sampler's ``"lindisp"`` needs it > 0); ``box`` the scene box (the occupancy
-    grid covers it: required there)."""
+    grid covers it: required there); ``contraction`` that of the hash-grid proposal networks
+    (the model passes its field's, when the field contracts)."""
     if isinstance(cfg, HierarchicalConfig):
         return HierarchicalSampler(cfg.n_coarse, cfg.n_fine, pdf_padding=cfg.pdf_padding,
                                    reuse_coarse=not cfg.fine_network, backend=backend)
@@ -55,7 +57,7 @@ def make_sampler(cfg, *, near: float, box: Optional[Sequence[float]], backend: s
         from ..fields import DensityMLP, HashDensityField
 
         if cfg.network == "hashgrid":  # nerfacto's: the i-th network's finest resolution 128 * 2^i
-            nets = [HashDensityField(box, max_resolution=128 * 2**i, backend=backend) for i in range(len(cfg.samples))]
+            nets = [HashDensityField(box, contraction=contraction, max_resolution=128 * 2**i, backend=backend) for i in range(len(cfg.samples))]
         else:
             nets = [DensityMLP(depth=cfg.depth, width=cfg.width, pos_freqs=cfg.pos_freqs, backend=backend)
                     for _ in cfg.samples]
