@@ -79,11 +79,14 @@ NORMALIZE_NAMES = ("auto", "none", "poses", "llff")
 #: What ``nerfkern demo`` trains without ``--preset``: ``ngp``, which beats ``demo`` on a
 #: 2-core CPU in both test PSNR and training time (README, "The NeRF demo").
 DEMO_PRESET = "ngp"
+AUTO_PRESET_HELP = ("chosen from the dataset and printed: a COLMAP capture whose sparse points reach beyond its "
+                    "cameras is unbounded (nerfacto: contraction), else bounded (ngp: the points' box); other "
+                    "formats: demo")
 
 
 def _add_training_options(p: argparse.ArgumentParser, demo: bool) -> None:
-    p.add_argument("--preset", choices=PRESET_NAMES, default=DEMO_PRESET if demo else "demo",
-                   help=f"configuration preset (default: {DEMO_PRESET if demo else 'demo'}; ngp: Instant-NGP's hash grid, "
+    p.add_argument("--preset", choices=PRESET_NAMES, default=DEMO_PRESET if demo else None,
+                   help=f"configuration preset (default: {DEMO_PRESET if demo else AUTO_PRESET_HELP}; ngp: Instant-NGP's hash grid, "
                         "spherical harmonics and occupancy grid, sized for a CPU; nerfacto: Mip-NeRF 360-style, for "
                         "unbounded scenes: the hash grid over a contracted space, hash-grid proposal networks, "
                         "interlevel and distortion losses; demo: the article's NeRF, sized for a "
@@ -280,6 +283,17 @@ def _demo(args, parser) -> int:
     return _run_training(args, parser, cfg, data, scene_s)
 
 
+def _choose_preset(args, parser) -> None:
+    """``nerfkern train`` without ``--preset``: the preset from the dataset (printed)."""
+    from nerfkern.nerf.auto import choose_preset
+
+    try:
+        args.preset, why = choose_preset(Path(args.data), args.format or "auto")
+    except (OSError, ValueError) as exc:
+        parser.error(f"--data {args.data}: cannot choose a preset ({exc}); pass --preset")
+    print(f"preset {args.preset} (auto: {why})", flush=True)
+
+
 def _eval(args, parser) -> int:
     _check_data(parser, Path(args.data), args.format)
     from nerfkern.nerf.train import evaluate_run
@@ -317,6 +331,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     if args.command == "train":
         _check_options(args, args.subparser)  # these two before _config, which imports the NeRF modules
         _check_data(args.subparser, Path(args.data), args.format)
+        if args.preset is None:
+            _choose_preset(args, args.subparser)
         return _run_training(args, args.subparser, _config(args, args.subparser), Path(args.data))
     if args.command == "eval":
         return _eval(args, args.subparser)

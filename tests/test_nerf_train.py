@@ -353,7 +353,7 @@ def test_demo_runs_the_ngp_preset_and_train_the_demo_preset_by_default():
     parser = cli.build_parser()
     assert cli.DEMO_PRESET in PRESETS
     assert parser.parse_args(["demo"]).preset == cli.DEMO_PRESET == "ngp"
-    assert parser.parse_args(["train", "--data", "x"]).preset == "demo"
+    assert parser.parse_args(["train", "--data", "x"]).preset is None  # chosen from the dataset (nerfkern.nerf.auto)
     assert parser.parse_args(["demo", "--preset", "demo"]).preset == "demo"
 
 
