@@ -262,7 +262,8 @@ class Trainer:
         if isinstance(cfg.data.aabb, str) and ds.aabb is None:
             log(f"the {ds.format} dataset {self.data} records no scene box (aabb): sampling [near, far]")
         log(f"training {cfg.preset} on {self.data}: {len(ds)} views {ds.width}x{ds.height}, "
-            f"{self.rays_o.shape[0]} rays in the scene box, {type(m.field).__name__}({m.field.extra_repr()}), "
+            f"{self.rays_o.shape[0]} rays{' in the scene box' if m.aabb is not None else ''}, "
+            f"{type(m.field).__name__}({m.field.extra_repr()}), "
             f"{self.n_params} parameters, backend={cfg.backend}, {type(m.sampler).__name__}({m.sampler.extra_repr()}), "
             f"{o.steps} steps x {o.batch_rays} rays")
 

@@ -113,6 +113,10 @@ class ProposalSampler(B.UsesOps, nn.Module):
         self.ops = B.ops(backend)
         self.estimator = self.ops.PropNetEstimator()
 
+    def extra_repr(self) -> str:
+        return (f"samples={list(self.samples)}, num_samples={self.num_samples}, "
+                f"sampling_type={self.sampling_type!r}, backend={self.backend}")
+
     def backend_changed(self) -> None:
         """The estimator of the new backend."""
         if type(self.estimator) is not self.ops.PropNetEstimator:
