@@ -6,7 +6,8 @@ scene box, an occupancy grid) on the built-in unbounded scene by default.
         [--every 60] [--eval-views 3] [--ngp-aabb X0,Y0,Z0,X1,Y1,Z1] [--threads 2] [--out DIR]
         [--set KEY=VALUE ...]
 
-Each run trains until its training time (evaluation excluded) reaches ``--seconds``; every
+Each run trains until its training time (evaluation excluded) reaches ``--seconds`` or its
+preset's steps are done (the learning-rate schedule spans the preset's steps); every
 ``--every`` seconds of training it evaluates the first ``--eval-views`` test views, and at the
 end every test view. ``ngp`` needs a scene box, which the unbounded scene does not record:
 ``--ngp-aabb`` (default: a box around the cameras' ring and the near ground, in the scene's
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import dataclasses
 import os
 import tempfile
 import time
@@ -88,12 +90,11 @@ def main(argv=None) -> int:
         kw = dict(sets, threads=args.threads, seed=args.seed, max_train_seconds=None)
         if preset == "ngp":
             kw["aabb"] = tuple(float(v) for v in args.ngp_aabb.split(","))
-        cfg = make_config(preset, steps=10**7, **{k: v for k, v in kw.items() if k != "aabb"})
+        # the preset's steps (or --set steps=N): its learning-rate schedule, and the end of the run before --seconds
+        cfg = make_config(preset, **{k: v for k, v in kw.items() if k != "aabb"})
         if "aabb" in kw:
-            import dataclasses
-
             cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, aabb=kw["aabb"]))
-        cfg = __import__("dataclasses").replace(cfg, run=__import__("dataclasses").replace(cfg.run, adaptive_threads=False))
+        cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, adaptive_threads=False))
         t = Trainer(data, cfg, out_dir=out, name=f"{preset}-{time.strftime('%H%M%S')}", log=lambda s: None)
         test = load_split(data, "test", cfg)
         print(f"{preset}: load {_load()}", flush=True)
@@ -104,8 +105,9 @@ def main(argv=None) -> int:
             loss, mse = t.step(t.next_batch())
             float(loss)
             t.train_time += time.perf_counter() - ts
-            if t.train_time >= next_eval or t.train_time >= args.seconds:
-                final = t.train_time >= args.seconds
+            done = t.train_time >= args.seconds or t.global_step >= cfg.optim.steps
+            if t.train_time >= next_eval or done:
+                final = done
                 views = len(test) if final else args.eval_views
                 v = _psnr(t.model, test, cfg.run.eval_chunk, views)
                 curve.append((t.train_time, t.global_step, v, views, _load()))

@@ -557,7 +557,8 @@ PRESETS: Dict[str, TrainConfig] = {
     # proposal networks (32 and 16 intervals, then 16 for the field) in nerfstudio's
     # uniform-then-disparity spacing over the dataset's [near, far], trained on nerfacc's
     # schedule over 200 steps, the interlevel loss (weight 1) and the distortion loss
-    # (0.002); Adam as ngp's; training capped at 300 s.
+    # (0.002); Adam as ngp's, 1500 steps of 1024 rays (lr 1e-2 after a 50-step warm-up, to
+    # 1e-3), training capped at 300 s.
     "nerfacto": TrainConfig(
         preset="nerfacto",
         data=DataConfig(aabb=None, normalize="poses"),
@@ -565,7 +566,7 @@ PRESETS: Dict[str, TrainConfig] = {
                              autocast_bf16=False, contraction="inf"),
         sampler=ProposalConfig(samples=(32, 16), nerf_samples=16, sampling_type="piecewise", network="hashgrid",
                                update_steps=200),
-        optim=OptimConfig(steps=3000, batch_rays=1024, lr=1e-2, lr_final=1e-3, lr_warmup_steps=50,
+        optim=OptimConfig(steps=1500, batch_rays=1024, lr=1e-2, lr_final=1e-3, lr_warmup_steps=50,
                           adam_betas=(0.9, 0.99), adam_eps=1e-15, adam_fused=True),
         loss=LossConfig(coarse_weight=0.0, interlevel_weight=1.0, distortion_weight=0.002),
         run=RuntimeConfig(thread_first_probe=4, thread_probe_backoff=True, max_train_seconds=300.0)),
