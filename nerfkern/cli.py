@@ -62,7 +62,7 @@ def _samples_list(text: str):
 
 #: The names of the training presets (the keys of ``nerfkern.nerf``'s ``PRESETS``, which the
 #: test suite checks against this list), here so that parsing imports no torch.
-PRESET_NAMES = ("demo", "ngp", "tiny", "vanilla")
+PRESET_NAMES = ("demo", "ngp", "splat", "tiny", "vanilla")
 #: The samplers (``nerfkern.nerf.config.SAMPLERS``, checked by the test suite).
 SAMPLER_NAMES = ("hierarchical", "occgrid", "proposal")
 #: What ``nerfkern demo`` trains without ``--preset``: ``ngp``, which beats ``demo`` on a

@@ -37,7 +37,7 @@ from dataclasses import dataclass
 from typing import ClassVar, Dict, Optional, Tuple, Union
 
 __all__ = ["DataConfig", "NeRFFieldConfig", "NGPFieldConfig", "HierarchicalConfig", "OccGridConfig", "ProposalConfig",
-           "OptimConfig", "LossConfig", "RuntimeConfig", "TrainConfig", "PRESETS", "FIELDS", "SAMPLERS",
+           "GaussianFieldConfig", "DefaultStrategyConfig", "OptimConfig", "LossConfig", "RuntimeConfig", "TrainConfig", "PRESETS", "FIELDS", "SAMPLERS",
            "FLAT_NAMES", "CONFIG_FORMAT", "DENSITY_ACTIVATIONS", "make_config", "validate_config"]
 
 #: The format of :meth:`TrainConfig.to_dict` (1: the flat dictionary of earlier releases).
@@ -333,16 +333,94 @@ class RuntimeConfig(_Component):
             C.check_real("max_train_seconds", self.max_train_seconds, gt=0)
 
 
+@dataclass
+class GaussianFieldConfig(_Component):
+    """3D Gaussians (:class:`~nerfkern.nerf.splat.GaussianModel`) in place of a radiance
+    field, rendered by rasterization (:func:`nerfkern.gsplat.rasterization`). ``init_points``
+    random points in the scene box (or the points handed to the model), each a Gaussian of
+    opacity ``init_opacity`` and scale ``init_scale`` times the mean distance to its 3 nearest
+    neighbours; spherical harmonics up to ``sh_degree``, one more band every
+    ``sh_degree_interval`` steps; Adam learning rates per parameter (``means_lr`` times the
+    scene scale, decayed to 1% over the run; the others constant); the loss
+    ``(1 - ssim_lambda) L1 + ssim_lambda (1 - SSIM)``; ``tile_size`` of the rasterizer."""
+
+    kind: ClassVar[str] = "gaussians"
+    init_points: int = 5000
+    init_opacity: float = 0.1
+    init_scale: float = 1.0
+    sh_degree: int = 3
+    sh_degree_interval: int = 1000
+    means_lr: float = 1.6e-4
+    scales_lr: float = 5e-3
+    quats_lr: float = 1e-3
+    opacities_lr: float = 5e-2
+    sh0_lr: float = 2.5e-3
+    shN_lr: float = 2.5e-3 / 20
+    ssim_lambda: float = 0.2
+    tile_size: int = 16
+
+    def validate(self) -> None:
+        C = _checks()
+        C.check_int("init_points", self.init_points, ge=1)
+        C.check_real("init_opacity", self.init_opacity, gt=0, lt=1)
+        C.check_real("init_scale", self.init_scale, gt=0, finite=True)
+        C.check_int("sh_degree", self.sh_degree, ge=0, le=4)
+        C.check_int("sh_degree_interval", self.sh_degree_interval, ge=1)
+        for name in ("means_lr", "scales_lr", "quats_lr", "opacities_lr", "sh0_lr", "shN_lr"):
+            C.check_real(name, getattr(self, name), ge=0, finite=True)
+        C.check_real("ssim_lambda", self.ssim_lambda, ge=0, le=1)
+        C.check_int("tile_size", self.tile_size, ge=1)
+
+
+@dataclass
+class DefaultStrategyConfig(_Component):
+    """gsplat's default densification (:class:`~nerfkern.nerf.splat.DefaultStrategy`), in
+    place of a sampler: from step ``refine_start_iter`` to ``refine_stop_iter``, every
+    ``refine_every`` steps, Gaussians whose mean screen-space gradient exceeds
+    ``grow_grad2d`` are cloned (largest scale <= ``grow_scale3d`` x scene scale) or split in
+    two (larger); those of opacity < ``prune_opa`` (and, after the first reset, larger than
+    ``prune_scale3d`` x scene scale) are removed; every ``reset_every`` steps opacities are
+    clamped to ``2 * prune_opa``; no refinement for ``pause_refine_after_reset`` steps after a
+    reset. ``absgrad``: the absolute gradient; ``revised_opacity``: split opacities as
+    Rota Bulò et al. 2024."""
+
+    kind: ClassVar[str] = "default"
+    prune_opa: float = 0.005
+    grow_grad2d: float = 0.0002
+    grow_scale3d: float = 0.01
+    prune_scale3d: float = 0.1
+    refine_start_iter: int = 500
+    refine_stop_iter: int = 15_000
+    reset_every: int = 3000
+    refine_every: int = 100
+    pause_refine_after_reset: int = 0
+    absgrad: bool = False
+    revised_opacity: bool = False
+
+    def validate(self) -> None:
+        C = _checks()
+        C.check_real("prune_opa", self.prune_opa, gt=0, lt=0.5)
+        for name in ("grow_grad2d", "grow_scale3d", "prune_scale3d"):
+            C.check_real(name, getattr(self, name), gt=0, finite=True)
+        for name in ("refine_start_iter", "refine_stop_iter", "pause_refine_after_reset"):
+            C.check_int(name, getattr(self, name), ge=0)
+        for name in ("reset_every", "refine_every"):
+            C.check_int(name, getattr(self, name), ge=1)
+        C.check_bool("absgrad", self.absgrad)
+        C.check_bool("revised_opacity", self.revised_opacity)
+
+
 #: The radiance fields by kind.
-FIELD_CONFIGS: Dict[str, type] = {c.kind: c for c in (NeRFFieldConfig, NGPFieldConfig)}
+FIELD_CONFIGS: Dict[str, type] = {c.kind: c for c in (NeRFFieldConfig, NGPFieldConfig, GaussianFieldConfig)}
 #: The samplers by kind.
-SAMPLER_CONFIGS: Dict[str, type] = {c.kind: c for c in (HierarchicalConfig, OccGridConfig, ProposalConfig)}
+SAMPLER_CONFIGS: Dict[str, type] = {c.kind: c for c in (HierarchicalConfig, OccGridConfig, ProposalConfig,
+                                                        DefaultStrategyConfig)}
 #: The field kinds: ``"nerf"`` and ``"ngp"``.
 FIELDS = tuple(FIELD_CONFIGS)
 #: The sampler kinds: ``"hierarchical"``, ``"occgrid"`` and ``"proposal"``.
 SAMPLERS = tuple(SAMPLER_CONFIGS)
-FieldConfig = Union[NeRFFieldConfig, NGPFieldConfig]
-SamplerConfig = Union[HierarchicalConfig, OccGridConfig, ProposalConfig]
+FieldConfig = Union[NeRFFieldConfig, NGPFieldConfig, GaussianFieldConfig]
+SamplerConfig = Union[HierarchicalConfig, OccGridConfig, ProposalConfig, DefaultStrategyConfig]
 
 #: Component attribute -> its dataclass (fields and samplers: by kind, above).
 _PLAIN = {"data": DataConfig, "optim": OptimConfig, "loss": LossConfig, "run": RuntimeConfig}
@@ -511,6 +589,17 @@ PRESETS: Dict[str, TrainConfig] = {
         optim=OptimConfig(steps=900, batch_rays=1024, lr=1e-2, lr_final=1e-3, lr_warmup_steps=100,
                           adam_betas=(0.9, 0.99), adam_eps=1e-15, adam_fused=True),
         run=RuntimeConfig(thread_first_probe=4, thread_probe_backoff=True, max_train_seconds=240.0)),
+    # 3D Gaussian splatting (Kerbl et al. 2023) with gsplat's default strategy, sized for 2
+    # CPU cores and the built-in scene: 3000 random points in the scene box, SH degree 3 (one
+    # band more every 100 steps), the original per-parameter learning rates, L1 + 0.2 D-SSIM,
+    # one training view per step; densification every 50 steps from step 100, opacity reset
+    # every 300 (the original's schedule shrunk 10x), 700 steps, capped at 240 s.
+    "splat": TrainConfig(
+        preset="splat",
+        field=GaussianFieldConfig(init_points=3000, sh_degree_interval=100),
+        sampler=DefaultStrategyConfig(refine_start_iter=100, refine_stop_iter=600, reset_every=300, refine_every=50),
+        optim=OptimConfig(steps=700, batch_rays=1),
+        run=RuntimeConfig(adaptive_threads=False, max_train_seconds=240.0, log_every=10)),
     # Unit tests and smoke runs: 2x32 networks, 8 + 8 samples, 100 steps of 256 rays (fp32,
     # fixed threads: reproducible).
     "tiny": TrainConfig(
@@ -578,3 +667,7 @@ def validate_config(cfg: TrainConfig) -> None:
                             f"got {type(getattr(cfg, comp)).__name__}")
     for comp in ("data", "field", "sampler", "optim", "loss", "run"):
         getattr(cfg, comp).validate()
+    if isinstance(cfg.field, GaussianFieldConfig) != isinstance(cfg.sampler, DefaultStrategyConfig):
+        raise ValueError(f"field {cfg.field.kind!r} and sampler {cfg.sampler.kind!r} do not go together: the "
+                         "'gaussians' field is rasterized and densified by the 'default' strategy, which serves "
+                         "no other field")

@@ -37,8 +37,11 @@ def evaluate(model: NeRFModel, ds: BlenderDataset, run_dir, cfg: TrainConfig,
     n = len(ds) if cfg.run.eval_views is None else min(cfg.run.eval_views, len(ds))
     views = []
     for k in range(n):
-        rays_o, rays_d = ds.rays(k)
-        out = model.render_rays_chunked(rays_o, rays_d, chunk=cfg.run.eval_chunk)
+        if hasattr(model, "render_view"):  # a model that renders whole views (3D Gaussians)
+            out = model.render_view(ds, k)
+        else:
+            rays_o, rays_d = ds.rays(k)
+            out = model.render_rays_chunked(rays_o, rays_d, chunk=cfg.run.eval_chunk)
         h, w = ds.height, ds.width
         pred = out.rgb.reshape(h, w, 3).clamp(0.0, 1.0)
         acc = out.acc.reshape(h, w)

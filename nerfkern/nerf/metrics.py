@@ -15,7 +15,7 @@ import torch.nn.functional as F
 
 from nerfkern._checks import check_int, check_real
 
-__all__ = ["psnr", "mse_to_psnr", "ssim", "gaussian_window"]
+__all__ = ["psnr", "mse_to_psnr", "ssim", "ssim_tensor", "gaussian_window"]
 
 
 def _to_float64(x, name: str) -> torch.Tensor:
@@ -142,10 +142,28 @@ def ssim(
         p, g = p[..., None], g[..., None]
     elif p.ndim != 3:
         raise ValueError(f"pred and gt must have shape [H, W] or [H, W, C], got {list(p.shape)}")
-    h, w, c = p.shape
+    h, w, _ = p.shape
     if h < win_size or w < win_size:
         raise ValueError(f"images of size {h}x{w} are smaller than win_size={win_size}")
 
+    return float(_ssim_valid(p, g, window.to(p.dtype), r, k1, k2))
+
+
+def ssim_tensor(pred: torch.Tensor, gt: torch.Tensor, data_range: float = 1.0, win_size: int = 11,
+                sigma: float = 1.5, k1: float = 0.01, k2: float = 0.03) -> torch.Tensor:
+    """:func:`ssim` of two ``[H, W, C]`` tensors as a differentiable 0-d tensor, in their dtype
+    (a training loss: ``1 - ssim_tensor(pred, gt)`` is D-SSIM)."""
+    if pred.shape != gt.shape or pred.ndim != 3:
+        raise ValueError(f"pred and gt must both have shape [H, W, C], got {list(pred.shape)} and {list(gt.shape)}")
+    if min(pred.shape[0], pred.shape[1]) < win_size:
+        raise ValueError(f"images of size {pred.shape[0]}x{pred.shape[1]} are smaller than win_size={win_size}")
+    window = gaussian_window(win_size, sigma).to(pred.dtype)
+    return _ssim_valid(pred, gt, window, float(data_range), float(k1), float(k2))
+
+
+def _ssim_valid(p: torch.Tensor, g: torch.Tensor, window: torch.Tensor, r: float, k1: float, k2: float) -> torch.Tensor:
+    """Mean SSIM over the valid region of ``[H, W, C]`` images (the formula of :func:`ssim`)."""
+    c = p.shape[-1]
     # [C, 1, H, W] -> five maps stacked along the batch axis, one valid separable conv.
     x = p.permute(2, 0, 1).unsqueeze(1)
     y = g.permute(2, 0, 1).unsqueeze(1)
@@ -160,4 +178,4 @@ def ssim(
     c1 = (k1 * r) ** 2
     c2 = (k2 * r) ** 2
     s_map = ((2 * mu_x * mu_y + c1) * (2 * cov + c2)) / ((mu_x**2 + mu_y**2 + c1) * (var_x + var_y + c2))
-    return float(s_map.mean(dim=(1, 2, 3)).mean())
+    return s_map.mean(dim=(1, 2, 3)).mean()

@@ -376,7 +376,8 @@ def train(
     stop_at: Optional[int] = None,
     log: Callable[[str], None] = print,
 ) -> TrainResult:
-    """Train a NeRF on the Blender-format dataset at ``data``, then evaluate it on the test split.
+    """Train a NeRF on the Blender-format dataset at ``data``, then evaluate it on the test split
+    (with the ``gaussians`` field, 3D Gaussians: :class:`~nerfkern.nerf.splat.SplatTrainer`).
 
     Args:
         data: dataset root (``transforms_{train,test}.json`` + images).
@@ -398,6 +399,13 @@ def train(
     Returns:
         :class:`TrainResult` with the run folder and the metrics (``metrics.json``'s content).
     """
-    trainer = Trainer(data, cfg, out_dir=out_dir, name=name, resume=resume, log=log)
+    from .config import GaussianFieldConfig
+
+    if cfg is not None and isinstance(cfg.field, GaussianFieldConfig):  # 3D Gaussians: rasterized, one view a step
+        from .splat import SplatTrainer
+
+        trainer: Trainer = SplatTrainer(data, cfg, out_dir=out_dir, name=name, resume=resume, log=log)
+    else:
+        trainer = Trainer(data, cfg, out_dir=out_dir, name=name, resume=resume, log=log)
     trainer.run(stop_at=stop_at, progress=progress)
     return trainer.finish(evaluate_after=evaluate_after)

@@ -1,0 +1,22 @@
+"""The 3DGS training loss: ``(1 - ssim_lambda) * L1 + ssim_lambda * (1 - SSIM)``."""
+
+from __future__ import annotations
+
+from typing import Tuple
+
+from torch import Tensor
+
+from ..metrics import ssim_tensor
+
+__all__ = ["splat_loss"]
+
+
+def splat_loss(pred: Tensor, gt: Tensor, ssim_lambda: float = 0.2) -> Tuple[Tensor, Tensor]:
+    """``(loss, mse)`` of ``pred`` against ``gt`` (``[H, W, 3]``); SSIM as
+    :func:`nerfkern.nerf.metrics.ssim` (Gaussian window, valid region), differentiable."""
+    l1 = (pred - gt).abs().mean()
+    mse = ((pred - gt) ** 2).mean()
+    if ssim_lambda == 0:
+        return l1, mse
+    d_ssim = 1.0 - ssim_tensor(pred, gt)
+    return (1.0 - ssim_lambda) * l1 + ssim_lambda * d_ssim, mse
