@@ -415,10 +415,12 @@ FIELD_CONFIGS: Dict[str, type] = {c.kind: c for c in (NeRFFieldConfig, NGPFieldC
 #: The samplers by kind.
 SAMPLER_CONFIGS: Dict[str, type] = {c.kind: c for c in (HierarchicalConfig, OccGridConfig, ProposalConfig,
                                                         DefaultStrategyConfig)}
-#: The field kinds: ``"nerf"`` and ``"ngp"``.
-FIELDS = tuple(FIELD_CONFIGS)
-#: The sampler kinds: ``"hierarchical"``, ``"occgrid"`` and ``"proposal"``.
-SAMPLERS = tuple(SAMPLER_CONFIGS)
+#: The radiance-field kinds: ``"nerf"`` and ``"ngp"`` (``"gaussians"``, the splatting
+#: preset's, is in :data:`FIELD_CONFIGS` beside them).
+FIELDS = ("nerf", "ngp")
+#: The sampler kinds: ``"hierarchical"``, ``"occgrid"`` and ``"proposal"`` (``"default"``, the
+#: Gaussians' densification strategy in the sampler's place, is in :data:`SAMPLER_CONFIGS`).
+SAMPLERS = ("hierarchical", "occgrid", "proposal")
 FieldConfig = Union[NeRFFieldConfig, NGPFieldConfig, GaussianFieldConfig]
 SamplerConfig = Union[HierarchicalConfig, OccGridConfig, ProposalConfig, DefaultStrategyConfig]
 

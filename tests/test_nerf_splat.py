@@ -1,0 +1,184 @@
+"""The splat preset: 3D Gaussians, gsplat's default strategy, L1 + D-SSIM, the 3DGS ply."""
+
+import json
+
+import pytest
+import torch
+
+from nerfkern.nerf.config import DefaultStrategyConfig, GaussianFieldConfig, make_config
+from nerfkern.nerf.metrics import ssim, ssim_tensor
+from nerfkern.nerf.scene import make_scene
+from nerfkern.nerf.splat import DefaultStrategy, GaussianModel, export_ply, read_ply, splat_loss
+from nerfkern.nerf.splat.trainer import SplatTrainer
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    root = tmp_path_factory.mktemp("splat_scene")
+    return make_scene(root, n_train=6, n_val=1, n_test=1, size=24, supersample=1)
+
+
+def _model(means, scales, opacities=None, sh_degree=1):
+    n = means.shape[0]
+    opac = torch.zeros(n) if opacities is None else torch.logit(torch.as_tensor(opacities, dtype=torch.float32))
+    k = (sh_degree + 1) ** 2
+    quats = torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1)
+    return GaussianModel(means, torch.log(scales), quats, opac, torch.zeros(n, 1, 3), torch.zeros(n, k - 1, 3),
+                         sh_degree=sh_degree)
+
+
+def _adam(model):
+    groups = [{"params": [model.params[n]], "lr": 1e-3, "name": n} for n in model.PARAM_NAMES]
+    opt = torch.optim.Adam(groups)
+    for p in model.parameters():
+        p.grad = torch.ones_like(p)
+    opt.step()  # moments exist
+    return opt
+
+
+def _strategy(**kw):
+    cfg = DefaultStrategyConfig(**{"refine_start_iter": 0, "refine_every": 1, "reset_every": 1000, **kw})
+    return DefaultStrategy(cfg, scene_scale=1.0)
+
+
+def _info(n, grads, radii=None):
+    m2d = torch.zeros(1, n, 2)
+    m2d.grad = torch.as_tensor(grads, dtype=torch.float32).reshape(1, n, 2)
+    radii = torch.ones(1, n, 2, dtype=torch.int32) if radii is None else radii
+    return {"means2d": m2d, "radii": radii, "width": 2, "height": 2, "n_cameras": 1}
+
+
+def test_clone_split_prune_hand_made():
+    # 0: high gradient, small -> clone; 1: high gradient, large -> split; 2: low opacity -> pruned;
+    # 3: low gradient, kept as is
+    means = torch.tensor([[0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0], [3.0, 0, 0]])
+    scales = torch.tensor([[0.005] * 3, [0.05] * 3, [0.005] * 3, [0.005] * 3])
+    m = _model(means, scales, opacities=[0.5, 0.5, 0.001, 0.5])
+    opt = _adam(m)
+    m0, m2 = m.params["means"][0].detach().clone(), m.params["means"][2].detach().clone()
+    s1 = torch.exp(m.params["scales"][1]).detach().clone()
+    s = _strategy()
+    done = s.step_post_backward(m, opt, 1, _info(4, [[1e-3, 0], [1e-3, 0], [0, 0], [0, 0]]))
+    assert done == {"cloned": 1, "split": 1, "pruned": 1, "reset": False}
+    assert m.num_gaussians == 4 - 1 + 1 + 1  # split: 1 -> 2, prune: -1, clone: +1
+    p = m.params
+    sc = torch.exp(p["scales"]).detach()
+    # the original of the split is gone; its two children have its scales / 1.6
+    assert int(((sc - s1 / 1.6).abs() < 1e-6).all(dim=1).sum()) == 2
+    assert not bool(((sc - s1).abs() < 1e-6).all(dim=1).any())
+    assert int((p["means"] == m0).all(dim=1).sum()) == 2  # clone: an exact copy
+    assert not bool((p["means"] == m2).all(dim=1).any())  # pruned
+    for g in opt.param_groups:  # optimiser follows the parameters
+        q = g["params"][0]
+        assert q is m.params[g["name"]]
+        assert opt.state[q]["exp_avg"].shape == q.shape
+    assert s.state["grad2d"].shape == (5,) and float(s.state["grad2d"].abs().sum()) == 0.0
+    # a second refinement step with the new count works
+    s.step_post_backward(m, opt, 2, _info(5, torch.zeros(5, 2)))
+
+
+def test_prune_large_after_reset_and_opacity_reset():
+    means = torch.tensor([[0.0, 0, 0], [1.0, 0, 0]])
+    m = _model(means, torch.tensor([[0.5] * 3, [0.01] * 3]), opacities=[0.5, 0.5])
+    opt = _adam(m)
+    s = _strategy(reset_every=4, refine_every=2)
+    assert s.step_post_backward(m, opt, 2, _info(2, torch.zeros(2, 2)))["pruned"] == 0  # before the first reset
+    done = s.step_post_backward(m, opt, 4, _info(2, torch.zeros(2, 2)))
+    assert done["reset"] and m.num_gaussians == 2
+    assert torch.allclose(torch.sigmoid(m.params["opacities"]), torch.full((2,), 0.01), atol=1e-6)
+    g = next(g for g in opt.param_groups if g["name"] == "opacities")
+    assert float(opt.state[g["params"][0]]["exp_avg"].abs().sum()) == 0.0
+    done = s.step_post_backward(m, opt, 6, _info(2, torch.zeros(2, 2)))
+    assert done["pruned"] == 1 and m.num_gaussians == 1  # larger than prune_scale3d, after a reset
+
+
+def test_invisible_gaussians_gather_no_gradient():
+    m = _model(torch.zeros(2, 3), torch.full((2, 3), 0.005))
+    opt = _adam(m)
+    s = _strategy(refine_start_iter=10)
+    radii = torch.tensor([[[1, 1], [0, 0]]], dtype=torch.int32)
+    s.step_post_backward(m, opt, 1, _info(2, [[1.0, 0], [1.0, 0]], radii))
+    assert s.state["count"].tolist() == [1.0, 0.0] and s.state["grad2d"][1] == 0
+
+
+def test_sh_degree_schedule():
+    m = GaussianModel.random_in_box(10, (-1, -1, -1, 1, 1, 1), sh_degree=3)
+    assert m.params["shN"].shape == (10, 15, 3)
+    assert [m.set_sh_degree_for_step(s, 100) for s in (0, 99, 100, 250, 300, 10_000)] == [0, 0, 1, 2, 3, 3]
+
+
+def test_ply_round_trip(tmp_path):
+    m = GaussianModel.random_in_box(7, (-1, -1, -1, 1, 1, 1), sh_degree=2)
+    with torch.no_grad():
+        m.params["shN"].normal_()
+    path = export_ply(m, tmp_path / "g.ply")
+    head = path.read_bytes()[:2000].split(b"end_header\n")[0].decode()
+    names = [l.split()[2] for l in head.splitlines() if l.startswith("property")]
+    assert names[:9] == ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
+    assert names[9:33] == [f"f_rest_{i}" for i in range(24)]
+    assert names[33:] == ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
+    assert "format binary_little_endian 1.0" in head and "element vertex 7" in head
+    back = read_ply(path)
+    for name in m.PARAM_NAMES:
+        assert torch.equal(back[name], m.params[name].detach()), name
+    # f_rest is channel-major: f_rest_0..7 are red's 8 coefficients
+    assert torch.equal(back["shN"][:, :, 0], m.params["shN"].detach()[:, :, 0])
+
+
+def test_ssim_tensor_matches_metric_and_has_gradient():
+    torch.manual_seed(0)
+    a, b = torch.rand(16, 16, 3, requires_grad=True), torch.rand(16, 16, 3)
+    s = ssim_tensor(a.double(), b.double())
+    assert abs(float(s.detach()) - ssim(a.detach(), b)) < 1e-10
+    loss, mse = splat_loss(a, b, 0.2)
+    loss.backward()
+    assert a.grad is not None and float(a.grad.abs().sum()) > 0
+
+
+def test_preset_trains_and_writes_outputs(scene, tmp_path):
+    cfg = make_config("splat", steps=24, init_points=300, refine_start_iter=6, refine_every=6, reset_every=18,
+                      sh_degree_interval=8, eval_views=1, max_train_seconds=None)
+    tr = SplatTrainer(scene, cfg, out_dir=tmp_path, name="run", log=lambda s: None)
+    first = [float(tr.step(tr.next_batch())[0]) for _ in range(6)]
+    tr.run(progress=False)
+    assert tr.model.active_sh_degree == 2
+    res = tr.finish()
+    last = [h["loss"] for h in tr.history[-2:]]
+    assert min(last) < max(first[:2])
+    run = tmp_path / "run"
+    for f in ("metrics.json", "history.json", "training_curve.png", "checkpoint.pt", "point_cloud.ply", "test/r_0.png"):
+        assert (run / f).is_file(), f
+    m = json.loads((run / "metrics.json").read_text())
+    assert m["gaussians"] == tr.model.num_gaussians and m["render_fps"] > 0 and m["psnr_mean"] > 0
+    assert read_ply(run / "point_cloud.ply")["means"].shape[0] == tr.model.num_gaussians
+    assert res.metrics["refinements"]
+
+
+def test_init_from_points():
+    pts = torch.tensor([[0.0, 0, 0], [1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]])
+    m = GaussianModel.from_points(pts, torch.full((4, 3), 0.5), sh_degree=0)
+    assert m.num_gaussians == 4 and m.params["shN"].shape == (4, 0, 3)
+    assert torch.allclose(m.params["sh0"], torch.zeros(4, 1, 3))
+    with pytest.raises(ValueError, match="points"):
+        GaussianModel.from_points(torch.zeros(3, 2))
+
+
+@pytest.mark.parametrize("kw, exc, word", [
+    ({"init_points": 0}, ValueError, "init_points"),
+    ({"ssim_lambda": 1.5}, ValueError, "ssim_lambda"),
+    ({"sh_degree": 5}, ValueError, "sh_degree"),
+    ({"prune_opa": 0.0}, ValueError, "prune_opa"),
+    ({"refine_every": 0}, ValueError, "refine_every"),
+    ({"absgrad": 1}, TypeError, "absgrad"),
+    ({"sampler": "occgrid"}, ValueError, "gaussians"),
+])
+def test_bad_config(kw, exc, word):
+    with pytest.raises(exc, match=word):
+        make_config("splat", **kw)
+
+
+def test_bad_field_sampler_pairing():
+    with pytest.raises(ValueError, match="default"):
+        make_config("ngp", sampler=DefaultStrategyConfig())
+    with pytest.raises(ValueError, match="gaussians"):
+        make_config("ngp", field=GaussianFieldConfig())
