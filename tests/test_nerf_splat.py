@@ -182,3 +182,12 @@ def test_bad_field_sampler_pairing():
         make_config("ngp", sampler=DefaultStrategyConfig())
     with pytest.raises(ValueError, match="gaussians"):
         make_config("ngp", field=GaussianFieldConfig())
+
+
+def test_cli_trains_the_splat_preset(scene, tmp_path, capsys):
+    from nerfkern.cli import main
+
+    rc = main(["train", "--data", str(scene), "--preset", "splat", "--steps", "4", "--eval-views", "1",
+               "--out", str(tmp_path), "--name", "cli", "--no-progress"])
+    assert rc == 0 and (tmp_path / "cli" / "point_cloud.ply").is_file()
+    assert "Gaussians" in capsys.readouterr().out
