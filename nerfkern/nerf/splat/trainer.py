@@ -132,7 +132,6 @@ class SplatTrainer(Trainer):
         self.strategy.step_post_backward(m, self.optimizer, step, info)
         self.optimizer.step()
         self.scheduler.step()
-        self.counts["rays"] += ds.width * ds.height
         self.global_step += 1
         return loss.detach(), mse.detach()
 
