@@ -184,6 +184,8 @@ def _run_training(args, parser: argparse.ArgumentParser, cfg, data: Path, scene_
     from nerfkern.nerf.runtime import tune_allocator
     from nerfkern.nerf.train import train
 
+    if cfg.field.kind == "gaussians":  # the splat preset: 3D Gaussians, rasterized
+        from nerfkern.nerf.splat import train_splat as train
     tune_allocator()
     try:
         result = train(data, cfg, out_dir=args.out, name=args.name, resume=args.resume, progress=not args.no_progress,

@@ -191,3 +191,12 @@ def test_cli_trains_the_splat_preset(scene, tmp_path, capsys):
                "--out", str(tmp_path), "--name", "cli", "--no-progress"])
     assert rc == 0 and (tmp_path / "cli" / "point_cloud.ply").is_file()
     assert "Gaussians" in capsys.readouterr().out
+
+
+def test_nerf_trainer_refuses_the_gaussians(scene, tmp_path):
+    from nerfkern.nerf.train import Trainer
+
+    with pytest.raises(ValueError, match="SplatTrainer"):
+        Trainer(scene, make_config("splat"), out_dir=tmp_path, log=lambda s: None)
+    with pytest.raises(ValueError, match="resume"):
+        SplatTrainer(scene, make_config("splat"), out_dir=tmp_path, name="x", resume=True, log=lambda s: None)

@@ -147,6 +147,9 @@ class Trainer:
         given = cfg
         cfg = cfg or make_config("demo")
         validate_config(cfg)
+        if cfg.field.kind == "gaussians":
+            raise ValueError("the 'gaussians' field (the splat preset) trains with nerfkern.nerf.splat.SplatTrainer "
+                             "(nerfkern.nerf.splat.train_splat), not the NeRF Trainer")
         out_dir = Path(out_dir)
         ckpt = None
         if resume:
@@ -377,7 +380,7 @@ def train(
     log: Callable[[str], None] = print,
 ) -> TrainResult:
     """Train a NeRF on the Blender-format dataset at ``data``, then evaluate it on the test split
-    (with the ``gaussians`` field, 3D Gaussians: :class:`~nerfkern.nerf.splat.SplatTrainer`).
+    (the ``gaussians`` field, 3D Gaussians, trains with :func:`nerfkern.nerf.splat.train_splat`).
 
     Args:
         data: dataset root (``transforms_{train,test}.json`` + images).
@@ -399,13 +402,6 @@ def train(
     Returns:
         :class:`TrainResult` with the run folder and the metrics (``metrics.json``'s content).
     """
-    from .config import GaussianFieldConfig
-
-    if cfg is not None and isinstance(cfg.field, GaussianFieldConfig):  # 3D Gaussians: rasterized, one view a step
-        from .splat import SplatTrainer
-
-        trainer: Trainer = SplatTrainer(data, cfg, out_dir=out_dir, name=name, resume=resume, log=log)
-    else:
-        trainer = Trainer(data, cfg, out_dir=out_dir, name=name, resume=resume, log=log)
+    trainer = Trainer(data, cfg, out_dir=out_dir, name=name, resume=resume, log=log)
     trainer.run(stop_at=stop_at, progress=progress)
     return trainer.finish(evaluate_after=evaluate_after)

@@ -15,7 +15,7 @@ from .loss import splat_loss
 from .model import GaussianModel, camera_matrices
 from .ply import export_ply, read_ply
 from .strategy import DefaultStrategy
-from .trainer import SplatTrainer
+from .trainer import SplatTrainer, train_splat
 
 __all__ = ["GaussianModel", "camera_matrices", "DefaultStrategy", "splat_loss", "export_ply", "read_ply",
-           "SplatTrainer"]
+           "SplatTrainer", "train_splat"]

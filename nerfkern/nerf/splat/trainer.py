@@ -32,7 +32,7 @@ from .model import GaussianModel, camera_matrices
 from .ply import export_ply
 from .strategy import DefaultStrategy
 
-__all__ = ["SplatTrainer", "ViewBatch"]
+__all__ = ["SplatTrainer", "ViewBatch", "train_splat"]
 
 
 class ViewBatch:
@@ -166,3 +166,14 @@ class SplatTrainer(Trainer):
         for _ in range(repeats):
             self.model.render(viewmat, K, test.width, test.height)
         return repeats / (time.perf_counter() - t0)
+
+
+def train_splat(data, cfg: TrainConfig, *, out_dir="runs", name: Optional[str] = None, resume: bool = False,
+                progress: bool = True, evaluate_after: bool = True, stop_at: Optional[int] = None,
+                log: Callable[[str], None] = print, points=None, colors=None) -> TrainResult:
+    """:func:`nerfkern.nerf.train.train` for the ``gaussians`` field (same arguments, plus
+    ``points`` / ``colors`` to start from): a :class:`SplatTrainer` set up, run and finished."""
+    trainer = SplatTrainer(data, cfg, out_dir=out_dir, name=name, resume=resume, log=log, points=points,
+                           colors=colors)
+    trainer.run(stop_at=stop_at, progress=progress)
+    return trainer.finish(evaluate_after=evaluate_after)
