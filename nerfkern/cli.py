@@ -63,7 +63,7 @@ def _samples_list(text: str):
 
 #: The names of the training presets (the keys of ``nerfkern.nerf``'s ``PRESETS``, which the
 #: test suite checks against this list), here so that parsing imports no torch.
-PRESET_NAMES = ("demo", "nerfacto", "ngp", "tiny", "vanilla")
+PRESET_NAMES = ("demo", "nerfacto", "ngp", "splat", "tiny", "vanilla")
 #: The built-in scenes of ``nerfkern demo --scene``: ``box`` (:mod:`nerfkern.nerf.scene`, bounded)
 #: and ``unbounded`` (:mod:`nerfkern.nerf.scene360`, a 360-degree capture with ground and sky).
 SCENE_NAMES = ("box", "unbounded")
@@ -236,8 +236,10 @@ def _detect_format(data: Path) -> Optional[str]:
 def _run_training(args, parser: argparse.ArgumentParser, cfg, data: Path, scene_s: float = 0.0) -> int:
     _check_data(parser, data, getattr(args, "format", None))
     from nerfkern.nerf.runtime import tune_allocator
-    from nerfkern.nerf.train import train
-
+    if cfg.field.kind == "gaussians":  # the splat preset: 3D Gaussians, rasterized
+        from nerfkern.nerf.splat import train_splat as train
+    else:
+        from nerfkern.nerf.train import train
     tune_allocator()
     try:
         result = train(data, cfg, out_dir=args.out, name=args.name, resume=args.resume, progress=not args.no_progress,

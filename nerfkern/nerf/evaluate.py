@@ -42,9 +42,13 @@ def evaluate(model: NeRFModel, ds: BlenderDataset, run_dir, cfg: TrainConfig,
     views = []
     render_s = 0.0
     for k in range(n):
-        rays_o, rays_d = ds.rays(k)
-        t0 = time.perf_counter()
-        out = model.render_rays_chunked(rays_o, rays_d, chunk=cfg.run.eval_chunk)
+        if hasattr(model, "render_view"):  # a model that renders whole views (3D Gaussians)
+            t0 = time.perf_counter()
+            out = model.render_view(ds, k)
+        else:
+            rays_o, rays_d = ds.rays(k)
+            t0 = time.perf_counter()
+            out = model.render_rays_chunked(rays_o, rays_d, chunk=cfg.run.eval_chunk)
         render_s += time.perf_counter() - t0
         h, w = ds.height, ds.width
         pred = out.rgb.reshape(h, w, 3).clamp(0.0, 1.0)

@@ -180,6 +180,9 @@ class Trainer:
         given = cfg
         cfg = cfg or make_config("demo")
         validate_config(cfg)
+        if cfg.field.kind == "gaussians":
+            raise ValueError("the 'gaussians' field (the splat preset) trains with nerfkern.nerf.splat.SplatTrainer "
+                             "(nerfkern.nerf.splat.train_splat), not the NeRF Trainer")
         out_dir = Path(out_dir)
         ckpt = None
         if resume:
@@ -418,7 +421,8 @@ def train(
     stop_at: Optional[int] = None,
     log: Callable[[str], None] = print,
 ) -> TrainResult:
-    """Train a NeRF on the Blender-format dataset at ``data``, then evaluate it on the test split.
+    """Train a NeRF on the Blender-format dataset at ``data``, then evaluate it on the test split
+    (the ``gaussians`` field, 3D Gaussians, trains with :func:`nerfkern.nerf.splat.train_splat`).
 
     Args:
         data: dataset root (``transforms_{train,test}.json`` + images).
