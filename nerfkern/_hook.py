@@ -25,7 +25,7 @@ import sys
 from typing import Dict, Iterable, List, Mapping, Optional, Sequence
 
 __all__ = ["FRONTS", "FLAGS", "ENV_VAR", "BOOTSTRAP_DIR", "FrontFinder", "install", "uninstall", "installed_fronts",
-           "parse_fronts", "child_env", "resolve_front_names"]
+           "parse_fronts", "child_env", "resolve_front_names", "register_modules"]
 
 #: The fronts: an importable package or module name, and the nerfkern module it resolves to.
 #: A new front is one more entry here (and, for its ``nerfkern run --FLAG``, in :data:`FLAGS`).
@@ -41,6 +41,21 @@ FLAGS: Dict[str, str] = {"nerfacc": "nerfacc", "tcnn": "tinycudann", "gsplat": "
 ENV_VAR = "NERFKERN_RUN_FRONTS"
 #: The folder put on a child's ``PYTHONPATH``: it holds the ``sitecustomize`` that installs the hook.
 BOOTSTRAP_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "_bootstrap")
+
+
+def register_modules(name: str, front: str, modules: Mapping[str, object]) -> None:
+    """A front's ``install()``: put ``modules`` (``name`` and its submodules' names -> nerfkern's
+    module objects) into ``sys.modules``. Raises ``RuntimeError`` naming the module and its file
+    when another ``name`` (the real package) is already imported: its modules and objects would
+    otherwise mix with the front's."""
+    foreign = sorted(n for n, mod in sys.modules.items()
+                     if (n == name or n.startswith(name + ".")) and mod is not modules.get(n))
+    if foreign:
+        where = getattr(sys.modules[foreign[0]], "__file__", None) or "?"
+        raise RuntimeError(f"{front}.install(): another {name} is already imported ({foreign[0]} from {where}); "
+                           f"call install() before anything imports {name}, or use `import {front} as {name}` "
+                           f"instead")
+    sys.modules.update(modules)
 
 
 def resolve_front_names(names: Iterable[str], what: str = "fronts") -> List[str]:

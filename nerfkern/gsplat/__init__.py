@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import sys
 
+from nerfkern._hook import register_modules
 from nerfkern.gsplat.rendering import RollingShutterType, rasterization
 from nerfkern.splat_projection import fully_fused_projection, quat_scale_to_covar_preci, spherical_harmonics
 from nerfkern.splat_raster import isect_offset_encode, isect_tiles, rasterize_to_pixels
@@ -59,11 +60,4 @@ def install() -> None:
     """
     this = sys.modules[__name__]
     modules = {"gsplat": this, "gsplat.rendering": sys.modules["nerfkern.gsplat.rendering"]}
-    foreign = sorted(n for n, m in sys.modules.items()
-                     if (n == "gsplat" or n.startswith("gsplat.")) and m is not modules.get(n))
-    if foreign:
-        where = getattr(sys.modules[foreign[0]], "__file__", None) or "?"
-        raise RuntimeError(f"nerfkern.gsplat.install(): another gsplat is already imported ({foreign[0]} from "
-                           f"{where}); call install() before anything imports gsplat, or use "
-                           f"`import nerfkern.gsplat as gsplat` instead")
-    sys.modules.update(modules)
+    register_modules("gsplat", __name__, modules)

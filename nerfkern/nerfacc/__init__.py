@@ -14,6 +14,7 @@ import importlib
 import pkgutil
 import sys
 
+from nerfkern._hook import register_modules
 from nerfkern.nerfacc.data_specs import RayIntervals, RaySamples
 from nerfkern.nerfacc.estimators.occ_grid import OccGridEstimator
 from nerfkern.nerfacc.estimators.prop_net import PropNetEstimator
@@ -67,11 +68,4 @@ def install() -> None:
     modules = {"nerfacc": sys.modules[prefix]}
     for info in pkgutil.walk_packages(__path__, prefix + "."):
         modules["nerfacc" + info.name[len(prefix):]] = importlib.import_module(info.name)
-    foreign = sorted(name for name, mod in sys.modules.items()
-                     if (name == "nerfacc" or name.startswith("nerfacc.")) and mod is not modules.get(name))
-    if foreign:
-        where = getattr(sys.modules[foreign[0]], "__file__", None) or "?"
-        raise RuntimeError(f"nerfkern.nerfacc.install(): another nerfacc is already imported ({foreign[0]} from "
-                           f"{where}); call install() before anything imports nerfacc, or use "
-                           f"`import nerfkern.nerfacc as nerfacc` instead")
-    sys.modules.update(modules)
+    register_modules("nerfacc", prefix, modules)
