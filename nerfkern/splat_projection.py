@@ -303,10 +303,10 @@ def fully_fused_projection(means: Tensor, covars: Optional[Tensor], quats: Optio
         .contiguous(), Ks.detach().reshape(b, c, 3, 3).contiguous(), width, height, eps2d, near_plane, far_plane,
         radius_clip, int(calc_compensations))
     if packed:
-        keep = (radii > 0).all(-1)
-        ids = keep.nonzero()
-        return (ids[:, 0], ids[:, 1], ids[:, 2], radii[keep], means2d[keep], depths[keep], conics[keep],
-                comps[keep] if calc_compensations else None)
+        ids = (radii > 0).all(-1).nonzero()  # the one read of the output size
+        at = (ids[:, 0], ids[:, 1], ids[:, 2])  # integer gathers: no further host syncs
+        return (ids[:, 0], ids[:, 1], ids[:, 2], radii[at], means2d[at], depths[at], conics[at],
+                comps[at] if calc_compensations else None)
     out = batch + (c, n)
     return (radii.reshape(out + (2,)), means2d.reshape(out + (2,)), depths.reshape(out), conics.reshape(out + (3,)),
             comps.reshape(out) if calc_compensations else None)

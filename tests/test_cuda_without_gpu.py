@@ -164,11 +164,29 @@ def _splat_calls():
     }
 
 
+def _projection_calls():
+    g = torch.Generator().manual_seed(5)
+    means = torch.rand(5, 3, generator=g) + torch.tensor([0.0, 0.0, 2.0])
+    quats = torch.randn(5, 4, generator=g)
+    scales = torch.rand(5, 3, generator=g) * 0.1 + 0.05
+    viewmats = torch.eye(4).repeat(2, 1, 1)
+    Ks = torch.tensor([[20.0, 0.0, 8.0], [0.0, 20.0, 8.0], [0.0, 0.0, 1.0]]).repeat(2, 1, 1)
+    coeffs = torch.rand(5, 16, 3, generator=g)
+    return {
+        "quat_scale_to_covar_preci": (nerfkern.quat_scale_to_covar_preci, (quats, scales), {}),
+        "fully_fused_projection": (nerfkern.fully_fused_projection, (means, None, quats, scales, viewmats, Ks, 16, 16),
+                                   dict(calc_compensations=True)),
+        "fully_fused_projection packed": (nerfkern.fully_fused_projection,
+                                          (means, None, quats, scales, viewmats, Ks, 16, 16), dict(packed=True)),
+        "spherical_harmonics": (nerfkern.spherical_harmonics, (3, means, coeffs), {}),
+    }
+
+
 _base_calls = _calls
 
 
 def _calls():  # noqa: F811  (the op calls above and the grid ops')
-    return {**_base_calls(), **_grid_calls(), **_pdf_calls(), **_splat_calls()}
+    return {**_base_calls(), **_grid_calls(), **_pdf_calls(), **_splat_calls(), **_projection_calls()}
 
 
 CALLS = sorted(_calls())
@@ -232,7 +250,8 @@ def test_fake_implementations_allocate_on_the_input_cuda_device(name):
 #: ``importance_sampling`` with per-ray counts reads its output sizes with its checks (one
 #: transfer; with checks off, one read); ``PropNetEstimator.sampling`` runs one
 #: ``importance_sampling`` per level (one transfer each). ``isect_tiles`` reads its
-#: intersection count (one more read, with checks off too; packed, its image-id check adds one).
+#: intersection count (one more read, with checks off too; packed, its image-id check adds one),
+#: the packed ``fully_fused_projection`` its number of kept pairs (one read).
 SYNC_BUDGET = {
     "volume_render batched": 1,
     "volume_render packed_info": 1,
@@ -283,15 +302,20 @@ SYNC_BUDGET = {
     "isect_tiles packed": 2,
     "isect_offset_encode": 1,
     "rasterize_to_pixels": 1,
+    "quat_scale_to_covar_preci": 1,
+    "fully_fused_projection": 1,
+    "fully_fused_projection packed": 2,
+    "spherical_harmonics": 1,
 }
 
 #: Syncs that remain with value checks off: the scans' ``indices`` form infers ``n_rays`` as
 #: ``indices.max() + 1`` (nerfacc's signature has no ``n_rays``); the grid ops size their
 #: outputs from a counting pass (one read per march or compaction), and the estimator reads
-#: ``occs.mean()`` for its alpha threshold (nerfacc's ``min(alpha_thre, occs.mean())``).
+#: ``occs.mean()`` for its alpha threshold (nerfacc's ``min(alpha_thre, occs.mean())``);
+#: ``isect_tiles`` reads its intersection count and the packed projection its number of kept pairs.
 UNCHECKED_SYNCS = {"exclusive_prod": 1, "traverse_grids": 1, "traverse_grids over_allocate": 1,
                    "OccGridEstimator sampling": 3, "importance_sampling packed": 1, "isect_tiles": 1,
-                   "isect_tiles packed": 1}
+                   "isect_tiles packed": 1, "fully_fused_projection packed": 1}
 
 _READS = {"item", "tolist", "cpu", "numpy", "__bool__", "__int__", "__float__", "__index__"}
 _DATA_SHAPED = {"aten.nonzero.default", "aten.masked_select.default", "aten.unique_consecutive.default",

@@ -193,7 +193,7 @@ def test_cli_train_and_demo_run(scene, tmp_path, capsys):
     assert (tmp_path / "cli" / "metrics.json").is_file()
     rc = cli.main(["demo", "--data", str(scene), "--preset", "tiny", "--steps", "4", "--eval-views", "1",
                    "--threads", "1", "--out", str(tmp_path), "--name", "demo", "--no-progress"])
-    assert rc == 0 and "built-in scene:" in capsys.readouterr().out
+    assert rc == 0 and "built-in scene (box):" in capsys.readouterr().out
 
 
 def test_python_dash_m_and_bench_entry(capsys):

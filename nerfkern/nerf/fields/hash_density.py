@@ -28,22 +28,10 @@ from nerfkern.hashgrid import HashGridEncoding
 
 from .. import backend as B
 from ..bounds import check_aabb
+from .contracted import CONTRACTIONS, contract_of, contracted_unit
 from .ngp import trunc_exp
 
 __all__ = ["HashDensityField", "CONTRACTIONS"]
-
-#: ``contraction`` choices: the norm of :func:`nerfkern.contract`, or None (no contraction).
-CONTRACTIONS = (None, "inf", "l2")
-_ORDERS = {"inf": float("inf"), "l2": 2}
-
-
-def _contract_of(backend: str):
-    if backend == "torch":
-        from nerfkern.reference.contraction import contract
-    else:
-        from nerfkern.contraction import contract
-    return contract
-
 
 class HashDensityField(B.UsesOps, nn.Module):
     """``sigma [...] >= 0`` at points ``x [..., 3]`` (module docstring).
@@ -78,7 +66,7 @@ class HashDensityField(B.UsesOps, nn.Module):
 
     def backend_changed(self) -> None:
         self.encoding.backend = self.ops.name
-        self._contract = _contract_of(self.ops.name)
+        self._contract = contract_of(self.ops.name)
 
     def extra_repr(self) -> str:
         return f"aabb={self.aabb}, contraction={self.contraction!r}, width={self.width}, backend={self.backend}"
@@ -88,7 +76,7 @@ class HashDensityField(B.UsesOps, nn.Module):
         v = (x - self.box_center.to(x.dtype)) / self.box_half.to(x.dtype)  # the box -> [-1, 1]^3
         if self.contraction is None:
             return (v + 1.0) * 0.5
-        return (self._contract(v, _ORDERS[self.contraction]) + 2.0) * 0.25
+        return contracted_unit(self._contract, v, self.contraction)
 
     def density(self, x: Tensor) -> Tensor:
         """``sigma [...]`` at ``x [..., 3]``."""

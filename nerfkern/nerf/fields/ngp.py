@@ -45,6 +45,7 @@ from nerfkern.hashgrid import HashGridEncoding
 from .. import backend as B
 from ..bounds import check_aabb
 from ..runtime import native_bf16
+from .contracted import CONTRACTIONS, contract_of, contracted_unit
 
 __all__ = ["NGPField", "trunc_exp", "TRUNC_EXP_CLAMP"]
 
@@ -109,8 +110,6 @@ class NGPField(B.UsesOps, nn.Module):
                  width: int = 64, sh_degree: int = 4, density_bias: float = -1.0, backend: str = "warp",
                  autocast_bf16: Union[bool, str] = False, contraction: Optional[str] = None) -> None:
         super().__init__()
-        from .hash_density import CONTRACTIONS
-
         self.aabb = check_aabb("aabb", aabb)
         self.contraction = check_choice("contraction", contraction, CONTRACTIONS)
         self.encoding = HashGridEncoding(n_levels, n_features_per_level, log2_hashmap_size, base_resolution,
@@ -135,10 +134,8 @@ class NGPField(B.UsesOps, nn.Module):
         self.backend_changed()
 
     def backend_changed(self) -> None:
-        from .hash_density import _contract_of
-
         self.encoding.backend = self.ops.name  # the HashGridEncoding module, called on its own, agrees
-        self._contract = _contract_of(self.ops.name)
+        self._contract = contract_of(self.ops.name)
 
     def extra_repr(self) -> str:
         c = f", contraction={self.contraction!r}" if self.contraction is not None else ""
@@ -150,10 +147,8 @@ class NGPField(B.UsesOps, nn.Module):
         the box, or all space with a contraction)."""
         if self.contraction is None:
             return (x - self.box_min.to(x.dtype)) / self.box_size.to(x.dtype)
-        from .hash_density import _ORDERS
-
         v = (x - self.box_center.to(x.dtype)) / (0.5 * self.box_size.to(x.dtype))  # the box -> [-1, 1]^3
-        return (self._contract(v, _ORDERS[self.contraction]) + 2.0) * 0.25
+        return contracted_unit(self._contract, v, self.contraction)
 
     # ------------------------------------------------------------------ pieces
     def _autocast(self, x: Tensor) -> bool:
