@@ -23,6 +23,8 @@ from typing import Dict, Optional, Tuple
 import torch
 from torch import Tensor
 
+from nerfkern._checks import check_choice, check_int, check_tensor, shape_str
+
 __all__ = ["RollingShutterType", "rasterization", "rasterize_with", "native_ops", "reference_ops"]
 
 RENDER_MODES = ("RGB", "D", "ED", "RGB+D", "RGB+ED")
@@ -84,67 +86,52 @@ def _check_options(*, distributed, camera_model, with_ut, with_eval3d, radial_co
         raise _unsupported(f"rolling_shutter={rolling_shutter}", "rolling shutter")
     if sparse_grad:
         raise _unsupported("sparse_grad=True", "gradients are dense")
-    if render_mode not in RENDER_MODES:
-        raise ValueError(f"render_mode must be one of {', '.join(RENDER_MODES)}, got {render_mode!r}")
-    if rasterize_mode not in RASTERIZE_MODES:
-        raise ValueError(f"rasterize_mode must be one of {', '.join(RASTERIZE_MODES)}, got {rasterize_mode!r}")
-    for name, value in (("channel_chunk", channel_chunk), ("tile_size", tile_size)):
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise TypeError(f"{name} must be an int, got {type(value).__name__}")
-        if value < 1:
-            raise ValueError(f"{name} must be >= 1, got {value}")
-    if sh_degree is not None and (isinstance(sh_degree, bool) or not isinstance(sh_degree, int)):
-        raise TypeError(f"sh_degree must be an int or None, got {type(sh_degree).__name__}")
-
-
-def _shape(t: Tensor) -> str:
-    return "[" + ", ".join(str(s) for s in t.shape) + "]"
+    check_choice("render_mode", render_mode, RENDER_MODES)
+    check_choice("rasterize_mode", rasterize_mode, RASTERIZE_MODES)
+    check_int("channel_chunk", channel_chunk, ge=1)
+    check_int("tile_size", tile_size, ge=1)
+    if sh_degree is not None:
+        check_int("sh_degree", sh_degree, ge=0, le=4)
 
 
 def _check_shapes(means, quats, scales, covars, opacities, colors, viewmats, Ks, backgrounds, sh_degree):
     for name, t in (("means", means), ("opacities", opacities), ("colors", colors), ("viewmats", viewmats),
                     ("Ks", Ks)):
-        if not isinstance(t, Tensor):
-            raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+        check_tensor(name, t)
     if means.dim() < 2 or means.shape[-1] != 3:
-        raise ValueError(f"means must have shape [..., N, 3], got {_shape(means)}")
+        raise ValueError(f"means must have shape [..., N, 3], got {shape_str(means)}")
     batch, n = tuple(means.shape[:-2]), means.shape[-2]
     if viewmats.dim() != len(batch) + 3 or tuple(viewmats.shape[:-3]) != batch or viewmats.shape[-2:] != (4, 4):
-        raise ValueError(f"viewmats must have shape {list(batch) + ['C', 4, 4]}, got {_shape(viewmats)}")
+        raise ValueError(f"viewmats must have shape {list(batch) + ['C', 4, 4]}, got {shape_str(viewmats)}")
     c = viewmats.shape[-3]
     if tuple(Ks.shape) != batch + (c, 3, 3):
-        raise ValueError(f"Ks must have shape {list(batch + (c, 3, 3))}, got {_shape(Ks)}")
+        raise ValueError(f"Ks must have shape {list(batch + (c, 3, 3))}, got {shape_str(Ks)}")
     if covars is None:
         for name, t, last in (("quats", quats, 4), ("scales", scales, 3)):
-            if not isinstance(t, Tensor):
-                raise TypeError(f"{name} must be a torch.Tensor when covars is None, got {type(t).__name__}")
+            check_tensor(name, t)
             if tuple(t.shape) != batch + (n, last):
-                raise ValueError(f"{name} must have shape {list(batch + (n, last))}, got {_shape(t)}")
-    elif not isinstance(covars, Tensor) or tuple(covars.shape) != batch + (n, 3, 3):
-        raise ValueError(f"covars must be a tensor of shape {list(batch + (n, 3, 3))}, got "
-                         f"{_shape(covars) if isinstance(covars, Tensor) else type(covars).__name__}")
+                raise ValueError(f"{name} must have shape {list(batch + (n, last))}, got {shape_str(t)}")
+    elif tuple(check_tensor("covars", covars).shape) != batch + (n, 3, 3):
+        raise ValueError(f"covars must have shape {list(batch + (n, 3, 3))}, got {shape_str(covars)}")
     if tuple(opacities.shape) != batch + (n,):
-        raise ValueError(f"opacities must have shape {list(batch + (n,))}, got {_shape(opacities)}")
+        raise ValueError(f"opacities must have shape {list(batch + (n,))}, got {shape_str(opacities)}")
     nb = len(batch)
     if sh_degree is None:
         ok = (colors.dim() == nb + 2 and tuple(colors.shape[:-1]) == batch + (n,)) or \
              (colors.dim() == nb + 3 and tuple(colors.shape[:-1]) == batch + (c, n))
         want = f"{list(batch) + [n, 'D']} or {list(batch) + [c, n, 'D']}"
     else:
-        if sh_degree < 0 or sh_degree > 4:
-            raise ValueError(f"sh_degree must lie in [0, 4], got {sh_degree}")
         ok = ((colors.dim() == nb + 3 and tuple(colors.shape[:-2]) == batch + (n,)) or
               (colors.dim() == nb + 4 and tuple(colors.shape[:-2]) == batch + (c, n))) and colors.shape[-1] == 3 \
             and colors.shape[-2] >= (sh_degree + 1) ** 2
         want = (f"{list(batch) + [n, 'K', 3]} or {list(batch) + [c, n, 'K', 3]} with K >= "
                 f"{(sh_degree + 1) ** 2} (sh_degree={sh_degree})")
     if not ok:
-        raise ValueError(f"colors must have shape {want}, got {_shape(colors)}")
+        raise ValueError(f"colors must have shape {want}, got {shape_str(colors)}")
     if backgrounds is not None:
-        if not isinstance(backgrounds, Tensor):
-            raise TypeError(f"backgrounds must be a torch.Tensor or None, got {type(backgrounds).__name__}")
+        check_tensor("backgrounds", backgrounds)
         if backgrounds.dim() != nb + 2 or tuple(backgrounds.shape[:-1]) != batch + (c,):
-            raise ValueError(f"backgrounds must have shape {list(batch) + [c, 'D']}, got {_shape(backgrounds)}")
+            raise ValueError(f"backgrounds must have shape {list(batch) + [c, 'D']}, got {shape_str(backgrounds)}")
     return batch, n, c
 
 
