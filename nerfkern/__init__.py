@@ -6,9 +6,14 @@ autograd and ``torch.compile``. Every op has a pure-torch twin of the same name 
 signature in :mod:`nerfkern.reference`, which imports neither Warp nor the kernels.
 
 Attributes load on first use, so ``import nerfkern.reference`` stays free of Warp.
+Imported before torch, nerfkern sets ``OMP_WAIT_POLICY=PASSIVE`` (see :mod:`nerfkern._omp`).
 """
 
 import importlib
+
+from nerfkern import _omp
+
+_omp.apply()  # before anything imports torch: libgomp reads it when torch loads it
 
 from nerfkern._api import EXTRAS, OPS
 

@@ -115,3 +115,36 @@ def test_a_failed_check_in_a_small_call_restores_the_thread_count():
         assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(old)
+
+
+# --------------------------------------------------------------------- OpenMP wait policy
+
+
+@pytest.mark.parametrize("environ, torch_loaded, expected", [
+    ({}, False, "PASSIVE"),
+    ({"PATH": "/bin"}, False, "PASSIVE"),
+    ({"NERFKERN_OMP_PASSIVE": "1"}, False, "PASSIVE"),
+    ({}, True, None),  # too late: libgomp read the environment when torch loaded it
+    ({"OMP_WAIT_POLICY": "ACTIVE"}, False, None),  # the user's choice stays
+    ({"OMP_WAIT_POLICY": "passive"}, False, None),
+    ({"GOMP_SPINCOUNT": "10000"}, False, None),
+    ({"NERFKERN_OMP_PASSIVE": "0"}, False, None),
+    ({"NERFKERN_OMP_PASSIVE": " Off "}, False, None),
+])
+def test_wait_policy_rule(environ, torch_loaded, expected):
+    from nerfkern import _omp
+
+    assert _omp.wait_policy(environ, torch_loaded) == expected
+
+
+def test_importing_nerfkern_before_torch_makes_idle_threads_sleep():
+    import os
+    import subprocess
+    import sys
+
+    code = ("import os, sys; import nerfkern; import torch; "
+            "print(os.environ.get('OMP_WAIT_POLICY'), 'torch' in sys.modules)")
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT",
+                                                               "NERFKERN_OMP_PASSIVE")}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["PASSIVE", "True"]
