@@ -104,14 +104,17 @@ def _table_grad(x: Tensor, grad_out: Tensor, res: Tensor, shape, deterministic: 
 #: Points per forward thread on the CPU (one level each; CUDA runs one point per thread).
 _FWD_BLOCK = 64
 #: CPU kernels prefetch the rows of the point this many ahead when a level's table has at least
-#: PREFETCH_MIN_LEVEL_BYTES (it then no longer fits the caches; figures in bench/README.md).
+#: PREFETCH_MIN_LEVEL_BYTES (the table gradient's scatter) or PREFETCH_MIN_LEVEL_BYTES_FORWARD
+#: (the forward's gathers, which gained from it from 512 KiB levels on: figures in bench/README.md).
 PREFETCH_DISTANCE = 8
 PREFETCH_MIN_LEVEL_BYTES = 1 << 20
+PREFETCH_MIN_LEVEL_BYTES_FORWARD = 1 << 19
 
 
-def _prefetch(table: Tensor) -> int:
+def _prefetch(table: Tensor, forward: bool = False) -> int:
     level_bytes = table.shape[1] * table.shape[2] * table.element_size()
-    return PREFETCH_DISTANCE if table.device.type == "cpu" and level_bytes >= PREFETCH_MIN_LEVEL_BYTES else 0
+    least = PREFETCH_MIN_LEVEL_BYTES_FORWARD if forward else PREFETCH_MIN_LEVEL_BYTES
+    return PREFETCH_DISTANCE if table.device.type == "cpu" and level_bytes >= least else 0
 
 
 def _forward(x: Tensor, table: Tensor, base_resolution: int, per_level_scale: float, deterministic: bool) -> Tensor:
@@ -122,7 +125,7 @@ def _forward(x: Tensor, table: Tensor, base_resolution: int, per_level_scale: fl
     block = _FWD_BLOCK if x.device.type == "cpu" else 1
     launch(K.hash_grid_encoding_fwd_kernel, n_levels * ((n + block - 1) // block),
            [arr(x.reshape(-1)), arr(table.reshape(-1)), arr(res), n, n_levels, table_size, n_features, block,
-            _prefetch(table), arr(out.reshape(-1))], x.device, 4 * n * n_levels)
+            _prefetch(table, forward=True), arr(out.reshape(-1))], x.device, 4 * n * n_levels)
     return out
 
 

@@ -358,6 +358,35 @@ def test_every_table_gradient_strategy_gives_the_same_bits(monkeypatch, dtype, n
         assert torch.equal(g, first), key
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_prefetch_gives_the_same_bits(monkeypatch, dtype):
+    """The CPU kernels' prefetch (forward and table gradient) is only a hint: forced on at every
+    table size and off at every size, the outputs and both gradients are bitwise equal."""
+    table = _table(6, 9, 2, dtype, seed=27).requires_grad_()
+    x = _points(1500, dtype, seed=28, low=-0.05, high=1.05).requires_grad_()
+    cot = torch.randn(1500, 12, generator=torch.Generator().manual_seed(29), dtype=torch.float64).to(dtype)
+    results, distances = [], []
+    for least in (0, 1 << 40):
+        monkeypatch.setattr(HG, "PREFETCH_MIN_LEVEL_BYTES", least)
+        monkeypatch.setattr(HG, "PREFETCH_MIN_LEVEL_BYTES_FORWARD", least)
+        distances.append((HG._prefetch(table.detach()), HG._prefetch(table.detach(), forward=True)))
+        out = nerfkern.hash_grid_encoding(x, table, 5, 1.6)
+        results.append([out, *torch.autograd.grad(out, (x, table), cot)])
+    assert distances == [(HG.PREFETCH_DISTANCE,) * 2, (0, 0)]
+    for a, b in zip(*results):
+        assert torch.equal(a, b)
+
+
+def test_prefetch_thresholds_by_level_size():
+    """The forward prefetches from 512 KiB levels (the ``ngp`` preset's T = 2^16, F = 2 float32),
+    the table gradient from 1 MiB; never on a tensor that is not on the CPU (fake / meta)."""
+    assert HG._prefetch(torch.empty(12, 2**16, 2), forward=True) == HG.PREFETCH_DISTANCE
+    assert HG._prefetch(torch.empty(12, 2**16, 2)) == 0
+    assert HG._prefetch(torch.empty(12, 2**15, 2), forward=True) == 0
+    assert HG._prefetch(torch.empty(12, 2**17, 2)) == HG.PREFETCH_DISTANCE
+    assert HG._prefetch(torch.empty(12, 2**17, 2, device="meta"), forward=True) == 0
+
+
 def test_repeated_runs_identical():
     table = _table(6, 12, 2, torch.float32, seed=24).requires_grad_()
     x = _points(5000, torch.float32, seed=25)
