@@ -28,7 +28,8 @@ import tempfile
 import time
 from pathlib import Path
 
-BUSY_LOOP = "while True: pass"
+#: A competing process: a Python busy loop that ends by itself once its parent is gone.
+BUSY_LOOP = "import os\np = os.getppid()\nwhile os.getppid() == p:\n    for _ in range(100000):\n        pass\n"
 
 
 def start_busy(k: int) -> list:

@@ -143,3 +143,46 @@ def test_hash_grid_floor_counts_the_gathered_lines():
     # backward: x again, the lines read and written, the cotangent, the whole gradient written
     assert gather_bytes(1, 1, 8, backward=True) == (12 + 288 + 8) + (12 + 2 * 288 + 8 + 4 * 8 * 2)
     assert gather_bytes(2**14, 12, 2**16) == int(12 * 2**14 + 288 * 2**14 * 12 + 8 * 2**14 * 12)
+
+
+def test_thread_steps_times_every_thread_count_with_busy_processes(tmp_path, capsys):
+    """The interleaved thread-count timer on a tiny run: every round times every thread count,
+    the busy processes it started are gone afterwards, and the command line appends its JSON."""
+    from nerfkern.bench import thread_steps
+    from nerfkern.nerf.scene import make_scene
+
+    scene = make_scene(tmp_path / "scene", n_train=4, n_val=1, n_test=1, size=16, supersample=1)
+    res = thread_steps.measure("tiny", warmup=1, rounds=2, steps=1, threads=(1, 2), busy=1, data=scene)
+    assert {t: len(v) for t, v in res["times"].items()} == {1: 2, 2: 2}
+    assert all(ms > 0 for v in res["times"].values() for ms in v) and res["busy"] == 1
+    procs = thread_steps.start_busy(2)
+    thread_steps.stop_busy(procs)
+    assert all(p.poll() is not None for p in procs)
+    out = tmp_path / "t.jsonl"
+    assert thread_steps.main(["--preset", "tiny", "--warmup", "0", "--rounds", "1", "--steps", "1", "--data", str(scene),
+                              "--json", str(out)]) == 0
+    assert "2 / 1 threads" in capsys.readouterr().out
+    assert set(json.loads(out.read_text().splitlines()[-1])["times"]) == {"1", "2"}
+    with pytest.raises(SystemExit):
+        thread_steps.main(["--rounds", "0"])
+
+
+def test_hash_grid_floor_entries_and_rows(capsys):
+    """The floor benchmark's rows are the twin's rows in level-major order, and its command line
+    prints every ratio at a tiny size."""
+    from nerfkern.bench import hashgrid_floor
+    from nerfkern.reference.hashgrid import hash_grid_encoding
+
+    n, n_levels, log2_t, scale = 50, 3, 6, 1.5
+    x = torch.rand(n, 3, generator=torch.Generator().manual_seed(0))
+    rows = hashgrid_floor.level_rows(x, n_levels, 2**log2_t, scale)
+    assert rows.shape == (8 * n * n_levels,) and 0 <= int(rows.min()) and int(rows.max()) < n_levels * 2**log2_t
+    # a table whose value is the flat row index: the twin interpolates the same rows
+    table = torch.arange(n_levels * 2**log2_t, dtype=torch.float64).reshape(n_levels, 2**log2_t, 1)
+    enc = hash_grid_encoding(x.double(), table, hashgrid_floor.BASE, scale)  # [n, L]
+    lvl = rows.reshape(n_levels, n, 8).double()
+    assert torch.all((enc.T >= lvl.min(-1).values - 1e-9) & (enc.T <= lvl.max(-1).values + 1e-9))
+    assert hashgrid_floor.main(["--points", "64", "--levels", "2", "--log2-t", "6", "--max-res", "32", "--rounds", "1",
+                                "--threads", "1", "--no-compile"]) == 0  # (compiling the twin: minutes here)
+    text = capsys.readouterr().out
+    assert "practical floor" in text and "byte floor" in text and "torch.compile" not in text
