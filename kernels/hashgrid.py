@@ -157,6 +157,19 @@ def prefetch_write(a: wp.array(dtype=Any), i: int):
     ...
 
 
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+for (int k = 0; k < n; ++k) a.data[i + k] = 0;
+#else
+__builtin_memset(&a.data[i], 0, sizeof(a.data[0]) * n);
+#endif
+""")
+def zero_range(a: wp.array(dtype=Any), i: int, n: int):
+    """``a[i : i + n] = 0`` (``a`` contiguous; ``n >= 0``): on the CPU one ``memset``, which clang
+    does not make of a loop of indexed stores."""
+    ...
+
+
 @wp.func
 def grid_prefetch(x: wp.array(dtype=Any), a: wp.array(dtype=Any), q: int, res: int, dense: bool, s: int,
                   mask: wp.uint32, base: int, n_features: int, write: bool):
@@ -335,8 +348,7 @@ def hash_grid_encoding_bwd_table_kernel(
     s = res + 1
     mask = wp.uint32(table_size - 1)
     base = l * table_size * n_features
-    for i in range(table_size * n_features):
-        grad_table[base + i] = grad_table.dtype(0.0)
+    zero_range(grad_table, base, table_size * n_features)
     for p in range(n_points):
         if prefetch > 0:
             grid_prefetch(x, grad_table, wp.min(p + prefetch, n_points - 1), res, dense, s, mask, base, n_features,
