@@ -58,8 +58,11 @@ def native_bf16(device) -> bool:
 class ThreadGovernor:
     """Chooses between ``threads`` and 1 torch thread, step by step, by measured step time.
 
-    When another process occupies a core, torch's OpenMP threads spin against it and one
-    thread can be faster than two. The governor keeps the median of the last ``window``
+    When another process occupies a core, torch's OpenMP threads, if they spin-wait (libgomp's
+    default: a program that imported torch before nerfkern, or ``OMP_WAIT_POLICY=ACTIVE``),
+    spin against it and one thread can be several times faster than two; with the passive
+    policy that ``import nerfkern`` sets (:mod:`nerfkern._omp`) two threads measured no
+    slower than one, and the governor is the safeguard where that does not hold. The governor keeps the median of the last ``window``
     step times of each choice, re-times the other choice for two steps every
     ``probe_every`` steps (the first time after ``first_probe`` steps, default
     ``probe_every``; sooner after three steps in a row slower than twice the current
