@@ -118,6 +118,9 @@ def _add_training_options(p: argparse.ArgumentParser, demo: bool) -> None:
                    help="fine samples per ray (0: coarse pass only)")
     g.add_argument("--depth", type=_number(int, "depth", ge=1), help="MLP trunk depth")
     g.add_argument("--width", type=_number(int, "width", ge=1), help="MLP trunk width")
+    g.add_argument("--appearance-dim", type=_number(int, "appearance_dim", ge=0),
+                   help="per-image appearance embedding length of the ngp field (nerfacto's 32; 0: none; the test "
+                        "views use the mean embedding)")
     g.add_argument("--distortion-weight", type=_number(float, "distortion_weight", ge=0, finite=True),
                    help="weight of the distortion loss (0: off)")
     g.add_argument("--opacity-weight", type=_number(float, "opacity_weight", ge=0, finite=True),
@@ -182,6 +185,7 @@ def build_parser() -> argparse.ArgumentParser:
 _OVERRIDES = ["sampler", "grid_resolution", "steps", "batch_rays", "lr", "lr_final", "n_coarse", "n_fine", "depth", "width", "distortion_weight",
               "opacity_weight", "seed", "threads", "max_train_seconds", "eval_views", "checkpoint_every", "downscale"]
 _OVERRIDES += ["proposal_samples", "proposal_nerf_samples"]  # the proposal sampler's
+_OVERRIDES += ["appearance_dim"]  # the ngp field's
 _DATA_OVERRIDES = ["format", "normalize", "ndc"]  # train only
 
 

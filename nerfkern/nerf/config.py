@@ -39,7 +39,7 @@ from typing import ClassVar, Dict, Optional, Tuple, Union
 __all__ = ["DataConfig", "NeRFFieldConfig", "NGPFieldConfig", "HierarchicalConfig", "OccGridConfig", "ProposalConfig",
            "GaussianFieldConfig", "DefaultStrategyConfig", "OptimConfig", "LossConfig", "RuntimeConfig", "TrainConfig",
            "PRESETS", "FIELDS", "SAMPLERS", "FLAT_NAMES", "CONFIG_FORMAT", "DENSITY_ACTIVATIONS", "DATA_FORMATS",
-           "NORMALIZATIONS", "make_config", "validate_config"]
+           "NORMALIZATIONS", "APPEARANCE_EVALS", "make_config", "validate_config"]
 
 #: The format of :meth:`TrainConfig.to_dict` (1: the flat dictionary of earlier releases).
 CONFIG_FORMAT = 2
@@ -47,6 +47,8 @@ CONFIG_FORMAT = 2
 DATA_FORMATS = ("auto", "blender", "nerfstudio", "colmap", "llff")
 #: The scene normalisations (:func:`nerfkern.nerf.formats.normalization_transform`).
 NORMALIZATIONS = ("auto", "none", "poses", "llff")
+#: What views without a trained appearance embedding use (:class:`NGPFieldConfig`).
+APPEARANCE_EVALS = ("mean", "zero")
 #: The NeRF MLP's density activations (:class:`~nerfkern.nerf.fields.NeRFMLP`).
 DENSITY_ACTIVATIONS = ("relu", "softplus")
 
@@ -176,7 +178,11 @@ class NGPFieldConfig(_Component):
     (Mip-NeRF 360's contraction of the box's outside: the grid covers all space, rays run
     over the dataset's ``[near, far]`` unclipped, and the box - the run's ``aabb``, else
     ``[-1, 1]^3`` - is only the contraction's inner region; hash-grid proposal networks take
-    the same box and contraction)."""
+    the same box and contraction); ``appearance_dim`` the length of a learned per-image
+    appearance embedding fed to the colour network (nerfstudio nerfacto's; 0: none), one per
+    training image, and ``appearance_eval`` what views without one (the test views) use:
+    ``"mean"`` (the mean of the training images' embeddings, nerfacto's default) or
+    ``"zero"`` (the zero vector)."""
 
     kind: ClassVar[str] = "ngp"
     hash_levels: int = 16
@@ -189,10 +195,14 @@ class NGPFieldConfig(_Component):
     density_bias: float = -1.0
     autocast_bf16: Union[bool, str] = "auto"
     contraction: Optional[str] = None
+    appearance_dim: int = 0
+    appearance_eval: str = "mean"
 
     def validate(self) -> None:
         C = _checks()
         C.check_choice("contraction", self.contraction, (None, "inf", "l2"))
+        C.check_int("appearance_dim", self.appearance_dim, ge=0)
+        C.check_choice("appearance_eval", self.appearance_eval, APPEARANCE_EVALS)
         C.check_int("hash_levels", self.hash_levels, ge=1)
         C.check_int("hash_features", self.hash_features, ge=1)
         C.check_int("hash_log2_size", self.hash_log2_size, ge=0, le=30)
@@ -732,6 +742,10 @@ def validate_config(cfg: TrainConfig) -> None:
                             f"got {type(getattr(cfg, comp)).__name__}")
     for comp in ("data", "field", "sampler", "optim", "loss", "run"):
         getattr(cfg, comp).validate()
+    if getattr(cfg.field, "appearance_dim", 0) and isinstance(cfg.sampler, HierarchicalConfig):
+        raise ValueError(f"appearance_dim={cfg.field.appearance_dim} needs a sampler that leaves the final pass to the "
+                         "model (proposal or occgrid): the hierarchical sampler evaluates the colour itself, "
+                         "without the image index")
     if isinstance(cfg.field, GaussianFieldConfig) != isinstance(cfg.sampler, DefaultStrategyConfig):
         raise ValueError(f"field {cfg.field.kind!r} and sampler {cfg.sampler.kind!r} do not go together: the "
                          "'gaussians' field is rasterized and densified by the 'default' strategy, which serves "

@@ -134,7 +134,8 @@ class NeRFModel(B.UsesOps, nn.Module):
         return Rays(rays_o, rays_d, b.near, b.far, b.hit)
 
     def forward(self, rays_o: Tensor, rays_d: Tensor, *, perturb: bool = False,
-                generator: Optional[torch.Generator] = None, bounds: Optional[RayBounds] = None) -> ModelOutputs:
+                generator: Optional[torch.Generator] = None, bounds: Optional[RayBounds] = None,
+                image_ids: Optional[Tensor] = None) -> ModelOutputs:
         """Render rays ``rays_o, rays_d [R, 3]`` (``rays_d`` un-normalised, ``t`` = z-depth).
 
         Every ray is rendered; a ray that misses the box gets the background colour, zero
@@ -144,15 +145,26 @@ class NeRFModel(B.UsesOps, nn.Module):
             perturb: stratified jitter of the samples (training); deterministic otherwise.
             generator: ``torch.Generator`` for the hierarchical sampler's jitter.
             bounds: the rays' bounds (:meth:`rays`), if the caller has them already.
+            image_ids: int64 ``[R]``, the image of each ray, for a final field with an
+                appearance embedding (``appearance_dim > 0``; ignored by other fields). None:
+                the field's choice for views without an embedding.
         """
         _check_rays(rays_o, rays_d)
+        if image_ids is not None and (not isinstance(image_ids, Tensor) or image_ids.shape != rays_o.shape[:1]):
+            raise ValueError(f"image_ids must be a tensor [R] = [{rays_o.shape[0]}], got "
+                             f"{list(image_ids.shape) if isinstance(image_ids, Tensor) else type(image_ids).__name__}")
         check_bool("perturb", perturb)
         rays = self.rays(rays_o, rays_d) if bounds is None else Rays(rays_o, rays_d, *bounds)
         sampled = self.sampler.sample(rays, self.field, self.renderer, perturb=perturb, generator=generator)
         if sampled.field_outputs is not None:
             rgb, sigma = sampled.field_outputs
         else:
-            rgb, sigma = self.final_field(sampled.samples.positions, sampled.samples.directions)
+            smp = sampled.samples
+            if image_ids is not None and getattr(self.final_field, "appearance_dim", 0):
+                ids = image_ids[smp.ray_indices] if smp.packed else image_ids[:, None].expand(smp.directions.shape[:-1])
+                rgb, sigma = self.final_field(smp.positions, smp.directions, image_ids=ids)
+            else:
+                rgb, sigma = self.final_field(smp.positions, smp.directions)
         final = self.renderer(rgb, sigma, sampled.samples)
         return ModelOutputs(final, sampled.coarse, rays, sampled.proposal_levels, sampled.stats)
 
@@ -191,14 +203,15 @@ class NeRFModel(B.UsesOps, nn.Module):
         return RayOutputs(torch.cat(rgb), torch.cat(depth), torch.cat(acc))
 
 
-def build_model(cfg: TrainConfig, near: float, far: float, aabb=None) -> NeRFModel:
+def build_model(cfg: TrainConfig, near: float, far: float, aabb=None, n_images: Optional[int] = None) -> NeRFModel:
     """The model of a configuration (seeded by the caller): its field (and the fine field of a
     hierarchical sampler with ``fine_network``), its sampler and its loss.
 
     ``aabb`` overrides ``cfg.data.aabb`` (pass the resolved box when it is ``"auto"``, for
     instance the dataset's); with neither, the model samples ``[near, far]``. A field with a
     ``contraction`` takes the box (default ``[-1, 1]^3``) as the contraction's inner region and
-    the model samples ``[near, far]`` unclipped (except with the occupancy grid).
+    the model samples ``[near, far]`` unclipped (except with the occupancy grid). ``n_images``:
+    the training images, for a field with an appearance embedding (one row each).
     """
     data_box = cfg.data.aabb
     box = aabb if aabb is not None else (None if isinstance(data_box, str) else data_box)
@@ -207,10 +220,10 @@ def build_model(cfg: TrainConfig, near: float, far: float, aabb=None) -> NeRFMod
         from .fields import UNIT_BOX
 
         box = UNIT_BOX
-    field = make_field(cfg.field, box, cfg.backend)
+    field = make_field(cfg.field, box, cfg.backend, n_images=n_images)
     s = cfg.sampler
     two_fields = isinstance(s, HierarchicalConfig) and s.fine_network and s.n_fine > 0
-    fine = make_field(cfg.field, box, cfg.backend) if two_fields else None
+    fine = make_field(cfg.field, box, cfg.backend, n_images=n_images) if two_fields else None
     extra = {} if contraction is None else {"contraction": contraction}  # the proposal networks contract as the field
     sampler = make_sampler(s, near=near, box=box, backend=cfg.backend, **extra)
     # a contracting field covers all space: its box is the contraction's, the rays are not clipped to it

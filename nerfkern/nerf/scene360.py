@@ -16,6 +16,13 @@ inward (like the Mip-NeRF 360 captures). Analytic ray tracing, deterministic, nu
 transparency, depth maps) and as a COLMAP capture (``images/``, ``sparse/0`` in binary with
 the surface points of the objects and the ground that the training views see). The JSON
 records ``near``/``far`` (0.05 and ``SKY_RADIUS * 1.5``) and no ``aabb``.
+
+``appearance=s > 0`` gives the training and validation views a per-image exposure and white
+balance, as a handheld capture's auto-exposure gives them (:func:`appearance_factors`): the
+linear colour of view ``k`` is multiplied by ``exp(s z_k) exp(0.3 s w_k)`` (one exposure
+factor, three white-balance factors; ``z_k``, ``w_k`` standard normal, drawn from ``seed``)
+and clipped to ``[0, 1]``. The test views keep the scene's own colours, so a test score
+measures the shared scene, not a guess of each test view's exposure.
 """
 
 from __future__ import annotations
@@ -39,7 +46,7 @@ from .shapes import dot_rows
 from .tracing import LIGHT_DIR, _all_t, _shade
 
 __all__ = ["GROUND_Z", "SKY_RADIUS", "CAMERA_ANGLE_X_360", "render_unbounded", "unbounded_cameras",
-           "make_unbounded_scene", "ensure_unbounded_scene", "unbounded_scene_is_current"]
+           "make_unbounded_scene", "ensure_unbounded_scene", "unbounded_scene_is_current", "appearance_factors"]
 
 #: Height of the ground plane (the lowest point of the objects).
 GROUND_Z: float = -0.79
@@ -159,11 +166,26 @@ def _render_view(c2w: np.ndarray, size: int, focal: float, supersample: int):
 
 
 def _params(**kw) -> dict:
+    if not kw.get("appearance"):  # the scenes written before the option existed stay current
+        kw.pop("appearance", None)
     return dict(kw)
 
 
+def appearance_factors(n: int, strength: float, seed: int = 0) -> np.ndarray:
+    """``[n, 3]`` per-view colour factors: view ``k``'s exposure ``exp(s z_k)`` times its white
+    balance ``exp(0.3 s w_k)`` per channel (``z``, ``w`` standard normal from ``seed``; all ones
+    for ``strength == 0``)."""
+    strength = float(strength)
+    if not (math.isfinite(strength) and strength >= 0):
+        raise ValueError(f"appearance must be a finite number >= 0, got {strength!r}")
+    rng = np.random.default_rng([seed, 360])
+    z, w = rng.standard_normal(n), rng.standard_normal((n, 3))
+    return np.exp(strength * z)[:, None] * np.exp(0.3 * strength * w)
+
+
 def make_unbounded_scene(out_dir, n_train: int = 60, n_val: int = 5, n_test: int = 10, size: int = 64,
-                         seed: int = 0, supersample: int = 2, point_stride: int = 4, workers: int | None = None) -> Path:
+                         seed: int = 0, supersample: int = 2, point_stride: int = 4, workers: int | None = None,
+                         appearance: float = 0.0) -> Path:
     """Render the unbounded scene and write it (deterministic: identical arguments, identical
     bytes) under ``out_dir``::
 
@@ -173,7 +195,9 @@ def make_unbounded_scene(out_dir, n_train: int = 60, n_val: int = 5, n_test: int
         nerfkern_scene.json                                                            marker, last
 
     ``point_stride``: every that-many-th pixel of the training views gives a sparse point
-    (objects and ground; the sky gives none, as in real captures). Returns ``Path(out_dir)``.
+    (objects and ground; the sky gives none, as in real captures). ``appearance``: the strength
+    of the training and validation views' per-image exposure and white balance (module
+    docstring; 0: none), whose factors go to ``appearance.json``. Returns ``Path(out_dir)``.
     Use :func:`ensure_unbounded_scene` to regenerate only when the parameters change."""
     n_train, n_val, n_test = (check_int(k, v, ge=1) for k, v in (("n_train", n_train), ("n_val", n_val),
                                                                   ("n_test", n_test)))
@@ -181,6 +205,10 @@ def make_unbounded_scene(out_dir, n_train: int = 60, n_val: int = 5, n_test: int
     supersample = check_int("supersample", supersample, ge=1)
     point_stride = check_int("point_stride", point_stride, ge=1)
     workers = min(2, os.cpu_count() or 1) if workers is None else check_int("workers", workers, ge=1)
+    if isinstance(appearance, bool) or not isinstance(appearance, (int, float)):
+        raise TypeError(f"appearance must be a number, got {type(appearance).__name__}")
+    factors = {"train": appearance_factors(n_train, appearance, seed),
+               "val": appearance_factors(n_val, appearance, seed + 1), "test": np.ones((n_test, 3))}
     root = Path(out_dir)
     root.mkdir(parents=True, exist_ok=True)
     marker = root / _MARKER
@@ -195,6 +223,7 @@ def make_unbounded_scene(out_dir, n_train: int = 60, n_val: int = 5, n_test: int
             (root / "images" / split).mkdir(parents=True, exist_ok=True)
             frames = []
             for k, (rgb, depth) in enumerate(pool.map(lambda c: _render_view(c, size, focal, supersample), ps)):
+                rgb = rgb * factors[split][k] if appearance else rgb
                 img = Image.fromarray(np.round(np.clip(rgb, 0, 1) * 255).astype(np.uint8))
                 img.save(root / split / f"r_{k}.png", format="PNG")
                 img.save(root / "images" / split / f"r_{k}.png", format="PNG")
@@ -223,9 +252,13 @@ def make_unbounded_scene(out_dir, n_train: int = 60, n_val: int = 5, n_test: int
            tracks)
     model = _colmap.model_from_cameras(names, poses, size, size, [focal, focal, size / 2.0, size / 2.0], "PINHOLE", pts)
     _colmap.write_model(model, root / "sparse" / "0", ".bin")
+    if appearance:
+        write_json(root / "appearance.json", {"strength": float(appearance),
+                                              "factors": {k: v.tolist() for k, v in factors.items()}}, indent=1)
     write_json(marker, {"generator": "nerfkern.nerf.scene360", "version": _VERSION,
                         "params": _params(n_train=n_train, n_val=n_val, n_test=n_test, size=size, seed=seed,
-                                          supersample=supersample, point_stride=point_stride)},
+                                          supersample=supersample, point_stride=point_stride,
+                                          appearance=appearance)},
                indent=4, sort_keys=True)
     return root
 
@@ -244,6 +277,7 @@ def unbounded_scene_is_current(out_dir, **params) -> bool:
     sig = inspect.signature(make_unbounded_scene)
     full = {k: v.default for k, v in sig.parameters.items() if k not in ("out_dir", "workers")}
     full.update({k: v for k, v in params.items() if k != "workers"})
+    full = _params(**full)
     marker = Path(out_dir) / _MARKER
     try:
         info = json.loads(marker.read_text(encoding="utf-8"))

@@ -20,7 +20,7 @@ resume), :meth:`Trainer.run` (the loop of :meth:`Trainer.next_batch` and
 
 One step's data path, top to bottom (nothing is handed back up):
 ``Trainer.next_batch`` -> :class:`RayBatch` -> ``Trainer.step(batch)`` ->
-``model.before_step`` (the sampler's upkeep) -> ``model(origins, directions)`` (bounds ->
+``model.before_step`` (the sampler's upkeep) -> ``model(origins, directions, image_ids=)`` (bounds ->
 sampler -> field -> renderer; :mod:`nerfkern.nerf.model`) -> ``ModelOutputs`` ->
 ``model.loss(outputs, batch.rgb)`` (:mod:`nerfkern.nerf.losses`) -> ``LossTerms`` ->
 backward, Adam, scheduler.
@@ -82,12 +82,14 @@ _STATE_PREFIXES = (("coarse.", "field."), ("fine.", "fine_field."), ("estimator.
 
 @dataclass(frozen=True)
 class RayBatch:
-    """One training batch: ``origins [B, 3]``, ``directions [B, 3]`` (un-normalised) and the
-    target colours ``rgb [B, 3]``."""
+    """One training batch: ``origins [B, 3]``, ``directions [B, 3]`` (un-normalised), the
+    target colours ``rgb [B, 3]`` and ``image_ids`` (int64 ``[B]``: the training image of each
+    ray, its index in the train split; what an appearance embedding reads)."""
 
     origins: Tensor
     directions: Tensor
     rgb: Tensor
+    image_ids: Optional[Tensor] = None
 
 
 def _lr_at(cfg: TrainConfig, step: int) -> float:
@@ -102,19 +104,21 @@ def _rng_state() -> dict:
     return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
 
 
-def _training_rays(ds: BlenderDataset, model: NeRFModel) -> Tuple[Tensor, Tensor, Tensor]:
+def _training_rays(ds: BlenderDataset, model: NeRFModel) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
     """All training rays ``(rays_o, rays_d, rgb)`` ``[M, 3]`` each that meet the model's box
-    (every ray without a box). Setup, once: the selection reads the hit mask on the host."""
+    (every ray without a box), and the image of each, int64 ``[M]``. Setup, once: the
+    selection reads the hit mask on the host."""
     rays_o, rays_d = ds.rays()
     rays_o, rays_d, rgb = rays_o.reshape(-1, 3), rays_d.reshape(-1, 3), ds.images.reshape(-1, 3)
+    ids = torch.arange(len(ds), dtype=torch.int64).repeat_interleave(ds.height * ds.width)
     if ds.masks is not None:  # masked-out pixels (mask < 0.5) are not trained on
         keep = (ds.masks.reshape(-1) >= 0.5).nonzero()[:, 0]
-        rays_o, rays_d, rgb = rays_o[keep], rays_d[keep], rgb[keep]
+        rays_o, rays_d, rgb, ids = rays_o[keep], rays_d[keep], rgb[keep], ids[keep]
     if model.aabb is not None:
         idx = model.rays(rays_o, rays_d).hit.nonzero()[:, 0]
         if idx.numel() < rays_o.shape[0]:
-            rays_o, rays_d, rgb = rays_o[idx], rays_d[idx], rgb[idx]
-    return rays_o.contiguous(), rays_d.contiguous(), rgb.contiguous()
+            rays_o, rays_d, rgb, ids = rays_o[idx], rays_d[idx], rgb[idx], ids[idx]
+    return rays_o.contiguous(), rays_d.contiguous(), rgb.contiguous(), ids.contiguous()
 
 
 def load_split(data, split: str, cfg: TrainConfig) -> BlenderDataset:
@@ -155,6 +159,15 @@ def _model_state(ckpt: dict) -> dict:
                 break
         state[key] = value
     return state
+
+
+def _train_images(ckpt: dict) -> Optional[int]:
+    """How many training images the run had: the checkpoint's ``train_images`` (earlier
+    checkpoints: the rows of the field's appearance table if it has one, else None)."""
+    if "train_images" in ckpt:
+        return int(ckpt["train_images"])
+    table = _model_state(ckpt).get("field.appearance.weight")
+    return None if table is None else int(table.shape[0])
 
 
 @dataclass
@@ -231,12 +244,15 @@ class Trainer:
         if aabb is None and _needs_box(cfg):  # these parts need a box: the dataset's
             aabb = self.train_ds.aabb
         near, far = data_bounds(self.train_ds, cfg)
-        self.model = build_model(cfg, near, far, aabb)
+        if ckpt is not None and ckpt.get("train_images", len(self.train_ds)) != len(self.train_ds):
+            raise ValueError(f"cannot resume {run_dir}: it was trained on {ckpt['train_images']} images, the train "
+                             f"split of {self.data} has {len(self.train_ds)}")
+        self.model = build_model(cfg, near, far, aabb, n_images=len(self.train_ds))
         o = cfg.optim
         self.optimizer = torch.optim.Adam(list(self.model.parameters()), lr=o.lr, eps=o.adam_eps,
                                           betas=tuple(o.adam_betas), fused=o.adam_fused or None)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lambda s: _lr_at(cfg, s) / o.lr)
-        self.rays_o, self.rays_d, self.rgb = _training_rays(self.train_ds, self.model)
+        self.rays_o, self.rays_d, self.rgb, self.image_ids = _training_rays(self.train_ds, self.model)
         self.gen = torch.Generator().manual_seed(cfg.run.seed)
         self.history: List[dict] = []
         self.global_step = 0
@@ -274,13 +290,13 @@ class Trainer:
     def next_batch(self) -> RayBatch:
         """``batch_rays`` training rays drawn uniformly, with replacement (the trainer's generator)."""
         idx = torch.randint(0, self.rays_o.shape[0], (self.cfg.optim.batch_rays,), generator=self.gen)
-        return RayBatch(self.rays_o[idx], self.rays_d[idx], self.rgb[idx])
+        return RayBatch(self.rays_o[idx], self.rays_d[idx], self.rgb[idx], self.image_ids[idx])
 
     def step(self, batch: RayBatch) -> Tuple[Tensor, Tensor]:
         """One optimisation step on ``batch``: the model's upkeep (:meth:`NeRFModel.before_step`),
         forward, loss, backward, Adam, scheduler. Returns the detached ``(loss, mse)``, unread."""
         self.model.before_step(self.global_step)
-        out = self.model(batch.origins, batch.directions, perturb=True, generator=self.gen)
+        out = self.model(batch.origins, batch.directions, perturb=True, generator=self.gen, image_ids=batch.image_ids)
         terms = self.model.loss(out, batch.rgb)
         st = out.stats  # counts are shapes: no host sync
         self.counts["rays"] += st.rays
@@ -300,7 +316,7 @@ class Trainer:
                    {"format": CHECKPOINT_FORMAT, "config": self.cfg.to_dict(), "model": self.model.state_dict(),
                     "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
                     "generator": self.gen.get_state(), "rng": _rng_state(), "step": self.global_step,
-                    "history": self.history, "train_time": self.train_time})
+                    "history": self.history, "train_time": self.train_time, "train_images": len(self.train_ds)})
 
     # ------------------------------------------------------------------ loop
     def run(self, *, stop_at: Optional[int] = None, progress: bool = True) -> None:
@@ -485,7 +501,8 @@ def evaluate_run(run_dir, data, *, format: Optional[str] = None, eval_views: Opt
     if aabb is None and _needs_box(cfg):
         aabb = test_ds.aabb
     near, far = data_bounds(test_ds, cfg)
-    model = build_model(cfg, near, far, aabb)
+    # an appearance embedding has one row per training image (the checkpoint says how many)
+    model = build_model(cfg, near, far, aabb, n_images=_train_images(ckpt))
     try:
         model.load_state_dict(_model_state(ckpt))
     except (KeyError, RuntimeError, ValueError) as exc:

@@ -46,10 +46,11 @@ class Field(DensityField, Protocol):
     def __call__(self, x: Tensor, d: Tensor) -> Tuple[Tensor, Tensor]: ...
 
 
-def make_field(cfg, box: Optional[Sequence[float]], backend: str = "warp") -> nn.Module:
+def make_field(cfg, box: Optional[Sequence[float]], backend: str = "warp", n_images: Optional[int] = None) -> nn.Module:
     """The :class:`Field` of a field configuration (:class:`~nerfkern.nerf.config.NeRFFieldConfig`
     or :class:`~nerfkern.nerf.config.NGPFieldConfig`); ``box`` is the scene box, which the
-    Instant-NGP field needs (its hash grid covers it)."""
+    Instant-NGP field needs (its hash grid covers it); ``n_images`` the training images, which
+    an appearance embedding needs (``appearance_dim > 0``: one row each)."""
     if isinstance(cfg, NGPFieldConfig):
         if box is None and cfg.contraction is not None:
             box = UNIT_BOX  # the contraction's inner region
@@ -60,7 +61,8 @@ def make_field(cfg, box: Optional[Sequence[float]], backend: str = "warp") -> nn
                         log2_hashmap_size=cfg.hash_log2_size, base_resolution=cfg.hash_base_resolution,
                         max_resolution=cfg.hash_max_resolution, width=cfg.width, sh_degree=cfg.sh_degree,
                         density_bias=cfg.density_bias, backend=backend, autocast_bf16=cfg.autocast_bf16,
-                        contraction=cfg.contraction)
+                        contraction=cfg.contraction, appearance_dim=cfg.appearance_dim,
+                        n_images=n_images if cfg.appearance_dim else None, appearance_eval=cfg.appearance_eval)
     if isinstance(cfg, NeRFFieldConfig):
         return NeRFMLP(depth=cfg.depth, width=cfg.width, skips=cfg.skips, pos_freqs=cfg.pos_freqs,
                        dir_freqs=cfg.dir_freqs, color_width=cfg.color_width,

@@ -13,6 +13,12 @@ Architecture (the paper's NeRF network; the defaults are the ``ngp`` preset's si
     c      = sigmoid(W_c3 relu(W_c2 relu(W_c1 [h, s(d)])))           colour MLP: two hidden layers
                                                                      of ``width``
 
+With ``appearance_dim = A > 0`` (nerfstudio nerfacto's per-image appearance embedding), the
+field holds a table ``E [n_images, A]`` (``nn.Embedding``, initialised N(0, 1)) and the colour
+network's first layer reads ``[h, s(d), E[i]]`` for a sample of image ``i``; views without a
+trained embedding (``image_ids=None``: the test views) read the mean of the table's rows
+(``appearance_eval="mean"``, nerfacto's default) or zeros (``"zero"``).
+
 All linear layers have no bias (tiny-cuda-nn's fully fused MLPs have none). The colour
 network reads all 16 outputs of the density network (the first is the raw log-density), as
 in Instant-NGP. The level resolutions are ``N_l = floor(N_0 b^l)`` with
@@ -95,11 +101,16 @@ class NGPField(B.UsesOps, nn.Module):
             cpu/cuda); the encodings and the outputs stay float32. ``"auto"``: only on a
             device that multiplies bfloat16 natively (:func:`nerfkern.nerf.runtime.native_bf16`;
             emulated bfloat16 products are many times slower than float32).
+        appearance_dim: length of the per-image appearance embedding (0: none).
+        n_images: rows of the embedding table: the training images (needed when
+            ``appearance_dim > 0``).
+        appearance_eval: ``"mean"`` or ``"zero"``: the embedding of views without one.
 
     Shapes: :meth:`forward` takes ``x [..., 3]`` and ``d [..., 3]`` whose leading dims
     broadcast against ``x``'s; it returns ``rgb [..., 3]`` in ``(0, 1)`` and ``sigma [...]``
     ``>= 0`` over ``x``'s leading dims. :meth:`density` gives the same ``sigma`` without the
-    colour network. Directions are normalised inside.
+    colour network. Directions are normalised inside. ``image_ids`` (int64, the shape of
+    ``d``'s leading dims) index the appearance embedding when there is one (ignored otherwise).
     """
 
     #: outputs of the density network (the first is the raw log-density)
@@ -108,7 +119,8 @@ class NGPField(B.UsesOps, nn.Module):
     def __init__(self, aabb: Sequence[float], *, n_levels: int = 16, n_features_per_level: int = 2,
                  log2_hashmap_size: int = 17, base_resolution: int = 16, max_resolution: float = 512,
                  width: int = 64, sh_degree: int = 4, density_bias: float = -1.0, backend: str = "warp",
-                 autocast_bf16: Union[bool, str] = False, contraction: Optional[str] = None) -> None:
+                 autocast_bf16: Union[bool, str] = False, contraction: Optional[str] = None,
+                 appearance_dim: int = 0, n_images: Optional[int] = None, appearance_eval: str = "mean") -> None:
         super().__init__()
         self.aabb = check_aabb("aabb", aabb)
         self.contraction = check_choice("contraction", contraction, CONTRACTIONS)
@@ -118,6 +130,11 @@ class NGPField(B.UsesOps, nn.Module):
         self.sh_degree = check_int("sh_degree", sh_degree, ge=1, le=4)
         self.density_bias = check_real("density_bias", density_bias, finite=True)
         self.autocast_bf16 = check_choice("autocast_bf16", autocast_bf16, (True, False, "auto"))
+        self.appearance_dim = check_int("appearance_dim", appearance_dim, ge=0)
+        self.appearance_eval = check_choice("appearance_eval", appearance_eval, ("mean", "zero"))
+        if self.appearance_dim and n_images is None:
+            raise ValueError(f"appearance_dim={appearance_dim} needs n_images (the training images, one embedding each)")
+        self.n_images = None if n_images is None else check_int("n_images", n_images, ge=1)
         lo, hi = self.aabb[:3], self.aabb[3:]
         self.register_buffer("box_min", torch.tensor(lo, dtype=torch.float32), persistent=False)
         self.register_buffer("box_size", torch.tensor([b - a for a, b in zip(lo, hi)], dtype=torch.float32),
@@ -127,9 +144,11 @@ class NGPField(B.UsesOps, nn.Module):
         enc_dim = self.encoding.n_output_dims
         self.density_mlp = nn.Sequential(nn.Linear(enc_dim, self.width, bias=False), nn.ReLU(),
                                          nn.Linear(self.width, self.GEO_DIM, bias=False))
-        self.color_in = nn.Linear(self.GEO_DIM + self.sh_degree**2, self.width, bias=False)
+        self.color_in = nn.Linear(self.GEO_DIM + self.sh_degree**2 + self.appearance_dim, self.width, bias=False)
         self.color_mlp = nn.Sequential(nn.Linear(self.width, self.width, bias=False), nn.ReLU(),
                                        nn.Linear(self.width, 3, bias=False))
+        if self.appearance_dim:  # created last: without it, the other parameters draw the same initial values
+            self.appearance = nn.Embedding(self.n_images, self.appearance_dim)
         self.ops = B.ops(backend)
         self.backend_changed()
 
@@ -139,6 +158,8 @@ class NGPField(B.UsesOps, nn.Module):
 
     def extra_repr(self) -> str:
         c = f", contraction={self.contraction!r}" if self.contraction is not None else ""
+        if self.appearance_dim:
+            c += f", appearance={self.n_images}x{self.appearance_dim} ({self.appearance_eval} for other views)"
         return (f"aabb={self.aabb}{c}, width={self.width}, sh_degree={self.sh_degree}, "
                 f"density_bias={self.density_bias}, backend={self.backend}")
 
@@ -180,10 +201,32 @@ class NGPField(B.UsesOps, nn.Module):
         :meth:`forward`'s ``sigma``), e.g. to update an occupancy grid."""
         return self._geo(x)[1]
 
-    def forward(self, x: Tensor, d: Tensor) -> Tuple[Tensor, Tensor]:
-        """``rgb [..., 3]`` and ``sigma [...]`` at points ``x [..., 3]`` seen along ``d``."""
+    def appearance_of(self, image_ids: Optional[Tensor]) -> Optional[Tensor]:
+        """The appearance embeddings ``[..., appearance_dim]`` of ``image_ids`` (int64 ``[...]``),
+        or, for ``None``, the one vector ``[appearance_dim]`` of views without an embedding
+        (``appearance_eval``: the mean of the table's rows, or zeros); None without an embedding."""
+        if not self.appearance_dim:
+            return None
+        table = self.appearance.weight
+        if image_ids is None:
+            return table.mean(dim=0) if self.appearance_eval == "mean" else table.new_zeros(self.appearance_dim)
+        return self.appearance(image_ids)
+
+    def forward(self, x: Tensor, d: Tensor, image_ids: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
+        """``rgb [..., 3]`` and ``sigma [...]`` at points ``x [..., 3]`` seen along ``d`` (from
+        the images ``image_ids``, when the field has an appearance embedding)."""
         if d.shape[-1] != 3:
             raise ValueError(f"d must have shape [..., 3], got {list(d.shape)}")
+        a = None
+        if self.appearance_dim:
+            if image_ids is not None:
+                if not isinstance(image_ids, Tensor) or image_ids.dtype != torch.int64:
+                    raise TypeError(f"image_ids must be an int64 tensor, got "
+                                    f"{image_ids.dtype if isinstance(image_ids, Tensor) else type(image_ids).__name__}")
+                if tuple(image_ids.shape) != tuple(d.shape[:-1]):
+                    raise ValueError(f"image_ids must have d's leading shape {list(d.shape[:-1])}, "
+                                     f"got {list(image_ids.shape)}")
+            a = self.appearance_of(image_ids)
         h, sigma = self._geo(x)
         d_unit = d / torch.linalg.vector_norm(d, dim=-1, keepdim=True).clamp_min(1e-12)
         s = self.ops.spherical_harmonics_encoding(d_unit.reshape(-1, 3).contiguous(), self.sh_degree)
@@ -191,11 +234,17 @@ class NGPField(B.UsesOps, nn.Module):
         w = self.color_in.weight
         if self._autocast(x):
             with torch.autocast(x.device.type, dtype=torch.bfloat16):
-                rgb = self._color(h.to(torch.bfloat16), s.to(torch.bfloat16), w)
+                rgb = self._color(h.to(torch.bfloat16), s.to(torch.bfloat16), w,
+                                  None if a is None else a.to(torch.bfloat16))
             return rgb.float(), sigma
-        return self._color(h, s, w), sigma
+        return self._color(h, s, w, a), sigma
 
-    def _color(self, h: Tensor, s: Tensor, w: Tensor) -> Tensor:
+    def _color(self, h: Tensor, s: Tensor, w: Tensor, a: Optional[Tensor] = None) -> Tensor:
         # W [h, s(d)] == W_h h + W_s s(d), the direction term once per direction given
-        hidden = F.relu(F.linear(h, w[:, :self.GEO_DIM]) + F.linear(s, w[:, self.GEO_DIM:]))
+        if a is None:
+            hidden = F.relu(F.linear(h, w[:, :self.GEO_DIM]) + F.linear(s, w[:, self.GEO_DIM:]))
+        else:  # W [h, s(d), a] == W_h h + W_s s(d) + W_a a, the appearance term once per ray (or once)
+            n_sh = self.sh_degree**2
+            hidden = F.relu(F.linear(h, w[:, :self.GEO_DIM]) + F.linear(s, w[:, self.GEO_DIM:self.GEO_DIM + n_sh])
+                            + F.linear(a, w[:, self.GEO_DIM + n_sh:]))
         return torch.sigmoid(self.color_mlp(hidden))
