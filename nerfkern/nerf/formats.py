@@ -344,6 +344,11 @@ def _assemble(fr: _Frames, split: str, downscale: int, white_background: bool, d
     if not near < far:
         far = near * 4.0 + 1e-6
 
+    for k in idx:  # one size per split (the dataset's images are one [N, H, W, 3] tensor): refused before reading
+        if fr.sizes[k] != fr.sizes[idx[0]]:
+            raise ValueError(f"{fr.where[k]}: camera size {fr.sizes[k][0]}x{fr.sizes[k][1]} differs from "
+                             f"{fr.sizes[idx[0]][0]}x{fr.sizes[idx[0]][1]} of {fr.where[idx[0]]}: images of different "
+                             f"sizes in one split are not supported (resize them to one size)")
     images, alphas, masks, scales = _load_image_set(fr, idx, downscale, white_background, dtype, images_dir)
     h, w = images.shape[1:3]
     intr = np.array([fr.intr[k] for k in idx], dtype=np.float64)
@@ -461,9 +466,14 @@ def load_nerfstudio(root, split: str = "train", downscale: int = 1, white_backgr
     ``SIMPLE_PINHOLE``, ``SIMPLE_RADIAL``, ``RADIAL``; default ``OPENCV``) are read at the top
     level and may be overridden per frame. Each frame has ``file_path`` (relative to ``root``)
     and the OpenGL camera-to-world ``transform_matrix``; ``mask_path`` (0: ignore the pixel)
-    is optional. ``applied_transform`` (``[3, 4]``, the transform nerfstudio applied to the
-    COLMAP world) is checked and applied to COLMAP points found beside the file
-    (``colmap/sparse/0`` or ``sparse/0``), so they sit in the poses' world. Downscaling reads
+    is optional. The sparse points (:attr:`NeRFDataset.points`: the scene box, near/far, a
+    splatting model's start) come from ``ply_file_path`` when the JSON has it (a PLY file
+    relative to ``root``, :func:`nerfkern.nerf.pointcloud.read_points_ply`; ``ns-process-data``
+    writes it in the poses' world, ``applied_transform`` already applied, so it is read as it
+    is; points without colours get grey), else from a COLMAP model beside the file
+    (``colmap/sparse/0`` or ``sparse/0``), to which ``applied_transform`` (``[3, 4]``, the
+    transform nerfstudio applied to the COLMAP world; checked) is applied, so they sit in the
+    poses' world. Either way they then take the normalisation of the poses. Downscaling reads
     ``images_{k}/`` beside the image folder when present.
     """
     root = _common_args(root, split, downscale, white_background, dtype, normalize)
@@ -531,8 +541,21 @@ def load_nerfstudio(root, split: str = "train", downscale: int = 1, white_backgr
         fr.add(Path(fp).as_posix(), path, c2w,
                (fx, fy, cx, cy), (int(wv), int(hv)), dist, kind == "fisheye", None if mp is None else root / mp,
                f"{json_path}: {where} ({fp})")
-    model_dir = _colmap.find_model(root / "colmap") or (_colmap.find_model(root) if (root / "sparse").is_dir()
-                                                        else None)
+    ply = meta.get("ply_file_path")
+    if ply is not None and (not isinstance(ply, str) or not ply):
+        raise ValueError(f"{json_path}: 'ply_file_path' must be a non-empty string, got {ply!r}")
+    model_dir = None if ply is not None else (
+        _colmap.find_model(root / "colmap") or (_colmap.find_model(root) if (root / "sparse").is_dir() else None))
+    if ply is not None:  # written in the poses' world (applied_transform included), as ns-process-data does
+        from .pointcloud import read_points_ply
+
+        ply_path = root / ply
+        if not ply_path.is_file():
+            raise FileNotFoundError(f"{json_path}: 'ply_file_path' names {ply_path}, which does not exist")
+        xyz, rgb = read_points_ply(ply_path)
+        if len(xyz):
+            fr.points = xyz
+            fr.point_colors = rgb if rgb is not None else np.full((len(xyz), 3), 128, dtype=np.uint8)
     if model_dir is not None:
         pts = _colmap.read_model(model_dir).points
         if len(pts):
