@@ -280,8 +280,9 @@ def _load_image_set(fr: _Frames, idx: List[int], downscale: int, white_backgroun
             images = torch.empty((n, hh, ww, 3), dtype=dtype)
             alphas = torch.empty((n, hh, ww), dtype=dtype)
         elif (hh, ww) != size0:
-            raise ValueError(f"{path}: image size {ww}x{hh} differs from {size0[1]}x{size0[0]} of "
-                             f"{fr.paths[idx[0]]}: one dataset holds images of one size")
+            raise ValueError(f"{path} ({fr.where[k]}): image size {ww}x{hh} differs from {size0[1]}x{size0[0]} of "
+                             f"{fr.paths[idx[0]]} ({fr.where[idx[0]]}): images of different sizes in one split are "
+                             f"not supported (the dataset's images are one [N, H, W, 3] tensor; resize them to one size)")
         if mask is not None:
             if masks is None:
                 masks = torch.ones((n, hh, ww), dtype=dtype)
@@ -344,11 +345,6 @@ def _assemble(fr: _Frames, split: str, downscale: int, white_background: bool, d
     if not near < far:
         far = near * 4.0 + 1e-6
 
-    for k in idx:  # one size per split (the dataset's images are one [N, H, W, 3] tensor): refused before reading
-        if fr.sizes[k] != fr.sizes[idx[0]]:
-            raise ValueError(f"{fr.where[k]}: camera size {fr.sizes[k][0]}x{fr.sizes[k][1]} differs from "
-                             f"{fr.sizes[idx[0]][0]}x{fr.sizes[idx[0]][1]} of {fr.where[idx[0]]}: images of different "
-                             f"sizes in one split are not supported (resize them to one size)")
     images, alphas, masks, scales = _load_image_set(fr, idx, downscale, white_background, dtype, images_dir)
     h, w = images.shape[1:3]
     intr = np.array([fr.intr[k] for k in idx], dtype=np.float64)
