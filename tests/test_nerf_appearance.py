@@ -207,3 +207,15 @@ def test_appearance_trains_resumes_and_evaluates(scene, tmp_path):
     assert m["n_views"] == 1 and np.isfinite(m["psnr_mean"])
     # the fixed choice is part of the run's configuration
     assert json.loads((res.run_dir / "config.json").read_text())["field"]["appearance_eval"] == "mean"
+
+
+def test_command_line_option():
+    from nerfkern import cli
+
+    parser = cli.build_parser()
+    args = parser.parse_args(["train", "--data", ".", "--preset", "nerfacto", "--appearance-dim", "32"])
+    assert cli._config(args, parser).field.appearance_dim == 32
+    args = parser.parse_args(["train", "--data", ".", "--preset", "nerfacto"])
+    assert cli._config(args, parser).field.appearance_dim == 0
+    with pytest.raises(SystemExit):  # the hierarchical sampler cannot feed it: a usage error
+        cli._config(parser.parse_args(["train", "--data", ".", "--preset", "demo", "--appearance-dim", "8"]), parser)
