@@ -13,12 +13,13 @@ Modules, each importing only those listed before it (and :mod:`nerfkern`):
 * :mod:`~nerfkern.nerf.data` - the one dataset type (``NeRFDataset``: per-image intrinsics, lens
   distortion, masks, points) and the Blender-format loader (``load_blender``, the box as ``aabb``);
 * :mod:`~nerfkern.nerf.colmap` - COLMAP's sparse-model files, text and binary (numpy only);
+* :mod:`~nerfkern.nerf.pointcloud` - point-cloud PLY files, ASCII and binary (numpy only);
 * :mod:`~nerfkern.nerf.formats` - nerfstudio, COLMAP and LLFF captures, format detection, scene
   normalisation (``load_dataset``);
 * :mod:`~nerfkern.nerf.metrics`, :mod:`~nerfkern.nerf.viz` - PSNR/SSIM; PNGs, depth colours, plots;
 * :mod:`~nerfkern.nerf.rays` - ``Rays`` and ``Samples``, what flows from the rays to the renderer;
-* :mod:`~nerfkern.nerf.fields` - the ``Field`` protocol: the NeRF MLP, the Instant-NGP field,
-  the proposal density MLP;
+* :mod:`~nerfkern.nerf.fields` - the ``Field`` protocol: the NeRF MLP, the Instant-NGP field
+  (with optional per-image appearance embeddings), the proposal density MLP;
 * :mod:`~nerfkern.nerf.renderer` - compositing, and nothing else (``VolumeRenderer``, ``PassResult``);
 * :mod:`~nerfkern.nerf.samplers` - the ``Sampler`` protocol, one file per sampler
   (hierarchical, occupancy grid, proposal);
