@@ -219,3 +219,16 @@ def test_command_line_option():
     assert cli._config(args, parser).field.appearance_dim == 0
     with pytest.raises(SystemExit):  # the hierarchical sampler cannot feed it: a usage error
         cli._config(parser.parse_args(["train", "--data", ".", "--preset", "demo", "--appearance-dim", "8"]), parser)
+
+
+def test_compare_appearance_bench_smoke(tmp_path, capsys):
+    from nerfkern.bench import compare_appearance
+
+    small = [f"--set={k}={v}" for k, v in SMALL.items()] + ["--set=batch_rays=64", "--set=backend='torch'",
+                                                               "--set=proposal_samples=(8, 8)",
+                                                               "--set=proposal_nerf_samples=8"]
+    assert compare_appearance.main(["--data", str(tmp_path / "s"), "--scene-size", "8", "--scene-views", "4",
+                                    "--scene-test-views", "1", "--scene-supersample", "1",
+                                    "--steps", "2", "--out", str(tmp_path / "runs"), *small]) == 0
+    text = capsys.readouterr().out
+    assert "| 0 | " in text and "| 32 | " in text and "(mean)" in text and "(zero)" in text
