@@ -4,19 +4,21 @@ measures it (the model's forward passes over a test view's rays in chunks of the
 ``eval_chunk``, without ray generation or scoring).
 
     python -m nerfkern.bench.render_speed [--presets demo,tiny,nerfacto,vanilla] [--steps 1]
-        [--rounds 3] [--threads 1]
+        [--rounds 3] [--threads 1] [--set KEY=VALUE ...]
 
 Each preset trains ``--steps`` steps on its default scene (``nerfkern demo``'s: the box scene,
 the unbounded scene for ``nerfacto``), then test view 0 is rendered once per round, the
 presets taking turns; the median time gives the fps. For presets whose samples per ray are
 fixed (the hierarchical sampler of ``demo``, ``tiny``, ``vanilla``; the proposal sampler of
 ``nerfacto``) a view's cost does not depend on how long the networks trained; for the
-occupancy grid (``ngp``) it does, so measure it after a full run (``metrics.json``).
+occupancy grid (``ngp``) it does, so measure it after a full run (``metrics.json``). ``--set``
+overrides flat config names of every preset (``--set autocast_bf16=False``).
 """
 
 from __future__ import annotations
 
 import argparse
+import ast
 import os
 import statistics
 import tempfile
@@ -38,7 +40,15 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--box-data", default=None, help="the box scene (default: nerfkern demo's)")
     p.add_argument("--unbounded-data", default=None, help="the unbounded scene (default: nerfkern demo's)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     args = p.parse_args(argv)
+    sets = {}
+    for kv in args.set:
+        k, _, v = kv.partition("=")
+        try:
+            sets[k] = ast.literal_eval(v)
+        except (ValueError, SyntaxError):
+            sets[k] = v
 
     import torch
 
@@ -54,8 +64,8 @@ def main(argv=None) -> int:
     for preset in [s.strip() for s in args.presets.split(",") if s.strip()]:
         data = (ensure_unbounded_scene(args.unbounded_data or DEFAULT_DEMO360_DATA) if preset == "nerfacto"
                 else ensure_scene(args.box_data or DEFAULT_DEMO_DATA))
-        cfg = make_config(preset, steps=args.steps, threads=args.threads, adaptive_threads=False,
-                          max_train_seconds=None)
+        cfg = make_config(preset, **dict(sets, steps=args.steps, threads=args.threads, adaptive_threads=False,
+                                         max_train_seconds=None))
         t = Trainer(data, cfg, out_dir=out, name=preset, log=lambda s: None)
         t.run(progress=False)
         test = load_split(data, "test", cfg)
