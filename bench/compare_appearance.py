@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import dataclasses
 import os
 import tempfile
 import time
@@ -107,7 +108,8 @@ def main(argv=None) -> int:
     rows = []
     for dim in [int(s) for s in args.dims.split(",") if s.strip()]:
         cfg = make_config("nerfacto", **dict(sets, steps=args.steps, threads=args.threads, seed=args.seed,
-                                             adaptive_threads=False, max_train_seconds=None, appearance_dim=dim))
+                                             adaptive_threads=False, appearance_dim=dim))
+        cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, max_train_seconds=None))  # every step
         t = Trainer(data, cfg, out_dir=out, name=f"dim{dim}-{time.strftime('%H%M%S')}", log=lambda s: None)
         start = _load()
         t.run(progress=False)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import dataclasses
 import os
 import statistics
 import tempfile
@@ -64,8 +65,8 @@ def main(argv=None) -> int:
     for preset in [s.strip() for s in args.presets.split(",") if s.strip()]:
         data = (ensure_unbounded_scene(args.unbounded_data or DEFAULT_DEMO360_DATA) if preset == "nerfacto"
                 else ensure_scene(args.box_data or DEFAULT_DEMO_DATA))
-        cfg = make_config(preset, **dict(sets, steps=args.steps, threads=args.threads, adaptive_threads=False,
-                                         max_train_seconds=None))
+        cfg = make_config(preset, **dict(sets, steps=args.steps, threads=args.threads, adaptive_threads=False))
+        cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, max_train_seconds=None))  # every step
         t = Trainer(data, cfg, out_dir=out, name=preset, log=lambda s: None)
         t.run(progress=False)
         test = load_split(data, "test", cfg)
