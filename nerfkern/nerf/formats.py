@@ -280,8 +280,9 @@ def _load_image_set(fr: _Frames, idx: List[int], downscale: int, white_backgroun
             images = torch.empty((n, hh, ww, 3), dtype=dtype)
             alphas = torch.empty((n, hh, ww), dtype=dtype)
         elif (hh, ww) != size0:
-            raise ValueError(f"{path}: image size {ww}x{hh} differs from {size0[1]}x{size0[0]} of "
-                             f"{fr.paths[idx[0]]}: one dataset holds images of one size")
+            raise ValueError(f"{path} ({fr.where[k]}): image size {ww}x{hh} differs from {size0[1]}x{size0[0]} of "
+                             f"{fr.paths[idx[0]]} ({fr.where[idx[0]]}): images of different sizes in one split are "
+                             f"not supported (the dataset's images are one [N, H, W, 3] tensor; resize them to one size)")
         if mask is not None:
             if masks is None:
                 masks = torch.ones((n, hh, ww), dtype=dtype)
@@ -461,9 +462,14 @@ def load_nerfstudio(root, split: str = "train", downscale: int = 1, white_backgr
     ``SIMPLE_PINHOLE``, ``SIMPLE_RADIAL``, ``RADIAL``; default ``OPENCV``) are read at the top
     level and may be overridden per frame. Each frame has ``file_path`` (relative to ``root``)
     and the OpenGL camera-to-world ``transform_matrix``; ``mask_path`` (0: ignore the pixel)
-    is optional. ``applied_transform`` (``[3, 4]``, the transform nerfstudio applied to the
-    COLMAP world) is checked and applied to COLMAP points found beside the file
-    (``colmap/sparse/0`` or ``sparse/0``), so they sit in the poses' world. Downscaling reads
+    is optional. The sparse points (:attr:`NeRFDataset.points`: the scene box, near/far, a
+    splatting model's start) come from ``ply_file_path`` when the JSON has it (a PLY file
+    relative to ``root``, :func:`nerfkern.nerf.pointcloud.read_points_ply`; ``ns-process-data``
+    writes it in the poses' world, ``applied_transform`` already applied, so it is read as it
+    is; points without colours get grey), else from a COLMAP model beside the file
+    (``colmap/sparse/0`` or ``sparse/0``), to which ``applied_transform`` (``[3, 4]``, the
+    transform nerfstudio applied to the COLMAP world; checked) is applied, so they sit in the
+    poses' world. Either way they then take the normalisation of the poses. Downscaling reads
     ``images_{k}/`` beside the image folder when present.
     """
     root = _common_args(root, split, downscale, white_background, dtype, normalize)
@@ -531,8 +537,21 @@ def load_nerfstudio(root, split: str = "train", downscale: int = 1, white_backgr
         fr.add(Path(fp).as_posix(), path, c2w,
                (fx, fy, cx, cy), (int(wv), int(hv)), dist, kind == "fisheye", None if mp is None else root / mp,
                f"{json_path}: {where} ({fp})")
-    model_dir = _colmap.find_model(root / "colmap") or (_colmap.find_model(root) if (root / "sparse").is_dir()
-                                                        else None)
+    ply = meta.get("ply_file_path")
+    if ply is not None and (not isinstance(ply, str) or not ply):
+        raise ValueError(f"{json_path}: 'ply_file_path' must be a non-empty string, got {ply!r}")
+    model_dir = None if ply is not None else (
+        _colmap.find_model(root / "colmap") or (_colmap.find_model(root) if (root / "sparse").is_dir() else None))
+    if ply is not None:  # written in the poses' world (applied_transform included), as ns-process-data does
+        from .pointcloud import read_points_ply
+
+        ply_path = root / ply
+        if not ply_path.is_file():
+            raise FileNotFoundError(f"{json_path}: 'ply_file_path' names {ply_path}, which does not exist")
+        xyz, rgb = read_points_ply(ply_path)
+        if len(xyz):
+            fr.points = xyz
+            fr.point_colors = rgb if rgb is not None else np.full((len(xyz), 3), 128, dtype=np.uint8)
     if model_dir is not None:
         pts = _colmap.read_model(model_dir).points
         if len(pts):
