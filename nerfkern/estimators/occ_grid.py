@@ -229,12 +229,15 @@ class OccGridEstimator(AbstractEstimator):
     @torch.no_grad()
     def keep_visible(self, ray_indices: Tensor, t_starts: Tensor, t_ends: Tensor, packed_info: Tensor, *,
                      sigmas: Optional[Tensor] = None, alphas: Optional[Tensor] = None, early_stop_eps: float = 1e-4,
-                     alpha_thre: float = 0.0) -> Tuple[Tensor, Tensor, Tensor]:
+                     alpha_thre: float = 0.0, return_mask: bool = False):
         """The second half of :meth:`sampling` (nerfkern extension): of :meth:`march`'s samples,
         keep those with transmittance ``T_i >= early_stop_eps`` and ``alpha_i >= min(alpha_thre,
         occs.mean())``, judged from ``sigmas`` (or else ``alphas``) ``[n_samples]``.
 
-        Returns ``(ray_indices, t_starts, t_ends)`` of the kept samples."""
+        Returns ``(ray_indices, t_starts, t_ends)`` of the kept samples, in :meth:`march`'s
+        order; with ``return_mask=True`` also the bool ``[n_samples]`` mask that picked them
+        (``t_starts[mask]`` are the kept ``t_starts``), so that per-sample values computed
+        for the visibility test can be carried over to the kept samples."""
         _, vis_density, vis_alpha, compact = self._ops()
         early_stop_eps = C.check_real("early_stop_eps", early_stop_eps, ge=0.0)
         alpha_thre = C.check_real("alpha_thre", alpha_thre, ge=0.0)
@@ -247,7 +250,9 @@ class OccGridEstimator(AbstractEstimator):
         else:
             masks = vis_alpha(alphas.to(t_starts.dtype), packed_info=packed_info, early_stop_eps=early_stop_eps,
                               alpha_thre=alpha_thre)
-        return compact(masks, packed_info, ray_indices, t_starts, t_ends)
+        C.check_bool("return_mask", return_mask)
+        kept = compact(masks, packed_info, ray_indices, t_starts, t_ends)
+        return (*kept, masks) if return_mask else kept
 
     @torch.no_grad()
     def update_every_n_steps(self, step: int, occ_eval_fn: Callable, occ_thre: float = 1e-2,

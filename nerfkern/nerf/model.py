@@ -11,7 +11,9 @@ the one before returned and nothing handed back up:
    the final pass, and what the sampler computed on the way (a coarse pass, proposal levels,
    counts);
 3. the field (``fine_field`` when the model has one, else ``field``) at the samples, unless
-   the sampler returned its outputs there already;
+   the sampler returned its outputs there already (given the samples' ``encoding``, which the
+   sampler's field computed while sampling, ``field`` starts from it instead of encoding the
+   positions again);
 4. ``renderer`` (:class:`~nerfkern.nerf.renderer.VolumeRenderer`): the final pass.
 
 The result is :class:`ModelOutputs`, from which :class:`~nerfkern.nerf.losses.NeRFLoss`
@@ -149,10 +151,13 @@ class NeRFModel(B.UsesOps, nn.Module):
         check_bool("perturb", perturb)
         rays = self.rays(rays_o, rays_d) if bounds is None else Rays(rays_o, rays_d, *bounds)
         sampled = self.sampler.sample(rays, self.field, self.renderer, perturb=perturb, generator=generator)
+        s = sampled.samples
         if sampled.field_outputs is not None:
             rgb, sigma = sampled.field_outputs
+        elif s.encoding is not None and self.fine_field is None:  # the sampler's field encoded them already
+            rgb, sigma = self.field(s.positions, s.directions, encoding=s.encoding)
         else:
-            rgb, sigma = self.final_field(sampled.samples.positions, sampled.samples.directions)
+            rgb, sigma = self.final_field(s.positions, s.directions)
         final = self.renderer(rgb, sigma, sampled.samples)
         return ModelOutputs(final, sampled.coarse, rays, sampled.proposal_levels, sampled.stats)
 

@@ -52,6 +52,10 @@ class Samples:
             the sampler placed intervals, not points).
         edges: batched layouts with contiguous intervals: ``[R, n + 1]``
             (``t_starts = edges[:, :-1]``, ``t_ends = edges[:, 1:]``).
+        encoding: the sampler's field's position encoding at ``positions``, ``[N, E]``,
+            computed while sampling (without gradients) and handed on, so that the final pass
+            need not compute it again (:meth:`~nerfkern.nerf.fields.NGPField.density_and_encoding`);
+            None: the field encodes the positions itself.
     """
 
     t_starts: Tensor
@@ -63,6 +67,7 @@ class Samples:
     ray_indices: Optional[Tensor] = None
     t: Optional[Tensor] = None
     edges: Optional[Tensor] = None
+    encoding: Optional[Tensor] = None
 
     @property
     def packed(self) -> bool:

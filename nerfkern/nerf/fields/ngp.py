@@ -65,6 +65,42 @@ class _TruncExp(torch.autograd.Function):
         return grad * torch.exp(x.clamp(-TRUNC_EXP_CLAMP, TRUNC_EXP_CLAMP))
 
 
+class _GivenEncoding(torch.autograd.Function):
+    """The hash-grid encoding ``e`` of ``u`` given (computed earlier without gradients), with
+    the op's gradient: the backward is the encoding's own (the Warp op's backward kernels, or
+    the twin's autograd graph rebuilt at ``u``), so ``e`` and the gradients are exactly those
+    of calling the encoding here."""
+
+    @staticmethod
+    def forward(ctx, e: Tensor, u: Tensor, table: Tensor, backend: str, base_resolution: int,
+                per_level_scale: float) -> Tensor:
+        ctx.save_for_backward(u, table)
+        ctx.nk_args = (backend, base_resolution, per_level_scale)
+        return e.view_as(e)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        u, table = ctx.saved_tensors
+        backend, base_resolution, per_level_scale = ctx.nk_args
+        needs = [bool(ctx.needs_input_grad[1]), bool(ctx.needs_input_grad[2])]
+        grad_u = grad_table = None
+        if backend == "warp":
+            res = torch.ops.nerfkern.hash_grid_encoding_backward(u, table, base_resolution, per_level_scale, True,
+                                                                 grad.contiguous(), needs)
+            grad_u = res[0] if needs[0] else None
+            grad_table = res[1] if needs[1] else None
+        elif any(needs):
+            from nerfkern.reference.hashgrid import hash_grid_encoding as twin
+
+            with torch.enable_grad():
+                u_, t_ = u.detach().requires_grad_(needs[0]), table.detach().requires_grad_(needs[1])
+                wrt = [v for v, need in zip((u_, t_), needs) if need]
+                got = list(torch.autograd.grad(twin(u_, t_, base_resolution, per_level_scale), wrt, grad))
+            grad_u = got.pop(0) if needs[0] else None
+            grad_table = got.pop(0) if needs[1] else None
+        return None, grad_u, grad_table, None, None, None
+
+
 def trunc_exp(x: Tensor) -> Tensor:
     """Truncated exponential: ``exp(x)``; its gradient is ``exp(clamp(x, -15, 15))``
     (Instant-NGP's density activation). First derivatives only."""
@@ -156,16 +192,35 @@ class NGPField(B.UsesOps, nn.Module):
             return False
         return self.autocast_bf16 is True or native_bf16(x.device)
 
-    def _geo(self, x: Tensor) -> Tuple[Tensor, Tensor]:
-        """``(h [..., 16], sigma [...])`` at points ``x [..., 3]``."""
+    def _unit(self, x: Tensor) -> Tensor:
+        """The hash grid's input ``[N, 3]`` at points ``x [..., 3]``."""
         if x.shape[-1] != 3:
             raise ValueError(f"x must have shape [..., 3], got {list(x.shape)}")
-        lead = x.shape[:-1]
         u = self.unit_positions(x).reshape(-1, 3)
-        enc = self.encoding
         if self.contraction is not None:  # rounding at infinity: keep the grid's input in the cube
             u = u.clamp(0.0, 1.0)
-        e = self.ops.hash_grid_encoding(u.contiguous(), enc.table, enc.base_resolution, enc.per_level_scale)
+        return u.contiguous()
+
+    def _encode(self, u: Tensor, encoding: Optional[Tensor]) -> Tensor:
+        enc = self.encoding
+        if encoding is None:
+            return self.ops.hash_grid_encoding(u, enc.table, enc.base_resolution, enc.per_level_scale)
+        if encoding.shape != (u.shape[0], enc.n_output_dims) or encoding.dtype != u.dtype:
+            raise ValueError(f"encoding must be [{u.shape[0]}, {enc.n_output_dims}] {u.dtype} (the encoding of x), "
+                             f"got {list(encoding.shape)} {encoding.dtype}")
+        if not torch.is_grad_enabled() or not (u.requires_grad or enc.table.requires_grad):
+            return encoding
+        return _GivenEncoding.apply(encoding, u, enc.table, self.ops.name, enc.base_resolution, enc.per_level_scale)
+
+    def _geo(self, x: Tensor, encoding: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
+        """``(h [..., 16], sigma [...])`` at points ``x [..., 3]``."""
+        h, sigma, _ = self._geo_encoded(x, encoding)
+        return h, sigma
+
+    def _geo_encoded(self, x: Tensor, encoding: Optional[Tensor] = None) -> Tuple[Tensor, Tensor, Tensor]:
+        lead = x.shape[:-1]
+        u = self._unit(x)
+        e = self._encode(u, encoding)
         if self._autocast(x):
             with torch.autocast(x.device.type, dtype=torch.bfloat16):
                 h = self.density_mlp(e.to(torch.bfloat16)).float()
@@ -173,18 +228,32 @@ class NGPField(B.UsesOps, nn.Module):
             h = self.density_mlp(e)
         inside = ((u >= 0) & (u <= 1)).all(dim=-1)
         sigma = trunc_exp(h[:, 0] + self.density_bias) * inside.to(h.dtype)
-        return h.reshape(*lead, self.GEO_DIM), sigma.reshape(lead)
+        return h.reshape(*lead, self.GEO_DIM), sigma.reshape(lead), e
 
     def density(self, x: Tensor) -> Tensor:
         """``sigma [...]`` at points ``x [..., 3]`` (the density network only; equal to
         :meth:`forward`'s ``sigma``), e.g. to update an occupancy grid."""
         return self._geo(x)[1]
 
-    def forward(self, x: Tensor, d: Tensor) -> Tuple[Tensor, Tensor]:
-        """``rgb [..., 3]`` and ``sigma [...]`` at points ``x [..., 3]`` seen along ``d``."""
+    def density_and_encoding(self, x: Tensor) -> Tuple[Tensor, Tensor]:
+        """``(sigma [...], encoding [N, L*F])`` at points ``x [..., 3]``: :meth:`density` and
+        the hash-grid encoding it computed (``N`` = the points, flattened). Rows of the
+        encoding, passed to :meth:`forward` at the same points while the table is unchanged,
+        spare it the encoding's forward (the occupancy-grid sampler's visibility test hands
+        them on to the training pass)."""
+        _, sigma, e = self._geo_encoded(x)
+        return sigma, e
+
+    def forward(self, x: Tensor, d: Tensor, encoding: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
+        """``rgb [..., 3]`` and ``sigma [...]`` at points ``x [..., 3]`` seen along ``d``.
+
+        ``encoding``: the hash-grid encoding of ``x`` computed already (``[N, L*F]``, the rows
+        of :meth:`density_and_encoding` at these points, with the current table), used instead
+        of encoding ``x`` again; the gradients (table, ``x``) are the encoding's own backward at
+        ``x``. The caller vouches that it is the encoding of ``x``: it is not checked."""
         if d.shape[-1] != 3:
             raise ValueError(f"d must have shape [..., 3], got {list(d.shape)}")
-        h, sigma = self._geo(x)
+        h, sigma = self._geo(x, encoding)
         d_unit = d / torch.linalg.vector_norm(d, dim=-1, keepdim=True).clamp_min(1e-12)
         s = self.ops.spherical_harmonics_encoding(d_unit.reshape(-1, 3).contiguous(), self.sh_degree)
         s = s.reshape(*d.shape[:-1], self.sh_degree**2)

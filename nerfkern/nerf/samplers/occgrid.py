@@ -23,7 +23,7 @@ from typing import Optional, Sequence
 import torch
 from torch import Tensor, nn
 
-from nerfkern._checks import check_int, check_real
+from nerfkern._checks import check_bool, check_int, check_real
 
 from .. import backend as B
 from ..bounds import check_aabb
@@ -46,6 +46,11 @@ class OccGridSampler(B.UsesOps, nn.Module):
             ``occ_thre``, ``ema_decay``).
         backend: ``"warp"`` (:class:`nerfkern.OccGridEstimator`) or ``"torch"`` (its twin);
             a switch carries the grid's state over.
+        reuse_encoding: hand the visibility test's work at the kept samples on to the final
+            pass: their positions, and, from a field with ``density_and_encoding`` (as
+            :class:`~nerfkern.nerf.fields.NGPField`), their encoding
+            (:attr:`~nerfkern.nerf.rays.Samples.encoding`), which the field then does not
+            compute again. The results are the same either way, bit for bit.
     """
 
     #: a ray that misses the box meets no occupied cell: no samples
@@ -54,7 +59,7 @@ class OccGridSampler(B.UsesOps, nn.Module):
     def __init__(self, aabb: Sequence[float], *, resolution: int = 64, levels: int = 1,
                  step_size: Optional[float] = None, early_stop_eps: float = 1e-4, alpha_thre: float = 0.0,
                  cone_angle: float = 0.0, update_every: int = 16, warmup_steps: int = 256, occ_thre: float = 0.01,
-                 ema_decay: float = 0.95, backend: str = "warp") -> None:
+                 ema_decay: float = 0.95, backend: str = "warp", reuse_encoding: bool = True) -> None:
         super().__init__()
         self.aabb = check_aabb("aabb", aabb)
         self.resolution = check_int("resolution", resolution, ge=1)
@@ -70,6 +75,7 @@ class OccGridSampler(B.UsesOps, nn.Module):
         self.warmup_steps = check_int("warmup_steps", warmup_steps, ge=0)
         self.occ_thre = check_real("occ_thre", occ_thre, ge=0, le=1)
         self.ema_decay = check_real("ema_decay", ema_decay, ge=0, le=1)
+        self.reuse_encoding = check_bool("reuse_encoding", reuse_encoding)
         self.ops = B.ops(backend)
         self.estimator = self.ops.OccGridEstimator(list(self.aabb), resolution=self.resolution, levels=self.levels)
 
@@ -112,15 +118,29 @@ class OccGridSampler(B.UsesOps, nn.Module):
                                             render_step_size=self.step_size, stratified=perturb,
                                             cone_angle=self.cone_angle)
         marched = ts.shape[0]
+        x = encoding = None
         if self.early_stop_eps > 0 or self.alpha_thre > 0:
             with torch.no_grad():
                 if marched != 0:
-                    sigmas = field.density(o[ri] + d_unit[ri] * ((ts + te) * 0.5)[:, None])
+                    x = o[ri] + d_unit[ri] * ((ts + te) * 0.5)[:, None]
+                    if self.reuse_encoding and hasattr(field, "density_and_encoding"):  # Samples.encoding
+                        sigmas, encoding = field.density_and_encoding(x)
+                    else:
+                        sigmas = field.density(x)
                 else:
                     sigmas = torch.empty((0,), dtype=ts.dtype, device=ts.device)
-            ri, ts, te = est.keep_visible(ri, ts, te, packed_info, sigmas=sigmas, early_stop_eps=self.early_stop_eps,
-                                          alpha_thre=self.alpha_thre)
+            ri, ts, te, mask = est.keep_visible(ri, ts, te, packed_info, sigmas=sigmas,
+                                                early_stop_eps=self.early_stop_eps, alpha_thre=self.alpha_thre,
+                                                return_mask=True)
+            if not self.reuse_encoding or (torch.is_grad_enabled() and (o.requires_grad or d_unit.requires_grad)):
+                x = None  # positions computed again, below (with their gradients, if any)
+            if ts.shape[0] != marched:  # the kept rows of what the test computed
+                keep = mask.nonzero()[:, 0]
+                x = None if x is None else x.index_select(0, keep)
+                encoding = None if encoding is None else encoding.index_select(0, keep)
+        if x is None:
+            x = o[ri] + d_unit[ri] * ((ts + te) * 0.5)[:, None]
         dn = dnorm[ri]
-        x = o[ri] + d_unit[ri] * ((ts + te) * 0.5)[:, None]
-        samples = Samples(ts / dn, te / dn, x, d_unit[ri], dn, rays.n_rays, ray_indices=ri)  # z-depths
+        samples = Samples(ts / dn, te / dn, x, d_unit[ri], dn, rays.n_rays, ray_indices=ri,  # z-depths
+                          encoding=encoding)
         return SamplerOutput(samples, SampleStats(rays.n_rays, ts.shape[0], marched=marched))
