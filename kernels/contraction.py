@@ -31,6 +31,25 @@ from .common import FLOAT_TYPES
 
 
 @wp.func
+def largest_finite(x: wp.float32):
+    """The largest finite float of ``x``'s type."""
+    return wp.float32(3.4028234663852886e38)
+
+
+@wp.func
+def largest_finite(x: wp.float64):
+    return wp.float64(1.7976931348623157e308)
+
+
+@wp.func
+def is_inf(x: Any):
+    """``wp.isinf(x)`` (``+-inf``; False for NaN, which compares false, and finite values) as an
+    inlined comparison: ``wp.isinf`` compiles to an out-of-line call on the CPU, which keeps
+    the element-wise kernels from being vectorised."""
+    return wp.abs(x) > largest_finite(x)
+
+
+@wp.func
 def contraction_frame(x0: Any, x1: Any, x2: Any, m: Any, inf_norm: int):
     """``(r, u0, u1, u2)`` of a point with finite coordinates and ``m = max_k |x_k|``:
     ``r = 1 / max(n, 1)`` and ``u = x r`` (``n`` its L-inf or L2 norm). An L2 norm whose square
@@ -45,7 +64,7 @@ def contraction_frame(x0: Any, x1: Any, x2: Any, m: Any, inf_norm: int):
     u0 = x0 / c
     u1 = x1 / c
     u2 = x2 / c
-    if wp.isinf(n):
+    if is_inf(n):
         w0 = x0 / m
         w1 = x1 / m
         w2 = x2 / m
@@ -60,7 +79,7 @@ def contraction_frame(x0: Any, x1: Any, x2: Any, m: Any, inf_norm: int):
 @wp.func
 def infinite_direction(x: Any):
     """``sign(x)`` where ``x`` is infinite, else 0."""
-    return wp.where(wp.isinf(x), wp.sign(x), type(x)(0.0))
+    return wp.where(is_inf(x), wp.sign(x), type(x)(0.0))
 
 
 @wp.kernel(enable_backward=False)
@@ -77,7 +96,7 @@ def contract_fwd_kernel(
     x1 = p[1]
     x2 = p[2]
     m = wp.max(wp.abs(x0), wp.max(wp.abs(x1), wp.abs(x2)))
-    if wp.isinf(m):
+    if is_inf(m):
         v0 = infinite_direction(x0)
         v1 = infinite_direction(x1)
         v2 = infinite_direction(x2)
@@ -112,7 +131,7 @@ def contract_bwd_kernel(
     zero = type(x0)(0.0)
     one = type(x0)(1.0)
     m = wp.max(wp.abs(x0), wp.max(wp.abs(x1), wp.abs(x2)))
-    if wp.isinf(m):
+    if is_inf(m):
         grad_x[i] = grad_x.dtype(zero, zero, zero)
     else:
         r, u0, u1, u2 = contraction_frame(x0, x1, x2, m, inf_norm)

@@ -199,7 +199,8 @@ def test_infinite_and_huge_inputs(dtype, order):
     squares that overflow do not; no NaN anywhere."""
     big = torch.finfo(dtype).max
     x = torch.tensor([[INF, 0.0, 0.0], [-INF, 1.0, -2.0], [INF, -INF, 0.0], [INF, INF, -INF], [0.0, 0.0, -INF],
-                      [big, big, 0.0], [big / 4, 0.0, 0.0], [1e30, -1e30, 1e25], [3e19, 4e19, 0.0]], dtype=dtype)
+                      [big, big, 0.0], [big / 4, 0.0, 0.0], [1e30, -1e30, 1e25], [3e19, 4e19, 0.0],
+                      [-big, big / 2, 0.0]], dtype=dtype)  # the largest finite float is finite: (-2, 1, 0) in L-inf
     y = nerfkern.contract(x, order)
     assert torch.isfinite(y).all()
     s2 = 2.0 if order == INF else math.sqrt(2.0)

@@ -139,7 +139,8 @@ class DataConfig(_Component):
 class NeRFFieldConfig(_Component):
     """The article's NeRF MLP (:class:`~nerfkern.nerf.fields.NeRFMLP`): ``depth`` x ``width``
     trunk with ``skips``, ``pos_freqs`` / ``dir_freqs`` encoding frequencies, ``color_width``
-    (None: ``width // 2``), ``density_activation``, ``autocast_bf16`` (bfloat16 linear layers)."""
+    (None: ``width // 2``), ``density_activation``, ``autocast_bf16`` (bfloat16 linear layers:
+    True, False, or ``"auto"``: where the device has bfloat16 units)."""
 
     kind: ClassVar[str] = "nerf"
     depth: int = 4
@@ -149,7 +150,7 @@ class NeRFFieldConfig(_Component):
     dir_freqs: int = 4
     color_width: Optional[int] = None
     density_activation: str = "softplus"
-    autocast_bf16: bool = True
+    autocast_bf16: Union[bool, str] = "auto"
 
     def validate(self) -> None:
         C = _checks()
@@ -161,7 +162,7 @@ class NeRFFieldConfig(_Component):
             C.check_int("color_width", self.color_width, ge=1)
         _check_ints("skips", self.skips, ge=0)
         C.check_choice("density_activation", self.density_activation, DENSITY_ACTIVATIONS)
-        C.check_bool("autocast_bf16", self.autocast_bf16)
+        C.check_choice("autocast_bf16", self.autocast_bf16, (True, False, "auto"))
 
 
 @dataclass
@@ -602,7 +603,7 @@ def _from_flat(d: dict) -> TrainConfig:
 PRESETS: Dict[str, TrainConfig] = {
     # For 2 CPU cores and the built-in 100x100 scene: one 4x64 network serves both passes
     # (Mip-NeRF style, its coarse outputs reused among the merged samples), bf16 autocast
-    # for the MLP, 24 + 24 samples inside the scene box, 2500 steps of 1024 rays, training
+    # for the MLP where the CPU or GPU has bf16 units (float32 elsewhere), 24 + 24 samples inside the scene box, 2500 steps of 1024 rays, training
     # capped at 240 s.
     "demo": TrainConfig(preset="demo"),
     # The paper's configuration, for a GPU: two 8x256 networks, 64 + 128 samples in [near, far].

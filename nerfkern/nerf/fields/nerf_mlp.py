@@ -27,7 +27,7 @@ same function, less work.
 
 from __future__ import annotations
 
-from typing import Sequence, Tuple
+from typing import Sequence, Tuple, Union
 
 import torch
 import torch.nn.functional as F
@@ -37,6 +37,7 @@ from nerfkern._checks import check_bool, check_choice, check_int
 
 from .. import backend as B
 from ..config import DENSITY_ACTIVATIONS
+from ..runtime import native_bf16
 
 __all__ = ["NeRFMLP", "DENSITY_ACTIVATIONS"]
 
@@ -60,7 +61,8 @@ class NeRFMLP(B.UsesOps, nn.Module):
             :func:`nerfkern.nerf.backend.ops` (switched with
             :func:`~nerfkern.nerf.backend.set_backend`).
         autocast_bf16: run the linear layers under bfloat16 autocast (float32 inputs on
-            cpu/cuda); the outputs are float32.
+            cpu/cuda); the outputs are float32. ``"auto"``: only on a device that multiplies
+            bfloat16 natively (:func:`nerfkern.nerf.runtime.native_bf16`), float32 elsewhere.
         in_dim, dir_dim: coordinate dims of points and directions (3).
 
     Shapes: :meth:`forward` takes points ``x [..., in_dim]`` and directions
@@ -81,7 +83,7 @@ class NeRFMLP(B.UsesOps, nn.Module):
         backend: str = "warp",
         in_dim: int = 3,
         dir_dim: int = 3,
-        autocast_bf16: bool = False,
+        autocast_bf16: Union[bool, str] = False,
     ) -> None:
         super().__init__()
         self.depth = check_int("depth", depth, ge=1)
@@ -103,7 +105,7 @@ class NeRFMLP(B.UsesOps, nn.Module):
         self.skips = tuple(sorted(set(skips)))
         self.density_activation = check_choice("density_activation", density_activation, DENSITY_ACTIVATIONS)
         self.ops = B.ops(backend)
-        self.autocast_bf16 = check_bool("autocast_bf16", autocast_bf16)
+        self.autocast_bf16 = check_choice("autocast_bf16", autocast_bf16, (True, False, "auto"))
 
         self.pos_dim = self.in_dim * (2 * self.pos_freqs + 1)
         self.dir_enc_dim = self.dir_dim * (2 * self.dir_freqs + 1)
@@ -136,12 +138,17 @@ class NeRFMLP(B.UsesOps, nn.Module):
         d_unit = d / torch.linalg.vector_norm(d, dim=-1, keepdim=True).clamp_min(1e-12)
         gx = self.ops.positional_encoding(x, self.pos_freqs)
         gd = self.ops.positional_encoding(d_unit, self.dir_freqs)
-        if self.autocast_bf16 and x.device.type in ("cpu", "cuda") and x.dtype == torch.float32:
+        if self._autocast(x):
             with torch.autocast(x.device.type, dtype=torch.bfloat16):
                 # cast once: else every layer (and the skip's cat, which promotes) casts again
                 rgb, sigma = self._heads(gx.to(torch.bfloat16), gd.to(torch.bfloat16))
             return rgb.float(), sigma.float()
         return self._heads(gx, gd)
+
+    def _autocast(self, x: Tensor) -> bool:
+        if self.autocast_bf16 is False or x.device.type not in ("cpu", "cuda") or x.dtype != torch.float32:
+            return False
+        return self.autocast_bf16 is True or native_bf16(x.device)
 
     def density(self, x: Tensor) -> Tensor:
         """``sigma [...]`` at points ``x [..., 3]``: the trunk and the density head of
@@ -150,7 +157,7 @@ class NeRFMLP(B.UsesOps, nn.Module):
         if x.shape[-1] != self.in_dim:
             raise ValueError(f"x must have shape [..., {self.in_dim}], got {list(x.shape)}")
         gx = self.ops.positional_encoding(x, self.pos_freqs)
-        if self.autocast_bf16 and x.device.type in ("cpu", "cuda") and x.dtype == torch.float32:
+        if self._autocast(x):
             with torch.autocast(x.device.type, dtype=torch.bfloat16):
                 return self.density_from_features(self._trunk(gx.to(torch.bfloat16))).float()
         return self.density_from_features(self._trunk(gx))
