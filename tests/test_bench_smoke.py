@@ -134,6 +134,25 @@ def test_profile_step_reports_the_ops_of_a_training_step(tmp_path):
         profile_step.main(["--set", "autocast_bf16"])
 
 
+def test_compare_step_alternates_two_variants(tmp_path, capsys):
+    """The A/B step timer on a tiny run: both variants timed, B defaulting to the attributes'
+    values after the warm-up; a setting that is not PATH=VALUE, or names no attribute, fails."""
+    from nerfkern.bench import compare_step
+    from nerfkern.nerf.scene import make_scene
+
+    scene = make_scene(tmp_path / "scene", n_train=4, n_val=1, n_test=1, size=16, supersample=1)
+    assert compare_step.main(["--preset", "tiny", "--warmup", "1", "--steps", "2", "--data", str(scene),
+                              "--a", "model.field.autocast_bf16=true"]) == 0
+    out = capsys.readouterr().out
+    assert "A: model.field.autocast_bf16=True" in out and "B: model.field.autocast_bf16=False" in out
+    assert "B/A" in out
+    with pytest.raises(SystemExit):
+        compare_step.main(["--a", "model.field.autocast_bf16"])
+    with pytest.raises(AttributeError, match="no_such"):
+        compare_step.main(["--preset", "tiny", "--warmup", "0", "--steps", "1", "--data", str(scene),
+                           "--a", "model.no_such=1"])
+
+
 def test_hash_grid_floor_counts_the_gathered_lines():
     from nerfkern.bench.bench_hashgrid import LINES_PER_CORNER_SET, gather_bytes
 
