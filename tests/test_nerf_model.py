@@ -105,6 +105,31 @@ def test_softplus_density_and_bf16_autocast():
     assert (rgb16 - rgb).abs().max() < 0.05 and (sigma16 - sigma).abs().max() < 0.05 * (1 + sigma.abs().max())
 
 
+def test_bf16_auto_follows_the_device_and_is_the_demo_presets(monkeypatch):
+    import nerfkern.nerf.fields.nerf_mlp as mlp_module
+    from nerfkern.nerf.config import NeRFFieldConfig, make_config
+
+    m = _small()
+    x, d = torch.rand(16, 8, 3), torch.randn(16, 1, 3)
+    rgb, sigma = m(x, d)
+    m.autocast_bf16 = True
+    rgb16, sigma16 = m(x, d)
+    dens16 = m.density(x)
+    m.autocast_bf16 = "auto"
+    for native, want, want_sigma in ((False, rgb, sigma), (True, rgb16, sigma16)):
+        monkeypatch.setattr(mlp_module, "native_bf16", lambda device, native=native: native)
+        assert m._autocast(x) is native
+        got_rgb, got_sigma = m(x, d)
+        assert torch.equal(got_rgb, want) and torch.equal(got_sigma, want_sigma)
+    assert torch.equal(m.density(x), dens16)
+    assert not m._autocast(x.double())  # float64 inputs never autocast
+    assert make_config("demo").field.autocast_bf16 == "auto" == NeRFFieldConfig().autocast_bf16
+    with pytest.raises(ValueError, match="autocast_bf16"):
+        NeRFMLP(autocast_bf16="yes")
+    with pytest.raises(ValueError, match="autocast_bf16"):
+        make_config("demo", autocast_bf16="sometimes")
+
+
 def test_model_validation():
     with pytest.raises(ValueError, match="skip layer 7"):
         NeRFMLP(skips=(7,))
