@@ -11,7 +11,9 @@ the one before returned and nothing handed back up:
    the final pass, and what the sampler computed on the way (a coarse pass, proposal levels,
    counts);
 3. the field (``fine_field`` when the model has one, else ``field``) at the samples, unless
-   the sampler returned its outputs there already;
+   the sampler returned its outputs there already (given the samples' ``encoding``, which the
+   sampler's field computed while sampling, ``field`` starts from it instead of encoding the
+   positions again);
 4. ``renderer`` (:class:`~nerfkern.nerf.renderer.VolumeRenderer`): the final pass.
 
 The result is :class:`ModelOutputs`, from which :class:`~nerfkern.nerf.losses.NeRFLoss`
@@ -156,15 +158,16 @@ class NeRFModel(B.UsesOps, nn.Module):
         check_bool("perturb", perturb)
         rays = self.rays(rays_o, rays_d) if bounds is None else Rays(rays_o, rays_d, *bounds)
         sampled = self.sampler.sample(rays, self.field, self.renderer, perturb=perturb, generator=generator)
+        s = sampled.samples
         if sampled.field_outputs is not None:
             rgb, sigma = sampled.field_outputs
         else:
-            smp = sampled.samples
+            kw = {}
             if image_ids is not None and getattr(self.final_field, "appearance_dim", 0):
-                ids = image_ids[smp.ray_indices] if smp.packed else image_ids[:, None].expand(smp.directions.shape[:-1])
-                rgb, sigma = self.final_field(smp.positions, smp.directions, image_ids=ids)
-            else:
-                rgb, sigma = self.final_field(smp.positions, smp.directions)
+                kw["image_ids"] = image_ids[s.ray_indices] if s.packed else image_ids[:, None].expand(s.directions.shape[:-1])
+            if s.encoding is not None and self.fine_field is None:  # the sampler's field encoded them already
+                kw["encoding"] = s.encoding
+            rgb, sigma = self.final_field(s.positions, s.directions, **kw)
         final = self.renderer(rgb, sigma, sampled.samples)
         return ModelOutputs(final, sampled.coarse, rays, sampled.proposal_levels, sampled.stats)
 
