@@ -495,120 +495,242 @@ def fully_fused_projection_bwd_kernel(
             grad_scales[3 * g + j] = vsc[j]
 
 
-# gsplat's degree-4 band (Sloan's "Efficient Spherical Harmonic Evaluation"), its literals
-_S4A = wp.constant(wp.float64(0.6258357354491763))
-_S4B = wp.constant(wp.float64(-1.770130769779931))
-_S4C1 = wp.constant(wp.float64(3.31161143515146))
-_S4C0 = wp.constant(wp.float64(-0.47308734787878))
-_S4D1 = wp.constant(wp.float64(-4.683325804901025))
-_S4D0 = wp.constant(wp.float64(2.007139630671868))
-_S4K = wp.constant(wp.float64(1.984313483298443))
-_S4M = wp.constant(wp.float64(-1.006230589874905))
-_S3P1 = wp.constant(wp.float64(1.865881662950577))
-_S3P0 = wp.constant(wp.float64(-1.119528997770346))
-_S2Q1 = wp.constant(wp.float64(0.9461746957575601))
-_S2Q0 = wp.constant(wp.float64(-0.3153915652525201))
+# Spherical-harmonics colour, gsplat's basis and literals (Sloan's "Efficient Spherical Harmonic
+# Evaluation"), one thread per point: the basis of the normalised direction is evaluated and
+# contracted with the point's coefficients in registers.
+_SH0 = wp.constant(wp.float64(0.2820947917738781))
+_SH1 = wp.constant(wp.float64(0.48860251190292))
+_SH2A = wp.constant(wp.float64(0.5462742152960395))
+_SH2B = wp.constant(wp.float64(-1.092548430592079))
+_SH2Q1 = wp.constant(wp.float64(0.9461746957575601))
+_SH2Q0 = wp.constant(wp.float64(-0.3153915652525201))
+_SH3A = wp.constant(wp.float64(-0.5900435899266435))
+_SH3B = wp.constant(wp.float64(1.445305721320277))
+_SH3C1 = wp.constant(wp.float64(-2.285228997322329))
+_SH3C0 = wp.constant(wp.float64(0.4570457994644658))
+_SH3P1 = wp.constant(wp.float64(1.865881662950577))
+_SH3P0 = wp.constant(wp.float64(-1.119528997770346))
+_SH4A = wp.constant(wp.float64(0.6258357354491763))
+_SH4B = wp.constant(wp.float64(-1.770130769779931))
+_SH4C1 = wp.constant(wp.float64(3.31161143515146))
+_SH4C0 = wp.constant(wp.float64(-0.47308734787878))
+_SH4D1 = wp.constant(wp.float64(-4.683325804901025))
+_SH4D0 = wp.constant(wp.float64(2.007139630671868))
+_SH4K = wp.constant(wp.float64(1.984313483298443))
+_SH4M = wp.constant(wp.float64(-1.006230589874905))
 
 
 @wp.kernel(enable_backward=False)
-def spherical_harmonics_band4_fwd_kernel(
-    ray_offset: int,
+def spherical_harmonics_fwd_kernel(
     dirs: wp.array(dtype=Any),
+    coeffs: wp.array2d(dtype=Any),
+    masks: wp.array(dtype=wp.bool),
+    degree: int,
     # outputs
-    out: wp.array(dtype=Any),
+    colors: wp.array(dtype=Any),
 ):
-    """Direction ``p`` (a unit vector ``dirs[3p:]``): the nine degree-4 bases ``Y_16 .. Y_24`` at
-    ``out[9p:]``; with ``c1 + i s1 = (x + i y)^2`` and likewise ``c2, s2`` (cube), ``c3, s3`` (4th power)::
+    """Point ``i``: ``colors[i] = sum_{k < (degree+1)^2} Y_k(dirs[i] / |dirs[i]|) coeffs[i, k]``
+    (each a 3-vector), 0 where ``masks[i]`` is False. With ``(x, y, z)`` the unit direction,
+    ``c_m + i s_m = (x + i y)^(m+1)`` and ``z2 = z^2``, gsplat's basis::
 
-        Y16..24 = a s3, b z s2, (c1 z^2 + c0) s1, d(z) y, k z^2 (p1 z^2 + p0) + m (q1 z^2 + q0),
-                  d(z) x, (c1 z^2 + c0) c1, b z c2, a c3,     d(z) = z (d1 z^2 + d0)
+        Y0 = 0.2820947917738781,  Y1..3 = 0.48860251190292 (-y, z, -x)
+        Y4..8 = a2 s1, b2 z y, q(z), b2 z x, a2 c1,          q(z) = q1 z2 + q0
+        Y9..15 = a3 s2, b3 z s1, t3(z) y, P(z), t3(z) x, b3 z c1, a3 c2,
+                 t3 = c31 z2 + c30,  P = z (p1 z2 + p0)
+        Y16..24 = a4 s3, b4 z s2, t4(z) s1, t(z) y, k z P(z) + m q(z), t(z) x, t4(z) c1,
+                  b4 z c2, a4 c3,  t4 = c41 z2 + c40,  t = z (d1 z2 + d0)
     """
-    p = wp.tid() + ray_offset
-    x = dirs[3 * p]
-    y = dirs[3 * p + 1]
-    z = dirs[3 * p + 2]
-    z2 = z * z
-    c1 = x * x - y * y
-    s1 = dirs.dtype(2.0) * x * y
-    c2 = x * c1 - y * s1
-    s2 = x * s1 + y * c1
-    c3 = x * c2 - y * s2
-    s3 = x * s2 + y * c2
-    ta = dirs.dtype(_S4A)
-    tb = dirs.dtype(_S4B) * z
-    tc = dirs.dtype(_S4C1) * z2 + dirs.dtype(_S4C0)
-    td = z * (dirs.dtype(_S4D1) * z2 + dirs.dtype(_S4D0))
-    o = 9 * p
-    out[o] = ta * s3
-    out[o + 1] = tb * s2
-    out[o + 2] = tc * s1
-    out[o + 3] = td * y
-    out[o + 4] = (dirs.dtype(_S4K) * z2 * (dirs.dtype(_S3P1) * z2 + dirs.dtype(_S3P0))
-                  + dirs.dtype(_S4M) * (dirs.dtype(_S2Q1) * z2 + dirs.dtype(_S2Q0)))
-    out[o + 5] = td * x
-    out[o + 6] = tc * c1
-    out[o + 7] = tb * c2
-    out[o + 8] = ta * c3
+    i = wp.tid()
+    d = dirs[i]
+    u = d[0]  # names the scalar type: type(u)
+    if not masks[i]:
+        colors[i] = wp.vector(type(u)(0.0), type(u)(0.0), type(u)(0.0))
+        return
+    r = coeffs[i, 0] * type(u)(_SH0)
+    if degree > 0:
+        inv = type(u)(1.0) / wp.sqrt(wp.dot(d, d))
+        x = d[0] * inv
+        y = d[1] * inv
+        z = d[2] * inv
+        a1 = type(u)(_SH1)
+        r += coeffs[i, 1] * (-a1 * y) + coeffs[i, 2] * (a1 * z) + coeffs[i, 3] * (-a1 * x)
+        if degree > 1:
+            z2 = z * z
+            c1 = x * x - y * y
+            s1 = type(u)(2.0) * x * y
+            a2 = type(u)(_SH2A)
+            tb = type(u)(_SH2B) * z
+            q = type(u)(_SH2Q1) * z2 + type(u)(_SH2Q0)
+            r += (coeffs[i, 4] * (a2 * s1) + coeffs[i, 5] * (tb * y) + coeffs[i, 6] * q
+                  + coeffs[i, 7] * (tb * x) + coeffs[i, 8] * (a2 * c1))
+            if degree > 2:
+                c2 = x * c1 - y * s1
+                s2 = x * s1 + y * c1
+                a3 = type(u)(_SH3A)
+                tb3 = type(u)(_SH3B) * z
+                t3 = type(u)(_SH3C1) * z2 + type(u)(_SH3C0)
+                pz = z * (type(u)(_SH3P1) * z2 + type(u)(_SH3P0))
+                r += (coeffs[i, 9] * (a3 * s2) + coeffs[i, 10] * (tb3 * s1) + coeffs[i, 11] * (t3 * y)
+                      + coeffs[i, 12] * pz + coeffs[i, 13] * (t3 * x) + coeffs[i, 14] * (tb3 * c1)
+                      + coeffs[i, 15] * (a3 * c2))
+                if degree > 3:
+                    c3 = x * c2 - y * s2
+                    s3 = x * s2 + y * c2
+                    a4 = type(u)(_SH4A)
+                    tb4 = type(u)(_SH4B) * z
+                    t4 = type(u)(_SH4C1) * z2 + type(u)(_SH4C0)
+                    td = z * (type(u)(_SH4D1) * z2 + type(u)(_SH4D0))
+                    r += (coeffs[i, 16] * (a4 * s3) + coeffs[i, 17] * (tb4 * s2) + coeffs[i, 18] * (t4 * s1)
+                          + coeffs[i, 19] * (td * y) + coeffs[i, 20] * (type(u)(_SH4K) * z * pz + type(u)(_SH4M) * q)
+                          + coeffs[i, 21] * (td * x) + coeffs[i, 22] * (t4 * c1) + coeffs[i, 23] * (tb4 * c2)
+                          + coeffs[i, 24] * (a4 * c3))
+    colors[i] = r
 
 
 @wp.kernel(enable_backward=False)
-def spherical_harmonics_band4_bwd_kernel(
-    ray_offset: int,
+def spherical_harmonics_bwd_kernel(
     dirs: wp.array(dtype=Any),
-    grad_out: wp.array(dtype=Any),
+    coeffs: wp.array2d(dtype=Any),
+    masks: wp.array(dtype=wp.bool),
+    grad_colors: wp.array(dtype=Any),
+    degree: int,
+    want_dirs: int,
     # outputs
+    grad_coeffs: wp.array2d(dtype=Any),
     grad_dirs: wp.array(dtype=Any),
 ):
-    """``grad_dirs[p] = sum_k grad_out[p, k] grad Y_{16+k}(dirs[p])`` (the polynomials' partials)."""
-    p = wp.tid() + ray_offset
-    x = dirs[3 * p]
-    y = dirs[3 * p + 1]
-    z = dirs[3 * p + 2]
-    two = dirs.dtype(2.0)
-    three = dirs.dtype(3.0)
-    z2 = z * z
-    x2 = x * x
-    y2 = y * y
-    c1 = x2 - y2
-    s1 = two * x * y
-    c2 = x * c1 - y * s1
-    s2 = x * s1 + y * c1
-    c3 = x * c2 - y * s2
-    s3 = x * s2 + y * c2
-    ta = dirs.dtype(_S4A)
-    cb = dirs.dtype(_S4B)
-    tb = cb * z
-    c1z = dirs.dtype(_S4C1)
-    tc = c1z * z2 + dirs.dtype(_S4C0)
-    d1 = dirs.dtype(_S4D1)
-    td = z * (d1 * z2 + dirs.dtype(_S4D0))
-    dtd = three * d1 * z2 + dirs.dtype(_S4D0)
-    dtc = two * c1z * z
-    p1 = dirs.dtype(_S3P1)
-    d20 = (dirs.dtype(_S4K) * (two * z * (p1 * z2 + dirs.dtype(_S3P0)) + two * p1 * z2 * z)
-           + dirs.dtype(_S4M) * two * dirs.dtype(_S2Q1) * z)
-    o = 9 * p
-    g0 = grad_out[o]
-    g1 = grad_out[o + 1]
-    g2 = grad_out[o + 2]
-    g3 = grad_out[o + 3]
-    g4 = grad_out[o + 4]
-    g5 = grad_out[o + 5]
-    g6 = grad_out[o + 6]
-    g7 = grad_out[o + 7]
-    g8 = grad_out[o + 8]
-    # partials of c2, s2, c3, s3 in x and y
-    dc2x = three * c1
-    dc2y = dirs.dtype(-6.0) * x * y
-    dc3x = dirs.dtype(4.0) * c2
-    dc3y = dirs.dtype(-4.0) * s2
-    dx = (ta * (g0 * dirs.dtype(4.0) * s2 + g8 * dc3x) + tb * (g1 * (-dc2y) + g7 * dc2x)
-          + tc * two * (g2 * y + g6 * x) + td * g5)
-    dy = (ta * (g0 * dc3x + g8 * dc3y) + tb * (g1 * dc2x + g7 * dc2y) + tc * two * (g2 * x - g6 * y) + td * g3)
-    dz = cb * (g1 * s2 + g7 * c2) + dtc * (g2 * s1 + g6 * c1) + dtd * (g3 * y + g5 * x) + d20 * g4
-    grad_dirs[3 * p] = dx
-    grad_dirs[3 * p + 1] = dy
-    grad_dirs[3 * p + 2] = dz
+    """Point ``i`` (``g = grad_colors[i]``): ``grad_coeffs[i, k] = Y_k g`` for ``k < (degree+1)^2``
+    and 0 above; with ``want_dirs``, ``grad_dirs[i] = (v - (v . u) u) / |d|``, ``u = d / |d|``,
+    ``v = sum_k (g . coeffs[i, k]) grad Y_k(u)`` (the polynomials' partials, with
+    ``d c_m / dx = (m+1) c_{m-1}``, ``d c_m / dy = -(m+1) s_{m-1}``, ``d s_m / dx = (m+1) s_{m-1}``,
+    ``d s_m / dy = (m+1) c_{m-1}``). Everything 0 where ``masks[i]`` is False."""
+    i = wp.tid()
+    g = grad_colors[i]
+    d = dirs[i]
+    u = d[0]  # names the scalar type: type(u)
+    zero = wp.vector(type(u)(0.0), type(u)(0.0), type(u)(0.0))
+    nb = (degree + 1) * (degree + 1)
+    if not masks[i]:
+        nb = 0
+    for k in range(nb, grad_coeffs.shape[1]):
+        grad_coeffs[i, k] = zero
+    if nb == 0:
+        if want_dirs != 0:
+            grad_dirs[i] = zero
+        return
+    grad_coeffs[i, 0] = g * type(u)(_SH0)
+    vx = type(u)(0.0)
+    vy = type(u)(0.0)
+    vz = type(u)(0.0)
+    inv = type(u)(1.0)
+    x = type(u)(0.0)
+    y = type(u)(0.0)
+    z = type(u)(0.0)
+    if degree > 0:
+        inv = type(u)(1.0) / wp.sqrt(wp.dot(d, d))
+        x = d[0] * inv
+        y = d[1] * inv
+        z = d[2] * inv
+        a1 = type(u)(_SH1)
+        grad_coeffs[i, 1] = g * (-a1 * y)
+        grad_coeffs[i, 2] = g * (a1 * z)
+        grad_coeffs[i, 3] = g * (-a1 * x)
+        vx = -a1 * wp.dot(g, coeffs[i, 3])
+        vy = -a1 * wp.dot(g, coeffs[i, 1])
+        vz = a1 * wp.dot(g, coeffs[i, 2])
+        if degree > 1:
+            two = type(u)(2.0)
+            z2 = z * z
+            c1 = x * x - y * y
+            s1 = two * x * y
+            a2 = type(u)(_SH2A)
+            b2 = type(u)(_SH2B)
+            tb = b2 * z
+            q = type(u)(_SH2Q1) * z2 + type(u)(_SH2Q0)
+            grad_coeffs[i, 4] = g * (a2 * s1)
+            grad_coeffs[i, 5] = g * (tb * y)
+            grad_coeffs[i, 6] = g * q
+            grad_coeffs[i, 7] = g * (tb * x)
+            grad_coeffs[i, 8] = g * (a2 * c1)
+            g4 = wp.dot(g, coeffs[i, 4])
+            g5 = wp.dot(g, coeffs[i, 5])
+            g6 = wp.dot(g, coeffs[i, 6])
+            g7 = wp.dot(g, coeffs[i, 7])
+            g8 = wp.dot(g, coeffs[i, 8])
+            vx += two * a2 * (g4 * y + g8 * x) + tb * g7
+            vy += two * a2 * (g4 * x - g8 * y) + tb * g5
+            vz += two * type(u)(_SH2Q1) * z * g6 + b2 * (g5 * y + g7 * x)
+            if degree > 2:
+                three = type(u)(3.0)
+                c2 = x * c1 - y * s1
+                s2 = x * s1 + y * c1
+                a3 = type(u)(_SH3A)
+                b3 = type(u)(_SH3B)
+                tb3 = b3 * z
+                t3 = type(u)(_SH3C1) * z2 + type(u)(_SH3C0)
+                p1 = type(u)(_SH3P1)
+                pz = z * (p1 * z2 + type(u)(_SH3P0))
+                grad_coeffs[i, 9] = g * (a3 * s2)
+                grad_coeffs[i, 10] = g * (tb3 * s1)
+                grad_coeffs[i, 11] = g * (t3 * y)
+                grad_coeffs[i, 12] = g * pz
+                grad_coeffs[i, 13] = g * (t3 * x)
+                grad_coeffs[i, 14] = g * (tb3 * c1)
+                grad_coeffs[i, 15] = g * (a3 * c2)
+                g9 = wp.dot(g, coeffs[i, 9])
+                g10 = wp.dot(g, coeffs[i, 10])
+                g11 = wp.dot(g, coeffs[i, 11])
+                g12 = wp.dot(g, coeffs[i, 12])
+                g13 = wp.dot(g, coeffs[i, 13])
+                g14 = wp.dot(g, coeffs[i, 14])
+                g15 = wp.dot(g, coeffs[i, 15])
+                dt3 = two * type(u)(_SH3C1) * z
+                dpz = three * p1 * z2 + type(u)(_SH3P0)
+                vx += (three * a3 * (g9 * s1 + g15 * c1) + two * tb3 * (g10 * y + g14 * x) + t3 * g13)
+                vy += (three * a3 * (g9 * c1 - g15 * s1) + two * tb3 * (g10 * x - g14 * y) + t3 * g11)
+                vz += b3 * (g10 * s1 + g14 * c1) + dt3 * (g11 * y + g13 * x) + dpz * g12
+                if degree > 3:
+                    four = type(u)(4.0)
+                    c3 = x * c2 - y * s2
+                    s3 = x * s2 + y * c2
+                    a4 = type(u)(_SH4A)
+                    b4 = type(u)(_SH4B)
+                    tb4 = b4 * z
+                    c41 = type(u)(_SH4C1)
+                    t4 = c41 * z2 + type(u)(_SH4C0)
+                    d1 = type(u)(_SH4D1)
+                    td = z * (d1 * z2 + type(u)(_SH4D0))
+                    kk = type(u)(_SH4K)
+                    grad_coeffs[i, 16] = g * (a4 * s3)
+                    grad_coeffs[i, 17] = g * (tb4 * s2)
+                    grad_coeffs[i, 18] = g * (t4 * s1)
+                    grad_coeffs[i, 19] = g * (td * y)
+                    grad_coeffs[i, 20] = g * (kk * z * pz + type(u)(_SH4M) * q)
+                    grad_coeffs[i, 21] = g * (td * x)
+                    grad_coeffs[i, 22] = g * (t4 * c1)
+                    grad_coeffs[i, 23] = g * (tb4 * c2)
+                    grad_coeffs[i, 24] = g * (a4 * c3)
+                    g16 = wp.dot(g, coeffs[i, 16])
+                    g17 = wp.dot(g, coeffs[i, 17])
+                    g18 = wp.dot(g, coeffs[i, 18])
+                    g19 = wp.dot(g, coeffs[i, 19])
+                    g20 = wp.dot(g, coeffs[i, 20])
+                    g21 = wp.dot(g, coeffs[i, 21])
+                    g22 = wp.dot(g, coeffs[i, 22])
+                    g23 = wp.dot(g, coeffs[i, 23])
+                    g24 = wp.dot(g, coeffs[i, 24])
+                    dtd = three * d1 * z2 + type(u)(_SH4D0)
+                    dt4 = two * c41 * z
+                    d20 = kk * (pz + z * dpz) + type(u)(_SH4M) * two * type(u)(_SH2Q1) * z
+                    vx += (four * a4 * (g16 * s2 + g24 * c2) + three * tb4 * (g17 * s1 + g23 * c1)
+                           + two * t4 * (g18 * y + g22 * x) + td * g21)
+                    vy += (four * a4 * (g16 * c2 - g24 * s2) + three * tb4 * (g17 * c1 - g23 * s1)
+                           + two * t4 * (g18 * x - g22 * y) + td * g19)
+                    vz += (b4 * (g17 * s2 + g23 * c2) + dt4 * (g18 * s1 + g22 * c1) + dtd * (g19 * y + g21 * x)
+                           + d20 * g20)
+    if want_dirs != 0:
+        vu = vx * x + vy * y + vz * z
+        grad_dirs[i] = wp.vector((vx - vu * x) * inv, (vy - vu * y) * inv, (vz - vu * z) * inv)
 
 
 for _T in FLOAT_TYPES:
@@ -625,5 +747,8 @@ for _T in FLOAT_TYPES:
         "compensations": _a, "grad_means2d": _a, "grad_depths": _a, "grad_conics": _a, "grad_compensations": _a,
         "eps2d": _T, "grad_means": _a, "grad_covars": _a, "grad_quats": _a, "grad_scales": _a,
         "grad_viewmats_part": _a})
-    wp.overload(spherical_harmonics_band4_fwd_kernel, {"dirs": _a, "out": _a})
-    wp.overload(spherical_harmonics_band4_bwd_kernel, {"dirs": _a, "grad_out": _a, "grad_dirs": _a})
+    _v = wp.array(dtype=wp.types.vector(3, _T))
+    _v2 = wp.array2d(dtype=wp.types.vector(3, _T))
+    wp.overload(spherical_harmonics_fwd_kernel, {"dirs": _v, "coeffs": _v2, "colors": _v})
+    wp.overload(spherical_harmonics_bwd_kernel, {"dirs": _v, "coeffs": _v2, "grad_colors": _v,
+                                                 "grad_coeffs": _v2, "grad_dirs": _v})

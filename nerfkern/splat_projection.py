@@ -12,9 +12,8 @@ import torch
 from torch import Tensor
 
 from nerfkern import _checks as C
-from nerfkern._launch import arr, empty_output, launch, scalar
+from nerfkern._launch import arr, empty_output, launch, launch_elementwise, scalar
 from nerfkern._op import KernelOp
-from nerfkern.harmonics import spherical_harmonics_encoding
 from nerfkern.kernels import splat_projection as K
 
 __all__ = ["quat_scale_to_covar_preci", "fully_fused_projection", "spherical_harmonics"]
@@ -315,25 +314,31 @@ def fully_fused_projection(means: Tensor, covars: Optional[Tensor], quats: Optio
 # ------------------------------------------------------------------ spherical_harmonics
 
 
-def _band4_forward(dirs: Tensor) -> Tensor:
+def _sh_forward(dirs: Tensor, coeffs: Tensor, masks: Tensor, degree: int) -> Tensor:
     n = dirs.shape[0]
-    out = empty_output((n, 9), dirs.dtype, dirs.device)
-    launch(K.spherical_harmonics_band4_fwd_kernel, n, [_flat(dirs), _flat(out)], dirs.device, 9 * n)
-    return out
+    colors = empty_output((n, 3), dirs.dtype, dirs.device)
+    launch_elementwise(K.spherical_harmonics_fwd_kernel, n,
+                       [arr(dirs, vec=3), arr(coeffs, vec=3), masks, degree, arr(colors, vec=3)], dirs.device,
+                       n * (degree + 1) ** 2)
+    return colors
 
 
-def _band4_backward(saved, grads, needs) -> dict:
-    dirs = saved.dirs
-    grad = empty_output(dirs.shape, dirs.dtype, dirs.device)
-    launch(K.spherical_harmonics_band4_bwd_kernel, dirs.shape[0], [_flat(dirs), _flat(grads.out), _flat(grad)],
-           dirs.device, 9 * dirs.shape[0])
-    return {"dirs": grad}
+def _sh_backward(saved, grads, needs) -> dict:
+    dirs, coeffs = saved.dirs, saved.coeffs
+    n, dev = dirs.shape[0], dirs.device
+    want_dirs = bool(needs.dirs)
+    g_coeffs = empty_output(coeffs.shape, coeffs.dtype, dev)
+    g_dirs = empty_output(dirs.shape if want_dirs else (0, 3), dirs.dtype, dev)
+    launch_elementwise(K.spherical_harmonics_bwd_kernel, n,
+                       [arr(dirs, vec=3), arr(coeffs, vec=3), saved.masks, arr(grads.colors, vec=3), saved.degree,
+                        int(want_dirs), arr(g_coeffs, vec=3), arr(g_dirs, vec=3)],
+                       dev, n * (saved.degree + 1) ** 2)
+    return {"coeffs": g_coeffs, "dirs": g_dirs if want_dirs else None}
 
 
-#: the nine degree-4 bases of unit directions ``[M, 3] -> [M, 9]`` (degrees 0-3 come from
-#: :func:`spherical_harmonics_encoding`)
-_sh_band4 = KernelOp("spherical_harmonics_band4", _band4_forward, outputs=("out",), backward=_band4_backward,
-                     differentiable=("dirs",), save=("dirs",))
+#: the fused colour op on flat rows: ``dirs [M, 3]``, ``coeffs [M, K, 3]``, ``masks [M]`` (bool)
+_spherical_harmonics = KernelOp("spherical_harmonics", _sh_forward, outputs=("colors",), backward=_sh_backward,
+                                differentiable=("dirs", "coeffs"), save=("dirs", "coeffs", "masks"))
 
 
 def spherical_harmonics(degrees_to_use: int, dirs: Tensor, coeffs: Tensor, masks: Optional[Tensor] = None) -> Tensor:
@@ -341,12 +346,15 @@ def spherical_harmonics(degrees_to_use: int, dirs: Tensor, coeffs: Tensor, masks
 
         colors[..., ch] = sum_{k < (d+1)^2} Y_k(dirs / |dirs|) coeffs[..., k, ch]
 
-    with ``d = degrees_to_use`` and gsplat's basis: for degrees 0-3 that of
-    :func:`spherical_harmonics_encoding`, which evaluates it (``Y_0 = 0.28209479177387814``,
-    ``Y_1..3 = 0.4886025119029199 (-y, z, -x)``, ...; the closed-form constants, within 3e-16
-    relative of gsplat's literals), for degree 4 gsplat's polynomials and literals (Sloan's
-    "Efficient Spherical Harmonic Evaluation"). No offset or clamp is applied (gsplat's rasterizer adds 0.5 and clamps later).
-    Where ``masks`` is False the colour is 0 and no gradient flows.
+    with ``d = degrees_to_use`` and gsplat's basis and literals (Sloan's "Efficient Spherical
+    Harmonic Evaluation"; ``Y_0 = 0.2820947917738781``, ``Y_1..3 = 0.48860251190292 (-y, z, -x)``,
+    ...; the polynomials in :mod:`nerfkern.kernels.splat_projection`), one kernel thread per
+    point: the basis and the contraction stay in registers. The backward gives ``coeffs`` the
+    basis times the colour cotangent (0 for ``k >= (d+1)^2``) and ``dirs`` the gradient through
+    the normalisation, ``(v - (v . u) u) / |dirs|`` with ``u = dirs / |dirs|`` and ``v`` the
+    gradient in ``u``, as gsplat's CUDA kernel. No offset or clamp is applied (gsplat's
+    rasterizer adds 0.5 and clamps later). Where ``masks`` is False the colour is 0 and no
+    gradient flows.
 
     Args:
         degrees_to_use: 0..4.
@@ -377,21 +385,18 @@ def spherical_harmonics(degrees_to_use: int, dirs: Tensor, coeffs: Tensor, masks
         C.check_tensor("masks", masks, dtype=torch.bool)
         if tuple(masks.shape) != batch:
             raise ValueError(f"masks must have shape {list(batch)}, got {C.shape_str(masks)}")
+        C.check_device("masks", masks, dirs.device, "dirs")
+    if coeffs.numel() > C.INT32_MAX:
+        raise ValueError("spherical_harmonics: too many coefficients for one call; split it")
     checks = C.ValueChecks()
     if dirs.numel():
         nonzero = dirs.square().sum(-1) > 0
         checks.require((nonzero | ~masks).all() if masks is not None else nonzero.all(),
                        "dirs must be non-zero vectors")
     checks.run()
-    flat = dirs.reshape(-1, 3)
-    if masks is not None:
-        m = masks.reshape(-1, 1)
-        flat = torch.where(m, flat, torch.ones_like(flat))
-    unit = flat / flat.norm(dim=-1, keepdim=True)
-    bases = spherical_harmonics_encoding(unit, min(degree + 1, 4))  # [M, min(nb, 16)]
-    if degree == 4:
-        bases = torch.cat([bases, _sh_band4(unit.contiguous())], -1)
-    colors = torch.einsum("mk,mkc->mc", bases, coeffs.reshape(-1, coeffs.shape[-2], 3)[:, :nb])
-    if masks is not None:
-        colors = torch.where(m, colors, torch.zeros_like(colors))
+    m = dirs.numel() // 3
+    flat_masks = (torch.ones(m, dtype=torch.bool, device=dirs.device) if masks is None
+                  else masks.reshape(m).contiguous())
+    colors = _spherical_harmonics(dirs.reshape(m, 3).contiguous(), coeffs.reshape(m, coeffs.shape[-2], 3).contiguous(),
+                                  flat_masks, degree)
     return colors.reshape(batch + (3,))
