@@ -99,11 +99,15 @@ def _cases():
             gp = torch.randn(6, k, dtype=dtype) if cp else torch.empty(0, dtype=dtype)
             yield f"quat_scale_to_covar_preci_backward/{dtype}/{cc}{cp}{triu}", qs.backward_op, (
                 q, sc, cc, cp, triu, gc, gp, [True, True])
-    b4 = splat_projection._sh_band4
+    shc = splat_projection._spherical_harmonics
     for dtype in (torch.float32, torch.float64):
-        d = torch.nn.functional.normalize(torch.randn(7, 3, dtype=dtype), dim=-1)
-        yield f"spherical_harmonics_band4/{dtype}", b4.forward_op, (rq(d),)
-        yield f"spherical_harmonics_band4_backward/{dtype}", b4.backward_op, (d, torch.randn(7, 9, dtype=dtype), [True])
+        d, co = torch.randn(7, 3, dtype=dtype), torch.randn(7, 26, 3, dtype=dtype)
+        m = torch.tensor([True, True, False, True, True, True, False])
+        for degree in (0, 3, 4):
+            yield f"spherical_harmonics/{dtype}/{degree}", shc.forward_op, (rq(d), rq(co), m, degree)
+        for needs in ([True, True], [False, True]):
+            yield f"spherical_harmonics_backward/{dtype}/{needs}", shc.backward_op, (
+                d, co, m, 3, torch.randn(7, 3, dtype=dtype), needs)
     fp = splat_projection._fully_fused_projection
     gen = torch.Generator().manual_seed(3)
     means = torch.randn(1, 8, 3, generator=gen, dtype=torch.float64) + torch.tensor([0.0, 0.0, 4.0], dtype=torch.float64)

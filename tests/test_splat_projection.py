@@ -548,7 +548,7 @@ def test_gsplat_sh(sh_degree, batch_dims):
     dirs = torch.randn(n, 3, generator=g, dtype=F64).expand(batch_dims + (n, 3)).clone().requires_grad_()
     colors = nerfkern.spherical_harmonics(sh_degree, dirs, coeffs)
     _colors = reference.spherical_harmonics(sh_degree, dirs, coeffs)
-    tol = Tolerance(rtol=1e-13, atol=1e-13)  # gsplat's literals differ from the correctly rounded constants
+    tol = None  # the kernel and the twin share gsplat's literals: float64 agrees to rounding
     assert_close(colors, _colors, F64, tol=tol)
     v = torch.randn(colors.shape, generator=g, dtype=F64)
     got = torch.autograd.grad((colors * v).sum(), (coeffs, dirs), allow_unused=True)
@@ -569,8 +569,7 @@ def test_sh_golden_and_f32():
     d, c = torch.randn(500, 3, generator=g, dtype=F64), torch.randn(500, 25, 3, generator=g, dtype=F64)
     for deg in (3, 4):
         assert_close(nerfkern.spherical_harmonics(deg, d.float(), c.float()).double(),
-                     reference.spherical_harmonics(deg, d.float().double(), c.float().double()), torch.float32,
-                     tol=Tolerance(rtol=2e-5, atol=2e-5))
+                     reference.spherical_harmonics(deg, d.float().double(), c.float().double()), torch.float32)
     # the degree-4 band alone, against the closed form of Y_20 = 3/16 sqrt(1/pi) (35 z^4 - 30 z^2 + 3) on +z
     c4 = torch.zeros(1, 25, 3, dtype=F64)
     c4[0, 20] = 1.0
@@ -597,6 +596,83 @@ def test_sh_masks_and_gradcheck():
         assert torch.autograd.gradcheck(lambda a, b: nerfkern.spherical_harmonics(deg, a, b), (dd, cc))
 
 
+#: float32 gradient in dirs against the float64 twin of the same inputs, each row divided by its
+#: largest component: projecting out the radial part, ``v - (v . u) u``, cancels. Measured worst
+#: over 240 random cases of degrees 1-4 (64 points, |dirs| 1e-3 to 50): 2.2e-5 for the kernel,
+#: 2.3e-5 for the twin itself in float32. Colours and coefficient gradients meet the float32
+#: default of the tolerance table (measured worst 1.1e-6).
+SH_DIRS_F32 = Tolerance(rtol=5e-5, atol=5e-5)
+
+
+@given(seed=st.integers(0, 2**16), n=st.integers(0, 12), degree=st.integers(0, 4), extra=st.integers(0, 3),
+       scale=st.sampled_from([1e-3, 1.0, 50.0]), masked=st.booleans(), batch=st.sampled_from([(), (2,)]))
+@settings(max_examples=40, deadline=None)
+def test_sh_properties(seed, n, degree, extra, scale, masked, batch):
+    """Against the twin in float64 (to rounding) and float32 (SH_F32), forward and random-cotangent
+    VJP; coefficients above the degree get gradient exactly 0, masked points colour and gradients
+    exactly 0; the colour does not change with |dirs| and its gradient in dirs is orthogonal to dirs."""
+    g = torch.Generator().manual_seed(seed)
+    k = (degree + 1) ** 2 + extra
+    d = torch.randn(batch + (n, 3), generator=g, dtype=F64) * scale
+    c = torch.randn(batch + (n, k, 3), generator=g, dtype=F64)
+    m = torch.rand(batch + (n,), generator=g) < 0.7 if masked else None
+    if masked and n:
+        d[..., 0, :] = torch.where(m[..., 0, None], d[..., 0, :], torch.zeros_like(d[..., 0, :]))
+    for dt in (F64, torch.float32):
+        (got_d, got_c), (want_d, want_c) = _vjp_pair(
+            lambda a, b: nerfkern.spherical_harmonics(degree, a, b, m), lambda a, b: reference.spherical_harmonics(
+                degree, a, b, m), (d, c), dt, seed)
+        out = nerfkern.spherical_harmonics(degree, d.to(dt), c.to(dt), m)
+        assert_close(out.double(), reference.spherical_harmonics(degree, d.to(dt).double(), c.to(dt).double(), m), dt)
+        assert_close(got_c.double(), want_c, dt, name="grad coeffs")
+        row = want_d.abs().amax(-1, keepdim=True).clamp_min(1e-300)
+        assert_close(got_d.double() / row, want_d / row, dt, tol=None if dt == F64 else SH_DIRS_F32, name="grad dirs")
+        assert (got_c[..., (degree + 1) ** 2:, :] == 0).all()
+        if m is not None:
+            assert (out[~m] == 0).all() and (got_c[~m] == 0).all() and (got_d[~m] == 0).all()
+    out64 = nerfkern.spherical_harmonics(degree, d, c, m)
+    assert_close(nerfkern.spherical_harmonics(degree, d * 3.0, c, m), out64, F64)
+    dd = d.clone().requires_grad_()
+    gd, = torch.autograd.grad(nerfkern.spherical_harmonics(degree, dd, c, m).sum(), dd) if n else (torch.zeros_like(d),)
+    radial = (gd * d).sum(-1) / d.norm(dim=-1).clamp_min(1e-300)
+    assert radial.abs().max().item() <= 1e-12 * (1 + gd.abs().max().item()) if n else True
+
+
+def _vjp_pair(op, twin, inputs, dtype, seed):
+    gen = torch.Generator().manual_seed(seed + 1)
+    xs = [x.detach().to(dtype).requires_grad_() for x in inputs]
+    out = op(*xs)
+    cot = torch.randn(out.shape, generator=gen, dtype=F64)
+    got = torch.autograd.grad(out, xs, cot.to(dtype))
+    xr = [x.detach().double().requires_grad_() for x in xs]
+    want = torch.autograd.grad(twin(*xr), xr, cot, allow_unused=True)  # degree 0: dirs unused
+    return got, [torch.zeros_like(x) if w is None else w for x, w in zip(xr, want)]
+
+
+def test_sh_layouts_and_partial_grads():
+    """Non-contiguous inputs, only coeffs differentiable, masked gradcheck, float32 golden."""
+    g = torch.Generator().manual_seed(3)
+    d = torch.randn(6, 2, 3, generator=g, dtype=F64)[:, 0]  # strided
+    c = torch.randn(6, 32, 3, generator=g, dtype=F64)[:, ::2]  # K = 16, strided
+    assert not d.is_contiguous() and not c.is_contiguous()
+    assert_close(nerfkern.spherical_harmonics(3, d, c), reference.spherical_harmonics(3, d, c), F64)
+    cc = c.clone().requires_grad_()
+    gc, = torch.autograd.grad(nerfkern.spherical_harmonics(3, d, cc).sum(), cc)
+    cr = c.clone().requires_grad_()
+    assert_close(gc, torch.autograd.grad(reference.spherical_harmonics(3, d, cr).sum(), cr)[0], F64)
+    m = torch.tensor([True, False, True, True, False, True])
+    for deg in (1, 4):
+        dd = torch.randn(6, 3, generator=g, dtype=F64).requires_grad_()
+        c2 = torch.randn(6, 25, 3, generator=g, dtype=F64).requires_grad_()
+        assert torch.autograd.gradcheck(lambda a, b: nerfkern.spherical_harmonics(deg, a, b, m), (dd, c2))
+    # float32 of a hand case: Y_3 = -sqrt(3)/(2 sqrt(pi)) x on +x
+    c1 = torch.zeros(1, 4, 3)
+    c1[0, 3] = 1.0
+    assert_close(nerfkern.spherical_harmonics(1, torch.tensor([[5.0, 0.0, 0.0]]), c1)[0],
+                 torch.full((3,), -math.sqrt(3) / (2 * math.sqrt(math.pi))), torch.float32)
+    assert nerfkern.spherical_harmonics(2, torch.zeros(0, 3), torch.zeros(0, 9, 3)).shape == (0, 3)
+
+
 def test_sh_validation():
     d, c = torch.randn(4, 3), torch.randn(4, 16, 3)
     with pytest.raises(ValueError, match="degrees_to_use"):
@@ -617,6 +693,10 @@ def test_sh_validation():
         nerfkern.spherical_harmonics(1, d, c, torch.ones(4))
     with pytest.raises(ValueError, match="dirs must be non-zero"):
         nerfkern.spherical_harmonics(1, torch.zeros(4, 3), c)
+    with pytest.raises(TypeError, match="mixed dtypes"):
+        nerfkern.spherical_harmonics(1, d.double(), c)
+    with pytest.raises(TypeError, match="degrees_to_use"):
+        nerfkern.spherical_harmonics(1.0, d, c)
 
 
 def test_compile_fullgraph_matches_eager():
