@@ -198,5 +198,76 @@ def test_nerf_trainer_refuses_the_gaussians(scene, tmp_path):
 
     with pytest.raises(ValueError, match="SplatTrainer"):
         Trainer(scene, make_config("splat"), out_dir=tmp_path, log=lambda s: None)
-    with pytest.raises(ValueError, match="resume"):
+    with pytest.raises(FileNotFoundError, match="cannot resume"):
         SplatTrainer(scene, make_config("splat"), out_dir=tmp_path, name="x", resume=True, log=lambda s: None)
+
+
+def _resume_cfg(steps=20):
+    # densification at steps 6, 12 (clone, split, prune), an opacity reset at 12, SH bands at 4 and 8
+    return make_config("splat", steps=steps, init_points=200, refine_start_iter=3, refine_every=6, reset_every=12,
+                       pause_refine_after_reset=0, refine_stop_iter=18, sh_degree_interval=4, eval_views=1,
+                       max_train_seconds=None, checkpoint_every=0, grow_grad2d=1e-5)
+
+
+def test_resume_continues_exactly(scene, tmp_path):
+    """20 steps straight == 9 steps, a checkpoint, a new process's trainer resumed, 11 more: the
+    same losses, Gaussians, Adam moments and strategy state, bitwise (the count changes on the way)."""
+    from nerfkern.nerf.splat import train_splat
+
+    quiet = dict(progress=False, evaluate_after=False, log=lambda s: None)
+    straight = SplatTrainer(scene, _resume_cfg(), out_dir=tmp_path, name="straight", log=lambda s: None)
+    straight.run(progress=False)
+    first = train_splat(scene, _resume_cfg(), out_dir=tmp_path, name="resumed", stop_at=9, **quiet)
+    n9 = first.model.num_gaussians
+    torch.manual_seed(123)  # whatever the global RNG did in between, the checkpoint's state is restored
+    tr = SplatTrainer(scene, _resume_cfg(), out_dir=tmp_path, name="resumed", resume=True, log=lambda s: None)
+    assert tr.global_step == 9 and tr.model.num_gaussians == n9 and tr.model.active_sh_degree == 2
+    tr.run(progress=False)
+    assert straight.strategy.history and straight.strategy.history == tr.strategy.history
+    assert any(h["step"] > 9 for h in tr.strategy.history)  # the count changed after the resume too
+    assert [h["loss"] for h in tr.history] == [h["loss"] for h in straight.history]
+    for name in GaussianModel.PARAM_NAMES:
+        a, b = straight.model.params[name], tr.model.params[name]
+        assert torch.equal(a, b), name
+        sa, sb = straight.optimizer.state[a], tr.optimizer.state[b]
+        assert all(torch.equal(sa[k], sb[k]) for k in ("exp_avg", "exp_avg_sq", "step")), name
+    for k in ("grad2d", "count"):
+        assert torch.equal(straight.strategy.state[k], tr.strategy.state[k])
+    assert tr.optimizer.param_groups[0]["lr"] == straight.optimizer.param_groups[0]["lr"]
+
+
+def test_resume_refuses_what_does_not_fit(scene, tmp_path):
+    from nerfkern.nerf.splat import train_splat
+    from nerfkern.nerf.train import train
+
+    quiet = dict(progress=False, evaluate_after=False, log=lambda s: None)
+    train_splat(scene, _resume_cfg(8), out_dir=tmp_path, name="a", stop_at=4, **quiet)
+    with pytest.raises(FileExistsError, match="already holds a run"):
+        train_splat(scene, _resume_cfg(8), out_dir=tmp_path, name="a", **quiet)
+    with pytest.raises(ValueError, match="already at step 4"):
+        train_splat(scene, _resume_cfg(3), out_dir=tmp_path, name="a", resume=True, **quiet)
+    with pytest.raises(ValueError, match="needs the run name"):
+        train_splat(scene, _resume_cfg(8), out_dir=tmp_path, resume=True, **quiet)
+    with pytest.raises(ValueError, match="'gaussians' field"):  # a NeRF preset over a splat run
+        train(scene, make_config("tiny"), out_dir=tmp_path, name="a", resume=True, **quiet)
+    with pytest.raises(ValueError, match="3D Gaussian splatting run"):
+        train(scene, None, out_dir=tmp_path, name="a", resume=True, **quiet)
+    ckpt_path = tmp_path / "a" / "checkpoint.pt"
+    ckpt = torch.load(ckpt_path, weights_only=False)
+    broken = dict(ckpt, strategy={**ckpt["strategy"], "state": {"grad2d": torch.zeros(3), "count": torch.zeros(3)}})
+    torch.save(broken, ckpt_path)
+    with pytest.raises(ValueError, match="does not fit this run .*strategy's grad2d has 3 rows"):
+        train_splat(scene, _resume_cfg(8), out_dir=tmp_path, name="a", resume=True, **quiet)
+    shn = ckpt["model"]["params.shN"]
+    torch.save(dict(ckpt, model={**ckpt["model"], "params.shN": shn[:, :3]}), ckpt_path)
+    with pytest.raises(ValueError, match="SH degree 3 needs shN"):
+        train_splat(scene, _resume_cfg(8), out_dir=tmp_path, name="a", resume=True, **quiet)
+    opt = ckpt["optimizer"]
+    state = {k: dict(v) for k, v in opt["state"].items()}
+    state[0]["exp_avg"] = state[0]["exp_avg"][:2]
+    torch.save(dict(ckpt, optimizer={**opt, "state": state}), ckpt_path)
+    with pytest.raises(ValueError, match="the means moment exp_avg"):
+        train_splat(scene, _resume_cfg(8), out_dir=tmp_path, name="a", resume=True, **quiet)
+    torch.save(ckpt, ckpt_path)
+    res = train_splat(scene, _resume_cfg(8), out_dir=tmp_path, name="a", resume=True, **quiet)
+    assert [h["step"] for h in res.history][-1] == 8

@@ -71,7 +71,7 @@ from .model import NeRFModel, build_model
 from .runtime import ThreadGovernor
 
 __all__ = ["RayBatch", "Trainer", "TrainResult", "train", "evaluate_run", "load_split", "data_bounds",
-           "CHECKPOINT_FORMAT"]
+           "open_run", "CHECKPOINT_FORMAT"]
 
 #: The format of ``checkpoint.pt`` (1: earlier releases, whose ``"renderer"`` state is renamed on load).
 CHECKPOINT_FORMAT = 2
@@ -167,6 +167,43 @@ class TrainResult:
     model: Optional[NeRFModel] = None
 
 
+def open_run(out_dir, name: Optional[str], cfg: TrainConfig, given: Optional[TrainConfig],
+             resume: bool) -> Tuple[Path, Optional[dict], TrainConfig]:
+    """The run folder, its checkpoint (``None`` for a new run) and the configuration to train
+    with. Resuming reads ``<out_dir>/<name>/checkpoint.pt``: the model, rendering and loss
+    settings come from it; ``steps``, ``backend`` and the runtime settings (not the seed) from
+    ``given`` when given. A new run refuses a folder that already holds a checkpoint."""
+    out_dir = Path(out_dir)
+    if not resume:
+        name = name or f"{cfg.preset}-{cfg.backend}-{time.strftime('%Y%m%d-%H%M%S')}"
+        run_dir = out_dir / name
+        if (run_dir / "checkpoint.pt").exists():
+            raise FileExistsError(f"{run_dir} already holds a run (checkpoint.pt): resume it, or choose another name")
+        return run_dir, None, cfg
+    if not name:
+        raise ValueError("resume=True needs the run name (the folder under out_dir holding checkpoint.pt)")
+    run_dir = out_dir / name
+    ckpt_path = run_dir / "checkpoint.pt"
+    if not ckpt_path.is_file():
+        raise FileNotFoundError(f"cannot resume: {ckpt_path} does not exist")
+    ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    try:
+        cfg = TrainConfig.from_dict(ckpt["config"])
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"cannot resume {run_dir}: its configuration cannot be read ({exc})") from None
+    if given is not None:  # the model, rendering and loss come from the checkpoint; how to run, from the caller
+        if (given.field.kind == "gaussians") != (cfg.field.kind == "gaussians"):
+            raise ValueError(f"cannot resume {run_dir}: it trained the {cfg.field.kind!r} field ({cfg.preset} preset), "
+                             f"not {given.field.kind!r}")
+        cfg = dataclasses.replace(cfg, backend=given.backend,
+                                  optim=dataclasses.replace(cfg.optim, steps=given.optim.steps),
+                                  run=dataclasses.replace(given.run, seed=cfg.run.seed))
+    validate_config(cfg)
+    if cfg.optim.steps < ckpt["step"]:
+        raise ValueError(f"cannot resume to steps={cfg.optim.steps}: the checkpoint is already at step {ckpt['step']}")
+    return run_dir, ckpt, cfg
+
+
 class Trainer:
     """One training run; see the module docstring. ``Trainer(...)`` sets it up (arguments as
     :func:`train`), :meth:`run` trains (:meth:`next_batch`, then :meth:`step`), :meth:`finish`
@@ -183,34 +220,10 @@ class Trainer:
         if cfg.field.kind == "gaussians":
             raise ValueError("the 'gaussians' field (the splat preset) trains with nerfkern.nerf.splat.SplatTrainer "
                              "(nerfkern.nerf.splat.train_splat), not the NeRF Trainer")
-        out_dir = Path(out_dir)
-        ckpt = None
-        if resume:
-            if not name:
-                raise ValueError("resume=True needs the run name (the folder under out_dir holding checkpoint.pt)")
-            run_dir = out_dir / name
-            ckpt_path = run_dir / "checkpoint.pt"
-            if not ckpt_path.is_file():
-                raise FileNotFoundError(f"cannot resume: {ckpt_path} does not exist")
-            ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-            try:
-                cfg = TrainConfig.from_dict(ckpt["config"])
-            except (TypeError, ValueError) as exc:
-                raise ValueError(f"cannot resume {run_dir}: its configuration cannot be read ({exc})") from None
-            if given is not None:  # the model, rendering and loss come from the checkpoint; how to run, from the caller
-                cfg = dataclasses.replace(cfg, backend=given.backend,
-                                          optim=dataclasses.replace(cfg.optim, steps=given.optim.steps),
-                                          run=dataclasses.replace(given.run, seed=cfg.run.seed))
-            validate_config(cfg)
-            if cfg.optim.steps < ckpt["step"]:
-                raise ValueError(f"cannot resume to steps={cfg.optim.steps}: "
-                                 f"the checkpoint is already at step {ckpt['step']}")
-        else:
-            name = name or f"{cfg.preset}-{cfg.backend}-{time.strftime('%Y%m%d-%H%M%S')}"
-            run_dir = out_dir / name
-            if (run_dir / "checkpoint.pt").exists():
-                raise FileExistsError(f"{run_dir} already holds a run (checkpoint.pt): "
-                                      "resume it, or choose another name")
+        run_dir, ckpt, cfg = open_run(out_dir, name, cfg, given, resume)
+        if cfg.field.kind == "gaussians":
+            raise ValueError(f"cannot resume {run_dir} with the NeRF Trainer: it is a 3D Gaussian splatting run "
+                             "(nerfkern.nerf.splat.train_splat resumes it)")
         run_dir.mkdir(parents=True, exist_ok=True)
         self.cfg, self.run_dir, self.start_step = cfg, run_dir, 0 if ckpt is None else ckpt["step"]
 

@@ -24,8 +24,8 @@ import numpy as np
 import torch
 
 from ..config import GaussianFieldConfig, TrainConfig, validate_config
-from ..io import write_json
-from ..train import Trainer, TrainResult, load_split
+from ..io import save_torch, write_json
+from ..train import CHECKPOINT_FORMAT, Trainer, TrainResult, _rng_state, load_split, open_run
 from .loss import splat_loss
 from .model import GaussianModel, view_camera
 from .ply import export_ply
@@ -51,15 +51,10 @@ class SplatTrainer(Trainer):
         validate_config(cfg)
         if not isinstance(cfg.field, GaussianFieldConfig):
             raise ValueError(f"SplatTrainer needs the 'gaussians' field, got {cfg.field.kind!r}")
-        if resume:
-            raise ValueError("resume is not supported for the 'gaussians' field yet: start a new run")
+        run_dir, ckpt, cfg = open_run(out_dir, name, cfg, cfg, resume)
         self.data, self.log, self.cfg = Path(data), log, cfg
-        name = name or f"{cfg.preset}-{cfg.backend}-{time.strftime('%Y%m%d-%H%M%S')}"
-        run_dir = Path(out_dir) / name
-        if (run_dir / "checkpoint.pt").exists():
-            raise FileExistsError(f"{run_dir} already holds a run (checkpoint.pt): choose another name")
         run_dir.mkdir(parents=True, exist_ok=True)
-        self.run_dir, self.start_step = run_dir, 0
+        self.run_dir, self.start_step = run_dir, 0 if ckpt is None else ckpt["step"]
         if cfg.run.threads is not None:
             torch.set_num_threads(cfg.run.threads)
         torch.manual_seed(cfg.run.seed)
@@ -73,7 +68,9 @@ class SplatTrainer(Trainer):
         cams = ds.poses[:, :3, 3].to(torch.float32)
         self.scene_scale = float((cams - cams.mean(0)).norm(dim=1).max()) * 1.1
         kw = dict(sh_degree=f.sh_degree, init_opacity=f.init_opacity, init_scale=f.init_scale, tile_size=f.tile_size)
-        if points is None and ds.points is not None and len(ds.points) > 0:  # a COLMAP capture's sparse points
+        if ckpt is not None:  # the checkpoint's Gaussians replace these (one point is enough to build the model)
+            points, colors = torch.zeros(1, 3), None
+        elif points is None and ds.points is not None and len(ds.points) > 0:  # a COLMAP capture's sparse points
             points = ds.points.to(torch.float32)
             colors = None if ds.point_colors is None else ds.point_colors.to(torch.float32) / 255.0
         if points is not None:
@@ -86,6 +83,9 @@ class SplatTrainer(Trainer):
                 aabb = (-r, -r, -r, r, r, r)
             self.model = GaussianModel.random_in_box(f.init_points, aabb, **kw)
             init = f"{f.init_points} random points in the box {tuple(round(v, 3) for v in aabb)}"
+        if ckpt is not None:
+            self._load_model(ckpt)
+            init = f"the checkpoint's {self.model.num_gaussians}"
         o = cfg.optim
         lrs = {"means": f.means_lr * self.scene_scale, "scales": f.scales_lr, "quats": f.quats_lr,
                "opacities": f.opacities_lr, "sh0": f.sh0_lr, "shN": f.shN_lr}
@@ -103,6 +103,9 @@ class SplatTrainer(Trainer):
         self.history: List[dict] = []
         self.global_step, self.train_time = 0, 0.0
         self.counts = {"rays": 0, "samples": 0, "marched": 0, "proposal": 0}
+        if ckpt is not None:
+            self._load_training_state(ckpt)
+            log(f"resumed {run_dir} at step {self.global_step}")
         write_json(run_dir / "config.json", cfg.to_dict())
         self.n_params = sum(p.numel() for p in self.model.parameters())
         self.governor = None
@@ -110,6 +113,70 @@ class SplatTrainer(Trainer):
         log(f"run folder: {run_dir}")
         log(f"training {cfg.preset} on {self.data}: {len(ds)} views {ds.width}x{ds.height}, 3D Gaussians from {init}, "
             f"SH degree {f.sh_degree}, scene scale {self.scene_scale:.3f}, {o.steps} steps x 1 view")
+
+    # ------------------------------------------------------------------ checkpoint
+    def _unfit(self, why: str) -> ValueError:
+        return ValueError(f"cannot resume {self.run_dir}: its checkpoint does not fit this run ({why})")
+
+    def _load_model(self, ckpt: dict) -> None:
+        """The checkpoint's Gaussians (their count is the checkpoint's)."""
+        if ckpt.get("kind") != "gaussians":
+            raise self._unfit("it holds no 3D Gaussians")
+        state = ckpt["model"]
+        k = (self.cfg.field.sh_degree + 1) ** 2 - 1
+        shn = state.get("params.shN")
+        if shn is None or shn.dim() != 3 or shn.shape[1] != k:
+            raise self._unfit(f"SH degree {self.cfg.field.sh_degree} needs shN [N, {k}, 3], the checkpoint has "
+                              f"{None if shn is None else list(shn.shape)}")
+        try:
+            self.model.load_state_dict(state)
+        except (KeyError, RuntimeError) as exc:
+            raise self._unfit(str(exc)) from None
+        n = self.model.num_gaussians
+        for name, p in self.model.params.items():
+            if p.shape[0] != n:
+                raise self._unfit(f"{name} has {p.shape[0]} rows for {n} Gaussians")
+
+    def _load_training_state(self, ckpt: dict) -> None:
+        """Optimiser (per-parameter moments), scheduler, strategy, the view order, RNG states,
+        step, SH degree and history from ``ckpt``."""
+        try:
+            names = [g["name"] for g in ckpt["optimizer"]["param_groups"]]
+            if names != list(GaussianModel.PARAM_NAMES):
+                raise ValueError(f"optimiser groups {names}")
+            self.optimizer.load_state_dict(ckpt["optimizer"])
+            for group in self.optimizer.param_groups:
+                p = group["params"][0]
+                for key, v in self.optimizer.state.get(p, {}).items():
+                    if key != "step" and v.shape != p.shape:
+                        raise ValueError(f"the {group['name']} moment {key} is {list(v.shape)}, the parameter "
+                                         f"{list(p.shape)}")
+            self.scheduler.load_state_dict(ckpt["scheduler"])
+            self.strategy.load_state_dict(ckpt["strategy"])
+            for key, v in self.strategy.state.items():
+                if v is not None and v.shape[0] != self.model.num_gaussians:
+                    raise ValueError(f"the strategy's {key} has {v.shape[0]} rows")
+            self.gen.set_state(ckpt["generator"])
+        except (KeyError, RuntimeError, ValueError) as exc:
+            raise self._unfit(str(exc)) from None
+        torch.set_rng_state(ckpt["rng"]["torch"])
+        np.random.set_state(ckpt["rng"]["numpy"])
+        random.setstate(ckpt["rng"]["python"])
+        self._order = list(ckpt["order"])
+        self.model.active_sh_degree = int(ckpt["active_sh_degree"])
+        self.global_step, self.history, self.train_time = ckpt["step"], ckpt["history"], ckpt.get("train_time", 0.0)
+
+    def save_checkpoint(self) -> None:
+        """Write ``checkpoint.pt`` (atomically): :meth:`Trainer.save_checkpoint`'s content (the
+        Gaussians, whatever their count, and Adam's moments for each) plus the strategy's
+        state, the order of the views left in this pass and the active SH degree."""
+        save_torch(self.run_dir / "checkpoint.pt",
+                   {"format": CHECKPOINT_FORMAT, "kind": "gaussians", "config": self.cfg.to_dict(),
+                    "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+                    "scheduler": self.scheduler.state_dict(), "strategy": self.strategy.state_dict(),
+                    "order": list(self._order), "active_sh_degree": self.model.active_sh_degree,
+                    "generator": self.gen.get_state(), "rng": _rng_state(), "step": self.global_step,
+                    "history": self.history, "train_time": self.train_time})
 
     # ------------------------------------------------------------------ step
     def next_batch(self) -> ViewBatch:
