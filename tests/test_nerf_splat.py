@@ -202,29 +202,29 @@ def test_nerf_trainer_refuses_the_gaussians(scene, tmp_path):
         SplatTrainer(scene, make_config("splat"), out_dir=tmp_path, name="x", resume=True, log=lambda s: None)
 
 
-def _resume_cfg(steps=20):
-    # densification at steps 6, 12 (clone, split, prune), an opacity reset at 12, SH bands at 4 and 8
-    return make_config("splat", steps=steps, init_points=200, refine_start_iter=3, refine_every=6, reset_every=12,
-                       pause_refine_after_reset=0, refine_stop_iter=18, sh_degree_interval=4, eval_views=1,
+def _resume_cfg(steps=14):
+    # densification at steps 4, 8, 12 (clone, split, prune), an opacity reset at 8, SH bands at 3, 6, 9
+    return make_config("splat", steps=steps, init_points=100, refine_start_iter=2, refine_every=4, reset_every=8,
+                       pause_refine_after_reset=0, refine_stop_iter=13, sh_degree_interval=3, eval_views=1,
                        max_train_seconds=None, checkpoint_every=0, grow_grad2d=1e-5)
 
 
 def test_resume_continues_exactly(scene, tmp_path):
-    """20 steps straight == 9 steps, a checkpoint, a new process's trainer resumed, 11 more: the
+    """14 steps straight == 7 steps, a checkpoint, a new trainer resumed from it, 7 more: the
     same losses, Gaussians, Adam moments and strategy state, bitwise (the count changes on the way)."""
     from nerfkern.nerf.splat import train_splat
 
     quiet = dict(progress=False, evaluate_after=False, log=lambda s: None)
     straight = SplatTrainer(scene, _resume_cfg(), out_dir=tmp_path, name="straight", log=lambda s: None)
     straight.run(progress=False)
-    first = train_splat(scene, _resume_cfg(), out_dir=tmp_path, name="resumed", stop_at=9, **quiet)
-    n9 = first.model.num_gaussians
+    first = train_splat(scene, _resume_cfg(), out_dir=tmp_path, name="resumed", stop_at=7, **quiet)
+    n7 = first.model.num_gaussians
     torch.manual_seed(123)  # whatever the global RNG did in between, the checkpoint's state is restored
     tr = SplatTrainer(scene, _resume_cfg(), out_dir=tmp_path, name="resumed", resume=True, log=lambda s: None)
-    assert tr.global_step == 9 and tr.model.num_gaussians == n9 and tr.model.active_sh_degree == 2
+    assert tr.global_step == 7 and tr.model.num_gaussians == n7 and tr.model.active_sh_degree == 2
     tr.run(progress=False)
     assert straight.strategy.history and straight.strategy.history == tr.strategy.history
-    assert any(h["step"] > 9 for h in tr.strategy.history)  # the count changed after the resume too
+    assert any(h["step"] > 7 and h["cloned"] + h["split"] + h["pruned"] for h in tr.strategy.history)
     assert [h["loss"] for h in tr.history] == [h["loss"] for h in straight.history]
     for name in GaussianModel.PARAM_NAMES:
         a, b = straight.model.params[name], tr.model.params[name]
