@@ -5,7 +5,8 @@
   alone, and forward+backward (random cotangents on means2d, depths, conics and
   compensations; gradients to means, quats, scales and viewmats).
 * ``quat_scale_to_covar_preci`` (covariance and precision, 3x3), 100k Gaussians, forward+backward.
-* ``spherical_harmonics`` degree 3 (16 coefficients), 100k directions, forward+backward.
+
+(The spherical-harmonics colours: :mod:`bench_splat_sh`.)
 
 Bytes that must move (the bandwidth floor), projection forward: 10 floats in and 9 out (radii
 as int32) per Gaussian; forward+backward also reads the inputs, conics, compensations and the
@@ -73,17 +74,4 @@ def cases(quick: bool = False, device: str = "cpu") -> list:
                         "torch eager": backward_of(qsc(reference.quat_scale_to_covar_preci), qs),
                         **compile_variants(qtwin_c, lambda f: backward_of(f, qs), device)},
                 "bytes": 4 * n * (7 + 18) * 2})
-    g = torch.Generator().manual_seed(6)
-    dirs = torch.randn(n, 3, generator=g).to(device).requires_grad_()
-    coeffs = torch.randn(n, 16, 3, generator=g).to(device).requires_grad_()
-
-    def sh(fn):
-        return lambda d, c: fn(3, d, c)
-
-    sh_c = compiled(sh(reference.spherical_harmonics))
-    out.append({"name": "spherical_harmonics forward+backward (degree 3)", "size": f"{n} directions",
-                "fns": {"warp": backward_of(sh(nerfkern.spherical_harmonics), (dirs, coeffs)),
-                        "torch eager": backward_of(sh(reference.spherical_harmonics), (dirs, coeffs)),
-                        **compile_variants(sh_c, lambda f: backward_of(f, (dirs, coeffs)), device)},
-                "bytes": 4 * n * (51 * 2 + 6)})
     return out

@@ -23,7 +23,7 @@ import sys
 from datetime import date
 
 MODULES = ["bench_render", "bench_sampling", "bench_encoding", "bench_hashgrid", "bench_contraction", "bench_splat_projection",
-           "bench_splat_raster", "bench_grid", "bench_prop", "bench_nerf"]
+           "bench_splat_sh", "bench_splat_raster", "bench_grid", "bench_prop", "bench_nerf"]
 DEVICES = ["cpu", "cuda"]
 BEGIN, END = "<!-- bench:begin -->", "<!-- bench:end -->"
 PROG = "python -m nerfkern.bench"
