@@ -22,9 +22,14 @@ import nerfkern.reference as reference
 from nerfkern.testing import Tolerance, assert_close
 
 F64 = torch.float64
-#: float32 against the float64 twin of the same inputs (projection outputs and gradients; the
-#: conic is an inverse and the gradients go through it, so the bound is wider than rounding)
-PROJ_F32 = Tolerance(rtol=2e-4, atol=2e-4)
+#: float32 against the float64 twin of the same inputs (projection outputs and gradients, and
+#: the covariance gradients). Measured worst (``|a - e| / (|e| + max(1, max |e|))``, the
+#: tolerance's own measure): 1.0e-6 over this file's float32 cases; 3.6e-6 for the outputs and
+#: 1.15e-5 for the gradients (the quaternions') over 60 further random scenes of the sweep below.
+#: The gradients go through the 2x2 inverse of the projected covariance (the conic), whose
+#: float32 rounding grows with its condition number (bounded by ``eps2d``), hence wider than
+#: the table's float32 default; 3e-5 leaves 2.6x over the worst measured.
+PROJ_F32 = Tolerance(rtol=3e-5, atol=3e-5)
 W, H = 64, 48
 
 
@@ -267,6 +272,33 @@ def test_projection_f32_within_bound(opts):
     for a, b in zip(got[1:], want[1:]):
         if b is not None:
             assert_close(a[both].double(), b[both], torch.float32, tol=PROJ_F32)
+
+
+@given(seed=st.integers(0, 2**16), fused=st.booleans(), spread=st.sampled_from([0.5, 2.0, 4.0]))
+@settings(max_examples=12, deadline=None)
+def test_projection_f32_bound_sweep(seed, fused, spread):
+    """PROJ_F32 over random scenes: outputs and random-cotangent gradients, float32 against the
+    float64 twin of the rounded inputs (cotangents dropped where the two cull differently)."""
+    s = {k: v.float().double() for k, v in _scene(60, c=2, seed=seed, spread=spread).items()}
+    f_op = _proj_outputs(nerfkern.fully_fused_projection, fused, dict(calc_compensations=True))
+    f_ref = _proj_outputs(reference.fully_fused_projection, fused, dict(calc_compensations=True))
+    a, b = (s["quats"], s["scales"]) if fused else (_covars6(s), s["Ks"])
+    ins = [s["means"], a, b, s["viewmats"], s["Ks"]]
+    diff = [0, 1, 3] + ([2] if fused else [])
+    xs = [x.float().requires_grad_() if i in diff else x.float() for i, x in enumerate(ins)]
+    xr = [x.clone().requires_grad_() if i in diff else x for i, x in enumerate(ins)]
+    outs, routs = f_op(*xs), f_ref(*xr)
+    same = (outs[1] != 0) == (routs[1] != 0)
+    both = (outs[1] != 0) & (routs[1] != 0)
+    for x, y in zip(outs, routs):
+        assert_close(x[both].double(), y[both], torch.float32, tol=PROJ_F32)
+    g = torch.Generator().manual_seed(seed)
+    cots = [torch.randn(o.shape, generator=g, dtype=F64) for o in outs]
+    cots = [c * same.reshape(same.shape + (1,) * (c.dim() - same.dim())) for c in cots]
+    got = torch.autograd.grad(outs, [xs[i] for i in diff], [c.float() for c in cots])
+    want = torch.autograd.grad(routs, [xr[i] for i in diff], cots)
+    for i, x, y in zip(diff, got, want):
+        assert_close(x.double(), y, torch.float32, name=f"grad {i}", tol=PROJ_F32)
 
 
 def _proj_outputs(fn, fused, opts):
