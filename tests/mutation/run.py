@@ -60,7 +60,7 @@ FAMILY_TESTS: dict[str, list[str]] = {
     "losses": ["tests/test_losses.py"],
     "encoding": ["tests/test_encoding.py", "tests/test_nerf_model.py"],
     "hashgrid": ["tests/test_hashgrid.py", "tests/test_tcnn.py"],
-    "harmonics": ["tests/test_harmonics.py", "tests/test_tcnn.py", "tests/test_splat_projection.py"],
+    "harmonics": ["tests/test_harmonics.py", "tests/test_tcnn.py"],
     "contraction": ["tests/test_contraction.py"],
     "splat_projection": ["tests/test_splat_projection.py"],
     "splat_raster": ["tests/test_splat_raster.py"],
