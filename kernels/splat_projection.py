@@ -20,6 +20,11 @@ Projection of Gaussian ``n`` into camera ``c`` (viewmat ``[R_c | t_c]``, intrins
 
 culled (radius 0 and every other output 0) when ``z < near`` or ``z > far``, ``det(S) <= 0``,
 ``o < 1/255``, both radii ``<= radius_clip``, or the box ``u +- radius`` misses the image.
+
+View-dependent colour: one thread per point evaluates gsplat's real spherical-harmonics basis of
+the normalised direction and contracts it with the point's coefficients (vec3 arrays: dirs
+``[N]``, coeffs ``[N, K]``); the backward kernel gives the coefficients' and the directions'
+gradients (see ``spherical_harmonics_fwd_kernel`` / ``spherical_harmonics_bwd_kernel``).
 """
 
 from typing import Any
