@@ -693,6 +693,9 @@ def test_sh_layouts_and_partial_grads():
     cr = c.clone().requires_grad_()
     assert_close(gc, torch.autograd.grad(reference.spherical_harmonics(3, d, cr).sum(), cr)[0], F64)
     m = torch.tensor([True, False, True, True, False, True])
+    # masked points with only coeffs differentiable: no directions' gradient is written at all
+    gc, = torch.autograd.grad(nerfkern.spherical_harmonics(3, d, cc, m).sum(), cc)
+    assert_close(gc, torch.autograd.grad(reference.spherical_harmonics(3, d, cr, m).sum(), cr)[0], F64)
     for deg in (1, 4):
         dd = torch.randn(6, 3, generator=g, dtype=F64).requires_grad_()
         c2 = torch.randn(6, 25, 3, generator=g, dtype=F64).requires_grad_()
