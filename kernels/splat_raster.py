@@ -192,17 +192,95 @@ def gaussian_alpha(mx: Any, my: Any, a: Any, b: Any, c: Any, o: Any, px: Any, py
     return sigma, alpha, vis, dx, dy
 
 
+@wp.func
+def pixel_span(lo: Any, hi: Any, n: int):
+    """``[p0, p1)``: the pixels ``p`` of ``[0, n)`` whose centre ``p + 0.5`` lies in
+    ``[lo, hi]`` (``p0 = ceil(lo - 0.5)``, ``p1 = floor(hi - 0.5) + 1``, clamped)."""
+    half = type(lo)(0.5)
+    p0 = tile_clamp(wp.ceil(lo - half), n)
+    p1 = tile_clamp(wp.floor(hi - half) + type(lo)(1.0), n)
+    return p0, wp.max(p1, p0)
+
+
 @wp.kernel(enable_backward=False)
-def rasterize_to_pixels_fwd_kernel(
+def rasterize_to_pixels_pack_kernel(
     ray_offset: int,
     means2d: wp.array(dtype=Any),
     conics: wp.array(dtype=Any),
     colors: wp.array(dtype=Any),
     opacities: wp.array(dtype=Any),
+    flatten_ids: wp.array(dtype=wp.int32),
+    channels: int,
+    image_width: int,
+    image_height: int,
+    # outputs
+    isect_data: wp.array(dtype=Any),
+    isect_boxes: wp.array(dtype=wp.int32),
+):
+    """Intersection ``j``: its Gaussian ``g = flatten_ids[j]`` copied into ``isect_data[j (6 + C) :]``
+    (``mx, my, a, b, c, o``, then the ``C`` colours) and its pixel box ``isect_boxes[4 j :] =
+    (x0, x1, y0, y1)`` (module docstring: every pixel outside it has ``alpha < 1/255``). A
+    flatten id outside ``[0, M)`` gets zeros and an empty box."""
+    j = wp.tid() + ray_offset
+    m = opacities.shape[0]
+    stride = 6 + channels
+    db = j * stride
+    g = int(flatten_ids[j])
+    zero = opacities.dtype(0.0)
+    x0 = int(0)
+    x1 = int(0)
+    y0 = int(0)
+    y1 = int(0)
+    if g < 0 or g >= m:
+        for k in range(stride):
+            isect_data[db + k] = zero
+    else:
+        mx = means2d[2 * g]
+        my = means2d[2 * g + 1]
+        a = conics[3 * g]
+        b = conics[3 * g + 1]
+        c = conics[3 * g + 2]
+        o = opacities[g]
+        isect_data[db] = mx
+        isect_data[db + 1] = my
+        isect_data[db + 2] = a
+        isect_data[db + 3] = b
+        isect_data[db + 4] = c
+        isect_data[db + 5] = o
+        cb = g * channels
+        for k in range(channels):
+            isect_data[db + 6 + k] = colors[cb + k]
+        x1 = image_width
+        y1 = image_height
+        det = a * c - b * b
+        trace = a + c
+        if o < opacities.dtype(1.0 / 255.0):
+            x1 = 0
+            y1 = 0
+        elif a > zero and c > zero and det > opacities.dtype(1e-4) * trace * trace:
+            # sigma <= ln(255 o) (+ 1e-3) on the ellipse, whose half extents are
+            # sqrt(2 L c / det), sqrt(2 L a / det); widened by 1e-3 relative + 0.01 pixel
+            lim = opacities.dtype(2.0) * (wp.log(opacities.dtype(255.0) * o) + opacities.dtype(1e-3)) / det
+            ex = wp.sqrt(lim * c) * opacities.dtype(1.001) + opacities.dtype(0.01)
+            ey = wp.sqrt(lim * a) * opacities.dtype(1.001) + opacities.dtype(0.01)
+            if wp.isfinite(mx) and wp.isfinite(my) and wp.isfinite(ex) and wp.isfinite(ey):
+                x0, x1 = pixel_span(mx - ex, mx + ex, image_width)
+                y0, y1 = pixel_span(my - ey, my + ey, image_height)
+    bb = 4 * j
+    isect_boxes[bb] = wp.int32(x0)
+    isect_boxes[bb + 1] = wp.int32(x1)
+    isect_boxes[bb + 2] = wp.int32(y0)
+    isect_boxes[bb + 3] = wp.int32(y1)
+
+
+@wp.kernel(enable_backward=False)
+def rasterize_to_pixels_fwd_kernel(
+    ray_offset: int,
+    isect_data: wp.array(dtype=Any),
+    isect_boxes: wp.array(dtype=wp.int32),
     backgrounds: wp.array(dtype=Any),
     masks: wp.array(dtype=wp.int32),
     offsets: wp.array(dtype=wp.int32),
-    flatten_ids: wp.array(dtype=wp.int32),
     channels: int,
     image_width: int,
     image_height: int,
@@ -215,55 +293,86 @@ def rasterize_to_pixels_fwd_kernel(
     final_ts: wp.array(dtype=Any),
     ends: wp.array(dtype=wp.int32),
 ):
-    """Tile ray ``r``: every pixel of its tile inside the image (module docstring).
-    ``backgrounds`` and ``masks`` are empty when not given."""
+    """Tile ray ``r``: every pixel of its tile inside the image (module docstring), Gaussian
+    by Gaussian over the tile's list, each over the pixels of its box in the tile; a pixel's
+    running ``T`` lives in ``final_ts`` (negated once the pixel has stopped). ``backgrounds``
+    and ``masks`` are empty when not given."""
     r = wp.tid() + ray_offset
     n_rays = offsets.shape[0]
     image = r / n_tiles
     tile = r - image * n_tiles
     ty = tile / tile_width
     tx = tile - ty * tile_width
-    m = opacities.shape[0]
-    n = flatten_ids.shape[0]
+    stride = 6 + channels
+    n = isect_boxes.shape[0] / 4
     start, end = tile_range(offsets, r, n_rays, n)
     has_bg = backgrounds.shape[0] > 0
     masked = False
     if masks.shape[0] > 0:
         masked = masks[r] == 0
-    one = opacities.dtype(1.0)
-    zero = opacities.dtype(0.0)
-    t_min = opacities.dtype(1e-4)
-    y_end = wp.min((ty + 1) * tile_size, image_height)
-    x_end = wp.min((tx + 1) * tile_size, image_width)
-    for y in range(ty * tile_size, y_end):
-        for x in range(tx * tile_size, x_end):
+    one = render_alphas.dtype(1.0)
+    zero = render_alphas.dtype(0.0)
+    t_min = render_alphas.dtype(1e-4)
+    tx0 = tx * tile_size
+    ty0 = ty * tile_size
+    y_end = wp.min(ty0 + tile_size, image_height)
+    x_end = wp.min(tx0 + tile_size, image_width)
+    n_pix = wp.max(y_end - ty0, 0) * wp.max(x_end - tx0, 0)
+    for y in range(ty0, y_end):
+        for x in range(tx0, x_end):
             pix = (image * image_height + y) * image_width + x
             base = pix * channels
             for k in range(channels):
                 render_colors[base + k] = zero
-            t = one
-            last = start
-            if not masked:
-                px = opacities.dtype(x) + opacities.dtype(0.5)
-                py = opacities.dtype(y) + opacities.dtype(0.5)
-                for j in range(start, end):
-                    g = int(flatten_ids[j])
-                    if g < 0 or g >= m:
+            final_ts[pix] = one
+            ends[pix] = wp.int32(start)
+    if not masked:
+        done = int(0)
+        for j in range(start, end):
+            bb = 4 * j
+            x0 = wp.max(int(isect_boxes[bb]), tx0)
+            x1 = wp.min(int(isect_boxes[bb + 1]), x_end)
+            y0 = wp.max(int(isect_boxes[bb + 2]), ty0)
+            y1 = wp.min(int(isect_boxes[bb + 3]), y_end)
+            if x0 >= x1 or y0 >= y1:
+                continue
+            db = j * stride
+            mx = isect_data[db]
+            my = isect_data[db + 1]
+            a = isect_data[db + 2]
+            b = isect_data[db + 3]
+            c = isect_data[db + 4]
+            o = isect_data[db + 5]
+            for y in range(y0, y1):
+                py = render_alphas.dtype(y) + render_alphas.dtype(0.5)
+                row = (image * image_height + y) * image_width
+                for x in range(x0, x1):
+                    pix = row + x
+                    t = final_ts[pix]
+                    if t < zero:
                         continue
-                    sigma, alpha, vis, dx, dy = gaussian_alpha(
-                        means2d[2 * g], means2d[2 * g + 1], conics[3 * g], conics[3 * g + 1], conics[3 * g + 2],
-                        opacities[g], px, py)
+                    px = render_alphas.dtype(x) + render_alphas.dtype(0.5)
+                    sigma, alpha, vis, dx, dy = gaussian_alpha(mx, my, a, b, c, o, px, py)
                     if alpha == zero:
                         continue
                     next_t = t * (one - alpha)
                     if next_t <= t_min:
-                        break
+                        final_ts[pix] = -t
+                        done = done + 1
+                        continue
                     w = alpha * t
-                    cb = g * channels
+                    base = pix * channels
                     for k in range(channels):
-                        render_colors[base + k] = render_colors[base + k] + w * colors[cb + k]
-                    t = next_t
-                    last = j + 1
+                        render_colors[base + k] = render_colors[base + k] + w * isect_data[db + 6 + k]
+                    final_ts[pix] = next_t
+                    ends[pix] = wp.int32(j + 1)
+            if done >= n_pix:
+                break
+    for y in range(ty0, y_end):
+        for x in range(tx0, x_end):
+            pix = (image * image_height + y) * image_width + x
+            base = pix * channels
+            t = wp.abs(final_ts[pix])
             if has_bg:
                 bb = image * channels
                 for k in range(channels):
@@ -273,20 +382,16 @@ def rasterize_to_pixels_fwd_kernel(
             else:
                 render_alphas[pix] = one - t
             final_ts[pix] = t
-            ends[pix] = wp.int32(last)
 
 
 @wp.kernel(enable_backward=False)
 def rasterize_to_pixels_bwd_kernel(
     ray_offset: int,
-    means2d: wp.array(dtype=Any),
-    conics: wp.array(dtype=Any),
-    colors: wp.array(dtype=Any),
-    opacities: wp.array(dtype=Any),
+    isect_data: wp.array(dtype=Any),
+    isect_boxes: wp.array(dtype=wp.int32),
     backgrounds: wp.array(dtype=Any),
     masks: wp.array(dtype=wp.int32),
     offsets: wp.array(dtype=wp.int32),
-    flatten_ids: wp.array(dtype=wp.int32),
     final_ts: wp.array(dtype=Any),
     ends: wp.array(dtype=wp.int32),
     grad_colors: wp.array(dtype=Any),
@@ -299,6 +404,7 @@ def rasterize_to_pixels_bwd_kernel(
     n_tiles: int,
     absgrad: int,
     # outputs
+    scratch: wp.array(dtype=Any),
     isect_means2d: wp.array(dtype=Any),
     isect_conics: wp.array(dtype=Any),
     isect_colors: wp.array(dtype=Any),
@@ -306,91 +412,127 @@ def rasterize_to_pixels_bwd_kernel(
     isect_absgrad: wp.array(dtype=Any),
 ):
     """Tile ray ``r``: the gradients of its list's intersections (zero-filled outputs,
-    ``[2 n]``, ``[3 n]``, ``[C n]``, ``[n]``, ``[2 n]`` or empty), summed over its pixels in
-    row-major order, each pixel back to front (module docstring)."""
+    ``[2 n]``, ``[3 n]``, ``[C n]``, ``[n]``, ``[2 n]`` or empty), Gaussian by Gaussian from
+    the back of the list, each summed over the pixels of its box in the tile in row-major
+    order; a pixel takes part from its ``end - 1`` down (module docstring). ``scratch [3 P]``
+    (``P`` the pixel count) carries each pixel's ``P``, ``r`` and ``background . g``."""
     r = wp.tid() + ray_offset
     n_rays = offsets.shape[0]
     image = r / n_tiles
     tile = r - image * n_tiles
     ty = tile / tile_width
     tx = tile - ty * tile_width
-    m = opacities.shape[0]
-    n = flatten_ids.shape[0]
+    stride = 6 + channels
+    n = isect_boxes.shape[0] / 4
     start, end = tile_range(offsets, r, n_rays, n)
     masked = False
     if masks.shape[0] > 0:
         masked = masks[r] == 0
     has_bg = backgrounds.shape[0] > 0
-    one = opacities.dtype(1.0)
-    zero = opacities.dtype(0.0)
-    cap = opacities.dtype(0.999)
-    y_end = wp.min((ty + 1) * tile_size, image_height)
-    x_end = wp.min((tx + 1) * tile_size, image_width)
+    one = final_ts.dtype(1.0)
+    zero = final_ts.dtype(0.0)
+    cap = final_ts.dtype(0.999)
+    tx0 = tx * tile_size
+    ty0 = ty * tile_size
+    y_end = wp.min(ty0 + tile_size, image_height)
+    x_end = wp.min(tx0 + tile_size, image_width)
     if not masked:
-        for y in range(ty * tile_size, y_end):
-            for x in range(tx * tile_size, x_end):
+        last_max = start
+        for y in range(ty0, y_end):
+            for x in range(tx0, x_end):
                 pix = (image * image_height + y) * image_width + x
                 base = pix * channels
-                t_final = final_ts[pix]
-                last = wp.clamp(int(ends[pix]), start, end)
                 bgg = zero
                 if has_bg:
                     bb = image * channels
                     for k in range(channels):
                         bgg = bgg + backgrounds[bb + k] * grad_colors[base + k]
-                ga = grad_alphas[pix]
-                px = opacities.dtype(x) + opacities.dtype(0.5)
-                py = opacities.dtype(y) + opacities.dtype(0.5)
-                p = one
-                s = zero
-                for jj in range(last - start):
-                    j = last - 1 - jj
-                    g = int(flatten_ids[j])
-                    if g < 0 or g >= m:
+                scratch[3 * pix] = one
+                scratch[3 * pix + 1] = zero
+                scratch[3 * pix + 2] = bgg
+                last_max = wp.max(last_max, wp.clamp(int(ends[pix]), start, end))
+        for jj in range(last_max - start):
+            j = last_max - 1 - jj
+            bb = 4 * j
+            x0 = wp.max(int(isect_boxes[bb]), tx0)
+            x1 = wp.min(int(isect_boxes[bb + 1]), x_end)
+            y0 = wp.max(int(isect_boxes[bb + 2]), ty0)
+            y1 = wp.min(int(isect_boxes[bb + 3]), y_end)
+            if x0 >= x1 or y0 >= y1:
+                continue
+            db = j * stride
+            mx = isect_data[db]
+            my = isect_data[db + 1]
+            a = isect_data[db + 2]
+            b = isect_data[db + 3]
+            c = isect_data[db + 4]
+            o = isect_data[db + 5]
+            g_mx = zero
+            g_my = zero
+            g_a = zero
+            g_b = zero
+            g_c = zero
+            g_o = zero
+            abs_x = zero
+            abs_y = zero
+            for y in range(y0, y1):
+                py = final_ts.dtype(y) + final_ts.dtype(0.5)
+                row = (image * image_height + y) * image_width
+                for x in range(x0, x1):
+                    pix = row + x
+                    if j >= wp.clamp(int(ends[pix]), start, end):
                         continue
-                    a = conics[3 * g]
-                    b = conics[3 * g + 1]
-                    c = conics[3 * g + 2]
-                    o = opacities[g]
-                    sigma, alpha, vis, dx, dy = gaussian_alpha(means2d[2 * g], means2d[2 * g + 1], a, b, c, o, px, py)
+                    px = final_ts.dtype(x) + final_ts.dtype(0.5)
+                    sigma, alpha, vis, dx, dy = gaussian_alpha(mx, my, a, b, c, o, px, py)
                     if alpha == zero:
                         continue
+                    base = pix * channels
+                    p = scratch[3 * pix]
+                    s = scratch[3 * pix + 1]
                     om = one - alpha
                     p_front = p * om
-                    t_k = t_final / p_front
-                    cb = g * channels
+                    t_k = final_ts[pix] / p_front
                     cdot = zero
                     w = alpha * t_k
                     for k in range(channels):
                         gk = grad_colors[base + k]
-                        cdot = cdot + colors[cb + k] * gk
+                        cdot = cdot + isect_data[db + 6 + k] * gk
                         isect_colors[j * channels + k] = isect_colors[j * channels + k] + w * gk
-                    v_alpha = t_k * (cdot - s + p * (ga - bgg))
+                    v_alpha = t_k * (cdot - s + p * (grad_alphas[pix] - scratch[3 * pix + 2]))
                     if o * vis <= cap:
                         v_sigma = -o * vis * v_alpha
-                        isect_opacities[j] = isect_opacities[j] + vis * v_alpha
-                        isect_conics[3 * j] = isect_conics[3 * j] + opacities.dtype(0.5) * v_sigma * dx * dx
-                        isect_conics[3 * j + 1] = isect_conics[3 * j + 1] + v_sigma * dx * dy
-                        isect_conics[3 * j + 2] = isect_conics[3 * j + 2] + opacities.dtype(0.5) * v_sigma * dy * dy
+                        g_o = g_o + vis * v_alpha
+                        g_a = g_a + final_ts.dtype(0.5) * v_sigma * dx * dx
+                        g_b = g_b + v_sigma * dx * dy
+                        g_c = g_c + final_ts.dtype(0.5) * v_sigma * dy * dy
                         gx = v_sigma * (a * dx + b * dy)
                         gy = v_sigma * (b * dx + c * dy)
-                        isect_means2d[2 * j] = isect_means2d[2 * j] + gx
-                        isect_means2d[2 * j + 1] = isect_means2d[2 * j + 1] + gy
-                        if absgrad != 0:
-                            isect_absgrad[2 * j] = isect_absgrad[2 * j] + wp.abs(gx)
-                            isect_absgrad[2 * j + 1] = isect_absgrad[2 * j + 1] + wp.abs(gy)
-                    s = alpha * cdot + om * s
-                    p = p_front
+                        g_mx = g_mx + gx
+                        g_my = g_my + gy
+                        abs_x = abs_x + wp.abs(gx)
+                        abs_y = abs_y + wp.abs(gy)
+                    scratch[3 * pix + 1] = alpha * cdot + om * s
+                    scratch[3 * pix] = p_front
+            isect_opacities[j] = isect_opacities[j] + g_o
+            isect_conics[3 * j] = isect_conics[3 * j] + g_a
+            isect_conics[3 * j + 1] = isect_conics[3 * j + 1] + g_b
+            isect_conics[3 * j + 2] = isect_conics[3 * j + 2] + g_c
+            isect_means2d[2 * j] = isect_means2d[2 * j] + g_mx
+            isect_means2d[2 * j + 1] = isect_means2d[2 * j + 1] + g_my
+            if absgrad != 0:
+                isect_absgrad[2 * j] = isect_absgrad[2 * j] + abs_x
+                isect_absgrad[2 * j + 1] = isect_absgrad[2 * j + 1] + abs_y
 
 
 for _T in FLOAT_TYPES:
     _a = wp.array(dtype=_T)
     wp.overload(isect_tiles_count_kernel, {"means2d": _a})
     wp.overload(isect_tiles_write_kernel, {"means2d": _a})
+    wp.overload(rasterize_to_pixels_pack_kernel,
+                {"means2d": _a, "conics": _a, "colors": _a, "opacities": _a, "isect_data": _a})
     wp.overload(rasterize_to_pixels_fwd_kernel,
-                {"means2d": _a, "conics": _a, "colors": _a, "opacities": _a, "backgrounds": _a,
-                 "render_colors": _a, "render_alphas": _a, "final_ts": _a})
+                {"isect_data": _a, "backgrounds": _a, "render_colors": _a, "render_alphas": _a, "final_ts": _a})
     wp.overload(rasterize_to_pixels_bwd_kernel,
-                {"means2d": _a, "conics": _a, "colors": _a, "opacities": _a, "backgrounds": _a, "final_ts": _a,
-                 "grad_colors": _a, "grad_alphas": _a, "isect_means2d": _a, "isect_conics": _a, "isect_colors": _a,
-                 "isect_opacities": _a, "isect_absgrad": _a})
+                {"isect_data": _a, "backgrounds": _a, "final_ts": _a, "grad_colors": _a, "grad_alphas": _a,
+                 "scratch": _a, "isect_means2d": _a, "isect_conics": _a, "isect_colors": _a, "isect_opacities": _a,
+                 "isect_absgrad": _a})

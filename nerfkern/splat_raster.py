@@ -242,21 +242,27 @@ def isect_offset_encode(isect_ids: Tensor, n_images: int, tile_width: int, tile_
 def _raster_forward(means2d: Tensor, conics: Tensor, colors: Tensor, opacities: Tensor, backgrounds: Tensor,
                     absgrad_sink: Tensor, masks: Tensor, isect_offsets: Tensor, flatten_ids: Tensor,
                     image_width: int, image_height: int, tile_size: int, tile_width: int,
-                    n_images: int) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+                    n_images: int) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
     channels = colors.shape[1]
     device = means2d.device
     n_pix = n_images * image_height * image_width
+    n = flatten_ids.shape[0]
     render_colors = empty_output((n_images, image_height, image_width, channels), colors.dtype, device)
     render_alphas = empty_output((n_images, image_height, image_width, 1), colors.dtype, device)
     final_ts = empty_output((n_images, image_height, image_width), colors.dtype, device)
     ends = torch.empty((n_images, image_height, image_width), dtype=torch.int32, device=device)
+    # each intersection's Gaussian, copied in list order, and its pixel box
+    isect_data = torch.empty((n, 6 + channels), dtype=colors.dtype, device=device)
+    isect_boxes = torch.empty((n, 4), dtype=torch.int32, device=device)
+    launch(K.rasterize_to_pixels_pack_kernel, n,
+           [means2d.view(-1), conics.view(-1), colors.view(-1), opacities, flatten_ids, channels, image_width,
+            image_height, isect_data.view(-1), isect_boxes.view(-1)], device, 4 * n)
     n_rays = isect_offsets.shape[0]
     launch(K.rasterize_to_pixels_fwd_kernel, n_rays,
-           [means2d.view(-1), conics.view(-1), colors.view(-1), opacities, backgrounds.view(-1), masks,
-            isect_offsets, flatten_ids, channels, image_width, image_height, tile_size, tile_width,
-            n_rays // max(n_images, 1), render_colors.view(-1), render_alphas.view(-1), final_ts.view(-1),
-            ends.view(-1)], device, max(n_pix, flatten_ids.shape[0] * tile_size))
-    return render_colors, render_alphas, final_ts, ends
+           [isect_data.view(-1), isect_boxes.view(-1), backgrounds.view(-1), masks, isect_offsets, channels,
+            image_width, image_height, tile_size, tile_width, n_rays // max(n_images, 1), render_colors.view(-1),
+            render_alphas.view(-1), final_ts.view(-1), ends.view(-1)], device, max(n_pix, n * tile_size))
+    return render_colors, render_alphas, final_ts, ends, isect_data, isect_boxes
 
 
 def _raster_backward(saved, grads, needs) -> dict:
@@ -267,12 +273,13 @@ def _raster_backward(saved, grads, needs) -> dict:
     absgrad = saved.absgrad_sink.numel() > 0
     isect = [torch.zeros((n * k,), dtype=dtype, device=device) for k in (2, 3, channels, 1)]
     isect_abs = torch.zeros((2 * n if absgrad else 0,), dtype=dtype, device=device)
+    scratch = torch.empty((3 * saved.final_ts.numel(),), dtype=dtype, device=device)
     launch(K.rasterize_to_pixels_bwd_kernel, n_rays,
-           [means2d.view(-1), saved.conics.view(-1), colors.view(-1), saved.opacities,
-            saved.backgrounds.view(-1), saved.masks, saved.isect_offsets, flatten_ids, saved.final_ts.view(-1),
-            saved.ends.view(-1), grads.render_colors.view(-1), grads.render_alphas.view(-1), channels,
-            saved.image_width, saved.image_height, saved.tile_size, saved.tile_width, n_rays // max(n_images, 1),
-            int(absgrad), *isect, isect_abs], device, n * saved.tile_size * saved.tile_size)
+           [saved.isect_data.view(-1), saved.isect_boxes.view(-1), saved.backgrounds.view(-1), saved.masks,
+            saved.isect_offsets, saved.final_ts.view(-1), saved.ends.view(-1), grads.render_colors.view(-1),
+            grads.render_alphas.view(-1), channels, saved.image_width, saved.image_height, saved.tile_size,
+            saved.tile_width, n_rays // max(n_images, 1), int(absgrad), scratch, *isect, isect_abs], device,
+           n * saved.tile_size * saved.tile_size)
     ids = flatten_ids.to(torch.int64)
     ids = torch.where((ids >= 0) & (ids < m), ids, torch.zeros_like(ids))
 
@@ -292,11 +299,12 @@ def _raster_backward(saved, grads, needs) -> dict:
 
 
 _raster_op = KernelOp("rasterize_to_pixels", _raster_forward,
-                      outputs=("render_colors", "render_alphas", "final_ts", "ends"), backward=_raster_backward,
+                      outputs=("render_colors", "render_alphas", "final_ts", "ends", "isect_data", "isect_boxes"),
+                      backward=_raster_backward,
                       differentiable=("means2d", "conics", "colors", "opacities", "backgrounds", "absgrad_sink"),
                       differentiable_outputs=("render_colors", "render_alphas"),
                       save=("means2d", "conics", "colors", "opacities", "backgrounds", "absgrad_sink", "masks",
-                            "isect_offsets", "flatten_ids", "final_ts", "ends"))
+                            "isect_offsets", "flatten_ids", "final_ts", "ends", "isect_data", "isect_boxes"))
 
 
 def rasterize_to_pixels(means2d: Tensor, conics: Tensor, colors: Tensor, opacities: Tensor, image_width: int,
@@ -420,7 +428,7 @@ def rasterize_to_pixels(means2d: Tensor, conics: Tensor, colors: Tensor, opaciti
     if absgrad and means2d.requires_grad and torch.is_grad_enabled():
         sink = torch.zeros((m, 2), dtype=dtype, device=device, requires_grad=True)
         sink.register_hook(lambda g: setattr(means2d, "absgrad", g.reshape(means2d.shape)))
-    render_colors, render_alphas, _, _ = _raster_op(
+    render_colors, render_alphas, *_ = _raster_op(
         means2d.reshape(m, 2).contiguous(), conics.reshape(m, 3).contiguous(),
         colors.reshape(m, channels).contiguous(), opacities.reshape(m).contiguous(),
         empty if backgrounds is None else backgrounds.reshape(n_images, channels).contiguous(), sink,
