@@ -173,18 +173,18 @@ def tile_range(offsets: wp.array(dtype=wp.int32), r: int, n_rays: int, n: int):
 
 
 @wp.func
-def gaussian_alpha(mx: Any, my: Any, a: Any, b: Any, c: Any, o: Any, px: Any, py: Any):
+def gaussian_alpha(mx: Any, my: Any, a: Any, b: Any, c: Any, o: Any, skip: Any, px: Any, py: Any):
     """``(sigma, alpha, vis, dx, dy)`` of a Gaussian at a pixel centre, ``vis = exp(-sigma)``
-    (0 when the Gaussian is skipped without computing it: ``sigma < 0``, or ``sigma > 5.6``
-    with ``o <= 1``, where ``alpha < exp(-5.6) < 1/255`` for certain) and ``alpha`` 0 when
-    skipped."""
+    (0 when the Gaussian is skipped without computing it: ``sigma < 0``, or ``sigma > skip``,
+    the Gaussian's ``ln(255 o) + 1e-3``, where ``alpha < 1/255`` for certain) and ``alpha`` 0
+    when skipped."""
     zero = type(mx)(0.0)
     dx = mx - px
     dy = my - py
     sigma = type(mx)(0.5) * (a * dx * dx + c * dy * dy) + b * dx * dy
     vis = zero
     alpha = zero
-    if sigma >= zero and not (sigma > type(mx)(5.6) and o <= type(mx)(1.0)):
+    if sigma >= zero and not (sigma > skip):
         vis = wp.exp(-sigma)
         alpha = wp.min(type(mx)(0.999), o * vis)
         if alpha < type(mx)(1.0 / 255.0):
@@ -223,7 +223,7 @@ def rasterize_to_pixels_pack_kernel(
     flatten id outside ``[0, M)`` gets zeros and an empty box."""
     j = wp.tid() + ray_offset
     m = opacities.shape[0]
-    stride = 6 + channels
+    stride = 7 + channels
     db = j * stride
     g = int(flatten_ids[j])
     zero = opacities.dtype(0.0)
@@ -247,9 +247,14 @@ def rasterize_to_pixels_pack_kernel(
         isect_data[db + 3] = b
         isect_data[db + 4] = c
         isect_data[db + 5] = o
+        # sigma beyond which alpha < 1/255 for certain (NaN, never skipping, for a NaN o)
+        skip = wp.log(opacities.dtype(255.0) * o) + opacities.dtype(1e-3)
+        if o <= zero:
+            skip = opacities.dtype(-1.0)
+        isect_data[db + 6] = skip
         cb = g * channels
         for k in range(channels):
-            isect_data[db + 6 + k] = colors[cb + k]
+            isect_data[db + 7 + k] = colors[cb + k]
         x1 = image_width
         y1 = image_height
         det = a * c - b * b
@@ -260,7 +265,7 @@ def rasterize_to_pixels_pack_kernel(
         elif a > zero and c > zero and det > opacities.dtype(1e-4) * trace * trace:
             # sigma <= ln(255 o) (+ 1e-3) on the ellipse, whose half extents are
             # sqrt(2 L c / det), sqrt(2 L a / det); widened by 1e-3 relative + 0.01 pixel
-            lim = opacities.dtype(2.0) * (wp.log(opacities.dtype(255.0) * o) + opacities.dtype(1e-3)) / det
+            lim = opacities.dtype(2.0) * skip / det
             ex = wp.sqrt(lim * c) * opacities.dtype(1.001) + opacities.dtype(0.01)
             ey = wp.sqrt(lim * a) * opacities.dtype(1.001) + opacities.dtype(0.01)
             if wp.isfinite(mx) and wp.isfinite(my) and wp.isfinite(ex) and wp.isfinite(ey):
@@ -303,7 +308,7 @@ def rasterize_to_pixels_fwd_kernel(
     tile = r - image * n_tiles
     ty = tile / tile_width
     tx = tile - ty * tile_width
-    stride = 6 + channels
+    stride = 7 + channels
     n = isect_boxes.shape[0] / 4
     start, end = tile_range(offsets, r, n_rays, n)
     has_bg = backgrounds.shape[0] > 0
@@ -343,6 +348,7 @@ def rasterize_to_pixels_fwd_kernel(
             b = isect_data[db + 3]
             c = isect_data[db + 4]
             o = isect_data[db + 5]
+            skip = isect_data[db + 6]
             for y in range(y0, y1):
                 py = render_alphas.dtype(y) + render_alphas.dtype(0.5)
                 row = (image * image_height + y) * image_width
@@ -352,7 +358,7 @@ def rasterize_to_pixels_fwd_kernel(
                     if t < zero:
                         continue
                     px = render_alphas.dtype(x) + render_alphas.dtype(0.5)
-                    sigma, alpha, vis, dx, dy = gaussian_alpha(mx, my, a, b, c, o, px, py)
+                    sigma, alpha, vis, dx, dy = gaussian_alpha(mx, my, a, b, c, o, skip, px, py)
                     if alpha == zero:
                         continue
                     next_t = t * (one - alpha)
@@ -363,7 +369,7 @@ def rasterize_to_pixels_fwd_kernel(
                     w = alpha * t
                     base = pix * channels
                     for k in range(channels):
-                        render_colors[base + k] = render_colors[base + k] + w * isect_data[db + 6 + k]
+                        render_colors[base + k] = render_colors[base + k] + w * isect_data[db + 7 + k]
                     final_ts[pix] = next_t
                     ends[pix] = wp.int32(j + 1)
             if done >= n_pix:
@@ -422,7 +428,7 @@ def rasterize_to_pixels_bwd_kernel(
     tile = r - image * n_tiles
     ty = tile / tile_width
     tx = tile - ty * tile_width
-    stride = 6 + channels
+    stride = 7 + channels
     n = isect_boxes.shape[0] / 4
     start, end = tile_range(offsets, r, n_rays, n)
     masked = False
@@ -467,6 +473,7 @@ def rasterize_to_pixels_bwd_kernel(
             b = isect_data[db + 3]
             c = isect_data[db + 4]
             o = isect_data[db + 5]
+            skip = isect_data[db + 6]
             g_mx = zero
             g_my = zero
             g_a = zero
@@ -483,7 +490,7 @@ def rasterize_to_pixels_bwd_kernel(
                     if j >= wp.clamp(int(ends[pix]), start, end):
                         continue
                     px = final_ts.dtype(x) + final_ts.dtype(0.5)
-                    sigma, alpha, vis, dx, dy = gaussian_alpha(mx, my, a, b, c, o, px, py)
+                    sigma, alpha, vis, dx, dy = gaussian_alpha(mx, my, a, b, c, o, skip, px, py)
                     if alpha == zero:
                         continue
                     base = pix * channels
@@ -496,7 +503,7 @@ def rasterize_to_pixels_bwd_kernel(
                     w = alpha * t_k
                     for k in range(channels):
                         gk = grad_colors[base + k]
-                        cdot = cdot + isect_data[db + 6 + k] * gk
+                        cdot = cdot + isect_data[db + 7 + k] * gk
                         isect_colors[j * channels + k] = isect_colors[j * channels + k] + w * gk
                     v_alpha = t_k * (cdot - s + p * (grad_alphas[pix] - scratch[3 * pix + 2]))
                     if o * vis <= cap:

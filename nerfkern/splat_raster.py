@@ -252,7 +252,7 @@ def _raster_forward(means2d: Tensor, conics: Tensor, colors: Tensor, opacities: 
     final_ts = empty_output((n_images, image_height, image_width), colors.dtype, device)
     ends = torch.empty((n_images, image_height, image_width), dtype=torch.int32, device=device)
     # each intersection's Gaussian, copied in list order, and its pixel box
-    isect_data = torch.empty((n, 6 + channels), dtype=colors.dtype, device=device)
+    isect_data = torch.empty((n, 7 + channels), dtype=colors.dtype, device=device)
     isect_boxes = torch.empty((n, 4), dtype=torch.int32, device=device)
     launch(K.rasterize_to_pixels_pack_kernel, n,
            [means2d.view(-1), conics.view(-1), colors.view(-1), opacities, flatten_ids, channels, image_width,
