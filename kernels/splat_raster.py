@@ -21,6 +21,21 @@ at the first Gaussian with ``T (1 - alpha) <= 1e-4``; otherwise ``color += alpha
 ``T *= 1 - alpha``. Out: ``color + T background``, ``alpha = 1 - T``, the final ``T``, and
 ``end`` = one past the last contributor's list index (the list start when none).
 
+Culling, which changes no result: ``rasterize_to_pixels_pack_kernel`` copies each
+intersection's Gaussian in list order (``isect_data [n, 7 + C]``: ``mx, my, a, b, c, o,
+skip``, then the colours) and its pixel box (``isect_boxes [n, 4]``: ``x0, x1, y0, y1``).
+With ``L = ln(255 o) + 1e-3`` (``skip``; ``alpha < 1/255`` wherever ``sigma > L``), the box
+is the bounding box of the ellipse ``sigma <= L`` (half extents ``sqrt(2 L c / det)``,
+``sqrt(2 L a / det)``, ``det = a c - b^2``) widened by 0.1% + 0.01 pixel, over the pixels
+whose centres it holds; empty for ``o < 1/255`` (never visible), the whole image where the
+conic is not clearly positive definite (``a, c > 0``, ``det > 1e-4 (a + c)^2``) or a value is
+not finite. The walks then go Gaussian by Gaussian over the tile's list, each over the pixels
+of its box in the tile in row-major order, so every pixel still meets its Gaussians front
+to back (forward) or back to front (backward) with the same arithmetic, and each
+intersection's gradient is still summed over pixels in row-major order: the results are
+those of the per-pixel walk, bit for bit. The forward ends a tile's walk once all its pixels
+have stopped.
+
 Backward, back to front from ``end - 1`` over the same contributors (the same tests), with
 ``g`` the colour cotangent and ``g_a`` the alpha one: carrying ``P`` (the product of
 ``1 - alpha`` behind the current Gaussian, from 1) and ``r`` (their composite of ``c . g``

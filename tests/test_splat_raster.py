@@ -729,3 +729,132 @@ def test_chunked_launches_are_bitwise_identical(monkeypatch):
         torch.set_num_threads(old)
     for a, b in zip(one, two):
         assert torch.equal(a, b)
+
+
+# ----------------------------------------------------------------------------- pixel boxes
+
+
+def _pack(means2d, conics, colors, opacities, width, height, flat=None):
+    """The forward's per-intersection copy and pixel boxes for one tile covering the image,
+    listing every Gaussian once (or ``flat``)."""
+    m = opacities.shape[0]
+    flat = torch.arange(m, dtype=torch.int32) if flat is None else flat
+    tile = max(width, height)
+    out = S._raster_op(means2d.contiguous(), conics.contiguous(), colors.contiguous(), opacities.contiguous(),
+                       means2d.new_zeros(0), means2d.new_zeros(0), torch.zeros(0, dtype=torch.int32),
+                       torch.zeros(1, dtype=torch.int32), flat, width, height, tile, 1, 1)
+    return out[4], out[5]
+
+
+def _visible(means2d, conics, opacities, width, height):
+    """``[M, H, W]``: where gsplat's rules give ``alpha >= 1/255`` (in the inputs' dtype, the
+    kernels' arithmetic)."""
+    dt = means2d.dtype
+    ys, xs = torch.meshgrid(torch.arange(height, dtype=dt) + 0.5, torch.arange(width, dtype=dt) + 0.5,
+                            indexing="ij")
+    dx = means2d[:, 0, None, None] - xs
+    dy = means2d[:, 1, None, None] - ys
+    a, b, c = (conics[:, k, None, None] for k in range(3))
+    sigma = 0.5 * (a * dx * dx + c * dy * dy) + b * dx * dy
+    alpha = torch.clamp_max(opacities[:, None, None] * torch.exp(-sigma), 0.999)
+    return (sigma >= 0) & (alpha >= 1.0 / 255.0), sigma
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+def test_pixel_boxes_hold_every_visible_pixel_and_little_more(dtype):
+    """The forward's pixel box of a Gaussian holds every pixel where it has alpha >= 1/255
+    (so culling by it changes nothing), its skip threshold lies above every visible sigma,
+    and, for well-conditioned conics, the box is the ellipse sigma = ln(255 o)'s bounding box
+    widened by at most 1% + 1 pixel per side."""
+    g = torch.Generator().manual_seed(21)
+    m, w, h = 400, 40, 36
+    means2d = (torch.rand(m, 2, generator=g, dtype=F64) * 1.4 - 0.2) * torch.tensor([w, h])
+    L = torch.randn(m, 2, 2, generator=g, dtype=F64) * torch.exp(torch.randn(m, 1, 1, generator=g, dtype=F64))
+    cov = L @ L.transpose(-1, -2) + torch.eye(2, dtype=F64) * 0.3
+    inv = torch.linalg.inv(cov)
+    conics = torch.stack([inv[:, 0, 0], inv[:, 0, 1], inv[:, 1, 1]], -1)
+    opac = torch.exp(torch.empty(m, dtype=F64).uniform_(math.log(1 / 300), math.log(3.0), generator=g))
+    opac[:20] = 1.0 / 255.0 * (1 + torch.linspace(-1e-3, 1e-3, 20, dtype=F64))  # at the threshold itself
+    colors = torch.rand(m, 3, generator=g, dtype=F64)
+    means2d, conics, opac, colors = (t.to(dtype) for t in (means2d, conics, opac, colors))
+    data, boxes = _pack(means2d, conics, colors, opac, w, h)
+    assert torch.equal(data[:, :6], torch.cat([means2d, conics, opac[:, None]], 1))
+    assert torch.equal(data[:, 7:], colors)
+    vis, sigma = _visible(means2d, conics, opac, w, h)
+    ys, xs = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+    bx = boxes.long()[:, :, None, None]
+    inside = (xs >= bx[:, 0]) & (xs < bx[:, 1]) & (ys >= bx[:, 2]) & (ys < bx[:, 3])
+    assert vis.any(dim=(1, 2)).sum() > m // 3
+    assert not (vis & ~inside).any()
+    skip = data[:, 6, None, None]
+    assert not (vis & (sigma > skip)).any()
+    faint = opac < 1.0 / 255.0
+    assert faint.any() and (boxes[faint, 1] == boxes[faint, 0]).all()  # never visible: empty boxes
+    c64, o64, m64 = conics.double(), opac.double(), means2d.double()
+    det = c64[:, 0] * c64[:, 2] - c64[:, 1] ** 2
+    lim = 2 * torch.log(255 * o64).clamp_min(0) / det
+    ex, ey = (lim * c64[:, 2]).sqrt(), (lim * c64[:, 0]).sqrt()
+    want = torch.stack([torch.ceil(m64[:, 0] - ex - 0.5), torch.floor(m64[:, 0] + ex - 0.5) + 1,
+                        torch.ceil(m64[:, 1] - ey - 0.5), torch.floor(m64[:, 1] + ey - 0.5) + 1], 1)
+    want = torch.minimum(torch.maximum(want, torch.zeros(1, dtype=F64)), torch.tensor([w, w, h, h], dtype=F64))
+    ok = o64 >= 1.0 / 255.0
+    slack = torch.stack([-(0.01 * ex + 1), 0.01 * ex + 1, -(0.01 * ey + 1), 0.01 * ey + 1], 1)
+    lo, hi = torch.minimum(want, want + slack), torch.maximum(want, want + slack)
+    b = boxes.double()
+    assert ((b >= lo - 1e-9) & (b <= hi + 1e-9))[ok].all()
+
+
+def test_pixel_boxes_fall_back_to_the_image():
+    """Indefinite, degenerate and badly conditioned conics, non-finite means and opacities
+    above any bound get the whole image (nothing is culled); an opacity below 1/255 and a
+    flatten id out of range get an empty box (never visible; an id out of range is also
+    zeros in the copy)."""
+    means2d = torch.tensor([[5.0, 5.0], [5.0, 5.0], [5.0, 5.0], [5.0, 5.0], [math.nan, 5.0], [5.0, math.inf],
+                            [5.0, 5.0], [5.0, 5.0], [5.0, 5.0]], dtype=F64)
+    conics = torch.tensor([[0.3, 0.5, 0.2], [-1.0, 0.0, 1.0], [1.0, 1.0, 1.0], [1.0, 0.99995, 1.0],
+                           [1.0, 0.0, 1.0], [1.0, 0.0, 1.0], [1.0, 0.0, 1.0], [1.0, 0.0, 1.0], [1.0, 0.0, 1.0]],
+                          dtype=F64)
+    opac = torch.tensor([0.5, 0.5, 0.5, 0.5, 0.5, 0.5, math.inf, 0.99 / 255, 0.5], dtype=F64)
+    colors = torch.ones(9, 2, dtype=F64)
+    full = [0, 12, 0, 10]
+    _, boxes = _pack(means2d, conics, colors, opac, 12, 10)
+    assert boxes[:7].tolist() == [full] * 7
+    assert boxes[7, 1] == boxes[7, 0] and boxes[7, 3] == boxes[7, 2]
+    b8 = boxes[8].tolist()
+    assert 0 < b8[0] < 5 < b8[1] < 12 and 0 < b8[2] < 5 < b8[3] < 10
+    previous = set_value_checks(False)
+    try:
+        data, boxes = _pack(means2d, conics, colors, opac, 12, 10,
+                            flat=torch.tensor([8, -1, 9, 8], dtype=torch.int32))
+    finally:
+        set_value_checks(previous)
+    assert boxes[1].tolist() == [0, 0, 0, 0] and boxes[2].tolist() == [0, 0, 0, 0]
+    assert (data[1:3] == 0).all() and torch.equal(boxes[0], boxes[3]) and torch.equal(data[0], data[3])
+    assert data[0, 6].item() == pytest.approx(math.log(255 * 0.5) + 1e-3, rel=1e-12)
+
+
+def test_culled_walk_matches_the_oracle_on_long_opaque_lists():
+    """Many overlapping Gaussians of all sizes (boxes from one pixel to beyond the tile), most
+    pixels stopping early and tiles whose every pixel stops (the walk ends there): the kernels
+    equal the definitional loop, float64, gradients the twin's."""
+    sc = _random_scene(1, 250, 24, 20, channels=2, seed=22, max_radius=12.0)
+    sc["opacities"] = sc["opacities"] * 0.6 + 0.4
+    sc["conics"][0, :40] = sc["conics"][0, :40] * 30.0  # small ones
+    args = _raster_args(sc, 24, 20, 8, 1)
+    bg = torch.rand(1, 2, dtype=F64)
+    want = _oracle(*args, backgrounds=bg)
+    got = nerfkern.rasterize_to_pixels(*args, backgrounds=bg)
+    for a, b in zip(got, want):
+        assert_close(a, b, F64)
+    assert (want[1] > 0.9998).float().mean() > 0.2  # many pixels stop early
+    cot = torch.randn(got[0].shape, generator=torch.Generator().manual_seed(2), dtype=F64)
+    cota = torch.randn(got[1].shape, generator=torch.Generator().manual_seed(3), dtype=F64)
+    xs_k = [a.clone().requires_grad_() for a in args[:4]]
+    xs_r = [a.clone().requires_grad_() for a in args[:4]]
+    bk, br = bg.clone().requires_grad_(), bg.clone().requires_grad_()
+    outk = nerfkern.rasterize_to_pixels(*xs_k, *args[4:], backgrounds=bk)
+    outr = R.rasterize_to_pixels(*xs_r, *args[4:], backgrounds=br)
+    gk = torch.autograd.grad((outk[0] * cot).sum() + (outk[1] * cota).sum(), xs_k + [bk])
+    gr = torch.autograd.grad((outr[0] * cot).sum() + (outr[1] * cota).sum(), xs_r + [br])
+    for a, b in zip(gk, gr):
+        assert_close(a, b, F64)
