@@ -257,7 +257,8 @@ def _splat_cases():
         out = sr._raster_op(*args)
         g = lambda *shape: torch.randn(*shape, generator=gen, dtype=torch.float64)  # noqa: E731
         yield f"rasterize_to_pixels_backward/bg={bg.numel()}", sr._raster_op.backward_op, (
-            means, conics, colors, opac, bg, sink, masks, offsets, flat, out[2], out[3], 8, 7, 4, 2, 1,
+            means, conics, colors, opac, bg, sink, masks, offsets, flat, out[2], out[3], out[4], out[5], 8, 7, 4, 2,
+            1,
             g(1, 7, 8, 2), g(1, 7, 8, 1), [True, True, True, True, bool(bg.numel()), bool(sink.numel())])
 
 
