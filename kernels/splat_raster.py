@@ -364,6 +364,13 @@ def rasterize_to_pixels_fwd_kernel(
             c = isect_data[db + 4]
             o = isect_data[db + 5]
             skip = isect_data[db + 6]
+            c0 = zero
+            c1 = zero
+            c2 = zero
+            if channels == 3:  # three channels: the colour in registers
+                c0 = isect_data[db + 7]
+                c1 = isect_data[db + 8]
+                c2 = isect_data[db + 9]
             for y in range(y0, y1):
                 py = render_alphas.dtype(y) + render_alphas.dtype(0.5)
                 row = (image * image_height + y) * image_width
@@ -383,8 +390,13 @@ def rasterize_to_pixels_fwd_kernel(
                         continue
                     w = alpha * t
                     base = pix * channels
-                    for k in range(channels):
-                        render_colors[base + k] = render_colors[base + k] + w * isect_data[db + 7 + k]
+                    if channels == 3:
+                        render_colors[base] = render_colors[base] + w * c0
+                        render_colors[base + 1] = render_colors[base + 1] + w * c1
+                        render_colors[base + 2] = render_colors[base + 2] + w * c2
+                    else:
+                        for k in range(channels):
+                            render_colors[base + k] = render_colors[base + k] + w * isect_data[db + 7 + k]
                     final_ts[pix] = next_t
                     ends[pix] = wp.int32(j + 1)
             if done >= n_pix:
@@ -489,6 +501,13 @@ def rasterize_to_pixels_bwd_kernel(
             c = isect_data[db + 4]
             o = isect_data[db + 5]
             skip = isect_data[db + 6]
+            c0 = zero
+            c1 = zero
+            c2 = zero
+            if channels == 3:  # three channels: the colour in registers
+                c0 = isect_data[db + 7]
+                c1 = isect_data[db + 8]
+                c2 = isect_data[db + 9]
             g_mx = zero
             g_my = zero
             g_a = zero
@@ -497,6 +516,9 @@ def rasterize_to_pixels_bwd_kernel(
             g_o = zero
             abs_x = zero
             abs_y = zero
+            gc0 = zero
+            gc1 = zero
+            gc2 = zero
             for y in range(y0, y1):
                 py = final_ts.dtype(y) + final_ts.dtype(0.5)
                 row = (image * image_height + y) * image_width
@@ -516,10 +538,19 @@ def rasterize_to_pixels_bwd_kernel(
                     t_k = final_ts[pix] / p_front
                     cdot = zero
                     w = alpha * t_k
-                    for k in range(channels):
-                        gk = grad_colors[base + k]
-                        cdot = cdot + isect_data[db + 7 + k] * gk
-                        isect_colors[j * channels + k] = isect_colors[j * channels + k] + w * gk
+                    if channels == 3:
+                        g0 = grad_colors[base]
+                        g1 = grad_colors[base + 1]
+                        g2 = grad_colors[base + 2]
+                        cdot = ((cdot + c0 * g0) + c1 * g1) + c2 * g2
+                        gc0 = gc0 + w * g0
+                        gc1 = gc1 + w * g1
+                        gc2 = gc2 + w * g2
+                    else:
+                        for k in range(channels):
+                            gk = grad_colors[base + k]
+                            cdot = cdot + isect_data[db + 7 + k] * gk
+                            isect_colors[j * channels + k] = isect_colors[j * channels + k] + w * gk
                     v_alpha = t_k * (cdot - s + p * (grad_alphas[pix] - scratch[3 * pix + 2]))
                     if o * vis <= cap:
                         v_sigma = -o * vis * v_alpha
@@ -535,6 +566,10 @@ def rasterize_to_pixels_bwd_kernel(
                         abs_y = abs_y + wp.abs(gy)
                     scratch[3 * pix + 1] = alpha * cdot + om * s
                     scratch[3 * pix] = p_front
+            if channels == 3:
+                isect_colors[3 * j] = isect_colors[3 * j] + gc0
+                isect_colors[3 * j + 1] = isect_colors[3 * j + 1] + gc1
+                isect_colors[3 * j + 2] = isect_colors[3 * j + 2] + gc2
             isect_opacities[j] = isect_opacities[j] + g_o
             isect_conics[3 * j] = isect_conics[3 * j] + g_a
             isect_conics[3 * j + 1] = isect_conics[3 * j + 1] + g_b
