@@ -7,7 +7,9 @@ uniform, a background colour.
 
 * ``isect_tiles`` + ``isect_offset_encode`` (sorted): the tile lists;
 * ``rasterize_to_pixels`` forward, and forward+backward (fixed random cotangents on colours
-  and alphas; gradients to means, conics, colours, opacities, backgrounds).
+  and alphas; gradients to means, conics, colours, opacities, backgrounds);
+* the same two at the ``splat`` preset's size: 20k Gaussians on a 100 x 100 image (the built-in
+  scene's), ``s`` from 0.5 to 4 pixels (radii 2 to 12), opacities ``sigmoid(N(1, 1))``.
 
 ``torch.compile`` of the twins is not timed: the intersection twin has data-dependent shapes
 and the rasterization twin loops over groups of tiles in Python (one graph per group shape).
@@ -25,11 +27,13 @@ import nerfkern.reference as reference
 from .common import backward_of, no_grad
 
 
-def scene(n: int, width: int, height: int, seed: int = 0, device: str = "cpu") -> dict:
-    """Projected Gaussians as described in the module docstring (float32)."""
+def scene(n: int, width: int, height: int, seed: int = 0, device: str = "cpu", s_range=(0.7, 10.0),
+          opacity_mean: float = 0.0) -> dict:
+    """Projected Gaussians as described in the module docstring (float32); ``s`` log-uniform in
+    ``s_range`` pixels, opacities ``sigmoid(N(opacity_mean, 1))``."""
     g = torch.Generator().manual_seed(seed)
     means2d = torch.rand(1, n, 2, generator=g) * torch.tensor([float(width), float(height)])
-    s = torch.exp(torch.empty(1, n, 2).uniform_(math.log(0.7), math.log(10.0), generator=g))
+    s = torch.exp(torch.empty(1, n, 2).uniform_(math.log(s_range[0]), math.log(s_range[1]), generator=g))
     th = torch.rand(1, n, generator=g) * math.pi
     c, si = torch.cos(th), torch.sin(th)
     rot = torch.stack([c, -si, si, c], -1).reshape(1, n, 2, 2)
@@ -39,7 +43,8 @@ def scene(n: int, width: int, height: int, seed: int = 0, device: str = "cpu") -
     radius = torch.ceil(3.0 * s.amax(-1))
     radii = torch.stack([radius, radius], -1).int()
     out = dict(means2d=means2d, conics=conics, radii=radii, depths=torch.rand(1, n, generator=g) * 10 + 0.1,
-               colors=torch.rand(1, n, 3, generator=g), opacities=torch.sigmoid(torch.randn(1, n, generator=g)),
+               colors=torch.rand(1, n, 3, generator=g),
+               opacities=torch.sigmoid(torch.randn(1, n, generator=g) + opacity_mean),
                backgrounds=torch.rand(1, 3, generator=g))
     return {k: v.to(device) for k, v in out.items()}
 
@@ -49,16 +54,10 @@ def _lists(ops, sc, tile_size, tw, th):
     return ops.isect_offset_encode(ids, 1, tw, th), flat
 
 
-def cases(quick: bool = False, device: str = "cpu") -> list:
-    """The splatting cases (see the module docstring)."""
-    n, size, tile_size = (300, 32, 16) if quick else (100_000, 256, 16)
+def _raster_cases(sc, size: int, tile_size: int, label: str, suffix: str = "") -> list:
     tw = th = math.ceil(size / tile_size)
-    sc = scene(n, size, size, device=device)
     offsets, flat = _lists(nerfkern, sc, tile_size, tw, th)
-    label = f"{n} Gaussians, {size}x{size}, tile {tile_size}, {flat.numel()} isects"
-    isect = {"warp": no_grad(_lists, nerfkern, sc, tile_size, tw, th),
-             "torch eager": no_grad(_lists, reference, sc, tile_size, tw, th)}
-    out = [{"name": "isect_tiles + isect_offset_encode", "size": label, "fns": isect}]
+    label = f"{label}, {flat.numel()} isects"
     xs = [sc[k].clone().requires_grad_() for k in ("means2d", "conics", "colors", "opacities", "backgrounds")]
 
     def raster(ops):
@@ -68,9 +67,25 @@ def cases(quick: bool = False, device: str = "cpu") -> list:
         return run
 
     fwd = {"warp": no_grad(raster(nerfkern), *xs), "torch eager": no_grad(raster(reference), *xs)}
-    out.append({"name": "rasterize_to_pixels forward", "size": label, "fns": fwd})
     fb = {"warp": backward_of(raster(nerfkern), xs), "torch eager": backward_of(raster(reference), xs)}
-    out.append({"name": "rasterize_to_pixels forward+backward", "size": label, "fns": fb})
+    return [{"name": f"rasterize_to_pixels forward{suffix}", "size": label, "fns": fwd},
+            {"name": f"rasterize_to_pixels forward+backward{suffix}", "size": label, "fns": fb}]
+
+
+def cases(quick: bool = False, device: str = "cpu") -> list:
+    """The splatting cases (see the module docstring)."""
+    n, size, tile_size = (300, 32, 16) if quick else (100_000, 256, 16)
+    tw = th = math.ceil(size / tile_size)
+    sc = scene(n, size, size, device=device)
+    _, flat = _lists(nerfkern, sc, tile_size, tw, th)
+    label = f"{n} Gaussians, {size}x{size}, tile {tile_size}"
+    isect = {"warp": no_grad(_lists, nerfkern, sc, tile_size, tw, th),
+             "torch eager": no_grad(_lists, reference, sc, tile_size, tw, th)}
+    out = [{"name": "isect_tiles + isect_offset_encode", "size": f"{label}, {flat.numel()} isects", "fns": isect}]
+    out += _raster_cases(sc, size, tile_size, label)
+    n_p, size_p = (200, 24) if quick else (20_000, 100)
+    sc_p = scene(n_p, size_p, size_p, seed=1, device=device, s_range=(0.5, 4.0), opacity_mean=1.0)
+    out += _raster_cases(sc_p, size_p, 16, f"{n_p} Gaussians, {size_p}x{size_p}, tile 16", " (preset size)")
     if not quick:  # the targets hold at the real size only
         for case in out:
             case["targets"] = {"time vs torch eager": 0.1}
