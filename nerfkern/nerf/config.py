@@ -657,13 +657,14 @@ PRESETS: Dict[str, TrainConfig] = {
     # 3D Gaussian splatting (Kerbl et al. 2023) with gsplat's default strategy, sized for 2
     # CPU cores and the built-in scene: 3000 random points in the scene box, SH degree 3 (one
     # band more every 100 steps), the original per-parameter learning rates, L1 + 0.2 D-SSIM,
-    # one training view per step; densification every 50 steps from step 100, opacity reset
-    # every 300 (the original's schedule shrunk 10x), 700 steps, capped at 240 s.
+    # one training view per step; densification every 50 steps from step 100 to 750, one
+    # opacity reset at step 400, 1050 steps (ngp's test PSNR in about its training time),
+    # capped at 240 s.
     "splat": TrainConfig(
         preset="splat",
         field=GaussianFieldConfig(init_points=3000, sh_degree_interval=100),
-        sampler=DefaultStrategyConfig(refine_start_iter=100, refine_stop_iter=600, reset_every=300, refine_every=50),
-        optim=OptimConfig(steps=700, batch_rays=1),
+        sampler=DefaultStrategyConfig(refine_start_iter=100, refine_stop_iter=750, reset_every=400, refine_every=50),
+        optim=OptimConfig(steps=1050, batch_rays=1),
         run=RuntimeConfig(adaptive_threads=False, max_train_seconds=240.0, log_every=10)),
     # Unit tests and smoke runs: 2x32 networks, 8 + 8 samples, 100 steps of 256 rays (fp32,
     # fixed threads: reproducible).
