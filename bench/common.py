@@ -73,3 +73,18 @@ def compile_variants(twin_c, wrap, device: str) -> dict:
     if torch.device(device).type == "cpu":
         fns["torch.compile 1 thread"] = with_threads(1, wrap(twin_c))
     return fns
+
+
+def parse_overrides(items) -> dict:
+    """``KEY=VALUE`` strings (a ``--set`` option's list) as a dict of config overrides: each value
+    a Python literal where it parses as one (``3``, ``1e-3``, ``True``, ``(1, 2)``), else the string."""
+    import ast
+
+    sets = {}
+    for kv in items:
+        k, _, v = kv.partition("=")
+        try:
+            sets[k] = ast.literal_eval(v)
+        except (ValueError, SyntaxError):
+            sets[k] = v
+    return sets

@@ -17,12 +17,13 @@ embeddings. Prints one line per run and a table.
 from __future__ import annotations
 
 import argparse
-import ast
 import dataclasses
 import os
 import tempfile
 import time
 from pathlib import Path
+
+from .common import parse_overrides
 
 
 #: make_unbounded_scene's defaults: left out of the call, so the scene's marker matches other runs'.
@@ -97,13 +98,7 @@ def main(argv=None) -> int:
                  n_test=args.scene_test_views, supersample=args.scene_supersample)
     ensure_unbounded_scene(data, **{k: v for k, v in scene.items() if v != _SCENE_DEFAULTS.get(k)})
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="nerfkern-appearance-runs-"))
-    sets = {}
-    for kv in args.set:
-        k, _, v = kv.partition("=")
-        try:
-            sets[k] = ast.literal_eval(v)
-        except (ValueError, SyntaxError):
-            sets[k] = v
+    sets = parse_overrides(args.set)
     torch.set_num_threads(args.threads)
     rows = []
     for dim in [int(s) for s in args.dims.split(",") if s.strip()]:

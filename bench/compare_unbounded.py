@@ -19,12 +19,13 @@ average) and a summary table. Thread count fixed (no thread governor).
 from __future__ import annotations
 
 import argparse
-import ast
 import dataclasses
 import os
 import tempfile
 import time
 from pathlib import Path
+
+from .common import parse_overrides
 
 #: The ngp preset's box on the unbounded scene: the cameras' ring (radius 3.2) and the ground to
 #: radius 4, from the ground plane (z = -0.79) to above the highest camera.
@@ -77,13 +78,7 @@ def main(argv=None) -> int:
 
     data = Path(args.data) if args.data else ensure_unbounded_scene(DEFAULT_DEMO360_DATA)
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="nerfkern-unbounded-"))
-    sets = {}
-    for kv in args.set:
-        k, _, v = kv.partition("=")
-        try:
-            sets[k] = ast.literal_eval(v)
-        except (ValueError, SyntaxError):
-            sets[k] = v
+    sets = parse_overrides(args.set)
     torch.set_num_threads(args.threads)
     rows = []
     for preset in [s.strip() for s in args.presets.split(",") if s.strip()]:

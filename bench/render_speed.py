@@ -18,12 +18,13 @@ overrides flat config names of every preset (``--set autocast_bf16=False``).
 from __future__ import annotations
 
 import argparse
-import ast
 import dataclasses
 import os
 import statistics
 import tempfile
 import time
+
+from .common import parse_overrides
 
 
 def _load() -> str:
@@ -43,13 +44,7 @@ def main(argv=None) -> int:
     p.add_argument("--unbounded-data", default=None, help="the unbounded scene (default: nerfkern demo's)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     args = p.parse_args(argv)
-    sets = {}
-    for kv in args.set:
-        k, _, v = kv.partition("=")
-        try:
-            sets[k] = ast.literal_eval(v)
-        except (ValueError, SyntaxError):
-            sets[k] = v
+    sets = parse_overrides(args.set)
 
     import torch
 

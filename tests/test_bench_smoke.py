@@ -205,3 +205,11 @@ def test_hash_grid_floor_entries_and_rows(capsys):
                                 "--threads", "1", "--no-compile"]) == 0  # (compiling the twin: minutes here)
     text = capsys.readouterr().out
     assert "practical floor" in text and "byte floor" in text and "torch.compile" not in text
+
+
+def test_parse_overrides_reads_literals_and_keeps_strings():
+    from nerfkern.bench.common import parse_overrides
+
+    assert parse_overrides(["steps=900", "lr=1e-3", "ndc=True", "contraction=inf", "name=a=b"]) == {
+        "steps": 900, "lr": 1e-3, "ndc": True, "contraction": "inf", "name": "a=b"}
+    assert parse_overrides([]) == {}
