@@ -293,6 +293,31 @@ def rasterize_to_pixels_pack_kernel(
     isect_boxes[bb + 3] = wp.int32(y1)
 
 
+@wp.func
+def clipped_box(isect_boxes: wp.array(dtype=wp.int32), j: int, tx0: int, x_end: int, ty0: int, y_end: int):
+    """``(x0, x1, y0, y1)``: intersection ``j``'s pixel box clipped to the tile ``[tx0, x_end) x
+    [ty0, y_end)`` (empty when ``x0 >= x1`` or ``y0 >= y1``)."""
+    bb = 4 * j
+    return (wp.max(int(isect_boxes[bb]), tx0), wp.min(int(isect_boxes[bb + 1]), x_end),
+            wp.max(int(isect_boxes[bb + 2]), ty0), wp.min(int(isect_boxes[bb + 3]), y_end))
+
+
+@wp.func
+def packed_gaussian(isect_data: wp.array(dtype=Any), db: int, channels: int):
+    """``(mx, my, a, b, c, o, skip, c0, c1, c2)`` of the packed entry at ``db``; the colour
+    ``c0..c2`` (in registers) only for three channels, zeros otherwise."""
+    zero = isect_data.dtype(0.0)
+    c0 = zero
+    c1 = zero
+    c2 = zero
+    if channels == 3:
+        c0 = isect_data[db + 7]
+        c1 = isect_data[db + 8]
+        c2 = isect_data[db + 9]
+    return (isect_data[db], isect_data[db + 1], isect_data[db + 2], isect_data[db + 3], isect_data[db + 4],
+            isect_data[db + 5], isect_data[db + 6], c0, c1, c2)
+
+
 @wp.kernel(enable_backward=False)
 def rasterize_to_pixels_fwd_kernel(
     ray_offset: int,
@@ -349,28 +374,11 @@ def rasterize_to_pixels_fwd_kernel(
     if not masked:
         done = int(0)
         for j in range(start, end):
-            bb = 4 * j
-            x0 = wp.max(int(isect_boxes[bb]), tx0)
-            x1 = wp.min(int(isect_boxes[bb + 1]), x_end)
-            y0 = wp.max(int(isect_boxes[bb + 2]), ty0)
-            y1 = wp.min(int(isect_boxes[bb + 3]), y_end)
+            x0, x1, y0, y1 = clipped_box(isect_boxes, j, tx0, x_end, ty0, y_end)
             if x0 >= x1 or y0 >= y1:
                 continue
             db = j * stride
-            mx = isect_data[db]
-            my = isect_data[db + 1]
-            a = isect_data[db + 2]
-            b = isect_data[db + 3]
-            c = isect_data[db + 4]
-            o = isect_data[db + 5]
-            skip = isect_data[db + 6]
-            c0 = zero
-            c1 = zero
-            c2 = zero
-            if channels == 3:  # three channels: the colour in registers
-                c0 = isect_data[db + 7]
-                c1 = isect_data[db + 8]
-                c2 = isect_data[db + 9]
+            mx, my, a, b, c, o, skip, c0, c1, c2 = packed_gaussian(isect_data, db, channels)
             for y in range(y0, y1):
                 py = render_alphas.dtype(y) + render_alphas.dtype(0.5)
                 row = (image * image_height + y) * image_width
@@ -486,28 +494,11 @@ def rasterize_to_pixels_bwd_kernel(
                 last_max = wp.max(last_max, wp.clamp(int(ends[pix]), start, end))
         for jj in range(last_max - start):
             j = last_max - 1 - jj
-            bb = 4 * j
-            x0 = wp.max(int(isect_boxes[bb]), tx0)
-            x1 = wp.min(int(isect_boxes[bb + 1]), x_end)
-            y0 = wp.max(int(isect_boxes[bb + 2]), ty0)
-            y1 = wp.min(int(isect_boxes[bb + 3]), y_end)
+            x0, x1, y0, y1 = clipped_box(isect_boxes, j, tx0, x_end, ty0, y_end)
             if x0 >= x1 or y0 >= y1:
                 continue
             db = j * stride
-            mx = isect_data[db]
-            my = isect_data[db + 1]
-            a = isect_data[db + 2]
-            b = isect_data[db + 3]
-            c = isect_data[db + 4]
-            o = isect_data[db + 5]
-            skip = isect_data[db + 6]
-            c0 = zero
-            c1 = zero
-            c2 = zero
-            if channels == 3:  # three channels: the colour in registers
-                c0 = isect_data[db + 7]
-                c1 = isect_data[db + 8]
-                c2 = isect_data[db + 9]
+            mx, my, a, b, c, o, skip, c0, c1, c2 = packed_gaussian(isect_data, db, channels)
             g_mx = zero
             g_my = zero
             g_a = zero
