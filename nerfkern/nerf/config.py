@@ -183,7 +183,8 @@ class NGPFieldConfig(_Component):
     appearance embedding fed to the colour network (nerfstudio nerfacto's; 0: none), one per
     training image, and ``appearance_eval`` what views without one (the test views) use:
     ``"mean"`` (the mean of the training images' embeddings, nerfacto's default) or
-    ``"zero"`` (the zero vector)."""
+    ``"zero"`` (the zero vector); ``fused_mlp``: each MLP as one autograd node (in-place
+    activations, the same products: bitwise the results of the ``nn.Sequential`` modules)."""
 
     kind: ClassVar[str] = "ngp"
     hash_levels: int = 16
@@ -198,9 +199,11 @@ class NGPFieldConfig(_Component):
     contraction: Optional[str] = None
     appearance_dim: int = 0
     appearance_eval: str = "mean"
+    fused_mlp: bool = True
 
     def validate(self) -> None:
         C = _checks()
+        C.check_bool("fused_mlp", self.fused_mlp)
         C.check_choice("contraction", self.contraction, (None, "inf", "l2"))
         C.check_int("appearance_dim", self.appearance_dim, ge=0)
         C.check_choice("appearance_eval", self.appearance_eval, APPEARANCE_EVALS)

@@ -62,7 +62,8 @@ def make_field(cfg, box: Optional[Sequence[float]], backend: str = "warp", n_ima
                         max_resolution=cfg.hash_max_resolution, width=cfg.width, sh_degree=cfg.sh_degree,
                         density_bias=cfg.density_bias, backend=backend, autocast_bf16=cfg.autocast_bf16,
                         contraction=cfg.contraction, appearance_dim=cfg.appearance_dim,
-                        n_images=n_images if cfg.appearance_dim else None, appearance_eval=cfg.appearance_eval)
+                        n_images=n_images if cfg.appearance_dim else None, appearance_eval=cfg.appearance_eval,
+                        fused_mlp=cfg.fused_mlp)
     if isinstance(cfg, NeRFFieldConfig):
         return NeRFMLP(depth=cfg.depth, width=cfg.width, skips=cfg.skips, pos_freqs=cfg.pos_freqs,
                        dir_freqs=cfg.dir_freqs, color_width=cfg.color_width,

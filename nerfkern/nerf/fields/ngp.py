@@ -45,13 +45,14 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from nerfkern._checks import check_choice, check_int, check_real
+from nerfkern._checks import check_bool, check_choice, check_int, check_real
 from nerfkern.hashgrid import HashGridEncoding
 
 from .. import backend as B
 from ..bounds import check_aabb
 from ..runtime import native_bf16
 from .contracted import CONTRACTIONS, contract_of, contracted_unit
+from .fused_mlp import relu_mlp
 
 __all__ = ["NGPField", "trunc_exp", "TRUNC_EXP_CLAMP"]
 
@@ -141,6 +142,12 @@ class NGPField(B.UsesOps, nn.Module):
         n_images: rows of the embedding table: the training images (needed when
             ``appearance_dim > 0``).
         appearance_eval: ``"mean"`` or ``"zero"``: the embedding of views without one.
+        fused_mlp: evaluate both MLPs as one autograd node each
+            (:func:`~nerfkern.nerf.fields.fused_mlp.relu_mlp`: ReLUs and sigmoid in place, the
+            same matrix products), bitwise the same outputs and gradients as the
+            ``nn.Sequential`` modules, which hold the weights either way; False: the modules.
+            Packed samples only (``x [N, 3]`` with one direction each) and not under bfloat16
+            autocast; other calls use the modules.
 
     Shapes: :meth:`forward` takes ``x [..., 3]`` and ``d [..., 3]`` whose leading dims
     broadcast against ``x``'s; it returns ``rgb [..., 3]`` in ``(0, 1)`` and ``sigma [...]``
@@ -156,7 +163,8 @@ class NGPField(B.UsesOps, nn.Module):
                  log2_hashmap_size: int = 17, base_resolution: int = 16, max_resolution: float = 512,
                  width: int = 64, sh_degree: int = 4, density_bias: float = -1.0, backend: str = "warp",
                  autocast_bf16: Union[bool, str] = False, contraction: Optional[str] = None,
-                 appearance_dim: int = 0, n_images: Optional[int] = None, appearance_eval: str = "mean") -> None:
+                 appearance_dim: int = 0, n_images: Optional[int] = None, appearance_eval: str = "mean",
+                 fused_mlp: bool = True) -> None:
         super().__init__()
         self.aabb = check_aabb("aabb", aabb)
         self.contraction = check_choice("contraction", contraction, CONTRACTIONS)
@@ -168,6 +176,7 @@ class NGPField(B.UsesOps, nn.Module):
         self.autocast_bf16 = check_choice("autocast_bf16", autocast_bf16, (True, False, "auto"))
         self.appearance_dim = check_int("appearance_dim", appearance_dim, ge=0)
         self.appearance_eval = check_choice("appearance_eval", appearance_eval, ("mean", "zero"))
+        self.fused_mlp = check_bool("fused_mlp", fused_mlp)
         if self.appearance_dim and n_images is None:
             raise ValueError(f"appearance_dim={appearance_dim} needs n_images (the training images, one embedding each)")
         self.n_images = None if n_images is None else check_int("n_images", n_images, ge=1)
@@ -245,6 +254,8 @@ class NGPField(B.UsesOps, nn.Module):
         if self._autocast(x):
             with torch.autocast(x.device.type, dtype=torch.bfloat16):
                 h = self.density_mlp(e.to(torch.bfloat16)).float()
+        elif self.fused_mlp:
+            h = relu_mlp([e], self.density_mlp[0].weight, [self.density_mlp[2].weight])
         else:
             h = self.density_mlp(e)
         inside = ((u >= 0) & (u <= 1)).all(dim=-1)
@@ -311,6 +322,10 @@ class NGPField(B.UsesOps, nn.Module):
 
     def _color(self, h: Tensor, s: Tensor, w: Tensor, a: Optional[Tensor] = None) -> Tensor:
         # W [h, s(d)] == W_h h + W_s s(d), the direction term once per direction given
+        if self.fused_mlp and h.dim() == 2 and s.dim() == 2 and s.shape[0] == h.shape[0] and (a is None or a.shape[:-1] == h.shape[:1]) \
+                and h.dtype != torch.bfloat16:  # packed rows, one direction (and embedding) each
+            return relu_mlp([h, s] if a is None else [h, s, a], w, [self.color_mlp[0].weight,
+                                                                     self.color_mlp[2].weight], sigmoid=True)
         if a is None:
             hidden = F.relu(F.linear(h, w[:, :self.GEO_DIM]) + F.linear(s, w[:, self.GEO_DIM:]))
         else:  # W [h, s(d), a] == W_h h + W_s s(d) + W_a a, the appearance term once per ray (or once)
