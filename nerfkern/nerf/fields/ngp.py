@@ -52,7 +52,7 @@ from .. import backend as B
 from ..bounds import check_aabb
 from ..runtime import native_bf16
 from .contracted import CONTRACTIONS, contract_of, contracted_unit
-from .fused_mlp import relu_mlp
+from .fused_mlp import relu_mlp, relu_mlp_with_hidden
 
 __all__ = ["NGPField", "trunc_exp", "TRUNC_EXP_CLAMP"]
 
@@ -177,6 +177,7 @@ class NGPField(B.UsesOps, nn.Module):
         self.appearance_dim = check_int("appearance_dim", appearance_dim, ge=0)
         self.appearance_eval = check_choice("appearance_eval", appearance_eval, ("mean", "zero"))
         self.fused_mlp = check_bool("fused_mlp", fused_mlp)
+        self.reuse_density_mlp = False
         if self.appearance_dim and n_images is None:
             raise ValueError(f"appearance_dim={appearance_dim} needs n_images (the training images, one embedding each)")
         self.n_images = None if n_images is None else check_int("n_images", n_images, ge=1)
@@ -242,18 +243,32 @@ class NGPField(B.UsesOps, nn.Module):
             return encoding
         return _GivenEncoding.apply(encoding, u, enc.table, self.ops.name, enc.base_resolution, enc.per_level_scale)
 
+    def _handed_on_width(self) -> int:
+        """Columns of :meth:`density_and_encoding`'s rows with the density network's values."""
+        return self.encoding.n_output_dims + self.width + self.GEO_DIM
+
     def _geo(self, x: Tensor, encoding: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
         """``(h [..., 16], sigma [...])`` at points ``x [..., 3]``."""
         h, sigma, _ = self._geo_encoded(x, encoding)
         return h, sigma
 
-    def _geo_encoded(self, x: Tensor, encoding: Optional[Tensor] = None) -> Tuple[Tensor, Tensor, Tensor]:
+    def _geo_encoded(self, x: Tensor, encoding: Optional[Tensor] = None,
+                     hand_on: bool = False) -> Tuple[Tensor, Tensor, Tensor]:
         lead = x.shape[:-1]
         u = self._unit(x)
+        given = None
+        if isinstance(encoding, tuple):  # the encoding and the density network's values at x
+            encoding, hidden, h = encoding
+            given = ((hidden,), h)
         e = self._encode(u, encoding)
         if self._autocast(x):
             with torch.autocast(x.device.type, dtype=torch.bfloat16):
                 h = self.density_mlp(e.to(torch.bfloat16)).float()
+        elif given is not None or (hand_on and self.fused_mlp):
+            h, hidden = relu_mlp_with_hidden([e], self.density_mlp[0].weight, [self.density_mlp[2].weight],
+                                             given=given)
+            if given is None:
+                e = (e, hidden[0], h)
         elif self.fused_mlp:
             h = relu_mlp([e], self.density_mlp[0].weight, [self.density_mlp[2].weight])
         else:
@@ -273,7 +288,7 @@ class NGPField(B.UsesOps, nn.Module):
         encoding, passed to :meth:`forward` at the same points while the table is unchanged,
         spare it the encoding's forward (the occupancy-grid sampler's visibility test hands
         them on to the training pass)."""
-        _, sigma, e = self._geo_encoded(x)
+        _, sigma, e = self._geo_encoded(x, hand_on=self.reuse_density_mlp)
         return sigma, e
 
     def appearance_of(self, image_ids: Optional[Tensor]) -> Optional[Tensor]:

@@ -137,7 +137,10 @@ class OccGridSampler(B.UsesOps, nn.Module):
             if ts.shape[0] != marched:  # the kept rows of what the test computed
                 keep = mask.nonzero()[:, 0]
                 x = None if x is None else x.index_select(0, keep)
-                encoding = None if encoding is None else encoding.index_select(0, keep)
+                if isinstance(encoding, tuple):  # several tensors of rows
+                    encoding = tuple(t.index_select(0, keep) for t in encoding)
+                elif encoding is not None:
+                    encoding = encoding.index_select(0, keep)
         if x is None:
             x = o[ri] + d_unit[ri] * ((ts + te) * 0.5)[:, None]
         dn = dnorm[ri]
