@@ -12,7 +12,7 @@ BOX = (-1.0, -0.5, -1.5, 1.0, 1.5, 0.5)
 def _field(dtype=torch.float32, **kw):
     torch.manual_seed(kw.pop("seed", 0))
     args = dict(n_levels=4, n_features_per_level=2, log2_hashmap_size=10, base_resolution=4, max_resolution=32,
-                width=16)
+                width=16, reuse_density_mlp=False)  # the hash-grid encoding alone (tests/test_nerf_fused_mlp.py: more)
     args.update(kw)
     f = NGPField(BOX, **args).to(dtype)
     with torch.no_grad():
@@ -89,7 +89,8 @@ def _model(backend="warp", reuse=True, **kw):
     from nerfkern.nerf.model import NeRFModel
     from nerfkern.nerf.samplers import OccGridSampler
 
-    field = _field(backend=backend, density_bias=2.0)  # dense enough that the rays saturate
+    field = _field(backend=backend, density_bias=2.0,  # dense enough that the rays saturate
+                   reuse_density_mlp=kw.pop("reuse_density_mlp", True))
     sampler = OccGridSampler(BOX, resolution=8, step_size=0.02, early_stop_eps=kw.pop("early_stop_eps", 1e-2),
                              alpha_thre=kw.pop("alpha_thre", 1e-3), backend=backend, reuse_encoding=reuse)
     model = NeRFModel(field, sampler, near=0.1, far=8.0, aabb=BOX, backend=backend, **kw)
@@ -113,10 +114,11 @@ def test_sampler_hands_on_the_kept_samples_rows(backend):
     out = m.sampler.sample(m.rays(o, d), m.field, m.renderer, perturb=True)
     s = out.samples
     assert 0 < s.count < out.stats.marched  # the test kept some samples, not all
-    assert s.encoding is not None and s.encoding.shape == (s.count, 8)
+    assert isinstance(s.encoding, tuple)  # with the density network's values (tests/test_nerf_fused_mlp.py)
+    assert s.encoding[0].shape == (s.count, 8)
     with torch.no_grad():
         _, enc = m.field.density_and_encoding(s.positions)
-    assert torch.equal(s.encoding, enc)  # the rows are the encoding of the kept positions
+    assert torch.equal(s.encoding[0], enc[0])  # the rows are the encoding of the kept positions
     torch.manual_seed(5)  # the same jitter: the positions are those the sampler computes without reuse
     a = m.sampler.sample(m.rays(o, d), m.field, m.renderer, perturb=True).samples
     m.sampler.reuse_encoding = False
@@ -210,7 +212,7 @@ def test_reuse_with_appearance_embeddings_routes_the_image_ids():
     outs = []
     for reuse in (False, True):
         torch.manual_seed(0)
-        field = _field(density_bias=2.0, appearance_dim=4, n_images=3)
+        field = _field(density_bias=2.0, appearance_dim=4, n_images=3, reuse_density_mlp=True)
         with torch.no_grad():
             field.appearance.weight.normal_()
         sampler = OccGridSampler(BOX, resolution=8, step_size=0.02, early_stop_eps=1e-2, alpha_thre=1e-3,

@@ -4,7 +4,7 @@ of the nn.Sequential modules it replaces, in the field and over training steps."
 import pytest
 import torch
 import torch.nn.functional as F
-from torch import nn
+from torch import Tensor, nn
 
 from nerfkern.nerf.fields.fused_mlp import relu_mlp, relu_mlp_with_hidden
 from nerfkern.nerf.fields.ngp import NGPField
@@ -181,3 +181,73 @@ def test_training_steps_are_bitwise_the_modules():
     for ra, rb in zip(a, b):
         assert torch.equal(ra[0], rb[0]) and torch.equal(ra[1], rb[1]) and ra[2] == rb[2]
     assert all(torch.equal(x, y) for x, y in zip(pa, pb))
+
+
+# ------------------------------------------------------------------ the density network's values handed on
+
+
+def _bound(x, w):
+    """2 gamma_K sum_k |w_k x_k| per output: how far two orders of one dot product's sum can fall apart."""
+    k = x.shape[1]
+    u = torch.finfo(x.dtype).eps / 2
+    return 2 * (k * u / (1 - k * u)) * (x.abs() @ w.abs().t())
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_handed_on_density_values_give_the_fields_outputs_and_gradients(dtype):
+    f = _field(dtype, True)
+    gen = torch.Generator().manual_seed(2)
+    lo, hi = torch.tensor(BOX[:3], dtype=dtype), torch.tensor(BOX[3:], dtype=dtype)
+    x = lo + torch.rand(203, 3, dtype=dtype, generator=gen) * (hi - lo)
+    d = torch.randn(203, 3, dtype=dtype, generator=gen)
+    cot = (torch.randn(203, 3, dtype=dtype, generator=gen), torch.randn(203, dtype=dtype, generator=gen))
+    with torch.no_grad():
+        sigma0, enc = f.density_and_encoding(x)
+    assert isinstance(enc, tuple) and [list(t.shape) for t in enc] == [[203, 8], [203, 16], [203, 16]]
+    assert torch.equal(sigma0, f.density(x))
+    params = [p for _, p in sorted(f.named_parameters())]
+    runs = []
+    for given in (None, enc, enc[0]):  # nothing, the tuple, the hash-grid encoding alone
+        rgb, sigma = f(x, d, encoding=given)
+        grads = torch.autograd.grad((rgb * cot[0]).sum() + (sigma * cot[1]).sum(), params)
+        runs.append((rgb, sigma, grads))
+    for rgb, sigma, grads in runs[1:]:  # the same rows: bit for bit
+        assert torch.equal(rgb, runs[0][0]) and torch.equal(sigma, runs[0][1])
+        assert all(torch.equal(a, b) for a, b in zip(grads, runs[0][2]))
+    # rows of the tuple at a subset of the points: within a dot product's rounding of recomputing them
+    keep = torch.arange(0, 203, 3)  # 68 rows: not a multiple of 4
+    rows = tuple(t.index_select(0, keep) for t in enc)
+    w1, w2 = f.density_mlp[0].weight.detach(), f.density_mlp[2].weight.detach()
+    with torch.no_grad():
+        pre = rows[0].mm(w1.t())
+        assert ((rows[1] - pre.relu()).abs() <= _bound(rows[0], w1)).all()
+        assert ((rows[2] - rows[1].mm(w2.t())).abs() <= _bound(rows[1], w2)).all()
+        rgb, sigma = f(x[keep], d[keep], encoding=rows)
+        want_rgb, want_sigma = f(x[keep], d[keep])
+    assert torch.allclose(rgb, want_rgb, rtol=0, atol=100 * torch.finfo(dtype).eps)
+    assert torch.allclose(sigma, want_sigma, rtol=100 * torch.finfo(dtype).eps, atol=0)
+    with pytest.raises(ValueError, match="tuple"):
+        f(x, d, encoding=(enc[0], enc[1][:, :3], enc[2]))
+    f.reuse_density_mlp = False
+    with torch.no_grad():
+        assert isinstance(f.density_and_encoding(x)[1], Tensor)
+
+
+def test_sampler_hands_on_the_kept_rows_of_each_tensor():
+    from tests.test_nerf_encoding_reuse import _model, _rays
+
+    m = _model()
+    o, d = _rays()
+    torch.manual_seed(5)
+    s = m.sampler.sample(m.rays(o, d), m.field, m.renderer, perturb=True).samples
+    assert isinstance(s.encoding, tuple) and len(s.encoding) == 3
+    assert [list(t.shape) for t in s.encoding] == [[s.count, 8], [s.count, 16], [s.count, 16]]
+    with torch.no_grad():
+        _, enc = m.field.density_and_encoding(s.positions)
+    assert torch.equal(s.encoding[0], enc[0])  # the hash grid: per point, bit for bit
+    for got, want in zip(s.encoding[1:], enc[1:]):  # the density network's rows: within rounding
+        assert torch.allclose(got, want, rtol=1e-5, atol=1e-6)
+    m.field.reuse_density_mlp = False
+    torch.manual_seed(5)
+    b = m.sampler.sample(m.rays(o, d), m.field, m.renderer, perturb=True).samples
+    assert torch.equal(b.encoding, s.encoding[0])

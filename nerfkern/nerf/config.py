@@ -184,7 +184,9 @@ class NGPFieldConfig(_Component):
     training image, and ``appearance_eval`` what views without one (the test views) use:
     ``"mean"`` (the mean of the training images' embeddings, nerfacto's default) or
     ``"zero"`` (the zero vector); ``fused_mlp``: each MLP as one autograd node (in-place
-    activations, the same products: bitwise the results of the ``nn.Sequential`` modules)."""
+    activations, the same products: bitwise the results of the ``nn.Sequential`` modules);
+    ``reuse_density_mlp``: the visibility test's density-network values at the kept samples
+    handed on with their encoding (``NGPField.density_and_encoding``)."""
 
     kind: ClassVar[str] = "ngp"
     hash_levels: int = 16
@@ -200,10 +202,12 @@ class NGPFieldConfig(_Component):
     appearance_dim: int = 0
     appearance_eval: str = "mean"
     fused_mlp: bool = True
+    reuse_density_mlp: bool = True
 
     def validate(self) -> None:
         C = _checks()
         C.check_bool("fused_mlp", self.fused_mlp)
+        C.check_bool("reuse_density_mlp", self.reuse_density_mlp)
         C.check_choice("contraction", self.contraction, (None, "inf", "l2"))
         C.check_int("appearance_dim", self.appearance_dim, ge=0)
         C.check_choice("appearance_eval", self.appearance_eval, APPEARANCE_EVALS)

@@ -10,7 +10,7 @@ sample's interval and its optical depth is ``sigma * sigma_scale * (t_end - t_st
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
+from typing import Optional, Tuple, Union
 
 from torch import Tensor
 
@@ -52,10 +52,11 @@ class Samples:
             the sampler placed intervals, not points).
         edges: batched layouts with contiguous intervals: ``[R, n + 1]``
             (``t_starts = edges[:, :-1]``, ``t_ends = edges[:, 1:]``).
-        encoding: the sampler's field's position encoding at ``positions``, ``[N, E]``,
-            computed while sampling (without gradients) and handed on, so that the final pass
-            need not compute it again (:meth:`~nerfkern.nerf.fields.NGPField.density_and_encoding`);
-            None: the field encodes the positions itself.
+        encoding: the sampler's field's position encoding at ``positions``, ``[N, E]`` (or a
+            tuple of such tensors, rows per position), computed while sampling (without
+            gradients) and handed on, so that the final pass need not compute it again
+            (:meth:`~nerfkern.nerf.fields.NGPField.density_and_encoding`); None: the field
+            encodes the positions itself.
     """
 
     t_starts: Tensor
@@ -67,7 +68,7 @@ class Samples:
     ray_indices: Optional[Tensor] = None
     t: Optional[Tensor] = None
     edges: Optional[Tensor] = None
-    encoding: Optional[Tensor] = None
+    encoding: Optional[Union[Tensor, Tuple[Tensor, ...]]] = None
 
     @property
     def packed(self) -> bool:

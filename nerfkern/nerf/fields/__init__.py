@@ -63,7 +63,7 @@ def make_field(cfg, box: Optional[Sequence[float]], backend: str = "warp", n_ima
                         density_bias=cfg.density_bias, backend=backend, autocast_bf16=cfg.autocast_bf16,
                         contraction=cfg.contraction, appearance_dim=cfg.appearance_dim,
                         n_images=n_images if cfg.appearance_dim else None, appearance_eval=cfg.appearance_eval,
-                        fused_mlp=cfg.fused_mlp)
+                        fused_mlp=cfg.fused_mlp, reuse_density_mlp=cfg.reuse_density_mlp)
     if isinstance(cfg, NeRFFieldConfig):
         return NeRFMLP(depth=cfg.depth, width=cfg.width, skips=cfg.skips, pos_freqs=cfg.pos_freqs,
                        dir_freqs=cfg.dir_freqs, color_width=cfg.color_width,

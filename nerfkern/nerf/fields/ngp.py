@@ -148,6 +148,14 @@ class NGPField(B.UsesOps, nn.Module):
             ``nn.Sequential`` modules, which hold the weights either way; False: the modules.
             Packed samples only (``x [N, 3]`` with one direction each) and not under bfloat16
             autocast; other calls use the modules.
+        reuse_density_mlp: :meth:`density_and_encoding` also hands on the density network's
+            hidden activations and outputs (with ``fused_mlp``; see there). They are rows of a
+            product over all the points the visibility test evaluated, where recomputing them
+            multiplies the kept rows only: the same sums of the same products, but a BLAS may
+            order a row's sum by the number of rows (MKL: float64 rows past a multiple of 4,
+            float32 products of at most 3 rows), so the values agree within the dot product's
+            rounding, ``|a - b| <= 2 gamma_K sum_k |w_k x_k|`` (``gamma_K = K u / (1 - K u)``),
+            and in float32 at more than 3 rows bit for bit (docs/benchmarks.md).
 
     Shapes: :meth:`forward` takes ``x [..., 3]`` and ``d [..., 3]`` whose leading dims
     broadcast against ``x``'s; it returns ``rgb [..., 3]`` in ``(0, 1)`` and ``sigma [...]``
@@ -164,7 +172,7 @@ class NGPField(B.UsesOps, nn.Module):
                  width: int = 64, sh_degree: int = 4, density_bias: float = -1.0, backend: str = "warp",
                  autocast_bf16: Union[bool, str] = False, contraction: Optional[str] = None,
                  appearance_dim: int = 0, n_images: Optional[int] = None, appearance_eval: str = "mean",
-                 fused_mlp: bool = True) -> None:
+                 fused_mlp: bool = True, reuse_density_mlp: bool = True) -> None:
         super().__init__()
         self.aabb = check_aabb("aabb", aabb)
         self.contraction = check_choice("contraction", contraction, CONTRACTIONS)
@@ -177,7 +185,7 @@ class NGPField(B.UsesOps, nn.Module):
         self.appearance_dim = check_int("appearance_dim", appearance_dim, ge=0)
         self.appearance_eval = check_choice("appearance_eval", appearance_eval, ("mean", "zero"))
         self.fused_mlp = check_bool("fused_mlp", fused_mlp)
-        self.reuse_density_mlp = False
+        self.reuse_density_mlp = check_bool("reuse_density_mlp", reuse_density_mlp)
         if self.appearance_dim and n_images is None:
             raise ValueError(f"appearance_dim={appearance_dim} needs n_images (the training images, one embedding each)")
         self.n_images = None if n_images is None else check_int("n_images", n_images, ge=1)
@@ -243,10 +251,6 @@ class NGPField(B.UsesOps, nn.Module):
             return encoding
         return _GivenEncoding.apply(encoding, u, enc.table, self.ops.name, enc.base_resolution, enc.per_level_scale)
 
-    def _handed_on_width(self) -> int:
-        """Columns of :meth:`density_and_encoding`'s rows with the density network's values."""
-        return self.encoding.n_output_dims + self.width + self.GEO_DIM
-
     def _geo(self, x: Tensor, encoding: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
         """``(h [..., 16], sigma [...])`` at points ``x [..., 3]``."""
         h, sigma, _ = self._geo_encoded(x, encoding)
@@ -254,10 +258,18 @@ class NGPField(B.UsesOps, nn.Module):
 
     def _geo_encoded(self, x: Tensor, encoding: Optional[Tensor] = None,
                      hand_on: bool = False) -> Tuple[Tensor, Tensor, Tensor]:
+        """``(h, sigma, e)``; with ``hand_on`` (and the fused MLPs), ``e`` is the tuple
+        ``(e, hidden, h)`` of :meth:`density_and_encoding`."""
         lead = x.shape[:-1]
         u = self._unit(x)
         given = None
         if isinstance(encoding, tuple):  # the encoding and the density network's values at x
+            n = u.shape[0]
+            if len(encoding) != 3 or tuple(encoding[1].shape) != (n, self.width) or \
+                    tuple(encoding[2].shape) != (n, self.GEO_DIM):
+                raise ValueError(f"encoding as a tuple must be (e [{n}, {self.encoding.n_output_dims}], hidden "
+                                 f"[{n}, {self.width}], h [{n}, {self.GEO_DIM}]) (density_and_encoding's rows), got "
+                                 f"{[list(t.shape) for t in encoding]}")
             encoding, hidden, h = encoding
             given = ((hidden,), h)
         e = self._encode(u, encoding)
@@ -282,12 +294,15 @@ class NGPField(B.UsesOps, nn.Module):
         :meth:`forward`'s ``sigma``), e.g. to update an occupancy grid."""
         return self._geo(x)[1]
 
-    def density_and_encoding(self, x: Tensor) -> Tuple[Tensor, Tensor]:
+    def density_and_encoding(self, x: Tensor) -> Tuple[Tensor, Union[Tensor, Tuple[Tensor, Tensor, Tensor]]]:
         """``(sigma [...], encoding [N, L*F])`` at points ``x [..., 3]``: :meth:`density` and
         the hash-grid encoding it computed (``N`` = the points, flattened). Rows of the
         encoding, passed to :meth:`forward` at the same points while the table is unchanged,
         spare it the encoding's forward (the occupancy-grid sampler's visibility test hands
-        them on to the training pass)."""
+        them on to the training pass). With ``reuse_density_mlp`` (and ``fused_mlp``, float
+        linear layers) the encoding is the tuple ``(e [N, L*F], hidden [N, width], h [N, 16])``:
+        also the density network's hidden activations and outputs, so that :meth:`forward`
+        runs neither the encoding's nor the density network's forward again."""
         _, sigma, e = self._geo_encoded(x, hand_on=self.reuse_density_mlp)
         return sigma, e
 
@@ -310,7 +325,10 @@ class NGPField(B.UsesOps, nn.Module):
         ``encoding``: the hash-grid encoding of ``x`` computed already (``[N, L*F]``, the rows
         of :meth:`density_and_encoding` at these points, with the current table), used instead
         of encoding ``x`` again; the gradients (table, ``x``) are the encoding's own backward at
-        ``x``. The caller vouches that it is the encoding of ``x``: it is not checked."""
+        ``x``. Or that method's tuple ``(e, hidden, h)`` (rows of each, with the current table
+        and weights): the density network's values are used as they are, with its backward
+        (:func:`~nerfkern.nerf.fields.fused_mlp.relu_mlp_with_hidden`). The caller vouches that
+        it is the encoding of ``x``: it is not checked (only the shapes)."""
         if d.shape[-1] != 3:
             raise ValueError(f"d must have shape [..., 3], got {list(d.shape)}")
         a = None

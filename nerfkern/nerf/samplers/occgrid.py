@@ -49,8 +49,11 @@ class OccGridSampler(B.UsesOps, nn.Module):
         reuse_encoding: hand the visibility test's work at the kept samples on to the final
             pass: their positions, and, from a field with ``density_and_encoding`` (as
             :class:`~nerfkern.nerf.fields.NGPField`), their encoding
-            (:attr:`~nerfkern.nerf.rays.Samples.encoding`), which the field then does not
-            compute again. The results are the same either way, bit for bit.
+            (:attr:`~nerfkern.nerf.rays.Samples.encoding`, the kept rows of each tensor it
+            returns), which the field then does not compute again. The results are the same
+            either way, bit for bit, for the encoding; for the density network's values that
+            :class:`~nerfkern.nerf.fields.NGPField` adds (``reuse_density_mlp``) within the
+            rounding of a dot product (bit for bit in float32 at more than 3 kept samples).
     """
 
     #: a ray that misses the box meets no occupied cell: no samples
