@@ -108,6 +108,10 @@ def test_relu_mlp_checks():
     with pytest.raises(ValueError, match="at least one"):
         relu_mlp([], w0)
     assert relu_mlp([x], w0, [w1]).shape == (4, 2)
+    xg = torch.randn(4, 3, requires_grad=True)
+    (g,) = torch.autograd.grad(relu_mlp([xg], torch.randn(5, 3), [torch.randn(2, 5)]).sum(), xg, create_graph=True)
+    with pytest.raises(RuntimeError):  # first derivatives only
+        g.sum().backward()
     with pytest.raises(TypeError, match="fused_mlp"):
         NGPField((-1, -1, -1, 1, 1, 1), fused_mlp=1)
 

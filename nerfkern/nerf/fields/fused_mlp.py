@@ -15,7 +15,7 @@ the sigmoid in place on the product it just computed; the backward masks each gr
 place (``threshold_backward`` into its own buffer) and computes the weight and input gradients
 with the same matrix products, operands and layouts as torch's autograd of those modules, so
 the outputs and every gradient are bitwise those of the modules (the tests check this in
-float32 and float64). First derivatives only (no double backward).
+float32 and float64). First derivatives only: a double backward raises.
 
 ``given``: the hidden activations ``relu(z_0), ..., relu(z_{n-1})`` and the output ``y``
 computed already (without gradients) from the same inputs and weights: the forward then
@@ -28,6 +28,7 @@ from typing import Optional, Sequence, Tuple
 
 import torch
 from torch import Tensor
+from torch.autograd.function import once_differentiable
 
 __all__ = ["relu_mlp", "relu_mlp_with_hidden"]
 
@@ -91,6 +92,7 @@ class _ReluMLP(torch.autograd.Function):
         return y.view_as(y) if given else y
 
     @staticmethod
+    @once_differentiable
     def backward(ctx, g: Tensor):
         n_in, n_w, sigmoid = ctx.nk
         saved = ctx.saved_tensors
