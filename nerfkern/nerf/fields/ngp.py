@@ -152,8 +152,8 @@ class NGPField(B.UsesOps, nn.Module):
             hidden activations and outputs (with ``fused_mlp``; see there). They are rows of a
             product over all the points the visibility test evaluated, where recomputing them
             multiplies the kept rows only: the same sums of the same products, but a BLAS may
-            order a row's sum by the number of rows (MKL: float64 rows past a multiple of 4,
-            float32 products of at most 3 rows), so the values agree within the dot product's
+            order a row's sum by the number of rows (MKL: float64 rows after the last multiple
+            of 4, float32 products of at most 3 rows), so the values agree within the dot product's
             rounding, ``|a - b| <= 2 gamma_K sum_k |w_k x_k|`` (``gamma_K = K u / (1 - K u)``),
             and in float32 at more than 3 rows bit for bit (docs/benchmarks.md).
 
@@ -251,12 +251,12 @@ class NGPField(B.UsesOps, nn.Module):
             return encoding
         return _GivenEncoding.apply(encoding, u, enc.table, self.ops.name, enc.base_resolution, enc.per_level_scale)
 
-    def _geo(self, x: Tensor, encoding: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
+    def _geo(self, x: Tensor, encoding: Optional[Union[Tensor, Tuple[Tensor, ...]]] = None) -> Tuple[Tensor, Tensor]:
         """``(h [..., 16], sigma [...])`` at points ``x [..., 3]``."""
         h, sigma, _ = self._geo_encoded(x, encoding)
         return h, sigma
 
-    def _geo_encoded(self, x: Tensor, encoding: Optional[Tensor] = None,
+    def _geo_encoded(self, x: Tensor, encoding: Optional[Union[Tensor, Tuple[Tensor, ...]]] = None,
                      hand_on: bool = False) -> Tuple[Tensor, Tensor, Tensor]:
         """``(h, sigma, e)``; with ``hand_on`` (and the fused MLPs), ``e`` is the tuple
         ``(e, hidden, h)`` of :meth:`density_and_encoding`."""
@@ -318,7 +318,7 @@ class NGPField(B.UsesOps, nn.Module):
         return self.appearance(image_ids)
 
     def forward(self, x: Tensor, d: Tensor, image_ids: Optional[Tensor] = None,
-                encoding: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
+                encoding: Optional[Union[Tensor, Tuple[Tensor, ...]]] = None) -> Tuple[Tensor, Tensor]:
         """``rgb [..., 3]`` and ``sigma [...]`` at points ``x [..., 3]`` seen along ``d`` (from
         the images ``image_ids``, when the field has an appearance embedding).
 
@@ -355,10 +355,11 @@ class NGPField(B.UsesOps, nn.Module):
 
     def _color(self, h: Tensor, s: Tensor, w: Tensor, a: Optional[Tensor] = None) -> Tensor:
         # W [h, s(d)] == W_h h + W_s s(d), the direction term once per direction given
-        if self.fused_mlp and h.dim() == 2 and s.dim() == 2 and s.shape[0] == h.shape[0] and (a is None or a.shape[:-1] == h.shape[:1]) \
-                and h.dtype != torch.bfloat16:  # packed rows, one direction (and embedding) each
-            return relu_mlp([h, s] if a is None else [h, s, a], w, [self.color_mlp[0].weight,
-                                                                     self.color_mlp[2].weight], sigmoid=True)
+        packed = h.dim() == 2 and s.dim() == 2 and s.shape[0] == h.shape[0] and \
+            (a is None or a.shape[:-1] == h.shape[:1])  # one direction (and embedding) per row
+        if self.fused_mlp and packed and h.dtype != torch.bfloat16:
+            return relu_mlp([h, s] if a is None else [h, s, a], w,
+                            [self.color_mlp[0].weight, self.color_mlp[2].weight], sigmoid=True)
         if a is None:
             hidden = F.relu(F.linear(h, w[:, :self.GEO_DIM]) + F.linear(s, w[:, self.GEO_DIM:]))
         else:  # W [h, s(d), a] == W_h h + W_s s(d) + W_a a, the appearance term once per ray (or once)
