@@ -6,8 +6,9 @@ they are evaluation metrics, not differentiable losses.
 
 from __future__ import annotations
 
+import functools
 import math
-from typing import Tuple
+from typing import Callable, Optional, Tuple
 
 import numpy as np
 import torch
@@ -152,25 +153,52 @@ def ssim(
 def ssim_tensor(pred: torch.Tensor, gt: torch.Tensor, data_range: float = 1.0, win_size: int = 11,
                 sigma: float = 1.5, k1: float = 0.01, k2: float = 0.03) -> torch.Tensor:
     """:func:`ssim` of two ``[H, W, C]`` tensors as a differentiable 0-d tensor, in their dtype
-    (a training loss: ``1 - ssim_tensor(pred, gt)`` is D-SSIM)."""
+    (a training loss: ``1 - ssim_tensor(pred, gt)`` is D-SSIM). The separable window is applied
+    as two matrix products with banded ``[H - 2r, H]`` and ``[W - 2r, W]`` matrices (the same
+    sums as :func:`ssim`'s convolutions, so the same value up to float rounding; forward and
+    backward several times cheaper than the convolutions on the CPU at 100x100)."""
     if pred.shape != gt.shape or pred.ndim != 3:
         raise ValueError(f"pred and gt must both have shape [H, W, C], got {list(pred.shape)} and {list(gt.shape)}")
     if min(pred.shape[0], pred.shape[1]) < win_size:
         raise ValueError(f"images of size {pred.shape[0]}x{pred.shape[1]} are smaller than win_size={win_size}")
-    window = gaussian_window(win_size, sigma).to(pred.dtype)
-    return _ssim_valid(pred, gt, window, float(data_range), float(k1), float(k2))
+    h, w = pred.shape[0], pred.shape[1]
+    rows = _band_matrix(h, win_size, float(sigma), pred.dtype, pred.device)
+    cols = rows if w == h else _band_matrix(w, win_size, float(sigma), pred.dtype, pred.device)
+
+    def blur(stack: torch.Tensor) -> torch.Tensor:  # [5C, 1, H, W] -> [5C, 1, H-2r, W-2r]
+        return (rows @ (stack[:, 0] @ cols.T)).unsqueeze(1)
+
+    return _ssim_valid(pred, gt, None, float(data_range), float(k1), float(k2), blur=blur)
 
 
-def _ssim_valid(p: torch.Tensor, g: torch.Tensor, window: torch.Tensor, r: float, k1: float, k2: float) -> torch.Tensor:
-    """Mean SSIM over the valid region of ``[H, W, C]`` images (the formula of :func:`ssim`)."""
+@functools.lru_cache(maxsize=8)
+def _band_matrix(n: int, win_size: int, sigma: float, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """``[n - win_size + 1, n]``: row ``i`` holds :func:`gaussian_window` at columns
+    ``i .. i + win_size - 1``, so ``M @ x`` is the valid correlation of ``x``'s columns
+    with the window (the same sums as the convolution, in a matrix product)."""
+    w = gaussian_window(win_size, sigma).to(dtype)
+    m = n - win_size + 1
+    idx = torch.arange(m)[:, None] + torch.arange(win_size)[None, :]
+    band = torch.zeros(m, n, dtype=dtype).scatter_(1, idx, w.expand(m, win_size))
+    return band.to(device)
+
+
+def _ssim_valid(p: torch.Tensor, g: torch.Tensor, window: Optional[torch.Tensor], r: float, k1: float, k2: float,
+                blur: Optional[Callable[[torch.Tensor], torch.Tensor]] = None) -> torch.Tensor:
+    """Mean SSIM over the valid region of ``[H, W, C]`` images (the formula of :func:`ssim`);
+    the local means by ``blur`` (``[5C, 1, H, W]`` -> valid region) when given, else one
+    valid separable convolution with ``window``."""
     c = p.shape[-1]
-    # [C, 1, H, W] -> five maps stacked along the batch axis, one valid separable conv.
+    # [C, 1, H, W] -> five maps stacked along the batch axis, one valid separable blur.
     x = p.permute(2, 0, 1).unsqueeze(1)
     y = g.permute(2, 0, 1).unsqueeze(1)
     stack = torch.cat([x, y, x * x, y * y, x * y], dim=0)
-    kx = window.view(1, 1, 1, -1)
-    ky = window.view(1, 1, -1, 1)
-    filt = F.conv2d(F.conv2d(stack, kx), ky)  # [5C, 1, H-2r, W-2r]
+    if blur is None:
+        kx = window.view(1, 1, 1, -1)
+        ky = window.view(1, 1, -1, 1)
+        filt = F.conv2d(F.conv2d(stack, kx), ky)  # [5C, 1, H-2r, W-2r]
+    else:
+        filt = blur(stack)
     mu_x, mu_y, e_xx, e_yy, e_xy = filt.split(c, dim=0)
     var_x = e_xx - mu_x * mu_x
     var_y = e_yy - mu_y * mu_y

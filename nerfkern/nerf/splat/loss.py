@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Tuple
 
+import torch
 from torch import Tensor
 
 from ..metrics import ssim_tensor
@@ -14,8 +15,10 @@ __all__ = ["splat_loss"]
 def splat_loss(pred: Tensor, gt: Tensor, ssim_lambda: float = 0.2) -> Tuple[Tensor, Tensor]:
     """``(loss, mse)`` of ``pred`` against ``gt`` (``[H, W, 3]``); SSIM as
     :func:`nerfkern.nerf.metrics.ssim` (Gaussian window, valid region), differentiable."""
-    l1 = (pred - gt).abs().mean()
-    mse = ((pred - gt) ** 2).mean()
+    diff = pred - gt
+    l1 = diff.abs().mean()
+    with torch.no_grad():  # reported, not differentiated
+        mse = (diff * diff).mean()
     if ssim_lambda == 0:
         return l1, mse
     d_ssim = 1.0 - ssim_tensor(pred, gt)

@@ -5,7 +5,7 @@ Setup: the Gaussians from ``points`` (e.g. a COLMAP reconstruction's, with colou
 given, else ``init_points`` random points in the scene box; one Adam with a parameter group
 per Gaussian parameter (the original's learning rates; ``means`` times the scene scale -
 the largest camera distance from the cameras' centroid times 1.1, as gsplat - decayed
-exponentially to 1% over ``steps``); the :class:`DefaultStrategy`. A step: the next view of
+exponentially to 1% over ``steps``; torch's fused kernel with ``adam_fused``); the :class:`DefaultStrategy`. A step: the next view of
 a shuffled pass over the training views, the SH degree of the step, render, L1 + D-SSIM,
 backward, the strategy's statistics and refinement, Adam. The loop, the time limit, the
 history, the curve, the evaluation and ``metrics.json`` are the :class:`Trainer`'s; the
@@ -90,7 +90,7 @@ class SplatTrainer(Trainer):
         lrs = {"means": f.means_lr * self.scene_scale, "scales": f.scales_lr, "quats": f.quats_lr,
                "opacities": f.opacities_lr, "sh0": f.sh0_lr, "shN": f.shN_lr}
         groups = [{"params": [self.model.params[n]], "lr": lrs[n], "name": n} for n in GaussianModel.PARAM_NAMES]
-        self.optimizer = torch.optim.Adam(groups, eps=1e-15, betas=tuple(o.adam_betas))
+        self.optimizer = torch.optim.Adam(groups, eps=1e-15, betas=tuple(o.adam_betas), fused=o.adam_fused or None)
         steps = o.steps
         decay = [lambda s: 0.01 ** (min(s, steps) / steps)] + [lambda s: 1.0] * (len(groups) - 1)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, decay)
