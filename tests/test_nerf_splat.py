@@ -135,6 +135,25 @@ def test_ssim_tensor_matches_metric_and_has_gradient():
     assert a.grad is not None and float(a.grad.abs().sum()) > 0
 
 
+@pytest.mark.parametrize("shape", [(23, 31, 3), (40, 17, 1)])
+def test_ssim_tensor_band_products_match_the_convolution(shape):
+    # the loss's banded matrix products against the metric's separable convolution (values and
+    # gradients, float64), on images that are not square
+    from nerfkern.nerf.metrics import _ssim_valid, gaussian_window
+
+    g = torch.Generator().manual_seed(1)
+    a = torch.rand(*shape, dtype=torch.float64, generator=g).requires_grad_(True)
+    b = (a.detach() + 0.1 * torch.randn(*shape, dtype=torch.float64, generator=g)).clamp(0, 1)
+    s = ssim_tensor(a, b)
+    (ga,) = torch.autograd.grad(s, a)
+    ref = _ssim_valid(a, b, gaussian_window(11, 1.5), 1.0, 0.01, 0.03)
+    (gr,) = torch.autograd.grad(ref, a)
+    assert abs(float(s) - ssim(a.detach(), b)) < 1e-12 and abs(float(s - ref)) < 1e-12
+    assert float(ga.abs().max()) > 0 and torch.allclose(ga, gr, rtol=0, atol=1e-12 * float(gr.abs().max()))
+    loss, mse = splat_loss(a, b, 0.2)
+    assert not mse.requires_grad and float(mse) == float(((a.detach() - b) ** 2).mean())
+
+
 def test_preset_trains_and_writes_outputs(scene, tmp_path):
     cfg = make_config("splat", steps=24, init_points=300, refine_start_iter=6, refine_every=6, reset_every=18,
                       sh_degree_interval=8, eval_views=1, max_train_seconds=None)
