@@ -148,7 +148,8 @@ def test_ssim_tensor_band_products_match_the_convolution(shape):
     (ga,) = torch.autograd.grad(s, a)
     ref = _ssim_valid(a, b, gaussian_window(11, 1.5), 1.0, 0.01, 0.03)
     (gr,) = torch.autograd.grad(ref, a)
-    assert abs(float(s) - ssim(a.detach(), b)) < 1e-12 and abs(float(s - ref)) < 1e-12
+    s, ref = float(s.detach()), float(ref.detach())
+    assert abs(s - ssim(a.detach(), b)) < 1e-12 and abs(s - ref) < 1e-12
     assert float(ga.abs().max()) > 0 and torch.allclose(ga, gr, rtol=0, atol=1e-12 * float(gr.abs().max()))
     loss, mse = splat_loss(a, b, 0.2)
     assert not mse.requires_grad and float(mse) == float(((a.detach() - b) ** 2).mean())
