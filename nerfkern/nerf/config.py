@@ -675,7 +675,7 @@ PRESETS: Dict[str, TrainConfig] = {
         preset="splat",
         field=GaussianFieldConfig(init_points=3000, sh_degree_interval=100),
         sampler=DefaultStrategyConfig(refine_start_iter=100, refine_stop_iter=750, reset_every=400, refine_every=50),
-        optim=OptimConfig(steps=1050, batch_rays=1),
+        optim=OptimConfig(steps=1050, batch_rays=1, adam_fused=True),
         run=RuntimeConfig(adaptive_threads=False, max_train_seconds=240.0, log_every=10)),
     # Unit tests and smoke runs: 2x32 networks, 8 + 8 samples, 100 steps of 256 rays (fp32,
     # fixed threads: reproducible).
