@@ -174,6 +174,15 @@ def test_preset_trains_and_writes_outputs(scene, tmp_path):
     assert res.metrics["refinements"]
 
 
+@pytest.mark.parametrize("fused", [True, False])
+def test_trainer_honours_adam_fused(scene, tmp_path, fused):
+    cfg = make_config("splat", steps=2, init_points=50, adam_fused=fused, max_train_seconds=None)
+    tr = SplatTrainer(scene, cfg, out_dir=tmp_path, name="run", log=lambda s: None)
+    assert bool(tr.optimizer.defaults["fused"]) is fused
+    tr.step(tr.next_batch())
+    assert all(tr.optimizer.state[g["params"][0]] for g in tr.optimizer.param_groups)
+
+
 def test_init_from_points():
     pts = torch.tensor([[0.0, 0, 0], [1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]])
     m = GaussianModel.from_points(pts, torch.full((4, 3), 0.5), sh_degree=0)
