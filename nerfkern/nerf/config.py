@@ -667,15 +667,18 @@ PRESETS: Dict[str, TrainConfig] = {
         run=RuntimeConfig(thread_first_probe=4, thread_probe_backoff=True, max_train_seconds=300.0)),
     # 3D Gaussian splatting (Kerbl et al. 2023) with gsplat's default strategy, sized for 2
     # CPU cores and the built-in scene: 3000 random points in the scene box, SH degree 3 (one
-    # band more every 100 steps), the original per-parameter learning rates, L1 + 0.2 D-SSIM,
-    # one training view per step; densification every 50 steps from step 100 to 750, one
-    # opacity reset at step 400, 1050 steps (ngp's test PSNR in about its training time),
-    # capped at 240 s.
+    # band more every 100 steps), the original per-parameter learning rates (torch's fused
+    # Adam), L1 + 0.2 D-SSIM, one training view per step; densification every 50 steps from
+    # step 100 to 850 at a mean screen-space gradient above 0.0003 (gsplat's 0.0002 grew about
+    # 24k Gaussians here, this about 17.5k, at the same test PSNR with 150 more steps), one
+    # opacity reset at step 400, 1200 steps (at or above ngp's test PSNR with seeds 0-2, in
+    # 0.87x the training CPU time of the 1050-step configuration before it), capped at 240 s.
     "splat": TrainConfig(
         preset="splat",
         field=GaussianFieldConfig(init_points=3000, sh_degree_interval=100),
-        sampler=DefaultStrategyConfig(refine_start_iter=100, refine_stop_iter=750, reset_every=400, refine_every=50),
-        optim=OptimConfig(steps=1050, batch_rays=1, adam_fused=True),
+        sampler=DefaultStrategyConfig(grow_grad2d=0.0003, refine_start_iter=100, refine_stop_iter=850,
+                                      reset_every=400, refine_every=50),
+        optim=OptimConfig(steps=1200, batch_rays=1, adam_fused=True),
         run=RuntimeConfig(adaptive_threads=False, max_train_seconds=240.0, log_every=10)),
     # Unit tests and smoke runs: 2x32 networks, 8 + 8 samples, 100 steps of 256 rays (fp32,
     # fixed threads: reproducible).
