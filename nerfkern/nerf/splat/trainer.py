@@ -5,8 +5,9 @@ Setup: the Gaussians from ``points`` (e.g. a COLMAP reconstruction's, with colou
 given, else ``init_points`` random points in the scene box; one Adam with a parameter group
 per Gaussian parameter (the original's learning rates; ``means`` times the scene scale -
 the largest camera distance from the cameras' centroid times 1.1, as gsplat - decayed
-exponentially to 1% over ``steps``; torch's fused kernel with ``adam_fused``); the :class:`DefaultStrategy`. A step: the next view of
-a shuffled pass over the training views, the SH degree of the step, render, L1 + D-SSIM,
+exponentially to 1% over ``steps``; torch's fused kernel with ``adam_fused``); the
+:class:`DefaultStrategy`. A step: the next view of a shuffled pass over the training views,
+the SH degree of the step, render, L1 + D-SSIM,
 backward, the strategy's statistics and refinement, Adam. The loop, the time limit, the
 history, the curve, the evaluation and ``metrics.json`` are the :class:`Trainer`'s; the
 run folder also gets ``point_cloud.ply`` (:func:`~nerfkern.nerf.splat.export_ply`) and
