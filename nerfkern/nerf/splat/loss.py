@@ -14,7 +14,8 @@ __all__ = ["splat_loss"]
 
 def splat_loss(pred: Tensor, gt: Tensor, ssim_lambda: float = 0.2) -> Tuple[Tensor, Tensor]:
     """``(loss, mse)`` of ``pred`` against ``gt`` (``[H, W, 3]``); SSIM as
-    :func:`nerfkern.nerf.metrics.ssim` (Gaussian window, valid region), differentiable."""
+    :func:`nerfkern.nerf.metrics.ssim` (Gaussian window, valid region), differentiable
+    (:func:`~nerfkern.nerf.metrics.ssim_tensor`); ``mse`` without a gradient (for reporting)."""
     diff = pred - gt
     l1 = diff.abs().mean()
     with torch.no_grad():  # reported, not differentiated
