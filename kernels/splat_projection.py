@@ -25,6 +25,14 @@ View-dependent colour: one thread per point evaluates gsplat's real spherical-ha
 the normalised direction and contracts it with the point's coefficients (vec3 arrays: dirs
 ``[N]``, coeffs ``[N, K]``); the backward kernel gives the coefficients' and the directions'
 gradients (see ``spherical_harmonics_fwd_kernel`` / ``spherical_harmonics_bwd_kernel``).
+
+Tile binning (``isect_tiles`` sorted, on the CPU): ``isect_tiles_box_kernel`` stores each
+Gaussian's tile box (``tile_box`` of :mod:`nerfkern.kernels.splat_raster`) and tile count;
+``isect_tiles_bin_kernel`` walks the Gaussians of each image in (depth bits, index) order and,
+for the tile rows its part owns, bumps a cursor per (image, tile) bucket: once from zero (the
+histogram), then from the buckets' exclusive offsets, writing each intersection at its
+bucket's cursor (a stable counting sort). Within a bucket the entries then follow depth bits,
+ties by index: the order of a stable sort of gsplat's 64-bit keys.
 """
 
 from typing import Any
@@ -32,6 +40,7 @@ from typing import Any
 import warp as wp
 
 from .common import FLOAT_TYPES
+from .splat_raster import tile_box
 
 _ALPHA_THRESHOLD = wp.constant(wp.float64(1.0 / 255.0))
 _EXTEND = wp.constant(wp.float64(3.33))
@@ -738,6 +747,99 @@ def spherical_harmonics_bwd_kernel(
         grad_dirs[i] = wp.vector((vx - vu * x) * inv, (vy - vu * y) * inv, (vz - vu * z) * inv)
 
 
+# ------------------------------------------------------------------ tile binning
+
+
+@wp.kernel(enable_backward=False)
+def isect_tiles_box_kernel(
+    ray_offset: int,
+    means2d: wp.array(dtype=Any),
+    radii: wp.array(dtype=wp.int32),
+    tile_size: int,
+    tile_width: int,
+    tile_height: int,
+    # outputs
+    tiles_per_gauss: wp.array(dtype=wp.int32),
+    boxes: wp.array(dtype=wp.int32),
+):
+    """Gaussian ``i``: its tile box ``boxes[4 i : 4 i + 4] = (x0, y0, x1, y1)`` and the
+    number of its tiles."""
+    i = wp.tid() + ray_offset
+    x0, y0, x1, y1 = tile_box(means2d[2 * i], means2d[2 * i + 1], int(radii[2 * i]), int(radii[2 * i + 1]),
+                              tile_size, tile_width, tile_height)
+    boxes[4 * i] = wp.int32(x0)
+    boxes[4 * i + 1] = wp.int32(y0)
+    boxes[4 * i + 2] = wp.int32(x1)
+    boxes[4 * i + 3] = wp.int32(y1)
+    tiles_per_gauss[i] = wp.int32((x1 - x0) * (y1 - y0))
+
+
+@wp.kernel(enable_backward=False)
+def isect_tiles_bin_kernel(
+    ray_offset: int,
+    order: wp.array(dtype=wp.int64),
+    sorted_keys: wp.array(dtype=wp.int64),
+    image_starts: wp.array(dtype=wp.int64),
+    boxes: wp.array(dtype=wp.int32),
+    n_images: int,
+    n_parts: int,
+    tile_width: int,
+    tile_height: int,
+    tile_n_bits: int,
+    write: int,
+    # outputs
+    cursors: wp.array(dtype=wp.int64),
+    isect_ids: wp.array(dtype=wp.int64),
+    flatten_ids: wp.array(dtype=wp.int32),
+):
+    """Part ``j`` of ``n_parts``: the tile rows ``q`` (``q = image tile_height + y``) in
+    ``[Q j / n_parts, Q (j + 1) / n_parts)``, ``Q = n_images tile_height``. For each of their
+    images, in sorted order ``s`` over ``[image_starts[image], image_starts[image + 1])``
+    (``order[s]`` the flat Gaussian, ``sorted_keys[s]`` its ``image << 32 | depth bits``), each
+    tile of its box in those rows, row-major: bucket ``b = image T + tile``
+    (``T = tile_width tile_height``) takes position ``p = cursors[b]``, and ``cursors[b] = p + 1``;
+    with ``write``, ``isect_ids[p] = image << (32 + tile_n_bits) | tile << 32 | depth bits``
+    and ``flatten_ids[p] = order[s]``. Reads and writes outside the arrays are skipped."""
+    j = wp.tid() + ray_offset
+    rows = wp.int64(n_images) * wp.int64(tile_height)
+    q0 = rows * wp.int64(j) / wp.int64(n_parts)
+    q1 = rows * wp.int64(j + 1) / wp.int64(n_parts)
+    n_tiles = tile_width * tile_height
+    m = order.shape[0]
+    n = isect_ids.shape[0]
+    n_buckets = cursors.shape[0]
+    if q1 > q0:
+        image_lo = int(q0 / wp.int64(tile_height))
+        image_hi = int((q1 - wp.int64(1)) / wp.int64(tile_height))
+        for image in range(image_lo, image_hi + 1):
+            row0 = wp.int64(image) * wp.int64(tile_height)
+            ylo = int(wp.max(q0 - row0, wp.int64(0)))
+            yhi = int(wp.min(q1 - row0, wp.int64(tile_height)))
+            s0 = image_starts[image]
+            s1 = image_starts[image + 1]
+            high = wp.int64(image) << wp.int64(32 + tile_n_bits)
+            base = wp.int64(image) * wp.int64(n_tiles)
+            for s in range(int(wp.max(s0, wp.int64(0))), int(wp.min(s1, wp.int64(m)))):
+                g = order[s]
+                if g >= wp.int64(0) and g < wp.int64(boxes.shape[0] / 4):
+                    gi = int(g)
+                    x0 = int(boxes[4 * gi])
+                    x1 = int(boxes[4 * gi + 2])
+                    y0 = wp.max(int(boxes[4 * gi + 1]), ylo)
+                    y1 = wp.min(int(boxes[4 * gi + 3]), yhi)
+                    depth = sorted_keys[s] & wp.int64(0xFFFFFFFF)
+                    for y in range(y0, y1):
+                        for x in range(x0, x1):
+                            tile = y * tile_width + x
+                            b = base + wp.int64(tile)
+                            if b >= wp.int64(0) and b < wp.int64(n_buckets):
+                                p = cursors[int(b)]
+                                cursors[int(b)] = p + wp.int64(1)
+                                if write != 0 and p >= wp.int64(0) and p < wp.int64(n):
+                                    isect_ids[int(p)] = high | (wp.int64(tile) << wp.int64(32)) | depth
+                                    flatten_ids[int(p)] = wp.int32(gi)
+
+
 for _T in FLOAT_TYPES:
     _a = wp.array(dtype=_T)
     wp.overload(quat_scale_to_covar_preci_fwd_kernel, {"quats": _a, "scales": _a, "covars": _a, "precis": _a})
@@ -757,3 +859,4 @@ for _T in FLOAT_TYPES:
     wp.overload(spherical_harmonics_fwd_kernel, {"dirs": _v, "coeffs": _v2, "colors": _v})
     wp.overload(spherical_harmonics_bwd_kernel, {"dirs": _v, "coeffs": _v2, "grad_colors": _v,
                                                  "grad_coeffs": _v2, "grad_dirs": _v})
+    wp.overload(isect_tiles_box_kernel, {"means2d": _a})

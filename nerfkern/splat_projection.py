@@ -1,7 +1,8 @@
 """3D Gaussian splatting projection ops with gsplat 1.5.3's names, arguments and returns
 (pinhole camera): covariances from quaternions and scales, the fused EWA projection (dense and
-packed layouts), and view-dependent colour from spherical harmonics. Torch custom ops over
-Warp kernels, with hand-written backward kernels."""
+packed layouts), view-dependent colour from spherical harmonics, and the binning of projected
+Gaussians into tiles (``isect_tiles``, ``isect_offset_encode``). Torch custom ops over Warp
+kernels, with hand-written backward kernels."""
 
 from __future__ import annotations
 
@@ -15,8 +16,10 @@ from nerfkern import _checks as C
 from nerfkern._launch import arr, empty_output, launch, launch_elementwise, scalar
 from nerfkern._op import KernelOp
 from nerfkern.kernels import splat_projection as K
+from nerfkern.kernels import splat_raster as KR
 
-__all__ = ["quat_scale_to_covar_preci", "fully_fused_projection", "spherical_harmonics"]
+__all__ = ["quat_scale_to_covar_preci", "fully_fused_projection", "spherical_harmonics", "isect_tiles",
+           "isect_offset_encode"]
 
 _CAMERA_MODELS = ("pinhole", "ortho", "fisheye", "ftheta")
 
@@ -400,3 +403,256 @@ def spherical_harmonics(degrees_to_use: int, dirs: Tensor, coeffs: Tensor, masks
     colors = _spherical_harmonics(dirs.reshape(m, 3).contiguous(), coeffs.reshape(m, coeffs.shape[-2], 3).contiguous(),
                                   flat_masks, degree)
     return colors.reshape(batch + (3,))
+
+
+# ------------------------------------------------------------------ isect_tiles
+
+#: bits of an intersection id left for the image and tile ids (the sign bit stays clear)
+KEY_BITS = 31
+
+
+def key_bits(n_images: int, n_tiles: int) -> Tuple[int, int]:
+    """``(image_n_bits, tile_n_bits)``: gsplat's ``bit_length`` of the image count and of
+    the tile count; ``ValueError`` when they do not fit :data:`KEY_BITS`."""
+    image_bits, tile_bits = int(n_images).bit_length(), int(n_tiles).bit_length()
+    if image_bits + tile_bits > KEY_BITS:
+        raise ValueError(f"{n_images} images of {n_tiles} tiles need {image_bits} + {tile_bits} bits of the "
+                         f"intersection id; at most {KEY_BITS} fit")
+    return image_bits, tile_bits
+
+
+def depth_keys(depths: Tensor) -> Tensor:
+    """The low 32 bits of an intersection id: the float32 bit pattern of each depth,
+    zero-extended to int64 (gsplat's; positive depths sort by value)."""
+    return depths.to(torch.float32).contiguous().view(torch.int32).to(torch.int64) & 0xFFFFFFFF
+
+
+def _isect_boxes(means2d: Tensor, radii: Tensor, tile_size: int, tile_width: int,
+                 tile_height: int) -> Tuple[Tensor, Tensor]:
+    m = radii.shape[0] // 2
+    tiles = torch.empty((m,), dtype=torch.int32, device=means2d.device)
+    boxes = torch.empty((4 * m,), dtype=torch.int32, device=means2d.device)
+    launch(K.isect_tiles_box_kernel, m, [means2d, radii, tile_size, tile_width, tile_height, tiles, boxes],
+           means2d.device, m)
+    return tiles, boxes
+
+
+def _isect_write(means2d: Tensor, radii: Tensor, depth_keys: Tensor, image_ids: Tensor, cum_tiles: Tensor,
+                 n_isects: int, n_per_image: int, tile_size: int, tile_width: int, tile_height: int,
+                 tile_n_bits: int) -> Tuple[Tensor, Tensor]:
+    m = depth_keys.shape[0]
+    isect_ids = torch.zeros((n_isects,), dtype=torch.int64, device=means2d.device)
+    flatten_ids = torch.zeros((n_isects,), dtype=torch.int32, device=means2d.device)
+    launch(KR.isect_tiles_write_kernel, m,
+           [means2d, radii, depth_keys, image_ids, cum_tiles, n_per_image, tile_size, tile_width, tile_height,
+            tile_n_bits, isect_ids, flatten_ids], means2d.device, max(m, n_isects))
+    return isect_ids, flatten_ids
+
+
+def _isect_bin(order: Tensor, sorted_keys: Tensor, image_starts: Tensor, boxes: Tensor, n_images: int,
+               tile_width: int, tile_height: int, tile_n_bits: int, n_isects: int, n_parts: int,
+               zero_fill: int) -> Tuple[Tensor, Tensor]:
+    dev = order.device
+    new = torch.zeros if zero_fill else torch.empty
+    isect_ids = new((n_isects,), dtype=torch.int64, device=dev)
+    flatten_ids = new((n_isects,), dtype=torch.int32, device=dev)
+    cursors = torch.zeros((n_images * tile_width * tile_height,), dtype=torch.int64, device=dev)
+    work = order.shape[0] * n_parts + n_isects
+    for write in (0, 1):
+        if write:
+            counts = cursors.clone()
+            torch.cumsum(counts, 0, out=cursors)
+            cursors -= counts  # exclusive offsets: where each bucket's entries start
+        launch(K.isect_tiles_bin_kernel, n_parts,
+               [order, sorted_keys, image_starts, boxes, n_images, n_parts, tile_width, tile_height, tile_n_bits,
+                write, cursors, isect_ids, flatten_ids], dev, work)
+    return isect_ids, flatten_ids
+
+
+_isect_box_op = KernelOp("isect_tiles_box", _isect_boxes, outputs=("tiles_per_gauss", "boxes"))
+_isect_write_op = KernelOp("isect_tiles_gaussian_major", _isect_write, outputs=("isect_ids", "flatten_ids"))
+_isect_bin_op = KernelOp("isect_tiles_bin", _isect_bin, outputs=("isect_ids", "flatten_ids"))
+
+
+def _check_tiles(tile_size, tile_width, tile_height) -> Tuple[int, int, int]:
+    return (C.check_int("tile_size", tile_size, ge=1, le=1024), C.check_int("tile_width", tile_width, ge=1),
+            C.check_int("tile_height", tile_height, ge=1))
+
+
+def _check_index(name: str, t, n: Optional[int]) -> Tensor:
+    C.check_tensor(name, t)
+    if t.dtype not in (torch.int32, torch.int64):
+        raise TypeError(f"{name} must be int32 or int64, got {t.dtype}")
+    if t.dim() != 1 or (n is not None and t.shape[0] != n):
+        raise ValueError(f"{name} must have shape [{'nnz' if n is None else n}], got {C.shape_str(t)}")
+    return t
+
+
+def isect_tiles(means2d: Tensor, radii: Tensor, depths: Tensor, tile_size: int, tile_width: int, tile_height: int,
+                sort: bool = True, segmented: bool = False, packed: bool = False, n_images: Optional[int] = None,
+                image_ids: Optional[Tensor] = None,
+                gaussian_ids: Optional[Tensor] = None) -> Tuple[Tensor, Tensor, Tensor]:
+    """Map projected Gaussians to the tiles their boxes touch (gsplat's ``isect_tiles``).
+
+    Gaussian ``i`` with radii ``(rx, ry)`` (both ``> 0``, else no tile) touches the tiles
+    ``[x0, x1) x [y0, y1)`` with ``x0 = clamp(floor(mx / s - rx / s), 0, tile_width)``,
+    ``x1 = clamp(ceil(mx / s + rx / s), 0, tile_width)`` (``y`` alike; ``s = tile_size``).
+    Each (Gaussian, tile) pair is one intersection with the int64 id
+    ``image_id << (32 + tile_n_bits) | tile_id << 32 | depth_bits`` (``tile_id = y
+    tile_width + x``, ``tile_n_bits = (tile_width tile_height).bit_length()``,
+    ``depth_bits`` the float32 bit pattern of the depth, zero-extended) and the flat
+    Gaussian index (``image N + i`` dense, ``i`` packed). Unsorted, intersections come
+    Gaussian by Gaussian, each box row-major; ``sort=True`` gives them in the order of a
+    stable sort by id (equal ids keep that order: equal depths in a tile stay in Gaussian
+    order), bit for bit.
+
+    On the CPU the sort is not a sort of the ids: the Gaussians are sorted once by
+    ``image << 32 | depth_bits`` (stable, so equal keys stay in index order), and their
+    intersections are then placed by a stable counting sort over the (image, tile) buckets
+    (a histogram, its exclusive scan, and a scatter in depth order, split by tile rows over
+    ``torch.get_num_threads()`` threads), which gives exactly the stable sort's order. On CUDA
+    the ids are sorted (stable radix sort).
+
+    Args:
+        means2d: ``[..., N, 2]`` (``[nnz, 2]`` packed) float32 or float64.
+        radii: ``[..., N, 2]`` (``[nnz, 2]``) int32 or int64, pixels.
+        depths: ``[..., N]`` (``[nnz]``), dtype of ``means2d``.
+        tile_size, tile_width, tile_height: ints ``>= 1``; ``image_n_bits + tile_n_bits
+            <= 31`` (``image_n_bits`` the image count's ``bit_length``).
+        sort: sort by id (default True).
+        segmented: accepted for gsplat's signature; the result is that of the full sort.
+        packed: ``means2d``, ``radii``, ``depths`` are ``[nnz, ...]`` and ``image_ids``
+            (``[nnz]``, values in ``[0, n_images)``), ``gaussian_ids`` (``[nnz]``) and
+            ``n_images`` are required.
+
+    Returns:
+        ``(tiles_per_gauss, isect_ids, flatten_ids)``: int32 ``[..., N]`` (``[nnz]``),
+        int64 ``[n_isects]``, int32 ``[n_isects]``. Not differentiable.
+
+    Example:
+        >>> means2d = torch.tensor([[[8.0, 8.0], [20.0, 4.0]]])
+        >>> radii = torch.tensor([[[3, 3], [6, 2]]], dtype=torch.int32)
+        >>> depths = torch.tensor([[2.0, 1.0]])
+        >>> tiles, ids, flat = isect_tiles(means2d, radii, depths, 16, 2, 2)
+        >>> tiles.tolist(), (ids >> 32).tolist(), flat.tolist()
+        ([[1, 2]], [0, 0, 1], [1, 0, 1])
+    """
+    C.check_floats(means2d=means2d, depths=depths)
+    C.check_tensor("radii", radii)
+    if radii.dtype not in (torch.int32, torch.int64):
+        raise TypeError(f"radii must be int32 or int64, got {radii.dtype}")
+    if radii.device != means2d.device:
+        raise ValueError(f"mixed devices: radii is on {radii.device} but means2d is on {means2d.device}")
+    tile_size, tile_width, tile_height = _check_tiles(tile_size, tile_width, tile_height)
+    sort, segmented, packed = C.check_bool("sort", sort), C.check_bool("segmented", segmented), C.check_bool(
+        "packed", packed)
+    device = means2d.device
+    checks = C.ValueChecks()
+    if packed:
+        if means2d.dim() != 2 or means2d.shape[-1] != 2:
+            raise ValueError(f"means2d must have shape [nnz, 2] when packed, got {C.shape_str(means2d)}")
+        nnz = means2d.shape[0]
+        if radii.shape != (nnz, 2):
+            raise ValueError(f"radii must have shape [{nnz}, 2] (that of means2d), got {C.shape_str(radii)}")
+        if depths.shape != (nnz,):
+            raise ValueError(f"depths must have shape [{nnz}], got {C.shape_str(depths)}")
+        if n_images is None or image_ids is None or gaussian_ids is None:
+            raise ValueError("n_images, image_ids and gaussian_ids are required when packed is True")
+        n_img = C.check_int("n_images", n_images, ge=1)
+        _check_index("image_ids", image_ids, nnz)
+        _check_index("gaussian_ids", gaussian_ids, nnz)
+        for name, t in (("image_ids", image_ids), ("gaussian_ids", gaussian_ids)):
+            if t.device != device:
+                raise ValueError(f"mixed devices: {name} is on {t.device} but means2d is on {device}")
+        checks.range(f"image_ids must lie in [0, n_images) = [0, {n_img})", image_ids, 0, n_img - 1)
+        lead, n_per_image = (nnz,), 0
+        img = image_ids.to(torch.int64).contiguous()
+    else:
+        if means2d.dim() < 2 or means2d.shape[-1] != 2:
+            raise ValueError(f"means2d must have shape [..., N, 2], got {C.shape_str(means2d)}")
+        lead = means2d.shape[:-1]
+        if radii.shape != means2d.shape:
+            raise ValueError(f"radii must have shape {list(means2d.shape)} (that of means2d), got "
+                             f"{C.shape_str(radii)}")
+        if depths.shape != lead:
+            raise ValueError(f"depths must have shape {list(lead)}, got {C.shape_str(depths)}")
+        n_img = math.prod(lead[:-1])
+        n_per_image = lead[-1]
+        img = torch.zeros((0,), dtype=torch.int64, device=device)
+    _, tile_bits = key_bits(max(n_img, 1), tile_width * tile_height)
+    checks.run()
+    m = means2d.numel() // 2
+    if m > C.INT32_MAX // 4:
+        raise ValueError("isect_tiles: more than 2**29 Gaussians; split the batch")
+    flat = means2d.reshape(-1).contiguous()
+    rad = radii.reshape(-1).clamp(-C.INT32_MAX, C.INT32_MAX).to(torch.int32).contiguous()
+    tiles, boxes = _isect_box_op(flat, rad, tile_size, tile_width, tile_height)
+    n_isects = int(tiles.sum(dtype=torch.int64).item()) if m > 0 else 0
+    if n_isects > C.INT32_MAX:
+        raise ValueError(f"isect_tiles: {n_isects} intersections; nerfkern supports at most 2**31 - 1")
+    keys = depth_keys(depths.reshape(-1))
+    if sort and n_isects > 0 and device.type == "cpu":
+        if packed:
+            keys = keys | (img << 32)
+        elif n_img > 1:
+            keys = keys | (torch.arange(m, device=device) // n_per_image << 32)
+        sorted_keys, order = torch.sort(keys, stable=True)
+        image_starts = torch.searchsorted(sorted_keys, torch.arange(n_img + 1, device=device) << 32)
+        n_parts = max(1, min(torch.get_num_threads(), n_img * tile_height))
+        isect_ids, flatten_ids = _isect_bin_op(order, sorted_keys, image_starts, boxes, n_img, tile_width,
+                                               tile_height, tile_bits, n_isects, n_parts, int(packed))
+        return tiles.reshape(lead), isect_ids, flatten_ids
+    cum = torch.cumsum(tiles, 0, dtype=torch.int64)
+    isect_ids, flatten_ids = _isect_write_op(flat, rad, keys, img, cum, n_isects, n_per_image, tile_size,
+                                             tile_width, tile_height, tile_bits)
+    if sort and n_isects > 0:
+        isect_ids, order = torch.sort(isect_ids, stable=True)
+        flatten_ids = flatten_ids[order]
+    return tiles.reshape(lead), isect_ids, flatten_ids
+
+
+# ------------------------------------------------------------------ isect_offset_encode
+
+
+def _offset_encode(isect_ids: Tensor, n_images: int, tile_width: int, tile_height: int, tile_n_bits: int) -> Tensor:
+    n_tiles = tile_width * tile_height
+    out = torch.empty((n_images, tile_height, tile_width), dtype=torch.int32, device=isect_ids.device)
+    launch(KR.isect_offset_encode_fwd_kernel, n_images * n_tiles, [isect_ids, n_tiles, tile_n_bits, out.view(-1)],
+           isect_ids.device, n_images * n_tiles * 16)
+    return out
+
+
+_offset_encode_op = KernelOp("isect_tile_offsets", _offset_encode, outputs=("offsets",))
+
+
+def isect_offset_encode(isect_ids: Tensor, n_images: int, tile_width: int, tile_height: int) -> Tensor:
+    """Per-tile start offsets of sorted intersection ids (gsplat's ``isect_offset_encode``).
+
+    ``offsets[i, y, x]`` is the number of ids whose ``(image, tile)`` part ``id >> 32`` is
+    below ``i << tile_n_bits | (y tile_width + x)``: tile ``(i, y, x)``'s intersections are
+    ``offsets[i, y, x]`` up to the next tile's offset (``n_isects`` after the last).
+
+    Args:
+        isect_ids: ``[n_isects]`` int64, sorted (from :func:`isect_tiles` with ``sort=True``).
+        n_images: int ``>= 1``.
+        tile_width, tile_height: ints ``>= 1``.
+
+    Returns:
+        ``[n_images, tile_height, tile_width]`` int32.
+
+    Example:
+        >>> ids = torch.tensor([0, 2, 2, 3], dtype=torch.int64) << 32
+        >>> isect_offset_encode(ids, 1, 2, 2).tolist()
+        [[[0, 1], [1, 3]]]
+    """
+    C.check_tensor("isect_ids", isect_ids, dtype=torch.int64, dim=1)
+    n_images = C.check_int("n_images", n_images, ge=1)
+    tile_width, tile_height = C.check_int("tile_width", tile_width, ge=1), C.check_int("tile_height", tile_height,
+                                                                                     ge=1)
+    _, tile_bits = key_bits(n_images, tile_width * tile_height)
+    checks = C.ValueChecks()
+    if isect_ids.numel() > 1:
+        d = isect_ids.detach()
+        checks.require((d[1:] >= d[:-1]).all(), "isect_ids must be sorted (isect_tiles with sort=True)")
+    checks.run()
+    return _offset_encode_op(isect_ids.contiguous(), n_images, tile_width, tile_height, tile_bits)

@@ -7,9 +7,9 @@ built of, each a nerfkern op with a hand-written backward and a pure-torch twin 
 :mod:`nerfkern.reference`:
 
 * :func:`quat_scale_to_covar_preci`, :func:`fully_fused_projection`,
-  :func:`spherical_harmonics` (:mod:`nerfkern.splat_projection`);
-* :func:`isect_tiles`, :func:`isect_offset_encode`, :func:`rasterize_to_pixels`
-  (:mod:`nerfkern.splat_raster`).
+  :func:`spherical_harmonics`, :func:`isect_tiles`, :func:`isect_offset_encode`
+  (:mod:`nerfkern.splat_projection`);
+* :func:`rasterize_to_pixels` (:mod:`nerfkern.splat_raster`).
 
 gsplat's other public names (2DGS, the unscented-transform and 3D-evaluation variants,
 ``rasterize_to_indices_in_range``, the densification strategies, the compression and the
@@ -24,8 +24,9 @@ import sys
 
 from nerfkern._hook import register_modules
 from nerfkern.gsplat.rendering import RollingShutterType, rasterization
-from nerfkern.splat_projection import fully_fused_projection, quat_scale_to_covar_preci, spherical_harmonics
-from nerfkern.splat_raster import isect_offset_encode, isect_tiles, rasterize_to_pixels
+from nerfkern.splat_projection import (fully_fused_projection, isect_offset_encode, isect_tiles,
+                                      quat_scale_to_covar_preci, spherical_harmonics)
+from nerfkern.splat_raster import rasterize_to_pixels
 
 #: The gsplat release whose API this front follows.
 __version__ = "1.5.3"

@@ -4,7 +4,7 @@ The function is gsplat's composition, argument for argument: project the Gaussia
 (:func:`~nerfkern.splat_projection.fully_fused_projection`), turn spherical harmonics into
 colours (:func:`~nerfkern.splat_projection.spherical_harmonics`, ``+ 0.5``, clamped at 0),
 append the depth as a channel for the depth modes, bin the projections into tiles
-(:func:`~nerfkern.splat_raster.isect_tiles`, :func:`~nerfkern.splat_raster.isect_offset_encode`)
+(:func:`~nerfkern.splat_projection.isect_tiles`, :func:`~nerfkern.splat_projection.isect_offset_encode`)
 and blend them front to back (:func:`~nerfkern.splat_raster.rasterize_to_pixels`). Every
 step is a nerfkern op with a hand-written backward, so gradients reach ``means``, ``quats``,
 ``scales`` (or ``covars``), ``opacities``, ``colors``, ``viewmats`` and ``backgrounds``.

@@ -10,6 +10,9 @@ from typing import Optional, Tuple
 import torch
 from torch import Tensor
 
+# the tile binning's twins live beside the rasterization's (one definition of the tile box)
+from nerfkern.reference.splat_raster import isect_offset_encode, isect_tiles  # noqa: F401
+
 ALPHA_THRESHOLD = 1.0 / 255.0
 
 
