@@ -26,12 +26,14 @@ the normalised direction and contracts it with the point's coefficients (vec3 ar
 ``[N]``, coeffs ``[N, K]``); the backward kernel gives the coefficients' and the directions'
 gradients (see ``spherical_harmonics_fwd_kernel`` / ``spherical_harmonics_bwd_kernel``).
 
-Tile binning (``isect_tiles`` sorted, on the CPU): ``isect_tiles_box_kernel`` stores each
-Gaussian's tile box (``tile_box`` of :mod:`nerfkern.kernels.splat_raster`) and tile count;
-``isect_tiles_bin_kernel`` walks the Gaussians of each image in (depth bits, index) order and,
-for the tile rows its part owns, bumps a cursor per (image, tile) bucket: once from zero (the
-histogram), then from the buckets' exclusive offsets, writing each intersection at its
-bucket's cursor (a stable counting sort). Within a bucket the entries then follow depth bits,
+Tile binning (``isect_tiles`` sorted, on the CPU): with the Gaussians sorted by (image, depth
+bits, index), ``isect_tiles_box_kernel`` stores their tile boxes in that order (``tile_box``
+of :mod:`nerfkern.kernels.splat_raster`) and each one's tile count; ``isect_tiles_hist_kernel``
+counts the Gaussians per (image, tile) bucket (the four corners of each box in a 2D difference
+table, one table per part, summed and integrated by running sums), and
+after an exclusive scan of the counts ``isect_tiles_scatter_kernel`` walks the Gaussians in
+that order and writes each intersection at its bucket's cursor (a stable counting sort). Both
+split the tile rows into parts that own disjoint buckets, so no two threads write one place. Within a bucket the entries then follow depth bits,
 ties by index: the order of a stable sort of gsplat's 64-bit keys.
 """
 
@@ -753,6 +755,7 @@ def spherical_harmonics_bwd_kernel(
 @wp.kernel(enable_backward=False)
 def isect_tiles_box_kernel(
     ray_offset: int,
+    order: wp.array(dtype=wp.int64),
     means2d: wp.array(dtype=Any),
     radii: wp.array(dtype=wp.int32),
     tile_size: int,
@@ -760,85 +763,139 @@ def isect_tiles_box_kernel(
     tile_height: int,
     # outputs
     tiles_per_gauss: wp.array(dtype=wp.int32),
-    boxes: wp.array(dtype=wp.int32),
+    sorted_boxes: wp.array(dtype=wp.int32),
 ):
-    """Gaussian ``i``: its tile box ``boxes[4 i : 4 i + 4] = (x0, y0, x1, y1)`` and the
-    number of its tiles."""
-    i = wp.tid() + ray_offset
-    x0, y0, x1, y1 = tile_box(means2d[2 * i], means2d[2 * i + 1], int(radii[2 * i]), int(radii[2 * i + 1]),
-                              tile_size, tile_width, tile_height)
-    boxes[4 * i] = wp.int32(x0)
-    boxes[4 * i + 1] = wp.int32(y0)
-    boxes[4 * i + 2] = wp.int32(x1)
-    boxes[4 * i + 3] = wp.int32(y1)
-    tiles_per_gauss[i] = wp.int32((x1 - x0) * (y1 - y0))
+    """Sorted position ``s`` of Gaussian ``i = order[s]``: its tile box
+    ``sorted_boxes[4 s : 4 s + 4] = (x0, y0, x1, y1)`` and ``tiles_per_gauss[i]``, the number of
+    its tiles. An ``i`` outside ``[0, M)`` gets an empty box."""
+    s = wp.tid() + ray_offset
+    g = order[s]
+    x0 = int(0)
+    y0 = int(0)
+    x1 = int(0)
+    y1 = int(0)
+    if g >= wp.int64(0) and g < wp.int64(tiles_per_gauss.shape[0]):
+        i = int(g)
+        x0, y0, x1, y1 = tile_box(means2d[2 * i], means2d[2 * i + 1], int(radii[2 * i]), int(radii[2 * i + 1]),
+                                  tile_size, tile_width, tile_height)
+        tiles_per_gauss[i] = wp.int32((x1 - x0) * (y1 - y0))
+    sorted_boxes[4 * s] = wp.int32(x0)
+    sorted_boxes[4 * s + 1] = wp.int32(y0)
+    sorted_boxes[4 * s + 2] = wp.int32(x1)
+    sorted_boxes[4 * s + 3] = wp.int32(y1)
+
+
+@wp.func
+def part_rows(j: int, n_parts: int, n_images: int, tile_height: int):
+    """``(q0, q1)``: the tile rows ``[q0, q1)`` of part ``j`` of ``n_parts`` (row
+    ``q = image tile_height + y``, ``n_images tile_height`` rows in all)."""
+    rows = wp.int64(n_images) * wp.int64(tile_height)
+    return rows * wp.int64(j) / wp.int64(n_parts), rows * wp.int64(j + 1) / wp.int64(n_parts)
 
 
 @wp.kernel(enable_backward=False)
-def isect_tiles_bin_kernel(
+def isect_tiles_hist_kernel(
+    ray_offset: int,
+    sorted_keys: wp.array(dtype=wp.int64),
+    sorted_boxes: wp.array(dtype=wp.int32),
+    n_images: int,
+    n_parts: int,
+    tile_width: int,
+    tile_height: int,
+    # outputs
+    corner_diffs: wp.array(dtype=wp.int32),
+):
+    """Part ``j`` of ``n_parts``: the sorted Gaussians ``s`` in ``[M j / n_parts,
+    M (j + 1) / n_parts)``, each of image ``sorted_keys[s] >> 32`` with a non-empty box
+    ``sorted_boxes[4 s : 4 s + 4] = (x0, y0, x1, y1)``, add the box's four corners to the part's
+    own slab of ``corner_diffs`` (``[n_parts, n_images, tile_height + 1, tile_width + 1]``):
+    ``+1`` at ``(y0, x0)`` and ``(y1, x1)``, ``-1`` at ``(y0, x1)`` and ``(y1, x0)``. Summed over
+    the parts, the 2D running sum of a slab is the number of Gaussians per tile. Gaussians of
+    images outside ``[0, n_images)`` and writes outside the array are skipped."""
+    j = wp.tid() + ray_offset
+    m = wp.int64(wp.min(sorted_keys.shape[0], sorted_boxes.shape[0] / 4))
+    s0 = int(m * wp.int64(j) / wp.int64(n_parts))
+    s1 = int(m * wp.int64(j + 1) / wp.int64(n_parts))
+    sx = wp.int64(tile_width + 1)
+    sy = wp.int64(tile_height + 1) * sx
+    slab = wp.int64(j) * wp.int64(n_images) * sy
+    n_diffs = wp.int64(corner_diffs.shape[0])
+    for s in range(s0, s1):
+        image = sorted_keys[s] >> wp.int64(32)
+        x0 = int(sorted_boxes[4 * s])
+        y0 = int(sorted_boxes[4 * s + 1])
+        x1 = int(sorted_boxes[4 * s + 2])
+        y1 = int(sorted_boxes[4 * s + 3])
+        if image >= wp.int64(0) and image < wp.int64(n_images) and x0 >= 0 and y0 >= 0 and x1 > x0 and y1 > y0 \
+                and x1 <= tile_width and y1 <= tile_height:
+            at = slab + image * sy
+            if at >= wp.int64(0) and at + sy <= n_diffs:
+                r0 = int(at + wp.int64(y0) * sx)
+                r1 = int(at + wp.int64(y1) * sx)
+                corner_diffs[r0 + x0] = corner_diffs[r0 + x0] + 1
+                corner_diffs[r0 + x1] = corner_diffs[r0 + x1] - 1
+                corner_diffs[r1 + x0] = corner_diffs[r1 + x0] - 1
+                corner_diffs[r1 + x1] = corner_diffs[r1 + x1] + 1
+
+
+@wp.kernel(enable_backward=False)
+def isect_tiles_scatter_kernel(
     ray_offset: int,
     order: wp.array(dtype=wp.int64),
     sorted_keys: wp.array(dtype=wp.int64),
     image_starts: wp.array(dtype=wp.int64),
-    boxes: wp.array(dtype=wp.int32),
+    sorted_boxes: wp.array(dtype=wp.int32),
     n_images: int,
     n_parts: int,
     tile_width: int,
     tile_height: int,
     tile_n_bits: int,
-    write: int,
     # outputs
-    cursors: wp.array(dtype=wp.int64),
+    cursors: wp.array(dtype=wp.int32),
     isect_ids: wp.array(dtype=wp.int64),
     flatten_ids: wp.array(dtype=wp.int32),
 ):
-    """Part ``j`` of ``n_parts``: the tile rows ``q`` (``q = image tile_height + y``) in
-    ``[Q j / n_parts, Q (j + 1) / n_parts)``, ``Q = n_images tile_height``. For each of their
-    images, in sorted order ``s`` over ``[image_starts[image], image_starts[image + 1])``
-    (``order[s]`` the flat Gaussian, ``sorted_keys[s]`` its ``image << 32 | depth bits``), each
-    tile of its box in those rows, row-major: bucket ``b = image T + tile``
-    (``T = tile_width tile_height``) takes position ``p = cursors[b]``, and ``cursors[b] = p + 1``;
-    with ``write``, ``isect_ids[p] = image << (32 + tile_n_bits) | tile << 32 | depth bits``
-    and ``flatten_ids[p] = order[s]``. Reads and writes outside the arrays are skipped."""
+    """Part ``j`` (rows ``part_rows``): for each of its images, in sorted order ``s`` over
+    ``[image_starts[image], image_starts[image + 1])`` (``order[s]`` the flat Gaussian,
+    ``sorted_keys[s]`` its ``image << 32 | depth bits``, ``sorted_boxes[4 s : 4 s + 4]`` its box),
+    each tile of its box in the part's rows, row-major: bucket ``b = image T + tile``
+    (``T = tile_width tile_height``) takes position ``p = cursors[b]`` (from the bucket's start),
+    ``cursors[b] = p + 1``, ``isect_ids[p] = image << (32 + tile_n_bits) | tile << 32 | depth
+    bits`` and ``flatten_ids[p] = order[s]``. Reads and writes outside the arrays are skipped."""
     j = wp.tid() + ray_offset
-    rows = wp.int64(n_images) * wp.int64(tile_height)
-    q0 = rows * wp.int64(j) / wp.int64(n_parts)
-    q1 = rows * wp.int64(j + 1) / wp.int64(n_parts)
+    q0, q1 = part_rows(j, n_parts, n_images, tile_height)
     n_tiles = tile_width * tile_height
-    m = order.shape[0]
-    n = isect_ids.shape[0]
-    n_buckets = cursors.shape[0]
+    m = wp.min(order.shape[0], wp.min(sorted_keys.shape[0], sorted_boxes.shape[0] / 4))
+    n = wp.int64(isect_ids.shape[0])
+    n_buckets = wp.int64(cursors.shape[0])
     if q1 > q0:
         image_lo = int(q0 / wp.int64(tile_height))
-        image_hi = int((q1 - wp.int64(1)) / wp.int64(tile_height))
+        image_hi = wp.min(int((q1 - wp.int64(1)) / wp.int64(tile_height)), image_starts.shape[0] - 2)
         for image in range(image_lo, image_hi + 1):
             row0 = wp.int64(image) * wp.int64(tile_height)
             ylo = int(wp.max(q0 - row0, wp.int64(0)))
             yhi = int(wp.min(q1 - row0, wp.int64(tile_height)))
-            s0 = image_starts[image]
-            s1 = image_starts[image + 1]
+            s0 = int(wp.max(image_starts[image], wp.int64(0)))
+            s1 = int(wp.min(image_starts[image + 1], wp.int64(m)))
             high = wp.int64(image) << wp.int64(32 + tile_n_bits)
             base = wp.int64(image) * wp.int64(n_tiles)
-            for s in range(int(wp.max(s0, wp.int64(0))), int(wp.min(s1, wp.int64(m)))):
-                g = order[s]
-                if g >= wp.int64(0) and g < wp.int64(boxes.shape[0] / 4):
-                    gi = int(g)
-                    x0 = int(boxes[4 * gi])
-                    x1 = int(boxes[4 * gi + 2])
-                    y0 = wp.max(int(boxes[4 * gi + 1]), ylo)
-                    y1 = wp.min(int(boxes[4 * gi + 3]), yhi)
-                    depth = sorted_keys[s] & wp.int64(0xFFFFFFFF)
-                    for y in range(y0, y1):
+            for s in range(s0, s1):
+                x0 = int(sorted_boxes[4 * s])
+                x1 = int(sorted_boxes[4 * s + 2])
+                y0 = wp.max(int(sorted_boxes[4 * s + 1]), ylo)
+                y1 = wp.min(int(sorted_boxes[4 * s + 3]), yhi)
+                low = high | (sorted_keys[s] & wp.int64(0xFFFFFFFF))
+                g = wp.int32(order[s])
+                for y in range(y0, y1):
+                    b0 = base + wp.int64(y * tile_width)
+                    if x0 >= 0 and x1 <= tile_width and b0 >= wp.int64(0) and b0 + wp.int64(tile_width) <= n_buckets:
+                        row = int(b0)
                         for x in range(x0, x1):
-                            tile = y * tile_width + x
-                            b = base + wp.int64(tile)
-                            if b >= wp.int64(0) and b < wp.int64(n_buckets):
-                                p = cursors[int(b)]
-                                cursors[int(b)] = p + wp.int64(1)
-                                if write != 0 and p >= wp.int64(0) and p < wp.int64(n):
-                                    isect_ids[int(p)] = high | (wp.int64(tile) << wp.int64(32)) | depth
-                                    flatten_ids[int(p)] = wp.int32(gi)
-
+                            p = cursors[row + x]
+                            cursors[row + x] = p + 1
+                            if p >= 0 and wp.int64(p) < n:
+                                isect_ids[p] = low | (wp.int64(y * tile_width + x) << wp.int64(32))
+                                flatten_ids[p] = g
 
 for _T in FLOAT_TYPES:
     _a = wp.array(dtype=_T)

@@ -427,14 +427,22 @@ def depth_keys(depths: Tensor) -> Tensor:
     return depths.to(torch.float32).contiguous().view(torch.int32).to(torch.int64) & 0xFFFFFFFF
 
 
-def _isect_boxes(means2d: Tensor, radii: Tensor, tile_size: int, tile_width: int,
-                 tile_height: int) -> Tuple[Tensor, Tensor]:
+def _isect_count(means2d: Tensor, radii: Tensor, tile_size: int, tile_width: int, tile_height: int) -> Tensor:
     m = radii.shape[0] // 2
-    tiles = torch.empty((m,), dtype=torch.int32, device=means2d.device)
-    boxes = torch.empty((4 * m,), dtype=torch.int32, device=means2d.device)
-    launch(K.isect_tiles_box_kernel, m, [means2d, radii, tile_size, tile_width, tile_height, tiles, boxes],
+    out = torch.empty((m,), dtype=torch.int32, device=means2d.device)
+    launch(KR.isect_tiles_count_kernel, m, [means2d, radii, tile_size, tile_width, tile_height, out],
            means2d.device, m)
-    return tiles, boxes
+    return out
+
+
+def _isect_boxes(order: Tensor, means2d: Tensor, radii: Tensor, tile_size: int, tile_width: int,
+                 tile_height: int) -> Tuple[Tensor, Tensor]:
+    m = order.shape[0]
+    tiles = torch.empty((m,), dtype=torch.int32, device=means2d.device)
+    sorted_boxes = torch.empty((4 * m,), dtype=torch.int32, device=means2d.device)
+    launch(K.isect_tiles_box_kernel, m, [order, means2d, radii, tile_size, tile_width, tile_height, tiles,
+                                         sorted_boxes], means2d.device, m)
+    return tiles, sorted_boxes
 
 
 def _isect_write(means2d: Tensor, radii: Tensor, depth_keys: Tensor, image_ids: Tensor, cum_tiles: Tensor,
@@ -449,27 +457,27 @@ def _isect_write(means2d: Tensor, radii: Tensor, depth_keys: Tensor, image_ids: 
     return isect_ids, flatten_ids
 
 
-def _isect_bin(order: Tensor, sorted_keys: Tensor, image_starts: Tensor, boxes: Tensor, n_images: int,
+def _isect_bin(order: Tensor, sorted_keys: Tensor, image_starts: Tensor, sorted_boxes: Tensor, n_images: int,
                tile_width: int, tile_height: int, tile_n_bits: int, n_isects: int, n_parts: int,
                zero_fill: int) -> Tuple[Tensor, Tensor]:
     dev = order.device
     new = torch.zeros if zero_fill else torch.empty
     isect_ids = new((n_isects,), dtype=torch.int64, device=dev)
     flatten_ids = new((n_isects,), dtype=torch.int32, device=dev)
-    cursors = torch.zeros((n_images * tile_width * tile_height,), dtype=torch.int64, device=dev)
-    work = order.shape[0] * n_parts + n_isects
-    for write in (0, 1):
-        if write:
-            counts = cursors.clone()
-            torch.cumsum(counts, 0, out=cursors)
-            cursors -= counts  # exclusive offsets: where each bucket's entries start
-        launch(K.isect_tiles_bin_kernel, n_parts,
-               [order, sorted_keys, image_starts, boxes, n_images, n_parts, tile_width, tile_height, tile_n_bits,
-                write, cursors, isect_ids, flatten_ids], dev, work)
+    diffs = torch.zeros((n_parts, n_images, tile_height + 1, tile_width + 1), dtype=torch.int32, device=dev)
+    launch(K.isect_tiles_hist_kernel, n_parts,
+           [sorted_keys, sorted_boxes, n_images, n_parts, tile_width, tile_height, diffs.view(-1)], dev,
+           order.shape[0])
+    counts = diffs.sum(0, dtype=torch.int64).cumsum(1).cumsum(2)[:, :tile_height, :tile_width].reshape(-1)
+    cursors = (torch.cumsum(counts, 0) - counts).to(torch.int32)  # exclusive offsets: each bucket's start
+    launch(K.isect_tiles_scatter_kernel, n_parts,
+           [order, sorted_keys, image_starts, sorted_boxes, n_images, n_parts, tile_width, tile_height, tile_n_bits,
+            cursors, isect_ids, flatten_ids], dev, order.shape[0] * n_parts + n_isects)
     return isect_ids, flatten_ids
 
 
-_isect_box_op = KernelOp("isect_tiles_box", _isect_boxes, outputs=("tiles_per_gauss", "boxes"))
+_isect_count_op = KernelOp("isect_tiles_tile_counts", _isect_count, outputs=("tiles_per_gauss",))
+_isect_box_op = KernelOp("isect_tiles_box", _isect_boxes, outputs=("tiles_per_gauss", "sorted_boxes"))
 _isect_write_op = KernelOp("isect_tiles_gaussian_major", _isect_write, outputs=("isect_ids", "flatten_ids"))
 _isect_bin_op = KernelOp("isect_tiles_bin", _isect_bin, outputs=("isect_ids", "flatten_ids"))
 
@@ -586,22 +594,26 @@ def isect_tiles(means2d: Tensor, radii: Tensor, depths: Tensor, tile_size: int, 
         raise ValueError("isect_tiles: more than 2**29 Gaussians; split the batch")
     flat = means2d.reshape(-1).contiguous()
     rad = radii.reshape(-1).clamp(-C.INT32_MAX, C.INT32_MAX).to(torch.int32).contiguous()
-    tiles, boxes = _isect_box_op(flat, rad, tile_size, tile_width, tile_height)
-    n_isects = int(tiles.sum(dtype=torch.int64).item()) if m > 0 else 0
-    if n_isects > C.INT32_MAX:
-        raise ValueError(f"isect_tiles: {n_isects} intersections; nerfkern supports at most 2**31 - 1")
     keys = depth_keys(depths.reshape(-1))
-    if sort and n_isects > 0 and device.type == "cpu":
+    if sort and m > 0 and device.type == "cpu":
         if packed:
             keys = keys | (img << 32)
         elif n_img > 1:
             keys = keys | (torch.arange(m, device=device) // n_per_image << 32)
-        sorted_keys, order = torch.sort(keys, stable=True)
+        if packed or n_img > 1:
+            sorted_keys, order = torch.sort(keys, stable=True)
+        else:  # one image: the depth bits alone, as int32 with the sign bit flipped (the same order, cheaper)
+            order = torch.sort((keys ^ 0x80000000).to(torch.int32), stable=True).indices
+            sorted_keys = keys.index_select(0, order)
+        tiles, sorted_boxes = _isect_box_op(order, flat, rad, tile_size, tile_width, tile_height)
+        n_isects = _count_isects(tiles)
         image_starts = torch.searchsorted(sorted_keys, torch.arange(n_img + 1, device=device) << 32)
         n_parts = max(1, min(torch.get_num_threads(), n_img * tile_height))
-        isect_ids, flatten_ids = _isect_bin_op(order, sorted_keys, image_starts, boxes, n_img, tile_width,
+        isect_ids, flatten_ids = _isect_bin_op(order, sorted_keys, image_starts, sorted_boxes, n_img, tile_width,
                                                tile_height, tile_bits, n_isects, n_parts, int(packed))
         return tiles.reshape(lead), isect_ids, flatten_ids
+    tiles = _isect_count_op(flat, rad, tile_size, tile_width, tile_height)
+    n_isects = _count_isects(tiles)
     cum = torch.cumsum(tiles, 0, dtype=torch.int64)
     isect_ids, flatten_ids = _isect_write_op(flat, rad, keys, img, cum, n_isects, n_per_image, tile_size,
                                              tile_width, tile_height, tile_bits)
@@ -609,6 +621,13 @@ def isect_tiles(means2d: Tensor, radii: Tensor, depths: Tensor, tile_size: int, 
         isect_ids, order = torch.sort(isect_ids, stable=True)
         flatten_ids = flatten_ids[order]
     return tiles.reshape(lead), isect_ids, flatten_ids
+
+
+def _count_isects(tiles: Tensor) -> int:
+    n_isects = int(tiles.sum(dtype=torch.int64).item()) if tiles.numel() > 0 else 0
+    if n_isects > C.INT32_MAX:
+        raise ValueError(f"isect_tiles: {n_isects} intersections; nerfkern supports at most 2**31 - 1")
+    return n_isects
 
 
 # ------------------------------------------------------------------ isect_offset_encode
