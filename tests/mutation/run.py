@@ -62,7 +62,7 @@ FAMILY_TESTS: dict[str, list[str]] = {
     "hashgrid": ["tests/test_hashgrid.py", "tests/test_tcnn.py"],
     "harmonics": ["tests/test_harmonics.py", "tests/test_tcnn.py"],
     "contraction": ["tests/test_contraction.py"],
-    "splat_projection": ["tests/test_splat_projection.py"],
+    "splat_projection": ["tests/test_splat_binning.py", "tests/test_splat_projection.py"],
     "splat_raster": ["tests/test_splat_raster.py"],
     "grid": ["tests/test_grid.py", "tests/test_occ_grid.py"],
     "pdf": ["tests/test_pdf.py"],
