@@ -305,10 +305,15 @@ def fully_fused_projection(means: Tensor, covars: Optional[Tensor], quats: Optio
         .contiguous(), Ks.detach().reshape(b, c, 3, 3).contiguous(), width, height, eps2d, near_plane, far_plane,
         radius_clip, int(calc_compensations))
     if packed:
-        ids = (radii > 0).all(-1).nonzero()  # the one read of the output size
-        at = (ids[:, 0], ids[:, 1], ids[:, 2])  # integer gathers: no further host syncs
-        return (ids[:, 0], ids[:, 1], ids[:, 2], radii[at], means2d[at], depths[at], conics[at],
-                comps[at] if calc_compensations else None)
+        flat = (radii > 0).all(-1).reshape(-1).nonzero().reshape(-1)  # the one read of the output size
+        # flat row gathers (row-major order, as nonzero gives): no further host syncs
+        b_ids, rest = flat // (c * n), flat % (c * n)
+
+        def rows(t, k):
+            return t.reshape(b * c * n, k).index_select(0, flat)
+
+        return (b_ids, rest // n, rest % n, rows(radii, 2), rows(means2d, 2), rows(depths, 1).reshape(-1),
+                rows(conics, 3), rows(comps, 1).reshape(-1) if calc_compensations else None)
     out = batch + (c, n)
     return (radii.reshape(out + (2,)), means2d.reshape(out + (2,)), depths.reshape(out), conics.reshape(out + (3,)),
             comps.reshape(out) if calc_compensations else None)

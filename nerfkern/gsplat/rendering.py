@@ -159,7 +159,9 @@ def rasterize_with(ops, means: Tensor, quats: Optional[Tensor], scales: Optional
                                       opacities=opacities)
     if packed:
         batch_ids, camera_ids, gaussian_ids, radii, means2d, depths, conics, compensations = proj
-        opacities = opacities.reshape(b, n)[batch_ids, gaussian_ids]
+        rows = batch_ids * n + gaussian_ids  # flat rows of [B, N] (row gathers, cheaper than paired indices)
+        rows_c = (batch_ids * c + camera_ids) * n + gaussian_ids  # and of [B, C, N]
+        opacities = opacities.reshape(b * n).index_select(0, rows)
         image_ids = batch_ids * c + camera_ids
     else:
         radii, means2d, depths, conics, compensations = proj
@@ -172,17 +174,17 @@ def rasterize_with(ops, means: Tensor, quats: Optional[Tensor], scales: Optional
 
     if sh_degree is None:
         if packed:
-            colors = (colors.reshape(b, n, -1)[batch_ids, gaussian_ids] if colors.dim() == nb + 2
-                      else colors.reshape(b, c, n, -1)[batch_ids, camera_ids, gaussian_ids])
+            colors = (colors.reshape(b * n, -1).index_select(0, rows) if colors.dim() == nb + 2
+                      else colors.reshape(b * c * n, -1).index_select(0, rows_c))
         elif colors.dim() == nb + 2:
             colors = torch.broadcast_to(colors[..., None, :, :], batch + (c, n, colors.shape[-1]))
     else:
         campos = torch.inverse(viewmats)[..., :3, 3]  # [..., C, 3]
         k = colors.shape[-2]
         if packed:
-            dirs = means.reshape(b, n, 3)[batch_ids, gaussian_ids] - campos.reshape(b, c, 3)[batch_ids, camera_ids]
-            shs = (colors.reshape(b, n, k, 3)[batch_ids, gaussian_ids] if colors.dim() == nb + 3
-                   else colors.reshape(b, c, n, k, 3)[batch_ids, camera_ids, gaussian_ids])
+            dirs = means.reshape(b * n, 3).index_select(0, rows) - campos.reshape(b * c, 3).index_select(0, image_ids)
+            shs = (colors.reshape(b * n, k, 3).index_select(0, rows) if colors.dim() == nb + 3
+                   else colors.reshape(b * c * n, k, 3).index_select(0, rows_c))
         else:
             dirs = means[..., None, :, :] - campos[..., None, :]
             shs = (torch.broadcast_to(colors[..., None, :, :, :], batch + (c, n, k, 3)) if colors.dim() == nb + 3
