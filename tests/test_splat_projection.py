@@ -759,3 +759,4 @@ def test_docstring_examples_run():
 
     result = doctest.testmod(mod, extraglobs={"torch": torch})
     assert result.failed == 0 and result.attempted >= 6
+
