@@ -234,15 +234,23 @@ def _splat_cases():
     gen = torch.Generator().manual_seed(5)
     m2 = torch.rand(6, 2, generator=gen, dtype=torch.float64) * 12
     rad = torch.tensor([3, 3, 0, 2, 5, 1, 2, 2, 4, 4, 1, 6], dtype=torch.int32)
-    yield "isect_tiles_count", sr._isect_count_op.forward_op, (m2.reshape(-1), rad, 4, 3, 3)
-    tiles = sr._isect_count_op(m2.reshape(-1), rad, 4, 3, 3)
+    sp = splat_projection
+    yield "isect_tiles_count", sp._isect_count_op.forward_op, (m2.reshape(-1), rad, 4, 3, 3)
+    tiles = sp._isect_count_op(m2.reshape(-1), rad, 4, 3, 3)
     cum = tiles.cumsum(0, dtype=torch.int64)
-    keys = sr.depth_keys(torch.rand(6, generator=gen, dtype=torch.float64))
+    keys = sp.depth_keys(torch.rand(6, generator=gen, dtype=torch.float64))
     no_ids = torch.zeros(0, dtype=torch.int64)
-    yield "isect_tiles_write", sr._isect_write_op.forward_op, (m2.reshape(-1), rad, keys, no_ids, cum, int(cum[-1]), 3,
+    yield "isect_tiles_write", sp._isect_write_op.forward_op, (m2.reshape(-1), rad, keys, no_ids, cum, int(cum[-1]), 3,
                                                                4, 3, 3, 4)
-    ids = torch.sort(sr._isect_write_op(m2.reshape(-1), rad, keys, no_ids, cum, int(cum[-1]), 3, 4, 3, 3, 4)[0]).values
-    yield "isect_offset_encode", sr._offset_encode_op.forward_op, (ids, 2, 3, 3, 4)
+    ids = torch.sort(sp._isect_write_op(m2.reshape(-1), rad, keys, no_ids, cum, int(cum[-1]), 3, 4, 3, 3, 4)[0]).values
+    yield "isect_offset_encode", sp._offset_encode_op.forward_op, (ids, 2, 3, 3, 4)
+    sorted_keys, order = torch.sort(keys, stable=True)
+    yield "isect_tiles_box", sp._isect_box_op.forward_op, (order, m2.reshape(-1), rad, 4, 3, 3)
+    tiles_s, boxes = sp._isect_box_op(order, m2.reshape(-1), rad, 4, 3, 3)
+    starts = torch.searchsorted(sorted_keys, torch.arange(2) << 32)
+    for parts in (1, 2):
+        yield f"isect_tiles_bin/{parts}", sp._isect_bin_op.forward_op, (
+            order, sorted_keys, starts, boxes, 1, 3, 3, 4, int(tiles_s.sum()), parts, 0)
     n = 6
     means = torch.rand(n, 2, generator=gen, dtype=torch.float64) * 8
     conics = torch.tensor([0.5, 0.1, 0.4], dtype=torch.float64).repeat(n, 1)
