@@ -119,6 +119,7 @@ class OccGridEstimator(AbstractEstimator):
         grid_coords = _meshgrid3d(resolution).reshape(self.cells_per_lvl, self.DIM)
         self.register_buffer("grid_coords", grid_coords, persistent=False)
         self.register_buffer("grid_indices", torch.arange(self.cells_per_lvl), persistent=False)
+        self._occs_mean_cache = None  # (occs, its version, occs.mean()): see _occs_mean
 
     # the ops this estimator runs on (the reference twin overrides this)
     def _ops(self):
@@ -243,7 +244,8 @@ class OccGridEstimator(AbstractEstimator):
         alpha_thre = C.check_real("alpha_thre", alpha_thre, ge=0.0)
         if (sigmas is None) == (alphas is None):
             raise ValueError("keep_visible needs exactly one of sigmas and alphas")
-        alpha_thre = max(min(alpha_thre, self.occs.mean().item()), 0.0)  # < 0 (invisible cells): no test
+        if alpha_thre > 0.0:  # (with 0 the threshold is 0 whatever the mean)
+            alpha_thre = max(min(alpha_thre, self._occs_mean()), 0.0)  # < 0 (invisible cells): no test
         if sigmas is not None:
             masks = vis_density(t_starts, t_ends, sigmas.to(t_starts.dtype), packed_info=packed_info,
                                 early_stop_eps=early_stop_eps, alpha_thre=alpha_thre)
@@ -253,6 +255,22 @@ class OccGridEstimator(AbstractEstimator):
         C.check_bool("return_mask", return_mask)
         kept = compact(masks, packed_info, ray_indices, t_starts, t_ends)
         return (*kept, masks) if return_mask else kept
+
+    def _occs_mean(self) -> float:
+        """``occs.mean()`` as a Python float, read from the tensor again only after ``occs`` has
+        changed (another tensor, or an in-place write, which bumps its version counter), so
+        that steps between grid updates do not wait on a reduction and a host read."""
+        occs = self.occs
+        try:
+            version = occs._version
+        except RuntimeError:  # an inference-mode tensor keeps no version counter
+            return occs.mean().item()
+        cached = self._occs_mean_cache
+        if cached is not None and cached[0] is occs and cached[1] == version:
+            return cached[2]
+        value = occs.mean().item()
+        self._occs_mean_cache = (occs, version, value)
+        return value
 
     @torch.no_grad()
     def update_every_n_steps(self, step: int, occ_eval_fn: Callable, occ_thre: float = 1e-2,
@@ -332,8 +350,17 @@ class OccGridEstimator(AbstractEstimator):
                 self.occs[cell_ids_base + indices_chunk] = torch.where(valid_mask, 0.0, -1.0)
 
     @torch.no_grad()
-    def _get_all_cells(self) -> List[Tensor]:
+    def _all_visible(self) -> bool:
+        """Whether every cell is visible (``occs >= 0`` everywhere; a NaN is not)."""
+        return bool((self.occs >= 0.0).all())
+
+    @torch.no_grad()
+    def _get_all_cells(self, all_visible: Optional[bool] = None) -> List[Tensor]:
         """Per level, the indices of the cells not marked invisible (``occs >= 0``)."""
+        if all_visible is None:
+            all_visible = self._all_visible()
+        if all_visible:
+            return [self.grid_indices] * self.levels
         lvl_indices = []
         for lvl in range(self.levels):
             cell_ids = lvl * self.cells_per_lvl + self.grid_indices
@@ -341,34 +368,63 @@ class OccGridEstimator(AbstractEstimator):
         return lvl_indices
 
     @torch.no_grad()
-    def _sample_uniform_and_occupied_cells(self, n: int) -> List[Tensor]:
+    def _sample_uniform_and_occupied_cells(self, n: int, all_visible: Optional[bool] = None) -> List[Tensor]:
         """Per level, ``n`` uniform random visible cells and (up to) ``n`` random occupied cells."""
+        if all_visible is None:
+            all_visible = self._all_visible()
         lvl_indices = []
         for lvl in range(self.levels):
             uniform_indices = torch.randint(self.cells_per_lvl, (n,), device=self.device)
-            cell_ids = lvl * self.cells_per_lvl + uniform_indices
-            uniform_indices = uniform_indices[self.occs[cell_ids] >= 0.0]
+            if not all_visible:
+                cell_ids = lvl * self.cells_per_lvl + uniform_indices
+                uniform_indices = uniform_indices[self.occs[cell_ids] >= 0.0]
             occupied_indices = torch.nonzero(self.binaries[lvl].flatten())[:, 0]
             if n < len(occupied_indices):
                 selector = torch.randint(len(occupied_indices), (n,), device=self.device)
-                occupied_indices = occupied_indices[selector]
+                occupied_indices = occupied_indices.index_select(0, selector)
             lvl_indices.append(torch.cat([uniform_indices, occupied_indices], dim=0))
         return lvl_indices
+
+    def _last_of_each_cell(self, indices: Tensor) -> Optional[Tensor]:
+        """The positions in ``indices`` (cells of one level) that hold the last occurrence of
+        their cell, ascending; None when every cell occurs once."""
+        n = indices.shape[0]
+        pos = torch.arange(n, device=indices.device)
+        last = torch.full((self.cells_per_lvl,), -1, dtype=torch.int64, device=indices.device)
+        last.scatter_reduce_(0, indices, pos, reduce="amax")
+        keep = (last.index_select(0, indices) == pos).nonzero()[:, 0]
+        return None if keep.shape[0] == n else keep
 
     @torch.no_grad()
     def _update(self, step: int, occ_eval_fn: Callable, occ_thre: float = 0.01, ema_decay: float = 0.95,
                 warmup_steps: int = 256) -> None:
-        """One EMA update of ``occs`` and ``binaries`` (see :meth:`update_every_n_steps`)."""
-        if step < warmup_steps:
-            lvl_indices = self._get_all_cells()
+        """One EMA update of ``occs`` and ``binaries`` (see :meth:`update_every_n_steps`).
+
+        A cell drawn more than once in an update takes the value of its last draw (as the
+        assignment ``occs[cells] = ...`` does in nerfacc, on one thread): ``occ_eval_fn`` is
+        evaluated only at that draw's point. The jitter is drawn for every draw, so the
+        random stream is nerfacc's."""
+        all_visible = self._all_visible()
+        sampled = step >= warmup_steps
+        if sampled:
+            lvl_indices = self._sample_uniform_and_occupied_cells(self.cells_per_lvl // 4, all_visible)
         else:
-            lvl_indices = self._sample_uniform_and_occupied_cells(self.cells_per_lvl // 4)
+            lvl_indices = self._get_all_cells(all_visible)
         for lvl, indices in enumerate(lvl_indices):
-            grid_coords = self.grid_coords[indices]
-            x = (grid_coords + torch.rand_like(grid_coords, dtype=torch.float32)) / self.resolution
+            grid_coords = self.grid_coords.index_select(0, indices)
+            jitter = torch.rand_like(grid_coords, dtype=torch.float32)
+            if sampled:  # drawn cells may repeat: the last draw of each decides
+                keep = self._last_of_each_cell(indices)
+                if keep is not None:
+                    indices = indices.index_select(0, keep)
+                    grid_coords = grid_coords.index_select(0, keep)
+                    jitter = jitter.index_select(0, keep)
+            x = (grid_coords + jitter) / self.resolution
             x = self.aabbs[lvl, :3] + x * (self.aabbs[lvl, 3:] - self.aabbs[lvl, :3])
             occ = occ_eval_fn(x).squeeze(-1)
             cell_ids = lvl * self.cells_per_lvl + indices
-            self.occs[cell_ids] = torch.maximum(self.occs[cell_ids] * ema_decay, occ)
-        thre = torch.clamp(self.occs[self.occs >= 0].mean(), max=occ_thre)
+            self.occs.index_copy_(0, cell_ids, torch.maximum(self.occs.index_select(0, cell_ids) * ema_decay, occ))
+        # all visible before the update: still so (the maximum with occ keeps occs >= 0 unless occ is NaN)
+        visible = self.occs if self._all_visible() else self.occs[self.occs >= 0]
+        thre = torch.clamp(visible.mean(), max=occ_thre)
         self.binaries = (self.occs > thre).view(self.binaries.shape)
