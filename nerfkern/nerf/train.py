@@ -303,7 +303,8 @@ class Trainer:
     def next_batch(self) -> RayBatch:
         """``batch_rays`` training rays drawn uniformly, with replacement (the trainer's generator)."""
         idx = torch.randint(0, self.rays_o.shape[0], (self.cfg.optim.batch_rays,), generator=self.gen)
-        return RayBatch(self.rays_o[idx], self.rays_d[idx], self.rgb[idx], self.image_ids[idx])
+        rows = lambda t: t.index_select(0, idx)  # noqa: E731 (the rows t[idx], gathered faster)
+        return RayBatch(rows(self.rays_o), rows(self.rays_d), rows(self.rgb), rows(self.image_ids))
 
     def step(self, batch: RayBatch) -> Tuple[Tensor, Tensor]:
         """One optimisation step on ``batch``: the model's upkeep (:meth:`NeRFModel.before_step`),

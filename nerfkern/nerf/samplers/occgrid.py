@@ -122,7 +122,7 @@ class OccGridSampler(B.UsesOps, nn.Module):
         if self.early_stop_eps > 0 or self.alpha_thre > 0:
             with torch.no_grad():
                 if marched != 0:
-                    x = o[ri] + d_unit[ri] * ((ts + te) * 0.5)[:, None]
+                    x = o.index_select(0, ri) + d_unit.index_select(0, ri) * ((ts + te) * 0.5)[:, None]
                     if self.reuse_encoding and hasattr(field, "density_and_encoding"):  # Samples.encoding
                         sigmas, encoding = field.density_and_encoding(x)
                     else:
@@ -138,9 +138,11 @@ class OccGridSampler(B.UsesOps, nn.Module):
                 keep = mask.nonzero()[:, 0]
                 x = None if x is None else x.index_select(0, keep)
                 encoding = None if encoding is None else encoding.index_select(0, keep)
+        # index_select: the rows of o[ri] etc., gathered faster than by advanced indexing
+        d = d_unit.index_select(0, ri)
         if x is None:
-            x = o[ri] + d_unit[ri] * ((ts + te) * 0.5)[:, None]
-        dn = dnorm[ri]
-        samples = Samples(ts / dn, te / dn, x, d_unit[ri], dn, rays.n_rays, ray_indices=ri,  # z-depths
+            x = o.index_select(0, ri) + d * ((ts + te) * 0.5)[:, None]
+        dn = dnorm.index_select(0, ri)
+        samples = Samples(ts / dn, te / dn, x, d, dn, rays.n_rays, ray_indices=ri,  # z-depths
                           encoding=encoding)
         return SamplerOutput(samples, SampleStats(rays.n_rays, ts.shape[0], marched=marched))
