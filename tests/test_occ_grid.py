@@ -171,6 +171,142 @@ def test_update_after_warmup_samples_uniform_and_occupied_cells():
     assert 0 < int(changed.sum()) <= 2 * 2 * n
 
 
+def _nerfacc_update(est, step, occ_eval_fn, occ_thre, ema_decay, warmup_steps):
+    """nerfacc 0.5.3's ``OccGridEstimator._update``, line for line (the oracle of the update:
+    every draw evaluated, duplicates resolved by the assignment, the visible cells by masks)."""
+    if step < warmup_steps:
+        lvl_indices = []
+        for lvl in range(est.levels):
+            cell_ids = lvl * est.cells_per_lvl + est.grid_indices
+            lvl_indices.append(est.grid_indices[est.occs[cell_ids] >= 0.0])
+    else:
+        n = est.cells_per_lvl // 4
+        lvl_indices = []
+        for lvl in range(est.levels):
+            uniform_indices = torch.randint(est.cells_per_lvl, (n,))
+            cell_ids = lvl * est.cells_per_lvl + uniform_indices
+            uniform_indices = uniform_indices[est.occs[cell_ids] >= 0.0]
+            occupied_indices = torch.nonzero(est.binaries[lvl].flatten())[:, 0]
+            if n < len(occupied_indices):
+                selector = torch.randint(len(occupied_indices), (n,))
+                occupied_indices = occupied_indices[selector]
+            lvl_indices.append(torch.cat([uniform_indices, occupied_indices], dim=0))
+    for lvl, indices in enumerate(lvl_indices):
+        grid_coords = est.grid_coords[indices]
+        x = (grid_coords + torch.rand_like(grid_coords, dtype=torch.float32)) / est.resolution
+        x = est.aabbs[lvl, :3] + x * (est.aabbs[lvl, 3:] - est.aabbs[lvl, :3])
+        occ = occ_eval_fn(x).squeeze(-1)
+        cell_ids = lvl * est.cells_per_lvl + indices
+        est.occs[cell_ids] = torch.maximum(est.occs[cell_ids] * ema_decay, occ)
+    thre = torch.clamp(est.occs[est.occs >= 0].mean(), max=occ_thre)
+    est.binaries = (est.occs > thre).view(est.binaries.shape)
+    return lvl_indices
+
+
+def _smooth_occ(x):
+    """An occupancy that varies inside a voxel (so each draw's jitter shows), row by row."""
+    return (torch.sin(7.0 * x[:, 0]) * torch.cos(5.0 * x[:, 1]) + x[:, 2]).abs()[:, None] * 0.02
+
+
+@pytest.mark.parametrize("invisible", [False, True])
+def test_update_is_bitwise_nerfaccs(invisible):
+    """Warm-up and sampled updates, on a grid small enough that draws repeat cells: the same
+    ``occs`` and ``binaries``, bit for bit, as nerfacc's update (one thread, where its
+    assignment keeps a repeated cell's last draw), and the same random stream afterwards; the
+    field is evaluated once per distinct cell drawn."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        torch.manual_seed(3)
+        est = nerfkern.OccGridEstimator(AABB, resolution=[6, 5, 7], levels=2)
+        if invisible:
+            est.occs[::7] = -1.0
+        oracle = nerfkern.OccGridEstimator(AABB, resolution=[6, 5, 7], levels=2)
+        oracle.load_state_dict(est.state_dict())
+        repeats = 0
+        for step in range(0, 16 * 12, 16):
+            calls = []
+
+            def occ_eval_fn(x):
+                calls.append(x.shape[0])
+                return _smooth_occ(x)
+
+            rng = torch.get_rng_state()
+            est.update_every_n_steps(step, occ_eval_fn, occ_thre=0.01, ema_decay=0.8, warmup_steps=64, n=16)
+            after = torch.get_rng_state()
+            torch.set_rng_state(rng)
+            drawn = _nerfacc_update(oracle, step, _smooth_occ, occ_thre=0.01, ema_decay=0.8, warmup_steps=64)
+            assert torch.equal(torch.get_rng_state(), after), step
+            assert torch.equal(est.occs, oracle.occs), step
+            assert torch.equal(est.binaries, oracle.binaries), step
+            # each distinct drawn cell once (repeats are certain at 52 uniform draws of 210 cells)
+            assert calls == [int(i.unique().numel()) for i in drawn], step
+            repeats += sum(int(i.numel() - i.unique().numel()) for i in drawn)
+        assert repeats > 0
+        assert 0 < int(est.binaries.sum()) < est.binaries.numel()
+        if invisible:
+            assert bool((est.occs[::7] == -1).all())
+    finally:
+        torch.set_num_threads(threads)
+
+
+def test_update_repeated_cell_takes_its_last_draw():
+    """A cell drawn twice gets ``max(occs * decay, occ)`` of its last draw only (the field is
+    not evaluated at the earlier one)."""
+    est = nerfkern.OccGridEstimator(AABB, resolution=4, levels=1)
+    indices = torch.tensor([5, 9, 5, 3, 9, 9, 0])
+    assert est._last_of_each_cell(indices).tolist() == [2, 3, 5, 6]
+    assert est._last_of_each_cell(torch.tensor([4, 1, 2])) is None
+    assert est._last_of_each_cell(torch.zeros(0, dtype=torch.int64)) is None
+
+
+def test_update_nan_occupancy_is_not_visible():
+    """A NaN occupancy makes its cell fail ``occs >= 0``: the threshold is the mean of the
+    others (as nerfacc's mask gives), not NaN."""
+    torch.manual_seed(0)
+    est = nerfkern.OccGridEstimator(AABB, resolution=4, levels=1)
+    oracle = nerfkern.OccGridEstimator(AABB, resolution=4, levels=1)
+
+    def occ_eval_fn(x):
+        occ = _smooth_occ(x)
+        occ[3] = float("nan")
+        return occ
+
+    rng = torch.get_rng_state()
+    est.update_every_n_steps(0, occ_eval_fn, occ_thre=1.0)
+    torch.set_rng_state(rng)
+    _nerfacc_update(oracle, 0, occ_eval_fn, occ_thre=1.0, ema_decay=0.95, warmup_steps=256)
+    assert bool(est.occs.isnan().any()) and torch.equal(est.binaries, oracle.binaries)
+    assert 0 < int(est.binaries.sum()) < est.binaries.numel()
+
+
+def test_keep_visible_reads_the_mean_of_the_current_occs():
+    """``alpha_thre`` is capped by ``occs.mean()`` of the grid as it is now: after an in-place
+    write, a new tensor or ``load_state_dict`` (the cached mean follows ``occs``)."""
+    est = _estimator(res=8, levels=1, p=1.0)
+    o, d = _rays(64, 0)
+    step = 0.05
+    ri, ts, te, info = est.march(o, d, render_step_size=step)
+    sigmas = torch.linspace(0.0, 8.0, ts.shape[0])
+    alphas = 1 - torch.exp(-sigmas * (te - ts))
+
+    def kept(alpha_thre):
+        return int(est.keep_visible(ri, ts, te, info, sigmas=sigmas, early_stop_eps=0.0,
+                                    alpha_thre=alpha_thre, return_mask=True)[3].sum())
+
+    n = ts.shape[0]
+    assert kept(0.1) == n  # occs all 0: the threshold is 0
+    est.occs.fill_(1.0)
+    assert kept(0.1) == int((alphas >= 0.1).sum()) < n
+    est.occs = torch.zeros_like(est.occs)
+    assert kept(0.1) == n
+    est.load_state_dict({**est.state_dict(), "occs": torch.full_like(est.occs, 0.05)})
+    assert kept(0.1) == int((alphas >= 0.05).sum())
+    est.occs[:] = -1.0  # a negative mean: no alpha test
+    assert kept(0.1) == n
+    assert kept(0.0) == n
+
+
 def test_nerfacc_mark_invisible_cells():
     """nerfacc 0.5.3 tests/test_grid.py::test_mark_invisible_cells, with its exact counts."""
     levels, resolution, width, height = 4, 32, 100, 100
