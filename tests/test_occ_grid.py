@@ -296,6 +296,10 @@ def test_keep_visible_reads_the_mean_of_the_current_occs():
 
     n = ts.shape[0]
     assert kept(0.1) == n  # occs all 0: the threshold is 0
+    est.occs = torch.ones_like(est.occs)  # another tensor (of the same version, 0)
+    assert kept(0.1) == int((alphas >= 0.1).sum()) < n
+    est.occs = torch.zeros_like(est.occs)
+    assert kept(0.1) == n
     est.occs.fill_(1.0)
     assert kept(0.1) == int((alphas >= 0.1).sum()) < n
     est.occs = torch.zeros_like(est.occs)
