@@ -153,6 +153,28 @@ def test_compare_step_alternates_two_variants(tmp_path, capsys):
                            "--a", "model.no_such=1"])
 
 
+def test_occ_refresh_compares_nerfaccs_update(tmp_path, capsys):
+    """The refresh A/B on a tiny occupancy-grid run: both variants timed on the same grid (the
+    bench itself checks they agree bit for bit), B evaluating no more points than A; a preset
+    without an occupancy grid is refused before training."""
+    from nerfkern.bench import occ_refresh
+    from nerfkern.nerf.scene import make_scene
+
+    scene = make_scene(tmp_path / "scene", n_train=4, n_val=1, n_test=1, size=16, supersample=1)
+    small = {"grid_resolution": 8, "grid_update_every": 2, "grid_warmup_steps": 1, "batch_rays": 32,
+             "autocast_bf16": False}
+    flat = [a for k, v in small.items() for a in ("--set", f"{k}={v}")]
+    assert occ_refresh.main(["--warmup", "2", "--rounds", "2", "--data", str(scene)] + flat) == 0
+    out = capsys.readouterr().out
+    assert "update step 2" in out and "B/A" in out and "the same grid, bit for bit" in out
+    rows = {line.split()[0]: line.split() for line in out.splitlines() if line[:2] in ("A ", "B ")}
+    assert 0 < int(rows["B"][5]) <= int(rows["A"][5])  # points evaluated
+    with pytest.raises(ValueError, match="no occupancy grid"):
+        occ_refresh.compare("tiny", warmup=0, rounds=1, data=scene)
+    with pytest.raises(SystemExit):
+        occ_refresh.main(["--rounds", "0"])
+
+
 def test_hash_grid_floor_counts_the_gathered_lines():
     from nerfkern.bench.bench_hashgrid import LINES_PER_CORNER_SET, gather_bytes
 

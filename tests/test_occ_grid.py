@@ -19,6 +19,7 @@ import nerfkern.estimators.occ_grid
 import nerfkern.reference as reference
 import nerfkern.reference.volrend
 import nerfkern.volrend
+from nerfkern.bench.occ_refresh import nerfacc_update
 from nerfkern.testing import assert_close
 
 from oracle_grid import enlarge_aabb, query
@@ -171,38 +172,6 @@ def test_update_after_warmup_samples_uniform_and_occupied_cells():
     assert 0 < int(changed.sum()) <= 2 * 2 * n
 
 
-def _nerfacc_update(est, step, occ_eval_fn, occ_thre, ema_decay, warmup_steps):
-    """nerfacc 0.5.3's ``OccGridEstimator._update``, line for line (the oracle of the update:
-    every draw evaluated, duplicates resolved by the assignment, the visible cells by masks)."""
-    if step < warmup_steps:
-        lvl_indices = []
-        for lvl in range(est.levels):
-            cell_ids = lvl * est.cells_per_lvl + est.grid_indices
-            lvl_indices.append(est.grid_indices[est.occs[cell_ids] >= 0.0])
-    else:
-        n = est.cells_per_lvl // 4
-        lvl_indices = []
-        for lvl in range(est.levels):
-            uniform_indices = torch.randint(est.cells_per_lvl, (n,))
-            cell_ids = lvl * est.cells_per_lvl + uniform_indices
-            uniform_indices = uniform_indices[est.occs[cell_ids] >= 0.0]
-            occupied_indices = torch.nonzero(est.binaries[lvl].flatten())[:, 0]
-            if n < len(occupied_indices):
-                selector = torch.randint(len(occupied_indices), (n,))
-                occupied_indices = occupied_indices[selector]
-            lvl_indices.append(torch.cat([uniform_indices, occupied_indices], dim=0))
-    for lvl, indices in enumerate(lvl_indices):
-        grid_coords = est.grid_coords[indices]
-        x = (grid_coords + torch.rand_like(grid_coords, dtype=torch.float32)) / est.resolution
-        x = est.aabbs[lvl, :3] + x * (est.aabbs[lvl, 3:] - est.aabbs[lvl, :3])
-        occ = occ_eval_fn(x).squeeze(-1)
-        cell_ids = lvl * est.cells_per_lvl + indices
-        est.occs[cell_ids] = torch.maximum(est.occs[cell_ids] * ema_decay, occ)
-    thre = torch.clamp(est.occs[est.occs >= 0].mean(), max=occ_thre)
-    est.binaries = (est.occs > thre).view(est.binaries.shape)
-    return lvl_indices
-
-
 def _smooth_occ(x):
     """An occupancy that varies inside a voxel (so each draw's jitter shows), row by row."""
     return (torch.sin(7.0 * x[:, 0]) * torch.cos(5.0 * x[:, 1]) + x[:, 2]).abs()[:, None] * 0.02
@@ -235,7 +204,7 @@ def test_update_is_bitwise_nerfaccs(invisible):
             est.update_every_n_steps(step, occ_eval_fn, occ_thre=0.01, ema_decay=0.8, warmup_steps=64, n=16)
             after = torch.get_rng_state()
             torch.set_rng_state(rng)
-            drawn = _nerfacc_update(oracle, step, _smooth_occ, occ_thre=0.01, ema_decay=0.8, warmup_steps=64)
+            drawn = nerfacc_update(oracle, step, _smooth_occ, occ_thre=0.01, ema_decay=0.8, warmup_steps=64)
             assert torch.equal(torch.get_rng_state(), after), step
             assert torch.equal(est.occs, oracle.occs), step
             assert torch.equal(est.binaries, oracle.binaries), step
@@ -275,7 +244,7 @@ def test_update_nan_occupancy_is_not_visible():
     rng = torch.get_rng_state()
     est.update_every_n_steps(0, occ_eval_fn, occ_thre=1.0)
     torch.set_rng_state(rng)
-    _nerfacc_update(oracle, 0, occ_eval_fn, occ_thre=1.0, ema_decay=0.95, warmup_steps=256)
+    nerfacc_update(oracle, 0, occ_eval_fn, occ_thre=1.0, ema_decay=0.95, warmup_steps=256)
     assert bool(est.occs.isnan().any()) and torch.equal(est.binaries, oracle.binaries)
     assert 0 < int(est.binaries.sum()) < est.binaries.numel()
 

@@ -411,7 +411,8 @@ class OccGridEstimator(AbstractEstimator):
         else:
             lvl_indices = self._get_all_cells(all_visible)
         for lvl, indices in enumerate(lvl_indices):
-            grid_coords = self.grid_coords.index_select(0, indices)
+            # every cell (warm-up, all visible): the coordinates as they are
+            grid_coords = self.grid_coords if indices is self.grid_indices else self.grid_coords.index_select(0, indices)
             jitter = torch.rand_like(grid_coords, dtype=torch.float32)
             if sampled:  # drawn cells may repeat: the last draw of each decides
                 keep = self._last_of_each_cell(indices)
