@@ -30,6 +30,12 @@ give NaN weights):
   a time (the CPU launch passes blocks of 64 points, CUDA blocks of one). With
   ``prefetch = D > 0`` (CPU only) it prefetches the rows of point ``p + D`` while working on
   ``p``; the backward level kernel does the same for the gradient rows.
+* ``hash_grid_encoding_fwd_pairs_kernel`` and ``hash_grid_encoding_bwd_table_pairs_kernel``:
+  the forward and the table gradient's level kernel for ``F = 2`` (the CPU's), with ``table``,
+  ``out``, ``grad_out`` and ``grad_table`` as arrays of 2-vectors (``[L * T]``, ``[N * L]``):
+  one 8-byte load (and store) per row where the scalar kernels address two floats through the
+  arrays' runtime strides. The same operations in the same order, so the same results, bit
+  for bit.
 * ``hash_grid_encoding_bwd_table_kernel``: one thread per level (even levels first, so that
   contiguous CPU chunks get alike work). It zeroes its level of
   ``grad_table`` and scatters every point's eight contributions in point order: each row's
@@ -323,6 +329,80 @@ def hash_grid_encoding_fwd_kernel(
                 out[col + f] = acc
 
 
+@wp.func
+def grid_prefetch_pairs(x: wp.array(dtype=Any), a: wp.array(dtype=Any), q: int, res: int, dense: bool, s: int,
+                        mask: wp.uint32, base: int, write: bool):
+    """:func:`grid_prefetch` for an array of rows (``a[base + row]``: a table of 2-vectors)."""
+    fx, fy, fz, r0, r1, r2, r3, r4, r5, r6, r7 = grid_cell(x, q, res, dense, s, mask)
+    if write:
+        prefetch_write(a, base + r0)
+        prefetch_write(a, base + r2)
+        prefetch_write(a, base + r4)
+        prefetch_write(a, base + r6)
+    else:
+        prefetch_read(a, base + r0)
+        prefetch_read(a, base + r2)
+        prefetch_read(a, base + r4)
+        prefetch_read(a, base + r6)
+
+
+@wp.kernel(enable_backward=False)
+def hash_grid_encoding_fwd_pairs_kernel(
+    ray_offset: int,
+    x: wp.array(dtype=Any),
+    table: wp.array(dtype=Any),
+    resolutions: wp.array(dtype=wp.int32),
+    n_points: int,
+    n_levels: int,
+    table_size: int,
+    block: int,
+    prefetch: int,
+    # outputs
+    out: wp.array(dtype=Any),
+):
+    """:func:`hash_grid_encoding_fwd_kernel` for ``F = 2``, rows as 2-vectors: ``table [L * T]``,
+    ``out [N * L]`` (``out[p L + l]`` is ``out[p, 2 l : 2 l + 2]``); the same sums in the same order."""
+    t = wp.tid() + ray_offset
+    n_blocks = (n_points + block - 1) / block
+    r = t / n_blocks
+    b = t - r * n_blocks
+    l = grid_level(r, n_levels)
+    res = int(resolutions[l])
+    dense = grid_is_dense(res, table_size)
+    s = res + 1
+    mask = wp.uint32(table_size - 1)
+    base = l * table_size
+    for p in range(b * block, wp.min((b + 1) * block, n_points)):
+        if prefetch > 0:
+            grid_prefetch_pairs(x, table, wp.min(p + prefetch, n_points - 1), res, dense, s, mask, base, False)
+        r0, r1, r2, r3, r4, r5, r6, r7, w0, w1, w2, w3, w4, w5, w6, w7 = grid_corners(x, p, res, dense, s, mask)
+        v = table[base + r0]
+        a0 = w0 * v[0]
+        a1 = w0 * v[1]
+        v = table[base + r1]
+        a0 += w1 * v[0]
+        a1 += w1 * v[1]
+        v = table[base + r2]
+        a0 += w2 * v[0]
+        a1 += w2 * v[1]
+        v = table[base + r3]
+        a0 += w3 * v[0]
+        a1 += w3 * v[1]
+        v = table[base + r4]
+        a0 += w4 * v[0]
+        a1 += w4 * v[1]
+        v = table[base + r5]
+        a0 += w5 * v[0]
+        a1 += w5 * v[1]
+        v = table[base + r6]
+        a0 += w6 * v[0]
+        a1 += w6 * v[1]
+        v = table[base + r7]
+        a0 += w7 * v[0]
+        a1 += w7 * v[1]
+        out[p * n_levels + l] = out.dtype(a0, a1)
+
+
 # ------------------------------------------------------------------------------ backward
 
 
@@ -393,6 +473,55 @@ def hash_grid_encoding_bwd_table_kernel(
             grad_table[q5 + f] = grad_table[q5 + f] + w5 * g
             grad_table[q6 + f] = grad_table[q6 + f] + w6 * g
             grad_table[q7 + f] = grad_table[q7 + f] + w7 * g
+
+
+@wp.kernel(enable_backward=False)
+def hash_grid_encoding_bwd_table_pairs_kernel(
+    ray_offset: int,
+    x: wp.array(dtype=Any),
+    grad_out: wp.array(dtype=Any),
+    resolutions: wp.array(dtype=wp.int32),
+    n_points: int,
+    n_levels: int,
+    table_size: int,
+    prefetch: int,
+    # outputs
+    grad_table: wp.array(dtype=Any),
+):
+    """:func:`hash_grid_encoding_bwd_table_kernel` for ``F = 2``, rows as 2-vectors:
+    ``grad_out [N * L]``, ``grad_table [L * T]``; the same adds into each row in the same
+    order, ``(p, c)`` ascending (a row met twice by one point, a hash collision, is read
+    again after the first add)."""
+    l = grid_level(wp.tid() + ray_offset, n_levels)
+    res = int(resolutions[l])
+    dense = grid_is_dense(res, table_size)
+    s = res + 1
+    mask = wp.uint32(table_size - 1)
+    base = l * table_size
+    zero_range(grad_table, base, table_size)
+    for p in range(n_points):
+        if prefetch > 0:
+            grid_prefetch_pairs(x, grad_table, wp.min(p + prefetch, n_points - 1), res, dense, s, mask, base, True)
+        r0, r1, r2, r3, r4, r5, r6, r7, w0, w1, w2, w3, w4, w5, w6, w7 = grid_corners(x, p, res, dense, s, mask)
+        g = grad_out[p * n_levels + l]
+        g0 = g[0]
+        g1 = g[1]
+        v = grad_table[base + r0]
+        grad_table[base + r0] = grad_table.dtype(v[0] + w0 * g0, v[1] + w0 * g1)
+        v = grad_table[base + r1]
+        grad_table[base + r1] = grad_table.dtype(v[0] + w1 * g0, v[1] + w1 * g1)
+        v = grad_table[base + r2]
+        grad_table[base + r2] = grad_table.dtype(v[0] + w2 * g0, v[1] + w2 * g1)
+        v = grad_table[base + r3]
+        grad_table[base + r3] = grad_table.dtype(v[0] + w3 * g0, v[1] + w3 * g1)
+        v = grad_table[base + r4]
+        grad_table[base + r4] = grad_table.dtype(v[0] + w4 * g0, v[1] + w4 * g1)
+        v = grad_table[base + r5]
+        grad_table[base + r5] = grad_table.dtype(v[0] + w5 * g0, v[1] + w5 * g1)
+        v = grad_table[base + r6]
+        grad_table[base + r6] = grad_table.dtype(v[0] + w6 * g0, v[1] + w6 * g1)
+        v = grad_table[base + r7]
+        grad_table[base + r7] = grad_table.dtype(v[0] + w7 * g0, v[1] + w7 * g1)
 
 
 @wp.kernel(enable_backward=False)
@@ -566,6 +695,9 @@ for _T in FLOAT_TYPES:
     _a = wp.array(dtype=_T)
     wp.overload(hash_grid_encoding_fwd_kernel, {"x": _a, "table": _a, "out": _a})
     wp.overload(hash_grid_encoding_bwd_table_kernel, {"x": _a, "grad_out": _a, "grad_table": _a})
+    _v2 = wp.array(dtype=wp.types.vector(2, _T))
+    wp.overload(hash_grid_encoding_fwd_pairs_kernel, {"x": _a, "table": _v2, "out": _v2})
+    wp.overload(hash_grid_encoding_bwd_table_pairs_kernel, {"x": _a, "grad_out": _v2, "grad_table": _v2})
     wp.overload(hash_grid_encoding_bwd_table_atomic_kernel, {"x": _a, "grad_out": _a, "grad_table": _a})
     wp.overload(hash_grid_encoding_bwd_keys_kernel, {"x": _a})
     wp.overload(hash_grid_encoding_bwd_segments_kernel, {"x": _a, "grad_out": _a, "grad_table": _a})

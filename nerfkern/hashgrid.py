@@ -69,6 +69,15 @@ def _strategy(device: torch.device, deterministic: bool) -> str:
     return "sorted" if deterministic else "atomic"
 
 
+#: Whether ``F = 2`` runs the kernels that read and write rows as 2-vectors (the same results,
+#: bit for bit): ``None`` on the CPU. Tests set it to False to run the scalar kernels on ``F = 2``.
+_PAIRS: Optional[bool] = None
+
+
+def _pairs(device: torch.device, n_features: int) -> bool:
+    return n_features == 2 and (device.type == "cpu" if _PAIRS is None else _PAIRS)
+
+
 def _table_grad(x: Tensor, grad_out: Tensor, res: Tensor, shape, deterministic: bool) -> Tensor:
     n_levels, table_size, n_features = shape
     n = x.shape[0]
@@ -76,6 +85,11 @@ def _table_grad(x: Tensor, grad_out: Tensor, res: Tensor, shape, deterministic: 
     strategy = _strategy(x.device, deterministic)
     if strategy == "levels":
         grad = empty_output(shape, x.dtype, x.device)  # each level thread zeroes its own level
+        if _pairs(x.device, n_features):
+            launch(K.hash_grid_encoding_bwd_table_pairs_kernel, n_levels,
+                   [flat_x, arr(grad_out.reshape(-1, 2), vec=2), arr(res), n, n_levels, table_size, _prefetch(grad),
+                    arr(grad.reshape(-1, 2), vec=2)], x.device, 8 * n * n_levels)
+            return grad
         launch(K.hash_grid_encoding_bwd_table_kernel, n_levels,
                [flat_x, flat_g, arr(res), n, n_levels, table_size, n_features, _prefetch(grad),
                 arr(grad.reshape(-1))], x.device, 8 * n * n_levels)
@@ -123,6 +137,11 @@ def _forward(x: Tensor, table: Tensor, base_resolution: int, per_level_scale: fl
     out = empty_output((n, n_levels * n_features), x.dtype, x.device)
     res = _resolutions(n_levels, base_resolution, per_level_scale, x.device)
     block = _FWD_BLOCK if x.device.type == "cpu" else 1
+    if _pairs(x.device, n_features):
+        launch(K.hash_grid_encoding_fwd_pairs_kernel, n_levels * ((n + block - 1) // block),
+               [arr(x.reshape(-1)), arr(table.reshape(-1, 2), vec=2), arr(res), n, n_levels, table_size, block,
+                _prefetch(table, forward=True), arr(out.reshape(-1, 2), vec=2)], x.device, 4 * n * n_levels)
+        return out
     launch(K.hash_grid_encoding_fwd_kernel, n_levels * ((n + block - 1) // block),
            [arr(x.reshape(-1)), arr(table.reshape(-1)), arr(res), n, n_levels, table_size, n_features, block,
             _prefetch(table, forward=True), arr(out.reshape(-1))], x.device, 4 * n * n_levels)

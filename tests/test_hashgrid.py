@@ -377,6 +377,39 @@ def test_prefetch_gives_the_same_bits(monkeypatch, dtype):
         assert torch.equal(a, b)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_pair_kernels_give_the_scalar_kernels_bits(monkeypatch, dtype):
+    """F = 2 on the CPU runs the kernels that move rows as 2-vectors; the scalar kernels give
+    the same outputs and gradients bit for bit, with prefetch on and off, on dense and hashed
+    levels with hash collisions, points outside [0, 1] included."""
+    table = _table(6, 8, 2, dtype, seed=30).requires_grad_()
+    x = _points(2000, dtype, seed=31, low=-0.05, high=1.05).requires_grad_()
+    cot = torch.randn(2000, 12, generator=torch.Generator().manual_seed(32), dtype=torch.float64).to(dtype)
+    launched = []
+    real = HG.launch
+    monkeypatch.setattr(HG, "launch", lambda kernel, *a, **k: (launched.append(kernel.key), real(kernel, *a, **k)))
+    results = {}
+    for least in (0, 1 << 40):
+        monkeypatch.setattr(HG, "PREFETCH_MIN_LEVEL_BYTES", least)
+        monkeypatch.setattr(HG, "PREFETCH_MIN_LEVEL_BYTES_FORWARD", least)
+        for pairs in (None, False):
+            monkeypatch.setattr(HG, "_PAIRS", pairs)
+            launched.clear()
+            out = nerfkern.hash_grid_encoding(x, table, 5, 1.7)
+            results[least, pairs] = [out, *torch.autograd.grad(out, (x, table), cot)]
+            kinds = {k.rsplit("_kernel", 1)[0].rsplit("_", 1)[-1] for k in launched}
+            assert ("pairs" in kinds) == (pairs is None), (pairs, launched)
+    first = results[0, False]
+    assert first[2].abs().sum() > 0
+    for key, r in results.items():
+        for a, b in zip(first, r):
+            assert torch.equal(a, b), key
+    assert HG._pairs(torch.device("cpu"), 2) is False  # (the test's setting)
+    monkeypatch.setattr(HG, "_PAIRS", None)
+    assert HG._pairs(torch.device("cpu"), 2) and not HG._pairs(torch.device("cpu"), 3)
+    assert not HG._pairs(torch.device("meta"), 2)
+
+
 def test_prefetch_thresholds_by_level_size():
     """The forward prefetches from 512 KiB levels (the ``ngp`` preset's T = 2^16, F = 2 float32),
     the table gradient from 1 MiB; never on a tensor that is not on the CPU (fake / meta)."""
