@@ -11,6 +11,8 @@ rounds that alternate all entries (min over the rounds, wall clock):
 * ``warp``: :func:`nerfkern.hash_grid_encoding` forward (no grad), and forward+backward (the
   table gradient, with a fixed random cotangent; the points need no gradient);
 * ``torch.compile`` of the twin, the same two;
+* ``scalar kernels``: the same two on the kernels that address each feature of a row on its
+  own (``F = 2`` runs the kernels that move rows as 2-vectors; the same results);
 * the practical floor: ``index_select`` of the same ``8 N L`` rows from the table (in the
   kernels' level-major order: every row of a level before the next level), and for the
   backward the ``index_add_`` of as many ``F``-vectors into a zeroed gradient of the table's
@@ -20,8 +22,8 @@ rounds that alternate all entries (min over the rounds, wall clock):
   project's 2-core machine when quiet), since a loaded machine's measured copy bandwidth
   drops with the load.
 
-Prints the times and the ratios ``warp / torch.compile``, ``warp / practical floor`` and
-``warp / byte floor``, with the load average.
+Prints the times and the ratios ``warp / torch.compile``, ``warp / practical floor``,
+``warp / byte floor`` and ``warp / scalar kernels``, with the load average.
 """
 
 from __future__ import annotations
@@ -60,6 +62,7 @@ def level_rows(x: torch.Tensor, n_levels: int, table_size: int, scale: float) ->
 def entries(n: int, n_levels: int, log2_t: int, max_res: float, compile_: bool) -> dict:
     """Zero-arg callables by name (module docstring)."""
     import nerfkern
+    import nerfkern.hashgrid as HG
     import nerfkern.reference as reference
 
     from .common import backward_of, compiled, no_grad
@@ -91,6 +94,19 @@ def entries(n: int, n_levels: int, log2_t: int, max_res: float, compile_: bool) 
 
     fns = {"warp forward": no_grad(op, x, table), "warp forward+backward": backward_of(op, (x, table)),
            "floor forward": gather, "floor forward+backward": gather_scatter}
+
+    def scalar(f):
+        def run():
+            old = HG._PAIRS
+            HG._PAIRS = False
+            try:
+                return f()
+            finally:
+                HG._PAIRS = old
+        return run
+
+    fns["scalar forward"] = scalar(no_grad(op, x, table))
+    fns["scalar forward+backward"] = scalar(backward_of(op, (x, table)))
     if compile_:
         twin_c = compiled(twin)
         fns["torch.compile forward"] = no_grad(twin_c, x, table)
@@ -146,6 +162,8 @@ def main(argv=None) -> int:
             line = (f"  {kind:17s} warp {w:9.2f}  practical floor {fl:9.2f} ({w / fl:.2f}x)  "
                     f"byte floor {byte_ms:8.2f} ({w / byte_ms:.2f}x), at {args.ref_bandwidth:g} GB/s "
                     f"{ref_ms:7.2f} ({w / ref_ms:.2f}x)")
+            sc = best[t, f"scalar {kind}"]
+            line += f"  scalar kernels {sc:9.2f} ({w / sc:.2f}x)"
             c = best.get((t, f"torch.compile {kind}"))
             if c is not None:
                 line += f"  torch.compile {c:9.2f} ({w / c:.2f}x)"

@@ -227,6 +227,10 @@ def test_hash_grid_floor_entries_and_rows(capsys):
                                 "--threads", "1", "--no-compile"]) == 0  # (compiling the twin: minutes here)
     text = capsys.readouterr().out
     assert "practical floor" in text and "byte floor" in text and "torch.compile" not in text
+    assert text.count("scalar kernels") == 2
+    import nerfkern.hashgrid as HG
+
+    assert HG._PAIRS is None  # the scalar entries set it back
 
 
 def test_parse_overrides_reads_literals_and_keeps_strings():
