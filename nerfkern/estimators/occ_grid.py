@@ -259,7 +259,8 @@ class OccGridEstimator(AbstractEstimator):
     def _occs_mean(self) -> float:
         """``occs.mean()`` as a Python float, read from the tensor again only after ``occs`` has
         changed (another tensor, or an in-place write, which bumps its version counter), so
-        that steps between grid updates do not wait on a reduction and a host read."""
+        that steps between grid updates do not wait on a reduction and a host read. (Writes
+        that bypass the version counter, through ``occs.data`` or a NumPy view, are not seen.)"""
         occs = self.occs
         try:
             version = occs._version
