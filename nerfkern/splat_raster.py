@@ -23,9 +23,10 @@ from nerfkern import _checks as C
 from nerfkern._launch import empty_output, launch
 from nerfkern._op import KernelOp
 from nerfkern.kernels import splat_raster as K
-from nerfkern.splat_projection import _check_index
+from nerfkern.splat_projection import _check_index, isect_offset_encode, isect_tiles
 
-__all__ = ["rasterize_to_pixels"]
+# the binning ops live in splat_projection; named here too, beside their twins in reference.splat_raster
+__all__ = ["isect_tiles", "isect_offset_encode", "rasterize_to_pixels"]
 
 # ------------------------------------------------------------------ rasterize_to_pixels
 
