@@ -121,6 +121,13 @@ def rasterize_to_pixels(means2d: Tensor, conics: Tensor, colors: Tensor, opaciti
     ``absgrad=True`` also sets ``means2d.absgrad`` during backward: the per-Gaussian sum over
     pixels of ``|dL/dmean|`` (per pixel, per axis), as gsplat does.
 
+    float64 is exact to rounding. In float32 a pixel where a decision lies within rounding of
+    its threshold may take the other branch than the float64 twin: at the 1/255 skip that
+    changes the pixel by at most 1/255 of the largest ``|colour| + |background|``, at the stop
+    by at most ``T`` times that (``T`` the transmittance in front of that Gaussian, at most
+    0.1); at the 0.999 cap the colours stay within rounding but that pixel's gradient through
+    ``opacities[g] exp(-sigma)`` switches between zero and its value.
+
     Args:
         means2d: ``[..., N, 2]`` (``[nnz, 2]`` packed) float32 or float64.
         conics: ``[..., N, 3]`` (``[nnz, 3]``), same dtype.

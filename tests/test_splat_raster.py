@@ -858,3 +858,74 @@ def test_culled_walk_matches_the_oracle_on_long_opaque_lists():
     gr = torch.autograd.grad((outr[0] * cot).sum() + (outr[1] * cota).sum(), xs_r + [br])
     for a, b in zip(gk, gr):
         assert_close(a, b, F64)
+
+
+# ----------------------------------------------------------------------------- float32 threshold decisions
+
+def _one_pixel_images(opacities, dists, conic=50.0, lead=None):
+    """Images of one pixel (tile 1), one Gaussian each at distance ``dist`` right of the pixel
+    centre (conic ``(A, 0, A)``, sigma = A dist^2 / 2), optionally behind a centred Gaussian of
+    opacity ``lead`` (then two per image, the lead in front); float32 inputs, colours and
+    backgrounds random."""
+    n_img = len(opacities)
+    k = 1 if lead is None else 2
+    g = torch.Generator().manual_seed(31)
+    means = torch.full((n_img, k, 2), 0.5, dtype=F64)
+    means[:, -1, 0] += dists
+    ops = opacities.reshape(n_img, 1) if lead is None else torch.stack([lead, opacities], -1)
+    sc = dict(means2d=means.float(), conics=torch.tensor([conic, 0.0, conic]).expand(n_img, k, 3).float(),
+              colors=torch.rand(n_img, k, 3, generator=g, dtype=F64).float(), opacities=ops.float(),
+              radii=torch.ones(n_img, k, 2, dtype=torch.int32),
+              depths=torch.arange(1, k + 1, dtype=torch.float32).expand(n_img, k).contiguous())
+    args = list(_raster_args(sc, 1, 1, 1, n_img))
+    bg = torch.rand(n_img, 3, generator=g, dtype=F64).float()
+    got = nerfkern.rasterize_to_pixels(*args, backgrounds=bg)
+    want = R.rasterize_to_pixels(*[a.double() if isinstance(a, torch.Tensor) and a.is_floating_point() else a
+                                   for a in args], backgrounds=bg.double())
+    return sc, bg.double(), got, want
+
+
+def _flips(got, want):
+    """Pixels (images) whose colour or alpha is outside the float32 tolerance of the twin's."""
+    tol = 4e-6 * (want[0].abs() + 1.0)
+    return (((got[0].double() - want[0]).abs() > tol).any(-1) | ((got[1].double() - want[1]).abs() > 8e-6)[..., 0]
+            ).reshape(len(want[0]))
+
+
+def test_float32_decisions_at_their_thresholds_flip_by_at_most_the_documented_amount():
+    """float32 against the float64 twin where a decision sits within rounding of its threshold
+    (2000 one-pixel images, the value swept across the threshold by +-3e-6 relative):
+    a flip of the 1/255 skip changes the pixel by at most ``|c - background| / 255`` (alpha by
+    1/255); of the stop test (``T (1 - alpha) <= 1e-4``), by at most ``T |c - background|`` with
+    ``T`` the transmittance in front of that Gaussian (0.005-0.045 here); the 0.999 cap never moves the
+    forward beyond the tolerance. Every other pixel is within the tolerance, and flips occur."""
+    n = 2000
+    delta = torch.linspace(-3e-6, 3e-6, n, dtype=F64)
+    # the 1/255 skip: o exp(-sigma) = (1 + delta) / 255
+    o = torch.rand(n, generator=torch.Generator().manual_seed(30), dtype=F64) * 0.5 + 0.45
+    dist = torch.sqrt(2.0 * (torch.log(255.0 * o) - torch.log1p(delta)) / 50.0)
+    sc, bg, got, want = _one_pixel_images(o, dist)
+    flip = _flips(got, want)
+    c = sc["colors"].double()[:, -1]
+    bound = (c - bg).abs() / 255.0 * (1.0 + 1e-3) + 1e-6
+    assert ((got[0].double() - want[0]).reshape(n, 3).abs() <= bound).all()
+    assert ((got[1].double() - want[1]).abs() <= 1.0 / 255.0 * (1.0 + 1e-3) + 1e-6).all()
+    assert flip.any() and (~flip).sum() > n // 2
+    # the stop test: a centred lead of opacity 0.955-0.995 in front (T = 1 - lead), then
+    # T (1 - alpha) = 1e-4 (1 + delta)
+    lead = (torch.rand(n, generator=torch.Generator().manual_seed(32), dtype=F64) * 0.04 + 0.955).float().double()
+    t_front = 1.0 - lead
+    alpha2 = 1.0 - 1e-4 * (1.0 + delta) / t_front
+    o2 = torch.full((n,), 0.9985, dtype=F64)
+    dist = torch.sqrt(2.0 * torch.log(o2 / alpha2) / 50.0)
+    sc, bg, got, want = _one_pixel_images(o2, dist, lead=lead)
+    flip = _flips(got, want)
+    c = sc["colors"].double()[:, -1]
+    bound = t_front[:, None] * (1.0 + 1e-3) * (c - bg).abs() + 1e-6
+    assert ((got[0].double() - want[0]).reshape(n, 3).abs() <= bound).all()
+    assert flip.any() and (~flip).sum() > n // 2
+    # the 0.999 cap: o exp(-sigma) = 0.999 (1 + delta): alpha is continuous there
+    o3 = torch.full((n,), 0.9995, dtype=F64)
+    dist = torch.sqrt(2.0 * (torch.log(o3 / 0.999) - torch.log1p(delta)) / 50.0)
+    sc, bg, got, want = _one_pixel_images(o3, dist)
+    assert not _flips(got, want).any()
