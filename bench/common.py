@@ -75,16 +75,26 @@ def compile_variants(twin_c, wrap, device: str) -> dict:
     return fns
 
 
-def parse_overrides(items) -> dict:
-    """``KEY=VALUE`` strings (a ``--set`` option's list) as a dict of config overrides: each value
-    a Python literal where it parses as one (``3``, ``1e-3``, ``True``, ``(1, 2)``), else the string."""
+def setting_value(text: str):
+    """A ``--set`` value: a Python literal where it parses as one (``3``, ``1e-3``, ``True``,
+    ``(1, 2)``), ``true`` / ``false`` / ``none`` in any case as ``True`` / ``False`` / ``None``,
+    else the string."""
     import ast
 
+    text = text.strip()
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return {"true": True, "false": False, "none": None}.get(text.lower(), text)
+
+
+def parse_overrides(items) -> dict:
+    """``KEY=VALUE`` strings (a ``--set`` option's list) as a dict of config overrides, each value
+    read by :func:`setting_value`; ``ValueError`` for an item without ``=`` or a key."""
     sets = {}
     for kv in items:
-        k, _, v = kv.partition("=")
-        try:
-            sets[k] = ast.literal_eval(v)
-        except (ValueError, SyntaxError):
-            sets[k] = v
+        k, sep, v = kv.partition("=")
+        if not sep or not k.strip():
+            raise ValueError(f"--set takes NAME=VALUE, got {kv!r}")
+        sets[k.strip()] = setting_value(v)
     return sets

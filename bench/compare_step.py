@@ -26,19 +26,7 @@ import tempfile
 import time
 from pathlib import Path
 
-
-def _value(text: str):
-    low = text.lower()
-    if low in ("true", "false"):
-        return low == "true"
-    if low == "none":
-        return None
-    for kind in (int, float):
-        try:
-            return kind(text)
-        except ValueError:
-            pass
-    return text
+from .common import setting_value
 
 
 def _parse(items, p) -> list:
@@ -47,7 +35,7 @@ def _parse(items, p) -> list:
         path, sep, value = item.partition("=")
         if not sep or not path.strip():
             p.error(f"a setting is PATH=VALUE, got {item!r}")
-        out.append((path.strip().split("."), _value(value.strip())))
+        out.append((path.strip().split("."), setting_value(value)))
     return out
 
 

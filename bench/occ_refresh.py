@@ -26,6 +26,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from .common import parse_overrides
+
 
 def nerfacc_update(est, step: int, occ_eval_fn, occ_thre: float = 0.01, ema_decay: float = 0.95,
                    warmup_steps: int = 256):
@@ -60,18 +62,6 @@ def nerfacc_update(est, step: int, occ_eval_fn, occ_thre: float = 0.01, ema_deca
     thre = torch.clamp(est.occs[est.occs >= 0].mean(), max=occ_thre)
     est.binaries = (est.occs > thre).view(est.binaries.shape)
     return lvl_indices
-
-
-def _value(text: str):
-    low = text.lower()
-    if low in ("true", "false"):
-        return low == "true"
-    for kind in (int, float):
-        try:
-            return kind(text)
-        except ValueError:
-            pass
-    return text
 
 
 def compare(preset: str = "ngp", warmup: int = 300, rounds: int = 8, threads: int = 1, seed: int = 0, data=None,
@@ -147,12 +137,10 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.rounds < 1 or args.warmup < 0 or args.threads < 1:
         p.error("--rounds and --threads must be >= 1 and --warmup >= 0")
-    overrides = {}
-    for item in args.set:
-        name, sep, value = item.partition("=")
-        if not sep:
-            p.error(f"--set takes NAME=VALUE, got {item!r}")
-        overrides[name.strip()] = _value(value.strip())
+    try:
+        overrides = parse_overrides(args.set)
+    except ValueError as e:
+        p.error(str(e))
     load0 = os.getloadavg()
     r = compare(args.preset, args.warmup, args.rounds, args.threads, args.seed, args.data, overrides)
     load1 = os.getloadavg()

@@ -29,6 +29,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from .common import parse_overrides
+
 #: Families of ops for ``--group``: the first pattern contained in an op's name decides.
 GROUPS = (
     ("hash grid", ("hash_grid",)),
@@ -118,19 +120,6 @@ def grouped(rows):
     return sorted(({"name": g, "self_ms": ms} for g, ms in out.items()), key=lambda r: -r["self_ms"])
 
 
-def _value(text: str):
-    """A ``--set`` value: true/false, an int, a float, else the string."""
-    low = text.lower()
-    if low in ("true", "false"):
-        return low == "true"
-    for kind in (int, float):
-        try:
-            return kind(text)
-        except ValueError:
-            pass
-    return text
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m nerfkern.bench.profile_step", description=__doc__.split("\n\n")[0])
     p.add_argument("--preset", default="ngp")
@@ -146,12 +135,10 @@ def main(argv=None) -> int:
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="a flat config name set on the preset (repeatable), e.g. autocast_bf16=false")
     args = p.parse_args(argv)
-    overrides = {}
-    for item in args.set:
-        name, sep, value = item.partition("=")
-        if not sep:
-            p.error(f"--set takes NAME=VALUE, got {item!r}")
-        overrides[name.strip()] = _value(value.strip())
+    try:
+        overrides = parse_overrides(args.set)
+    except ValueError as e:
+        p.error(str(e))
     for name in ("warmup", "steps", "threads"):
         if getattr(args, name) < (0 if name == "warmup" else 1):
             p.error(f"--{name} must be >= {0 if name == 'warmup' else 1}, got {getattr(args, name)}")

@@ -9,6 +9,7 @@ import torch
 
 from nerfkern.bench import bench_render, measure
 from nerfkern.bench import run as bench_run
+from nerfkern.bench.common import setting_value
 
 
 def _rows():
@@ -129,7 +130,7 @@ def test_profile_step_reports_the_ops_of_a_training_step(tmp_path):
     # --set: flat config names on the preset, values parsed as bool / int / float / str
     assert profile_step.main(["--preset", "tiny", "--warmup", "0", "--steps", "1", "--data", str(scene),
                               "--set", "autocast_bf16=false", "--set", "batch_rays=32", "--json", str(out)]) == 0
-    assert [profile_step._value(v) for v in ("True", "false", "3", "0.5", "auto")] == [True, False, 3, 0.5, "auto"]
+    assert [setting_value(v) for v in ("True", "false", "3", "0.5", "auto")] == [True, False, 3, 0.5, "auto"]
     with pytest.raises(SystemExit):
         profile_step.main(["--set", "autocast_bf16"])
 
