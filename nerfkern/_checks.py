@@ -14,7 +14,9 @@ Three kinds:
   check). They are on by default; turn them off with :func:`set_value_checks` or the
   environment variable ``NERFKERN_CHECK_VALUES=0``. They are skipped while
   ``torch.compile`` traces (data-dependent branches would break the graph) and while a CUDA
-  graph is captured.
+  graph is captured. :func:`trusted_inputs` turns them off on one thread for a block of
+  calls whose inputs nerfkern produced itself a moment before (the NeRF model's visibility
+  test and renderer), where they would check nerfkern's own outputs.
 
 Every failure raises ``TypeError`` (wrong kind of thing) or ``ValueError`` (wrong value)
 with a message that names the argument. The kernels clamp every segment into the buffers,
@@ -24,8 +26,10 @@ out-of-bounds access.
 
 from __future__ import annotations
 
+import contextlib
 import os
-from typing import Callable, Optional, Union
+import threading
+from typing import Callable, Iterator, Optional, Union
 
 import torch
 
@@ -35,6 +39,7 @@ FLOATS = (torch.float32, torch.float64)
 INT32_MAX = 2**31 - 1
 _OFF = ("0", "false", "no", "off")
 _value_checks = os.environ.get("NERFKERN_CHECK_VALUES", "1").strip().lower() not in _OFF
+_trusted = threading.local()  # .depth > 0: inside trusted_inputs() on this thread
 
 
 def env_flag(name: str, default: bool = True) -> bool:
@@ -129,10 +134,24 @@ def set_value_checks(enabled: bool) -> bool:
     return previous
 
 
+@contextlib.contextmanager
+def trusted_inputs() -> Iterator[None]:
+    """Within the block, on this thread only, value checks do not run (the structural checks
+    do): for calls whose inputs are outputs of nerfkern's own ops and parts, such as a
+    march's samples and the densities a field computed at them. As with value checks off,
+    malformed values give meaningless numbers, never an out-of-bounds access. Nests."""
+    _trusted.depth = getattr(_trusted, "depth", 0) + 1
+    try:
+        yield
+    finally:
+        _trusted.depth -= 1
+
+
 def value_checks_enabled() -> bool:
     """Whether value checks run now: never while ``torch.compile`` traces or a CUDA graph is
-    being captured (a check reads its result on the host, which neither allows)."""
-    if not _value_checks or torch.compiler.is_compiling():
+    being captured (a check reads its result on the host, which neither allows), nor inside
+    :func:`trusted_inputs` on this thread."""
+    if not _value_checks or getattr(_trusted, "depth", 0) > 0 or torch.compiler.is_compiling():
         return False
     return not (torch.cuda.is_initialized() and torch.cuda.is_current_stream_capturing())
 

@@ -14,7 +14,9 @@ the one before returned and nothing handed back up:
    the sampler returned its outputs there already (given the samples' ``encoding``, which the
    sampler's field computed while sampling, ``field`` starts from it instead of encoding the
    positions again);
-4. ``renderer`` (:class:`~nerfkern.nerf.renderer.VolumeRenderer`): the final pass.
+4. ``renderer`` (:class:`~nerfkern.nerf.renderer.VolumeRenderer`): the final pass, without
+   the value checks of its inputs (the sampler's samples and the field's outputs, produced a
+   moment before: :func:`nerfkern._checks.trusted_inputs`; the structural checks run).
 
 The result is :class:`ModelOutputs`, from which :class:`~nerfkern.nerf.losses.NeRFLoss`
 (``model.loss``) computes the training loss. :func:`build_model` assembles a model from a
@@ -30,7 +32,7 @@ from typing import Dict, Optional, Sequence, Tuple
 import torch
 from torch import Tensor, nn
 
-from nerfkern._checks import check_bool, check_int, check_real
+from nerfkern._checks import check_bool, check_int, check_real, trusted_inputs
 
 from . import backend as B
 from .bounds import RayBounds, check_aabb, clip_to_box, full_bounds
@@ -167,8 +169,12 @@ class NeRFModel(B.UsesOps, nn.Module):
                 kw["image_ids"] = image_ids[s.ray_indices] if s.packed else image_ids[:, None].expand(s.directions.shape[:-1])
             if s.encoding is not None and self.fine_field is None:  # the sampler's field encoded them already
                 kw["encoding"] = s.encoding
-            rgb, sigma = self.final_field(s.positions, s.directions, **kw)
-        final = self.renderer(rgb, sigma, sampled.samples)
+            d = s.directions
+            if s.ray_directions is not None and getattr(self.final_field, "per_ray_directions", False):
+                d, kw["ray_indices"] = s.ray_directions, s.ray_indices  # the field works once per ray
+            rgb, sigma = self.final_field(s.positions, d, **kw)
+        with trusted_inputs():  # the sampler's samples and the field's outputs: no value checks
+            final = self.renderer(rgb, sigma, sampled.samples)
         return ModelOutputs(final, sampled.coarse, rays, sampled.proposal_levels, sampled.stats)
 
     @torch.no_grad()

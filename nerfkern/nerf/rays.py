@@ -57,6 +57,10 @@ class Samples:
             gradients) and handed on, so that the final pass need not compute it again
             (:meth:`~nerfkern.nerf.fields.NGPField.density_and_encoding`); None: the field
             encodes the positions itself.
+        ray_directions: packed layouts: the rays' directions ``[R, 3]`` when ``directions``
+            are their rows (``directions == ray_directions[ray_indices]``), so that a field
+            can work once per ray (:meth:`~nerfkern.nerf.fields.NGPField.forward`'s
+            ``ray_indices``); None otherwise.
     """
 
     t_starts: Tensor
@@ -69,6 +73,7 @@ class Samples:
     t: Optional[Tensor] = None
     edges: Optional[Tensor] = None
     encoding: Optional[Union[Tensor, Tuple[Tensor, ...]]] = None
+    ray_directions: Optional[Tensor] = None
 
     @property
     def packed(self) -> bool:

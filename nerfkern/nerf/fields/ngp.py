@@ -166,6 +166,9 @@ class NGPField(B.UsesOps, nn.Module):
 
     #: outputs of the density network (the first is the raw log-density)
     GEO_DIM = 16
+    #: :meth:`forward` takes one direction per ray with ``ray_indices`` (the model passes a
+    #: sampler's ``Samples.ray_directions`` so; False: the gathered per-sample directions)
+    per_ray_directions = True
 
     def __init__(self, aabb: Sequence[float], *, n_levels: int = 16, n_features_per_level: int = 2,
                  log2_hashmap_size: int = 17, base_resolution: int = 16, max_resolution: float = 512,
@@ -318,7 +321,8 @@ class NGPField(B.UsesOps, nn.Module):
         return self.appearance(image_ids)
 
     def forward(self, x: Tensor, d: Tensor, image_ids: Optional[Tensor] = None,
-                encoding: Optional[Union[Tensor, Tuple[Tensor, ...]]] = None) -> Tuple[Tensor, Tensor]:
+                encoding: Optional[Union[Tensor, Tuple[Tensor, ...]]] = None,
+                ray_indices: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
         """``rgb [..., 3]`` and ``sigma [...]`` at points ``x [..., 3]`` seen along ``d`` (from
         the images ``image_ids``, when the field has an appearance embedding).
 
@@ -328,23 +332,40 @@ class NGPField(B.UsesOps, nn.Module):
         ``x``. Or that method's tuple ``(e, hidden, h)`` (rows of each, with the current table
         and weights): the density network's values are used as they are, with its backward
         (:func:`~nerfkern.nerf.fields.fused_mlp.relu_mlp_with_hidden`). The caller vouches that
-        it is the encoding of ``x``: it is not checked (only the shapes)."""
+        it is the encoding of ``x``: it is not checked (only the shapes).
+
+        ``ray_indices`` (int64 ``[N]``, packed samples ``x [N, 3]``): ``d [R, 3]`` holds one
+        direction per ray and sample ``i`` is seen along ``d[ray_indices[i]]``; the directions
+        are normalised and encoded once per ray and the encodings' rows gathered, which gives
+        the values of passing the gathered directions ``d[ray_indices]`` bit for bit (each
+        row is normalised and encoded on its own). ``image_ids`` are then per sample (``[N]``)."""
         if d.shape[-1] != 3:
             raise ValueError(f"d must have shape [..., 3], got {list(d.shape)}")
+        if ray_indices is not None:
+            if not isinstance(ray_indices, Tensor) or ray_indices.dtype != torch.int64:
+                raise TypeError(f"ray_indices must be an int64 tensor, got "
+                                f"{ray_indices.dtype if isinstance(ray_indices, Tensor) else type(ray_indices).__name__}")
+            if x.dim() != 2 or d.dim() != 2 or tuple(ray_indices.shape) != (x.shape[0],):
+                raise ValueError(f"with ray_indices, x must be [N, 3], d [R, 3] and ray_indices [N], got "
+                                 f"{list(x.shape)}, {list(d.shape)} and {list(ray_indices.shape)}")
         a = None
         if self.appearance_dim:
             if image_ids is not None:
                 if not isinstance(image_ids, Tensor) or image_ids.dtype != torch.int64:
                     raise TypeError(f"image_ids must be an int64 tensor, got "
                                     f"{image_ids.dtype if isinstance(image_ids, Tensor) else type(image_ids).__name__}")
-                if tuple(image_ids.shape) != tuple(d.shape[:-1]):
-                    raise ValueError(f"image_ids must have d's leading shape {list(d.shape[:-1])}, "
-                                     f"got {list(image_ids.shape)}")
+                lead = tuple(d.shape[:-1]) if ray_indices is None else tuple(x.shape[:1])
+                if tuple(image_ids.shape) != lead:
+                    raise ValueError(f"image_ids must have {'the samples' if ray_indices is not None else 'd'}'s "
+                                     f"leading shape {list(lead)}, got {list(image_ids.shape)}")
             a = self.appearance_of(image_ids)
         h, sigma = self._geo(x, encoding)
         d_unit = d / torch.linalg.vector_norm(d, dim=-1, keepdim=True).clamp_min(1e-12)
         s = self.ops.spherical_harmonics_encoding(d_unit.reshape(-1, 3).contiguous(), self.sh_degree)
-        s = s.reshape(*d.shape[:-1], self.sh_degree**2)
+        if ray_indices is None:
+            s = s.reshape(*d.shape[:-1], self.sh_degree**2)
+        else:  # one encoding per ray, its rows gathered for the samples
+            s = s.index_select(0, ray_indices)
         w = self.color_in.weight
         if self._autocast(x):
             with torch.autocast(x.device.type, dtype=torch.bfloat16):

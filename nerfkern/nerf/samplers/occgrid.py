@@ -23,7 +23,7 @@ from typing import Optional, Sequence
 import torch
 from torch import Tensor, nn
 
-from nerfkern._checks import check_bool, check_int, check_real
+from nerfkern._checks import check_bool, check_int, check_real, trusted_inputs
 
 from .. import backend as B
 from ..bounds import check_aabb
@@ -112,7 +112,9 @@ class OccGridSampler(B.UsesOps, nn.Module):
                generator: Optional[torch.Generator] = None) -> SamplerOutput:
         """March, test visibility with ``field.density``, pack the kept samples.
         (``renderer`` is not used; the jitter comes from torch's global generator, as in
-        nerfacc, not from ``generator``.)"""
+        nerfacc, not from ``generator``.) The march checks the rays' values; the visibility
+        test, whose inputs are the march's samples and the field's densities there, runs
+        without value checks (:func:`nerfkern._checks.trusted_inputs`)."""
         o = rays.origins
         dnorm = torch.linalg.vector_norm(rays.directions, dim=-1)
         d_unit = rays.directions / dnorm.clamp_min(1e-12)[:, None]
@@ -132,9 +134,10 @@ class OccGridSampler(B.UsesOps, nn.Module):
                         sigmas = field.density(x)
                 else:
                     sigmas = torch.empty((0,), dtype=ts.dtype, device=ts.device)
-            ri, ts, te, mask = est.keep_visible(ri, ts, te, packed_info, sigmas=sigmas,
-                                                early_stop_eps=self.early_stop_eps, alpha_thre=self.alpha_thre,
-                                                return_mask=True)
+            with trusted_inputs():  # the march's samples and the field's densities at them
+                ri, ts, te, mask = est.keep_visible(ri, ts, te, packed_info, sigmas=sigmas,
+                                                    early_stop_eps=self.early_stop_eps, alpha_thre=self.alpha_thre,
+                                                    return_mask=True)
             if not self.reuse_encoding or (torch.is_grad_enabled() and (o.requires_grad or d_unit.requires_grad)):
                 x = None  # positions computed again, below (with their gradients, if any)
             if ts.shape[0] != marched:  # the kept rows of what the test computed
@@ -150,5 +153,5 @@ class OccGridSampler(B.UsesOps, nn.Module):
             x = o.index_select(0, ri) + d * ((ts + te) * 0.5)[:, None]
         dn = dnorm.index_select(0, ri)
         samples = Samples(ts / dn, te / dn, x, d, dn, rays.n_rays, ray_indices=ri,  # z-depths
-                          encoding=encoding)
+                          encoding=encoding, ray_directions=d_unit)
         return SamplerOutput(samples, SampleStats(rays.n_rays, ts.shape[0], marched=marched))
