@@ -356,8 +356,9 @@ class NGPField(B.UsesOps, nn.Module):
                                     f"{image_ids.dtype if isinstance(image_ids, Tensor) else type(image_ids).__name__}")
                 lead = tuple(d.shape[:-1]) if ray_indices is None else tuple(x.shape[:1])
                 if tuple(image_ids.shape) != lead:
-                    raise ValueError(f"image_ids must have {'the samples' if ray_indices is not None else 'd'}'s "
-                                     f"leading shape {list(lead)}, got {list(image_ids.shape)}")
+                    whose = "d's" if ray_indices is None else "the samples'"
+                    raise ValueError(f"image_ids must have {whose} leading shape {list(lead)}, "
+                                     f"got {list(image_ids.shape)}")
             a = self.appearance_of(image_ids)
         h, sigma = self._geo(x, encoding)
         d_unit = d / torch.linalg.vector_norm(d, dim=-1, keepdim=True).clamp_min(1e-12)
