@@ -149,9 +149,10 @@ def test_sampler_hands_on_the_rays_directions():
     assert seen["ray_indices"] is None and seen["d_shape"][1] == 3 and seen["d_shape"][0] != 64
 
 
-def _train(per_ray, checks, steps=5):
+def _train(per_ray, checks, trusted=True, steps=5):
     torch.manual_seed(0)
     m = _model(per_ray)
+    m.trusted_render = m.sampler.trusted_visibility = trusted
     m.train()
     opt = torch.optim.Adam(m.parameters(), lr=1e-2, eps=1e-15)
     previous = nerfkern.set_value_checks(checks)
@@ -174,10 +175,11 @@ def _train(per_ray, checks, steps=5):
 
 
 def test_training_steps_are_bitwise_the_same_with_either_shortcut():
-    base, pb = _train(per_ray=False, checks=True)
+    base, pb = _train(per_ray=False, checks=True, trusted=False)  # every value checked
     assert any(r[3] < r[4] for r in base)  # the visibility test dropped samples
-    for per_ray, checks in ((True, True), (False, False), (True, False)):
-        rec, p = _train(per_ray, checks)
+    for per_ray, checks, trusted in ((True, True, False), (False, True, True), (True, True, True),
+                                     (True, False, True)):
+        rec, p = _train(per_ray, checks, trusted)
         for a, b in zip(base, rec):
             assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1]) and torch.equal(a[2], b[2])
             assert a[3:] == b[3:]
@@ -216,6 +218,44 @@ def test_trusted_inputs_turn_value_checks_off_on_this_thread_only():
         assert not C.value_checks_enabled()  # the global switch is left as it was
     finally:
         nerfkern.set_value_checks(previous)
+
+
+def test_trusted_flags_pick_the_checked_calls(monkeypatch):
+    """The visibility test and the renderer run inside ``trusted_inputs`` unless their flags
+    are off; the march outside it."""
+    import nerfkern.grid as grid
+    import nerfkern.rendering as rendering
+
+    seen = []
+    for mod, name in ((grid, "march_intervals"), (rendering, "render_visibility_from_density"),
+                      (rendering, "volume_render")):
+        fn = getattr(mod, name)
+
+        def spy(*a, _fn=fn, _name=name, **k):
+            seen.append((_name, C.value_checks_enabled()))
+            return _fn(*a, **k)
+
+        monkeypatch.setattr(mod, name, spy)
+    m = _model()
+    m.sampler.estimator._ops = lambda: (grid.march_intervals, rendering.render_visibility_from_density,
+                                        rendering.render_visibility_from_alpha, grid.compact_samples)
+
+    class Ops:  # the renderer's ops, volume_render seen
+        def __init__(self, ops):
+            self._ops = ops
+
+        def __getattr__(self, name):
+            return rendering.volume_render if name == "volume_render" else getattr(self._ops, name)
+
+    m.renderer.ops = Ops(m.renderer.ops)
+    o, d = _rays()
+    m(o, d, perturb=True)
+    got = dict(seen)
+    seen.clear()
+    m.trusted_render = m.sampler.trusted_visibility = False
+    m(o, d, perturb=True)
+    assert got == {"march_intervals": True, "render_visibility_from_density": False, "volume_render": False}
+    assert dict(seen) == {"march_intervals": True, "render_visibility_from_density": True, "volume_render": True}
 
 
 def test_the_march_still_checks_the_rays():

@@ -26,6 +26,7 @@ The result is :class:`ModelOutputs`, from which :class:`~nerfkern.nerf.losses.Ne
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 from typing import Dict, Optional, Sequence, Tuple
 
@@ -87,6 +88,9 @@ class NeRFModel(B.UsesOps, nn.Module):
         loss: the :class:`~nerfkern.nerf.losses.NeRFLoss` of :meth:`loss` (default weights if None).
         backend: ``"warp"`` or ``"torch"``, for every part (:func:`~nerfkern.nerf.backend.set_backend`).
     """
+
+    #: render without the value checks of the renderer's inputs (module docstring, step 4)
+    trusted_render = True
 
     def __init__(self, field: nn.Module, sampler: nn.Module, *, fine_field: Optional[nn.Module] = None,
                  near: float = 2.0, far: float = 6.0, aabb: Optional[Sequence[float]] = None,
@@ -173,7 +177,7 @@ class NeRFModel(B.UsesOps, nn.Module):
             if s.ray_directions is not None and getattr(self.final_field, "per_ray_directions", False):
                 d, kw["ray_indices"] = s.ray_directions, s.ray_indices  # the field works once per ray
             rgb, sigma = self.final_field(s.positions, d, **kw)
-        with trusted_inputs():  # the sampler's samples and the field's outputs: no value checks
+        with trusted_inputs() if self.trusted_render else contextlib.nullcontext():  # nerfkern's own tensors
             final = self.renderer(rgb, sigma, sampled.samples)
         return ModelOutputs(final, sampled.coarse, rays, sampled.proposal_levels, sampled.stats)
 

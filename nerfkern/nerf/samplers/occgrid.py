@@ -18,6 +18,7 @@ model's ``state_dict`` (``sampler.estimator.*``).
 
 from __future__ import annotations
 
+import contextlib
 from typing import Optional, Sequence
 
 import torch
@@ -58,6 +59,9 @@ class OccGridSampler(B.UsesOps, nn.Module):
 
     #: a ray that misses the box meets no occupied cell: no samples
     skips_missed_rays = True
+    #: run the visibility test without value checks (its inputs are the march's samples and
+    #: the field's densities there; False: checked as any call)
+    trusted_visibility = True
 
     def __init__(self, aabb: Sequence[float], *, resolution: int = 64, levels: int = 1,
                  step_size: Optional[float] = None, early_stop_eps: float = 1e-4, alpha_thre: float = 0.0,
@@ -134,7 +138,7 @@ class OccGridSampler(B.UsesOps, nn.Module):
                         sigmas = field.density(x)
                 else:
                     sigmas = torch.empty((0,), dtype=ts.dtype, device=ts.device)
-            with trusted_inputs():  # the march's samples and the field's densities at them
+            with trusted_inputs() if self.trusted_visibility else contextlib.nullcontext():  # nerfkern's own
                 ri, ts, te, mask = est.keep_visible(ri, ts, te, packed_info, sigmas=sigmas,
                                                     early_stop_eps=self.early_stop_eps, alpha_thre=self.alpha_thre,
                                                     return_mask=True)
