@@ -26,15 +26,18 @@ the normalised direction and contracts it with the point's coefficients (vec3 ar
 ``[N]``, coeffs ``[N, K]``); the backward kernel gives the coefficients' and the directions'
 gradients (see ``spherical_harmonics_fwd_kernel`` / ``spherical_harmonics_bwd_kernel``).
 
-Tile binning (``isect_tiles`` sorted, on the CPU): with the Gaussians sorted by (image, depth
-bits, index), ``isect_tiles_box_kernel`` stores their tile boxes in that order (``tile_box``
-of :mod:`nerfkern.kernels.splat_raster`) and each one's tile count; ``isect_tiles_hist_kernel``
-counts the Gaussians per (image, tile) bucket (the four corners of each box in a 2D difference
-table, one table per part, summed and integrated by running sums), and
-after an exclusive scan of the counts ``isect_tiles_scatter_kernel`` walks the Gaussians in
-that order and writes each intersection at its bucket's cursor (a stable counting sort). Both
-split the tile rows into parts that own disjoint buckets, so no two threads write one place. Within a bucket the entries then follow depth bits,
-ties by index: the order of a stable sort of gsplat's 64-bit keys.
+Tile binning (``isect_tiles`` sorted, on the CPU): ``isect_tiles_box_kernel`` gives each
+Gaussian's tile box (``tile_box`` of :mod:`nerfkern.kernels.splat_raster`) and tile count, in
+index order. With the Gaussians sorted by (image, depth bits, index) and that order cut into
+``n_parts`` contiguous parts, ``isect_tiles_hist_kernel`` copies the boxes into sorted order
+and counts each part's Gaussians per (image, tile) bucket (the four corners of each box in a
+2D difference table, one table per part, integrated by running sums); after an exclusive scan
+of the counts over (bucket, part), ``isect_tiles_scatter_kernel`` walks each part's Gaussians
+in order and writes each intersection at the part's own cursor in its bucket (a stable
+counting sort; no two parts write one place). Within a bucket the entries then follow depth
+bits, ties by index: the order of a stable sort of gsplat's 64-bit keys.
+``isect_offset_encode_scan_kernel`` finds the tile offsets of sorted ids and, in the same
+launch, flags an unsorted pair.
 """
 
 from typing import Any
@@ -754,88 +757,86 @@ def spherical_harmonics_bwd_kernel(
 
 @wp.kernel(enable_backward=False)
 def isect_tiles_box_kernel(
-    ray_offset: int,
-    order: wp.array(dtype=wp.int64),
     means2d: wp.array(dtype=Any),
-    radii: wp.array(dtype=wp.int32),
+    radii: wp.array(dtype=wp.vec2i),
     tile_size: int,
     tile_width: int,
     tile_height: int,
     # outputs
     tiles_per_gauss: wp.array(dtype=wp.int32),
-    sorted_boxes: wp.array(dtype=wp.int32),
+    boxes: wp.array(dtype=wp.vec4i),
 ):
-    """Sorted position ``s`` of Gaussian ``i = order[s]``: its tile box
-    ``sorted_boxes[4 s : 4 s + 4] = (x0, y0, x1, y1)`` and ``tiles_per_gauss[i]``, the number of
-    its tiles. An ``i`` outside ``[0, M)`` gets an empty box."""
-    s = wp.tid() + ray_offset
-    g = order[s]
-    x0 = int(0)
-    y0 = int(0)
-    x1 = int(0)
-    y1 = int(0)
-    if g >= wp.int64(0) and g < wp.int64(tiles_per_gauss.shape[0]):
-        i = int(g)
-        x0, y0, x1, y1 = tile_box(means2d[2 * i], means2d[2 * i + 1], int(radii[2 * i]), int(radii[2 * i + 1]),
-                                  tile_size, tile_width, tile_height)
-        tiles_per_gauss[i] = wp.int32((x1 - x0) * (y1 - y0))
-    sorted_boxes[4 * s] = wp.int32(x0)
-    sorted_boxes[4 * s + 1] = wp.int32(y0)
-    sorted_boxes[4 * s + 2] = wp.int32(x1)
-    sorted_boxes[4 * s + 3] = wp.int32(y1)
+    """Gaussian ``i`` (``means2d [M]`` vec2, ``radii [M]`` vec2i): its tile box ``boxes[i] =
+    (x0, y0, x1, y1)`` (``tile_box``) and ``tiles_per_gauss[i]``, the number of its tiles."""
+    i = wp.tid()
+    mean = means2d[i]
+    r = radii[i]
+    x0, y0, x1, y1 = tile_box(mean[0], mean[1], int(r[0]), int(r[1]), tile_size, tile_width, tile_height)
+    tiles_per_gauss[i] = wp.int32((x1 - x0) * (y1 - y0))
+    boxes[i] = wp.vec4i(x0, y0, x1, y1)
 
 
 @wp.func
-def part_rows(j: int, n_parts: int, n_images: int, tile_height: int):
-    """``(q0, q1)``: the tile rows ``[q0, q1)`` of part ``j`` of ``n_parts`` (row
-    ``q = image tile_height + y``, ``n_images tile_height`` rows in all)."""
-    rows = wp.int64(n_images) * wp.int64(tile_height)
-    return rows * wp.int64(j) / wp.int64(n_parts), rows * wp.int64(j + 1) / wp.int64(n_parts)
+def part_range(j: int, n_parts: int, m: int):
+    """``(s0, s1)``: the sorted positions ``[m j / n_parts, m (j + 1) / n_parts)`` of part ``j``."""
+    return (int(wp.int64(m) * wp.int64(j) / wp.int64(n_parts)),
+            int(wp.int64(m) * wp.int64(j + 1) / wp.int64(n_parts)))
+
+
+@wp.func
+def box_in_grid(box: wp.vec4i, tile_width: int, tile_height: int):
+    """Whether ``box = (x0, y0, x1, y1)`` is a non-empty box inside the tile grid."""
+    return box[0] >= 0 and box[1] >= 0 and box[2] > box[0] and box[3] > box[1] and box[2] <= tile_width \
+        and box[3] <= tile_height
 
 
 @wp.kernel(enable_backward=False)
 def isect_tiles_hist_kernel(
     ray_offset: int,
+    order: wp.array(dtype=wp.int64),
     sorted_keys: wp.array(dtype=wp.int64),
-    sorted_boxes: wp.array(dtype=wp.int32),
+    boxes: wp.array(dtype=wp.vec4i),
     n_images: int,
     n_parts: int,
     tile_width: int,
     tile_height: int,
     # outputs
+    sorted_boxes: wp.array(dtype=wp.vec4i),
     corner_diffs: wp.array(dtype=wp.int32),
 ):
-    """Part ``j`` of ``n_parts``: the sorted Gaussians ``s`` in ``[M j / n_parts,
-    M (j + 1) / n_parts)``, each of image ``sorted_keys[s] >> 32`` with a non-empty box
-    ``sorted_boxes[4 s : 4 s + 4] = (x0, y0, x1, y1)``, add the box's four corners to the part's
-    own slab of ``corner_diffs`` (``[n_parts, n_images, tile_height + 1, tile_width + 1]``):
-    ``+1`` at ``(y0, x0)`` and ``(y1, x1)``, ``-1`` at ``(y0, x1)`` and ``(y1, x0)``. Summed over
-    the parts, the 2D running sum of a slab is the number of Gaussians per tile. Gaussians of
-    images outside ``[0, n_images)`` and writes outside the array are skipped."""
+    """Part ``j`` of ``n_parts``: the sorted Gaussians ``s`` of ``part_range`` (``m`` the
+    shortest of ``order``, ``sorted_keys``, ``sorted_boxes``), each Gaussian ``order[s]`` of
+    image ``sorted_keys[s] >> 32``: its box in sorted order, ``sorted_boxes[s] =
+    boxes[order[s]]`` (empty for an index outside ``boxes``), and, for a box inside the grid
+    (``box_in_grid``), its four corners added to the part's own slab of ``corner_diffs``
+    (``[n_parts, n_images, tile_height + 1, tile_width + 1]``): ``+1`` at ``(y0, x0)`` and
+    ``(y1, x1)``, ``-1`` at ``(y0, x1)`` and ``(y1, x0)``. The 2D running sum of slab ``j`` is
+    then part ``j``'s count per tile. Images outside ``[0, n_images)`` and writes outside the
+    array are skipped."""
     j = wp.tid() + ray_offset
-    m = wp.int64(wp.min(sorted_keys.shape[0], sorted_boxes.shape[0] / 4))
-    s0 = int(m * wp.int64(j) / wp.int64(n_parts))
-    s1 = int(m * wp.int64(j + 1) / wp.int64(n_parts))
+    m = wp.min(order.shape[0], wp.min(sorted_keys.shape[0], sorted_boxes.shape[0]))
+    s0, s1 = part_range(j, n_parts, m)
     sx = wp.int64(tile_width + 1)
     sy = wp.int64(tile_height + 1) * sx
     slab = wp.int64(j) * wp.int64(n_images) * sy
     n_diffs = wp.int64(corner_diffs.shape[0])
+    n_boxes = wp.int64(boxes.shape[0])
     for s in range(s0, s1):
+        g = order[s]
+        box = wp.vec4i(0, 0, 0, 0)
+        if g >= wp.int64(0) and g < n_boxes:
+            box = boxes[int(g)]
+        sorted_boxes[s] = box
         image = sorted_keys[s] >> wp.int64(32)
-        x0 = int(sorted_boxes[4 * s])
-        y0 = int(sorted_boxes[4 * s + 1])
-        x1 = int(sorted_boxes[4 * s + 2])
-        y1 = int(sorted_boxes[4 * s + 3])
-        if image >= wp.int64(0) and image < wp.int64(n_images) and x0 >= 0 and y0 >= 0 and x1 > x0 and y1 > y0 \
-                and x1 <= tile_width and y1 <= tile_height:
+        if image >= wp.int64(0) and image < wp.int64(n_images) and box_in_grid(box, tile_width, tile_height):
             at = slab + image * sy
             if at >= wp.int64(0) and at + sy <= n_diffs:
-                r0 = int(at + wp.int64(y0) * sx)
-                r1 = int(at + wp.int64(y1) * sx)
-                corner_diffs[r0 + x0] = corner_diffs[r0 + x0] + 1
-                corner_diffs[r0 + x1] = corner_diffs[r0 + x1] - 1
-                corner_diffs[r1 + x0] = corner_diffs[r1 + x0] - 1
-                corner_diffs[r1 + x1] = corner_diffs[r1 + x1] + 1
+                r0 = int(at + wp.int64(box[1]) * sx)
+                r1 = int(at + wp.int64(box[3]) * sx)
+                corner_diffs[r0 + box[0]] = corner_diffs[r0 + box[0]] + 1
+                corner_diffs[r0 + box[2]] = corner_diffs[r0 + box[2]] - 1
+                corner_diffs[r1 + box[0]] = corner_diffs[r1 + box[0]] - 1
+                corner_diffs[r1 + box[2]] = corner_diffs[r1 + box[2]] + 1
 
 
 @wp.kernel(enable_backward=False)
@@ -843,8 +844,7 @@ def isect_tiles_scatter_kernel(
     ray_offset: int,
     order: wp.array(dtype=wp.int64),
     sorted_keys: wp.array(dtype=wp.int64),
-    image_starts: wp.array(dtype=wp.int64),
-    sorted_boxes: wp.array(dtype=wp.int32),
+    sorted_boxes: wp.array(dtype=wp.vec4i),
     n_images: int,
     n_parts: int,
     tile_width: int,
@@ -855,47 +855,85 @@ def isect_tiles_scatter_kernel(
     isect_ids: wp.array(dtype=wp.int64),
     flatten_ids: wp.array(dtype=wp.int32),
 ):
-    """Part ``j`` (rows ``part_rows``): for each of its images, in sorted order ``s`` over
-    ``[image_starts[image], image_starts[image + 1])`` (``order[s]`` the flat Gaussian,
-    ``sorted_keys[s]`` its ``image << 32 | depth bits``, ``sorted_boxes[4 s : 4 s + 4]`` its box),
-    each tile of its box in the part's rows, row-major: bucket ``b = image T + tile``
-    (``T = tile_width tile_height``) takes position ``p = cursors[b]`` (from the bucket's start),
-    ``cursors[b] = p + 1``, ``isect_ids[p] = image << (32 + tile_n_bits) | tile << 32 | depth
-    bits`` and ``flatten_ids[p] = order[s]``. Reads and writes outside the arrays are skipped."""
+    """Part ``j`` (the sorted Gaussians ``s`` of ``part_range``, as in the histogram): each
+    tile of the box ``sorted_boxes[s]`` (one inside the grid, of an image ``image =
+    sorted_keys[s] >> 32`` in ``[0, n_images)``), row-major: bucket ``b = image T + tile``
+    (``T = tile_width tile_height``) takes position ``p = cursors[j B + b]`` (``B = n_images
+    T``: part ``j``'s own cursors, from where its entries of the bucket start),
+    ``cursors[j B + b] = p + 1``, ``isect_ids[p] = image << (32 + tile_n_bits) | tile << 32 |
+    depth bits`` and ``flatten_ids[p] = order[s]``. Writes outside the arrays are skipped."""
     j = wp.tid() + ray_offset
-    q0, q1 = part_rows(j, n_parts, n_images, tile_height)
-    n_tiles = tile_width * tile_height
-    m = wp.min(order.shape[0], wp.min(sorted_keys.shape[0], sorted_boxes.shape[0] / 4))
-    n = wp.int64(isect_ids.shape[0])
-    n_buckets = wp.int64(cursors.shape[0])
-    if q1 > q0:
-        image_lo = int(q0 / wp.int64(tile_height))
-        image_hi = wp.min(int((q1 - wp.int64(1)) / wp.int64(tile_height)), image_starts.shape[0] - 2)
-        for image in range(image_lo, image_hi + 1):
-            row0 = wp.int64(image) * wp.int64(tile_height)
-            ylo = int(wp.max(q0 - row0, wp.int64(0)))
-            yhi = int(wp.min(q1 - row0, wp.int64(tile_height)))
-            s0 = int(wp.max(image_starts[image], wp.int64(0)))
-            s1 = int(wp.min(image_starts[image + 1], wp.int64(m)))
-            high = wp.int64(image) << wp.int64(32 + tile_n_bits)
-            base = wp.int64(image) * wp.int64(n_tiles)
-            for s in range(s0, s1):
-                x0 = int(sorted_boxes[4 * s])
-                x1 = int(sorted_boxes[4 * s + 2])
-                y0 = wp.max(int(sorted_boxes[4 * s + 1]), ylo)
-                y1 = wp.min(int(sorted_boxes[4 * s + 3]), yhi)
-                low = high | (sorted_keys[s] & wp.int64(0xFFFFFFFF))
+    m = wp.min(order.shape[0], wp.min(sorted_keys.shape[0], sorted_boxes.shape[0]))
+    s0, s1 = part_range(j, n_parts, m)
+    n_tiles = wp.int64(tile_width) * wp.int64(tile_height)
+    n_buckets = wp.int64(n_images) * n_tiles
+    part = wp.int64(j) * n_buckets
+    n = isect_ids.shape[0]
+    if part >= wp.int64(0) and part + n_buckets <= wp.int64(cursors.shape[0]):
+        for s in range(s0, s1):
+            key = sorted_keys[s]
+            image = key >> wp.int64(32)
+            box = sorted_boxes[s]
+            if image >= wp.int64(0) and image < wp.int64(n_images) and box_in_grid(box, tile_width, tile_height):
+                low = (image << wp.int64(32 + tile_n_bits)) | (key & wp.int64(0xFFFFFFFF))
                 g = wp.int32(order[s])
-                for y in range(y0, y1):
-                    b0 = base + wp.int64(y * tile_width)
-                    if x0 >= 0 and x1 <= tile_width and b0 >= wp.int64(0) and b0 + wp.int64(tile_width) <= n_buckets:
-                        row = int(b0)
-                        for x in range(x0, x1):
-                            p = cursors[row + x]
-                            cursors[row + x] = p + 1
-                            if p >= 0 and wp.int64(p) < n:
-                                isect_ids[p] = low | (wp.int64(y * tile_width + x) << wp.int64(32))
-                                flatten_ids[p] = g
+                base = int(part + image * n_tiles)
+                w = box[2] - box[0]
+                skip = tile_width - w
+                tile = box[1] * tile_width + box[0]
+                x = int(0)
+                for k in range(w * (box[3] - box[1])):
+                    p = cursors[base + tile]
+                    cursors[base + tile] = p + 1
+                    if p >= 0 and p < n:
+                        isect_ids[p] = low | (wp.int64(tile) << wp.int64(32))
+                        flatten_ids[p] = g
+                    x += 1
+                    row_end = x == w
+                    tile += wp.where(row_end, skip + 1, 1)
+                    x = wp.where(row_end, 0, x)
+
+
+@wp.kernel(enable_backward=False)
+def isect_offset_encode_scan_kernel(
+    ray_offset: int,
+    isect_ids: wp.array(dtype=wp.int64),
+    n_parts: int,
+    n_tiles: int,
+    tile_n_bits: int,
+    # outputs
+    unsorted: wp.array(dtype=wp.int32),
+    offsets: wp.array(dtype=wp.int32),
+):
+    """Part ``j`` of ``n_parts``: ``unsorted[j] = 1`` when some pair ``isect_ids[i] >
+    isect_ids[i + 1]`` has ``i`` in ``part_range`` (of ``n - 1`` pairs), else 0; and, for
+    the tile rays ``r`` of ``part_range`` over the ``offsets`` (``r = image T + tile``), the
+    number of ``isect_ids`` whose ``(image, tile)`` part (``id >> 32``) is below ``r``'s (a
+    binary search: a count for sorted ids)."""
+    j = wp.tid() + ray_offset
+    n = isect_ids.shape[0]
+    flag = wp.int32(0)
+    i0, i1 = part_range(j, n_parts, wp.max(n - 1, 0))
+    for i in range(i0, i1):
+        if isect_ids[i + 1] < isect_ids[i]:
+            flag = wp.int32(1)
+    if j < unsorted.shape[0]:
+        unsorted[j] = flag
+    r0, r1 = part_range(j, n_parts, offsets.shape[0])
+    for r in range(r0, r1):
+        image = r / n_tiles
+        tile = r - image * n_tiles
+        key = (wp.int64(image) << wp.int64(tile_n_bits)) | wp.int64(tile)
+        lo = int(0)
+        hi = n
+        while lo < hi:
+            mid = lo + (hi - lo) / 2
+            if (isect_ids[mid] >> wp.int64(32)) < key:
+                lo = mid + 1
+            else:
+                hi = mid
+        offsets[r] = wp.int32(lo)
+
 
 for _T in FLOAT_TYPES:
     _a = wp.array(dtype=_T)
@@ -916,4 +954,4 @@ for _T in FLOAT_TYPES:
     wp.overload(spherical_harmonics_fwd_kernel, {"dirs": _v, "coeffs": _v2, "colors": _v})
     wp.overload(spherical_harmonics_bwd_kernel, {"dirs": _v, "coeffs": _v2, "grad_colors": _v,
                                                  "grad_coeffs": _v2, "grad_dirs": _v})
-    wp.overload(isect_tiles_box_kernel, {"means2d": _a})
+    wp.overload(isect_tiles_box_kernel, {"means2d": wp.array(dtype=wp.types.vector(2, _T))})

@@ -440,14 +440,15 @@ def _isect_count(means2d: Tensor, radii: Tensor, tile_size: int, tile_width: int
     return out
 
 
-def _isect_boxes(order: Tensor, means2d: Tensor, radii: Tensor, tile_size: int, tile_width: int,
+def _isect_boxes(means2d: Tensor, radii: Tensor, tile_size: int, tile_width: int,
                  tile_height: int) -> Tuple[Tensor, Tensor]:
-    m = order.shape[0]
+    m = radii.shape[0] // 2
     tiles = torch.empty((m,), dtype=torch.int32, device=means2d.device)
-    sorted_boxes = torch.empty((4 * m,), dtype=torch.int32, device=means2d.device)
-    launch(K.isect_tiles_box_kernel, m, [order, means2d, radii, tile_size, tile_width, tile_height, tiles,
-                                         sorted_boxes], means2d.device, m)
-    return tiles, sorted_boxes
+    boxes = torch.empty((4 * m,), dtype=torch.int32, device=means2d.device)
+    launch_elementwise(K.isect_tiles_box_kernel, m,
+                       [arr(means2d[:2 * m].view(m, 2), vec=2), arr(radii[:2 * m].view(m, 2), vec=2), tile_size,
+                        tile_width, tile_height, tiles, arr(boxes.view(m, 4), vec=4)], means2d.device)
+    return tiles, boxes
 
 
 def _isect_write(means2d: Tensor, radii: Tensor, depth_keys: Tensor, image_ids: Tensor, cum_tiles: Tensor,
@@ -462,22 +463,26 @@ def _isect_write(means2d: Tensor, radii: Tensor, depth_keys: Tensor, image_ids: 
     return isect_ids, flatten_ids
 
 
-def _isect_bin(order: Tensor, sorted_keys: Tensor, image_starts: Tensor, sorted_boxes: Tensor, n_images: int,
-               tile_width: int, tile_height: int, tile_n_bits: int, n_isects: int, n_parts: int,
+def _isect_bin(order: Tensor, sorted_keys: Tensor, boxes: Tensor, n_images: int, tile_width: int,
+               tile_height: int, tile_n_bits: int, n_isects: int, n_parts: int,
                zero_fill: int) -> Tuple[Tensor, Tensor]:
     dev = order.device
+    m = order.shape[0]
     new = torch.zeros if zero_fill else torch.empty
     isect_ids = new((n_isects,), dtype=torch.int64, device=dev)
     flatten_ids = new((n_isects,), dtype=torch.int32, device=dev)
+    sorted_boxes = torch.empty((m, 4), dtype=torch.int32, device=dev)
     diffs = torch.zeros((n_parts, n_images, tile_height + 1, tile_width + 1), dtype=torch.int32, device=dev)
     launch(K.isect_tiles_hist_kernel, n_parts,
-           [sorted_keys, sorted_boxes, n_images, n_parts, tile_width, tile_height, diffs.view(-1)], dev,
-           order.shape[0])
-    counts = diffs.sum(0, dtype=torch.int64).cumsum(1).cumsum(2)[:, :tile_height, :tile_width].reshape(-1)
-    cursors = (torch.cumsum(counts, 0) - counts).to(torch.int32)  # exclusive offsets: each bucket's start
+           [order, sorted_keys, arr(boxes.view(-1, 4), vec=4), n_images, n_parts, tile_width, tile_height,
+            arr(sorted_boxes, vec=4), diffs.view(-1)], dev, m)
+    counts = diffs.cumsum(2).cumsum(3)[:, :, :tile_height, :tile_width].reshape(n_parts, -1)  # [part, bucket]
+    total = counts.sum(0)
+    # each part's cursor in each bucket: the bucket's start, then the earlier parts' entries
+    cursors = (torch.cumsum(total, 0) - total) + (torch.cumsum(counts, 0) - counts)
     launch(K.isect_tiles_scatter_kernel, n_parts,
-           [order, sorted_keys, image_starts, sorted_boxes, n_images, n_parts, tile_width, tile_height, tile_n_bits,
-            cursors, isect_ids, flatten_ids], dev, order.shape[0] * n_parts + n_isects)
+           [order, sorted_keys, arr(sorted_boxes, vec=4), n_images, n_parts, tile_width, tile_height, tile_n_bits,
+            cursors.to(torch.int32).reshape(-1), isect_ids, flatten_ids], dev, m + n_isects)
     return isect_ids, flatten_ids
 
 
@@ -522,8 +527,9 @@ def isect_tiles(means2d: Tensor, radii: Tensor, depths: Tensor, tile_size: int, 
     On the CPU the sort is not a sort of the ids: the Gaussians are sorted once by
     ``image << 32 | depth_bits`` (stable, so equal keys stay in index order), and their
     intersections are then placed by a stable counting sort over the (image, tile) buckets
-    (a histogram, its exclusive scan, and a scatter in depth order, split by tile rows over
-    ``torch.get_num_threads()`` threads), which gives exactly the stable sort's order. On CUDA
+    (a histogram, its exclusive scan, and a scatter in depth order, the sorted Gaussians cut
+    into ``torch.get_num_threads()`` contiguous parts, each with its own cursors in every
+    bucket), which gives exactly the stable sort's order. On CUDA
     the ids are sorted (stable radix sort).
 
     Args:
@@ -601,6 +607,8 @@ def isect_tiles(means2d: Tensor, radii: Tensor, depths: Tensor, tile_size: int, 
     rad = radii.reshape(-1).clamp(-C.INT32_MAX, C.INT32_MAX).to(torch.int32).contiguous()
     keys = depth_keys(depths.reshape(-1))
     if sort and m > 0 and device.type == "cpu":
+        tiles, boxes = _isect_box_op(flat, rad, tile_size, tile_width, tile_height)
+        n_isects = _count_isects(tiles)
         if packed:
             keys = keys | (img << 32)
         elif n_img > 1:
@@ -610,12 +618,9 @@ def isect_tiles(means2d: Tensor, radii: Tensor, depths: Tensor, tile_size: int, 
         else:  # one image: the depth bits alone, as int32 with the sign bit flipped (the same order, cheaper)
             order = torch.sort((keys ^ 0x80000000).to(torch.int32), stable=True).indices
             sorted_keys = keys.index_select(0, order)
-        tiles, sorted_boxes = _isect_box_op(order, flat, rad, tile_size, tile_width, tile_height)
-        n_isects = _count_isects(tiles)
-        image_starts = torch.searchsorted(sorted_keys, torch.arange(n_img + 1, device=device) << 32)
-        n_parts = max(1, min(torch.get_num_threads(), n_img * tile_height))
-        isect_ids, flatten_ids = _isect_bin_op(order, sorted_keys, image_starts, sorted_boxes, n_img, tile_width,
-                                               tile_height, tile_bits, n_isects, n_parts, int(packed))
+        n_parts = max(1, min(torch.get_num_threads(), m))
+        isect_ids, flatten_ids = _isect_bin_op(order, sorted_keys, boxes, n_img, tile_width, tile_height, tile_bits,
+                                               n_isects, n_parts, int(packed))
         return tiles.reshape(lead), isect_ids, flatten_ids
     tiles = _isect_count_op(flat, rad, tile_size, tile_width, tile_height)
     n_isects = _count_isects(tiles)
@@ -638,15 +643,23 @@ def _count_isects(tiles: Tensor) -> int:
 # ------------------------------------------------------------------ isect_offset_encode
 
 
-def _offset_encode(isect_ids: Tensor, n_images: int, tile_width: int, tile_height: int, tile_n_bits: int) -> Tensor:
+def _offset_encode(isect_ids: Tensor, n_images: int, tile_width: int, tile_height: int, tile_n_bits: int,
+                   n_parts: int) -> Tuple[Tensor, Tensor]:
     n_tiles = tile_width * tile_height
-    out = torch.empty((n_images, tile_height, tile_width), dtype=torch.int32, device=isect_ids.device)
-    launch(KR.isect_offset_encode_fwd_kernel, n_images * n_tiles, [isect_ids, n_tiles, tile_n_bits, out.view(-1)],
-           isect_ids.device, n_images * n_tiles * 16)
-    return out
+    dev = isect_ids.device
+    out = torch.empty((n_images, tile_height, tile_width), dtype=torch.int32, device=dev)
+    unsorted = torch.zeros((n_parts,), dtype=torch.int32, device=dev)
+    if dev.type == "cpu":  # one pass per part: the sortedness flags and the offsets
+        launch(K.isect_offset_encode_scan_kernel, n_parts,
+               [isect_ids, n_parts, n_tiles, tile_n_bits, unsorted, out.view(-1)], dev,
+               isect_ids.shape[0] + n_images * n_tiles * 16)
+    else:  # one thread per tile ray (the caller checks the order)
+        launch(KR.isect_offset_encode_fwd_kernel, n_images * n_tiles, [isect_ids, n_tiles, tile_n_bits, out.view(-1)],
+               dev, n_images * n_tiles * 16)
+    return out, unsorted
 
 
-_offset_encode_op = KernelOp("isect_tile_offsets", _offset_encode, outputs=("offsets",))
+_offset_encode_op = KernelOp("isect_tile_offsets", _offset_encode, outputs=("offsets", "unsorted"))
 
 
 def isect_offset_encode(isect_ids: Tensor, n_images: int, tile_width: int, tile_height: int) -> Tensor:
@@ -657,7 +670,9 @@ def isect_offset_encode(isect_ids: Tensor, n_images: int, tile_width: int, tile_
     ``offsets[i, y, x]`` up to the next tile's offset (``n_isects`` after the last).
 
     Args:
-        isect_ids: ``[n_isects]`` int64, sorted (from :func:`isect_tiles` with ``sort=True``).
+        isect_ids: ``[n_isects]`` int64, sorted (from :func:`isect_tiles` with ``sort=True``);
+            ``ValueError`` otherwise (on the CPU found by the same in-bounds pass that
+            finds the offsets, so raised after it).
         n_images: int ``>= 1``.
         tile_width, tile_height: ints ``>= 1``.
 
@@ -674,9 +689,17 @@ def isect_offset_encode(isect_ids: Tensor, n_images: int, tile_width: int, tile_
     tile_width, tile_height = C.check_int("tile_width", tile_width, ge=1), C.check_int("tile_height", tile_height,
                                                                                      ge=1)
     _, tile_bits = key_bits(n_images, tile_width * tile_height)
+    message = "isect_ids must be sorted (isect_tiles with sort=True)"
+    cpu = isect_ids.device.type == "cpu"
     checks = C.ValueChecks()
-    if isect_ids.numel() > 1:
+    if isect_ids.numel() > 1 and not cpu:
         d = isect_ids.detach()
-        checks.require((d[1:] >= d[:-1]).all(), "isect_ids must be sorted (isect_tiles with sort=True)")
+        checks.require((d[1:] >= d[:-1]).all(), message)
     checks.run()
-    return _offset_encode_op(isect_ids.contiguous(), n_images, tile_width, tile_height, tile_bits)
+    n_parts = max(1, min(torch.get_num_threads(), isect_ids.shape[0])) if cpu else 1
+    offsets, unsorted = _offset_encode_op(isect_ids.contiguous(), n_images, tile_width, tile_height, tile_bits,
+                                          n_parts)
+    if isect_ids.numel() > 1 and cpu:  # the scan flagged any unsorted pair
+        checks.require(unsorted.max() == 0, message)
+        checks.run()
+    return offsets

@@ -243,14 +243,14 @@ def _splat_cases():
     yield "isect_tiles_write", sp._isect_write_op.forward_op, (m2.reshape(-1), rad, keys, no_ids, cum, int(cum[-1]), 3,
                                                                4, 3, 3, 4)
     ids = torch.sort(sp._isect_write_op(m2.reshape(-1), rad, keys, no_ids, cum, int(cum[-1]), 3, 4, 3, 3, 4)[0]).values
-    yield "isect_offset_encode", sp._offset_encode_op.forward_op, (ids, 2, 3, 3, 4)
+    for parts in (1, 2):
+        yield f"isect_offset_encode/{parts}", sp._offset_encode_op.forward_op, (ids, 2, 3, 3, 4, parts)
     sorted_keys, order = torch.sort(keys, stable=True)
-    yield "isect_tiles_box", sp._isect_box_op.forward_op, (order, m2.reshape(-1), rad, 4, 3, 3)
-    tiles_s, boxes = sp._isect_box_op(order, m2.reshape(-1), rad, 4, 3, 3)
-    starts = torch.searchsorted(sorted_keys, torch.arange(2) << 32)
+    yield "isect_tiles_box", sp._isect_box_op.forward_op, (m2.reshape(-1), rad, 4, 3, 3)
+    tiles, boxes = sp._isect_box_op(m2.reshape(-1), rad, 4, 3, 3)
     for parts in (1, 2):
         yield f"isect_tiles_bin/{parts}", sp._isect_bin_op.forward_op, (
-            order, sorted_keys, starts, boxes, 1, 3, 3, 4, int(tiles_s.sum()), parts, 0)
+            order, sorted_keys, boxes, 1, 3, 3, 4, int(tiles.sum()), parts, 0)
     n = 6
     means = torch.rand(n, 2, generator=gen, dtype=torch.float64) * 8
     conics = torch.tensor([0.5, 0.1, 0.4], dtype=torch.float64).repeat(n, 1)
