@@ -833,10 +833,10 @@ def isect_tiles_hist_kernel(
             if at >= wp.int64(0) and at + sy <= n_diffs:
                 r0 = int(at + wp.int64(box[1]) * sx)
                 r1 = int(at + wp.int64(box[3]) * sx)
-                corner_diffs[r0 + box[0]] = corner_diffs[r0 + box[0]] + 1
-                corner_diffs[r0 + box[2]] = corner_diffs[r0 + box[2]] - 1
-                corner_diffs[r1 + box[0]] = corner_diffs[r1 + box[0]] - 1
-                corner_diffs[r1 + box[2]] = corner_diffs[r1 + box[2]] + 1
+                wp.atomic_add(corner_diffs, r0 + box[0], 1)
+                wp.atomic_sub(corner_diffs, r0 + box[2], 1)
+                wp.atomic_sub(corner_diffs, r1 + box[0], 1)
+                wp.atomic_add(corner_diffs, r1 + box[2], 1)
 
 
 @wp.kernel(enable_backward=False)
@@ -883,8 +883,7 @@ def isect_tiles_scatter_kernel(
                 tile = box[1] * tile_width + box[0]
                 x = int(0)
                 for k in range(w * (box[3] - box[1])):
-                    p = cursors[base + tile]
-                    cursors[base + tile] = p + 1
+                    p = wp.atomic_add(cursors, base + tile, 1)  # the part's own cursor: no other writer
                     if p >= 0 and p < n:
                         isect_ids[p] = low | (wp.int64(tile) << wp.int64(32))
                         flatten_ids[p] = g
@@ -894,10 +893,16 @@ def isect_tiles_scatter_kernel(
                     x = wp.where(row_end, 0, x)
 
 
+#: ids read per load in the sortedness scan (one index computation per row of 8)
+SCAN_ROW = 8
+_SCAN_ROW = wp.constant(SCAN_ROW)
+
+
 @wp.kernel(enable_backward=False)
 def isect_offset_encode_scan_kernel(
     ray_offset: int,
     isect_ids: wp.array(dtype=wp.int64),
+    id_rows: wp.array(dtype=wp.types.vector(SCAN_ROW, wp.int64)),
     n_parts: int,
     n_tiles: int,
     tile_n_bits: int,
@@ -905,20 +910,35 @@ def isect_offset_encode_scan_kernel(
     unsorted: wp.array(dtype=wp.int32),
     offsets: wp.array(dtype=wp.int32),
 ):
-    """Part ``j`` of ``n_parts``: ``unsorted[j] = 1`` when some pair ``isect_ids[i] >
-    isect_ids[i + 1]`` has ``i`` in ``part_range`` (of ``n - 1`` pairs), else 0; and, for
-    the tile rays ``r`` of ``part_range`` over the ``offsets`` (``r = image T + tile``), the
-    number of ``isect_ids`` whose ``(image, tile)`` part (``id >> 32``) is below ``r``'s (a
-    binary search: a count for sorted ids)."""
+    """Part ``j`` of ``n_parts``: ``unsorted[j] = 1`` when an id is below the one before it
+    among the rows ``part_range`` of ``id_rows`` (the first ``8 R`` ids as ``R = n / 8`` rows
+    of 8, each row's first id compared with the id before the row; the last part also scans
+    the ids after the last row), else 0; and, for the tile rays ``r`` of ``part_range`` over
+    the ``offsets`` (``r = image T + tile``), the number of ``isect_ids`` whose ``(image,
+    tile)`` part (``id >> 32``) is below ``r``'s (a binary search: a count for sorted ids)."""
     j = wp.tid() + ray_offset
     n = isect_ids.shape[0]
-    flag = wp.int32(0)
-    i0, i1 = part_range(j, n_parts, wp.max(n - 1, 0))
-    for i in range(i0, i1):
-        if isect_ids[i + 1] < isect_ids[i]:
-            flag = wp.int32(1)
-    if j < unsorted.shape[0]:
-        unsorted[j] = flag
+    n_rows = wp.min(id_rows.shape[0], n / _SCAN_ROW)
+    bad = wp.int32(0)
+    q0, q1 = part_range(j, n_parts, n_rows)
+    if q1 > q0:
+        prev = id_rows[q0][0]
+        if q0 > 0:
+            prev = isect_ids[_SCAN_ROW * q0 - 1]
+        for q in range(q0, q1):
+            row = id_rows[q]
+            for k in range(_SCAN_ROW):
+                bad = wp.where(row[k] < prev, wp.int32(1), bad)
+                prev = row[k]
+    if j == n_parts - 1 and n > 0:
+        t0 = _SCAN_ROW * n_rows
+        prev = isect_ids[wp.max(t0 - 1, 0)]
+        for i in range(t0, n):
+            cur = isect_ids[i]
+            bad = wp.where(cur < prev, wp.int32(1), bad)
+            prev = cur
+    if j >= 0 and j < unsorted.shape[0]:
+        unsorted[j] = bad
     r0, r1 = part_range(j, n_parts, offsets.shape[0])
     for r in range(r0, r1):
         image = r / n_tiles

@@ -650,8 +650,10 @@ def _offset_encode(isect_ids: Tensor, n_images: int, tile_width: int, tile_heigh
     out = torch.empty((n_images, tile_height, tile_width), dtype=torch.int32, device=dev)
     unsorted = torch.zeros((n_parts,), dtype=torch.int32, device=dev)
     if dev.type == "cpu":  # one pass per part: the sortedness flags and the offsets
+        n_rows = isect_ids.shape[0] // K.SCAN_ROW
+        rows = arr(isect_ids[: n_rows * K.SCAN_ROW].view(n_rows, K.SCAN_ROW), vec=K.SCAN_ROW)
         launch(K.isect_offset_encode_scan_kernel, n_parts,
-               [isect_ids, n_parts, n_tiles, tile_n_bits, unsorted, out.view(-1)], dev,
+               [isect_ids, rows, n_parts, n_tiles, tile_n_bits, unsorted, out.view(-1)], dev,
                isect_ids.shape[0] + n_images * n_tiles * 16)
     else:  # one thread per tile ray (the caller checks the order)
         launch(KR.isect_offset_encode_fwd_kernel, n_images * n_tiles, [isect_ids, n_tiles, tile_n_bits, out.view(-1)],

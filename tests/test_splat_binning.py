@@ -1,12 +1,13 @@
 """The tile binning of :mod:`nerfkern.splat_projection` (``isect_tiles`` sorted,
 ``isect_offset_encode``): bitwise against the twin's stable sort of the 64-bit ids, with
 adversarial depth ties (equal, signed zeros, negative, NaN, infinite), several cameras, the
-packed layout, boxes outside the image, empty inputs and every split of the tile rows over
-threads. (Validation and the unsorted layout: tests/test_splat_raster.py.)
+packed layout, boxes outside the image, empty inputs and every split of the sorted Gaussians
+over threads; the offset scan's sortedness flag at every position. (Validation and the unsorted layout: tests/test_splat_raster.py.)
 """
 
 import math
 
+import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -134,3 +135,39 @@ def test_isect_tiles_sorted_bad_image_ids_stay_in_bounds():
         set_value_checks(old)
     assert tiles.tolist() == [1, 1, 1] and ids.numel() == 3
     assert flat.tolist() == [0, 0, 0] and ids[1:].tolist() == [0, 0]
+
+
+def test_isect_offset_encode_flags_every_unsorted_pair():
+    """The CPU scan that finds the offsets flags an id below its predecessor at every position
+    (inside a row of 8, at a row's start, across parts, in the ids after the last row), for
+    1-3 parts; non-decreasing ids (ties included) pass and give the twin's offsets."""
+    old = torch.get_num_threads()
+    try:
+        for threads in (1, 2, 3):
+            torch.set_num_threads(threads)
+            for n in (1, 2, 7, 8, 9, 16, 17, 25, 41):
+                k = torch.arange(n)
+                ids = (k // 3 << 32) | (k % 3 // 2 * 7)  # ties: pairs of equal ids
+                want = reference.isect_offset_encode(ids, 2, 4, 3)
+                assert torch.equal(nerfkern.isect_offset_encode(ids, 2, 4, 3), want)
+                for i in range(1, n):
+                    bad = ids.clone()
+                    bad[i] = bad[i - 1] - 1
+                    with pytest.raises(ValueError, match="isect_ids must be sorted"):
+                        nerfkern.isect_offset_encode(bad, 2, 4, 3)
+    finally:
+        torch.set_num_threads(old)
+
+
+def test_isect_offset_encode_unsorted_without_value_checks():
+    """With value checks off an unsorted list raises nothing and the offsets are the binary
+    search's (the twin's searchsorted), read in bounds."""
+    from nerfkern._checks import set_value_checks
+
+    ids = torch.tensor([5, 1, 3, 0, 7, 2, 2, 6, 4, 1, 0], dtype=torch.int64) << 32
+    old = set_value_checks(False)
+    try:
+        got = nerfkern.isect_offset_encode(ids, 1, 4, 2)
+    finally:
+        set_value_checks(old)
+    assert torch.equal(got, reference.isect_offset_encode(ids, 1, 4, 2))
