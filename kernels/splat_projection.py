@@ -821,12 +821,14 @@ def isect_tiles_hist_kernel(
     slab = wp.int64(j) * wp.int64(n_images) * sy
     n_diffs = wp.int64(corner_diffs.shape[0])
     n_boxes = wp.int64(boxes.shape[0])
-    for s in range(s0, s1):
+    for s in range(s0, s1):  # the gather alone first: its loads overlap
         g = order[s]
         box = wp.vec4i(0, 0, 0, 0)
         if g >= wp.int64(0) and g < n_boxes:
             box = boxes[int(g)]
         sorted_boxes[s] = box
+    for s in range(s0, s1):
+        box = sorted_boxes[s]
         image = sorted_keys[s] >> wp.int64(32)
         if image >= wp.int64(0) and image < wp.int64(n_images) and box_in_grid(box, tile_width, tile_height):
             at = slab + image * sy
