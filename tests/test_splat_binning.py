@@ -171,3 +171,23 @@ def test_isect_offset_encode_unsorted_without_value_checks():
     finally:
         set_value_checks(old)
     assert torch.equal(got, reference.isect_offset_encode(ids, 1, 4, 2))
+
+
+def test_isect_tiles_bin_skips_malformed_boxes():
+    """The histogram and the scatter count and place only boxes inside the grid of images in
+    range (one corner below 0, an end past the grid, an empty box, an order index outside the
+    boxes, an image outside [0, n_images) are skipped), for 1-3 parts, in bounds."""
+    from nerfkern import splat_projection as sp
+
+    boxes = torch.tensor([[0, 0, 2, 1], [-1, 0, 1, 1], [0, -1, 1, 1], [1, 0, 4, 1], [0, 1, 1, 3], [2, 0, 2, 1],
+                          [1, 1, 3, 2], [0, 0, 1, 1], [0, 0, 3, 2]], dtype=torch.int32)
+    order = torch.tensor([0, 1, 2, 3, 4, 5, 6, 9, 8])  # 9: no such box
+    depth = torch.arange(9, dtype=torch.int64) + 100
+    image = torch.tensor([0, 0, 0, 0, 0, 0, 0, 0, 1])  # the last one outside n_images = 1
+    keys = image << 32 | depth
+    want_tiles = [0, 1, 4, 5]  # Gaussian 0 on tiles 0, 1; Gaussian 6 on tiles 4, 5
+    for parts in (1, 2, 3):
+        ids, flat = sp._isect_bin_op(order, keys, boxes.reshape(-1), 1, 3, 2, 3, 5, parts, 1)
+        assert (ids[:4] >> 32).tolist() == want_tiles
+        assert (ids[:4] & 0xFFFFFFFF).tolist() == [100, 100, 106, 106]
+        assert flat.tolist() == [0, 0, 6, 6, 0] and ids[4].item() == 0
