@@ -1,12 +1,13 @@
 """The tile binning of :mod:`nerfkern.splat_projection` (``isect_tiles`` sorted,
 ``isect_offset_encode``): bitwise against the twin's stable sort of the 64-bit ids, with
 adversarial depth ties (equal, signed zeros, negative, NaN, infinite), several cameras, the
-packed layout, boxes outside the image, empty inputs and every split of the tile rows over
-threads. (Validation and the unsorted layout: tests/test_splat_raster.py.)
+packed layout, boxes outside the image, empty inputs and every split of the sorted Gaussians
+over threads; the offset scan's sortedness flag at every position. (Validation and the unsorted layout: tests/test_splat_raster.py.)
 """
 
 import math
 
+import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -134,3 +135,59 @@ def test_isect_tiles_sorted_bad_image_ids_stay_in_bounds():
         set_value_checks(old)
     assert tiles.tolist() == [1, 1, 1] and ids.numel() == 3
     assert flat.tolist() == [0, 0, 0] and ids[1:].tolist() == [0, 0]
+
+
+def test_isect_offset_encode_flags_every_unsorted_pair():
+    """The CPU scan that finds the offsets flags an id below its predecessor at every position
+    (inside a row of 8, at a row's start, across parts, in the ids after the last row), for
+    1-3 parts; non-decreasing ids (ties included) pass and give the twin's offsets."""
+    old = torch.get_num_threads()
+    try:
+        for threads in (1, 2, 3):
+            torch.set_num_threads(threads)
+            for n in (1, 2, 7, 8, 9, 16, 17, 25, 41):
+                k = torch.arange(n)
+                ids = (k // 3 << 32) | (k % 3 // 2 * 7)  # ties: pairs of equal ids
+                want = reference.isect_offset_encode(ids, 2, 4, 3)
+                assert torch.equal(nerfkern.isect_offset_encode(ids, 2, 4, 3), want)
+                for i in range(1, n):
+                    bad = ids.clone()
+                    bad[i] = bad[i - 1] - 1
+                    with pytest.raises(ValueError, match="isect_ids must be sorted"):
+                        nerfkern.isect_offset_encode(bad, 2, 4, 3)
+    finally:
+        torch.set_num_threads(old)
+
+
+def test_isect_offset_encode_unsorted_without_value_checks():
+    """With value checks off an unsorted list raises nothing and the offsets are the binary
+    search's (the twin's searchsorted), read in bounds."""
+    from nerfkern._checks import set_value_checks
+
+    ids = torch.tensor([5, 1, 3, 0, 7, 2, 2, 6, 4, 1, 0], dtype=torch.int64) << 32
+    old = set_value_checks(False)
+    try:
+        got = nerfkern.isect_offset_encode(ids, 1, 4, 2)
+    finally:
+        set_value_checks(old)
+    assert torch.equal(got, reference.isect_offset_encode(ids, 1, 4, 2))
+
+
+def test_isect_tiles_bin_skips_malformed_boxes():
+    """The histogram and the scatter count and place only boxes inside the grid of images in
+    range (one corner below 0, an end past the grid, an empty box, an order index outside the
+    boxes, an image outside [0, n_images) are skipped), for 1-3 parts, in bounds."""
+    from nerfkern import splat_projection as sp
+
+    boxes = torch.tensor([[0, 0, 2, 1], [-1, 0, 1, 1], [0, -1, 1, 1], [1, 0, 4, 1], [0, 1, 1, 3], [2, 0, 2, 1],
+                          [1, 1, 3, 2], [0, 0, 1, 1], [0, 0, 3, 2]], dtype=torch.int32)
+    order = torch.tensor([0, 1, 2, 3, 4, 5, 6, 9, 8])  # 9: no such box
+    depth = torch.arange(9, dtype=torch.int64) + 100
+    image = torch.tensor([0, 0, 0, 0, 0, 0, 0, 0, 1])  # the last one outside n_images = 1
+    keys = image << 32 | depth
+    want_tiles = [0, 1, 4, 5]  # Gaussian 0 on tiles 0, 1; Gaussian 6 on tiles 4, 5
+    for parts in (1, 2, 3):
+        ids, flat = sp._isect_bin_op(order, keys, boxes.reshape(-1), 1, 3, 2, 3, 5, parts, 1)
+        assert (ids[:4] >> 32).tolist() == want_tiles
+        assert (ids[:4] & 0xFFFFFFFF).tolist() == [100, 100, 106, 106]
+        assert flat.tolist() == [0, 0, 6, 6, 0] and ids[4].item() == 0
