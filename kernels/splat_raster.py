@@ -21,9 +21,12 @@ at the first Gaussian with ``T (1 - alpha) <= 1e-4``; otherwise ``color += alpha
 ``T *= 1 - alpha``. Out: ``color + T background``, ``alpha = 1 - T``, the final ``T``, and
 ``end`` = one past the last contributor's list index (the list start when none).
 
-Culling, which changes no result: ``rasterize_to_pixels_pack_kernel`` copies each
-intersection's Gaussian in list order (``isect_data [n, 7 + C]``: ``mx, my, a, b, c, o,
-skip``, then the colours) and its pixel box (``isect_boxes [n, 4]``: ``x0, x1, y0, y1``).
+Culling, which changes no result: ``rasterize_to_pixels_prepare_kernel`` writes one row
+per Gaussian (``[M, 7 + C]``: ``mx, my, a, b, c, o, skip``, then the colours) and its pixel
+box (``[M, 4]``: ``x0, x1, y0, y1``); ``rasterize_to_pixels_pack_kernel`` copies them per
+intersection in list order (``isect_data [n, 7 + C]``, ``isect_boxes [n, 4]``), which the
+backward reads; a forward without a backward walks the per-Gaussian rows through the
+flatten ids instead (the same values, so the same results).
 With ``L = ln(255 o) + 1e-3`` (``skip``; ``alpha < 1/255`` wherever ``sigma > L``), the box
 is the bounding box of the ellipse ``sigma <= L`` (half extents ``sqrt(2 L c / det)``,
 ``sqrt(2 L a / det)``, ``det = a c - b^2``) widened by 0.1% + 0.01 pixel, over the pixels
@@ -218,79 +221,102 @@ def pixel_span(lo: Any, hi: Any, n: int):
 
 
 @wp.kernel(enable_backward=False)
-def rasterize_to_pixels_pack_kernel(
+def rasterize_to_pixels_prepare_kernel(
     ray_offset: int,
     means2d: wp.array(dtype=Any),
     conics: wp.array(dtype=Any),
     colors: wp.array(dtype=Any),
     opacities: wp.array(dtype=Any),
-    flatten_ids: wp.array(dtype=wp.int32),
     channels: int,
     image_width: int,
     image_height: int,
     # outputs
+    gauss_data: wp.array(dtype=Any),
+    gauss_boxes: wp.array(dtype=wp.int32),
+):
+    """Gaussian ``g``: ``gauss_data[g (7 + C) :]`` = ``mx, my, a, b, c, o, skip``, then the ``C``
+    colours, and its pixel box ``gauss_boxes[4 g :] = (x0, x1, y0, y1)`` (module docstring:
+    every pixel outside it has ``alpha < 1/255``)."""
+    g = wp.tid() + ray_offset
+    stride = 7 + channels
+    db = g * stride
+    zero = opacities.dtype(0.0)
+    x0 = int(0)
+    x1 = image_width
+    y0 = int(0)
+    y1 = image_height
+    mx = means2d[2 * g]
+    my = means2d[2 * g + 1]
+    a = conics[3 * g]
+    b = conics[3 * g + 1]
+    c = conics[3 * g + 2]
+    o = opacities[g]
+    gauss_data[db] = mx
+    gauss_data[db + 1] = my
+    gauss_data[db + 2] = a
+    gauss_data[db + 3] = b
+    gauss_data[db + 4] = c
+    gauss_data[db + 5] = o
+    # sigma beyond which alpha < 1/255 for certain (NaN, never skipping, for a NaN o)
+    skip = wp.log(opacities.dtype(255.0) * o) + opacities.dtype(1e-3)
+    if o <= zero:
+        skip = opacities.dtype(-1.0)
+    gauss_data[db + 6] = skip
+    cb = g * channels
+    for k in range(channels):
+        gauss_data[db + 7 + k] = colors[cb + k]
+    det = a * c - b * b
+    trace = a + c
+    if o < opacities.dtype(1.0 / 255.0):
+        x1 = 0
+        y1 = 0
+    elif a > zero and c > zero and det > opacities.dtype(1e-4) * trace * trace:
+        # sigma <= ln(255 o) (+ 1e-3) on the ellipse, whose half extents are
+        # sqrt(2 L c / det), sqrt(2 L a / det); widened by 1e-3 relative + 0.01 pixel
+        lim = opacities.dtype(2.0) * skip / det
+        ex = wp.sqrt(lim * c) * opacities.dtype(1.001) + opacities.dtype(0.01)
+        ey = wp.sqrt(lim * a) * opacities.dtype(1.001) + opacities.dtype(0.01)
+        if wp.isfinite(mx) and wp.isfinite(my) and wp.isfinite(ex) and wp.isfinite(ey):
+            x0, x1 = pixel_span(mx - ex, mx + ex, image_width)
+            y0, y1 = pixel_span(my - ey, my + ey, image_height)
+    bb = 4 * g
+    gauss_boxes[bb] = wp.int32(x0)
+    gauss_boxes[bb + 1] = wp.int32(x1)
+    gauss_boxes[bb + 2] = wp.int32(y0)
+    gauss_boxes[bb + 3] = wp.int32(y1)
+
+
+@wp.kernel(enable_backward=False)
+def rasterize_to_pixels_pack_kernel(
+    ray_offset: int,
+    gauss_data: wp.array(dtype=Any),
+    gauss_boxes: wp.array(dtype=wp.int32),
+    flatten_ids: wp.array(dtype=wp.int32),
+    channels: int,
+    # outputs
     isect_data: wp.array(dtype=Any),
     isect_boxes: wp.array(dtype=wp.int32),
 ):
-    """Intersection ``j``: its Gaussian ``g = flatten_ids[j]`` copied into ``isect_data[j (6 + C) :]``
-    (``mx, my, a, b, c, o``, then the ``C`` colours) and its pixel box ``isect_boxes[4 j :] =
-    (x0, x1, y0, y1)`` (module docstring: every pixel outside it has ``alpha < 1/255``). A
-    flatten id outside ``[0, M)`` gets zeros and an empty box."""
+    """Intersection ``j``: the prepared row of its Gaussian ``g = flatten_ids[j]``
+    (``rasterize_to_pixels_prepare_kernel``) copied into ``isect_data[j (7 + C) :]`` and
+    ``isect_boxes[4 j :]``. A flatten id outside ``[0, M)`` gets zeros and an empty box."""
     j = wp.tid() + ray_offset
-    m = opacities.shape[0]
+    m = gauss_boxes.shape[0] / 4
     stride = 7 + channels
     db = j * stride
     g = int(flatten_ids[j])
-    zero = opacities.dtype(0.0)
-    x0 = int(0)
-    x1 = int(0)
-    y0 = int(0)
-    y1 = int(0)
+    bb = 4 * j
     if g < 0 or g >= m:
         for k in range(stride):
-            isect_data[db + k] = zero
+            isect_data[db + k] = isect_data.dtype(0.0)
+        for k in range(4):
+            isect_boxes[bb + k] = wp.int32(0)
     else:
-        mx = means2d[2 * g]
-        my = means2d[2 * g + 1]
-        a = conics[3 * g]
-        b = conics[3 * g + 1]
-        c = conics[3 * g + 2]
-        o = opacities[g]
-        isect_data[db] = mx
-        isect_data[db + 1] = my
-        isect_data[db + 2] = a
-        isect_data[db + 3] = b
-        isect_data[db + 4] = c
-        isect_data[db + 5] = o
-        # sigma beyond which alpha < 1/255 for certain (NaN, never skipping, for a NaN o)
-        skip = wp.log(opacities.dtype(255.0) * o) + opacities.dtype(1e-3)
-        if o <= zero:
-            skip = opacities.dtype(-1.0)
-        isect_data[db + 6] = skip
-        cb = g * channels
-        for k in range(channels):
-            isect_data[db + 7 + k] = colors[cb + k]
-        x1 = image_width
-        y1 = image_height
-        det = a * c - b * b
-        trace = a + c
-        if o < opacities.dtype(1.0 / 255.0):
-            x1 = 0
-            y1 = 0
-        elif a > zero and c > zero and det > opacities.dtype(1e-4) * trace * trace:
-            # sigma <= ln(255 o) (+ 1e-3) on the ellipse, whose half extents are
-            # sqrt(2 L c / det), sqrt(2 L a / det); widened by 1e-3 relative + 0.01 pixel
-            lim = opacities.dtype(2.0) * skip / det
-            ex = wp.sqrt(lim * c) * opacities.dtype(1.001) + opacities.dtype(0.01)
-            ey = wp.sqrt(lim * a) * opacities.dtype(1.001) + opacities.dtype(0.01)
-            if wp.isfinite(mx) and wp.isfinite(my) and wp.isfinite(ex) and wp.isfinite(ey):
-                x0, x1 = pixel_span(mx - ex, mx + ex, image_width)
-                y0, y1 = pixel_span(my - ey, my + ey, image_height)
-    bb = 4 * j
-    isect_boxes[bb] = wp.int32(x0)
-    isect_boxes[bb + 1] = wp.int32(x1)
-    isect_boxes[bb + 2] = wp.int32(y0)
-    isect_boxes[bb + 3] = wp.int32(y1)
+        sb = g * stride
+        for k in range(stride):
+            isect_data[db + k] = gauss_data[sb + k]
+        for k in range(4):
+            isect_boxes[bb + k] = gauss_boxes[4 * g + k]
 
 
 @wp.func
@@ -323,6 +349,7 @@ def rasterize_to_pixels_fwd_kernel(
     ray_offset: int,
     isect_data: wp.array(dtype=Any),
     isect_boxes: wp.array(dtype=wp.int32),
+    isect_rows: wp.array(dtype=wp.int32),
     backgrounds: wp.array(dtype=Any),
     masks: wp.array(dtype=wp.int32),
     offsets: wp.array(dtype=wp.int32),
@@ -341,7 +368,10 @@ def rasterize_to_pixels_fwd_kernel(
     """Tile ray ``r``: every pixel of its tile inside the image (module docstring), Gaussian
     by Gaussian over the tile's list, each over the pixels of its box in the tile; a pixel's
     running ``T`` lives in ``final_ts`` (negated once the pixel has stopped). ``backgrounds``
-    and ``masks`` are empty when not given."""
+    and ``masks`` are empty when not given. With ``isect_rows`` empty, list entry ``j`` is row
+    ``j`` of ``isect_data`` / ``isect_boxes`` (the packed intersections); otherwise those hold
+    one prepared row per Gaussian and entry ``j`` is row ``isect_rows[j]`` (the flatten ids;
+    one outside the rows is skipped). ``ends`` is empty when not wanted."""
     r = wp.tid() + ray_offset
     n_rays = offsets.shape[0]
     image = r / n_tiles
@@ -349,7 +379,12 @@ def rasterize_to_pixels_fwd_kernel(
     ty = tile / tile_width
     tx = tile - ty * tile_width
     stride = 7 + channels
-    n = isect_boxes.shape[0] / 4
+    n_data = isect_boxes.shape[0] / 4
+    by_row = isect_rows.shape[0] > 0
+    n = n_data
+    if by_row:
+        n = isect_rows.shape[0]
+    has_ends = ends.shape[0] > 0
     start, end = tile_range(offsets, r, n_rays, n)
     has_bg = backgrounds.shape[0] > 0
     masked = False
@@ -370,19 +405,30 @@ def rasterize_to_pixels_fwd_kernel(
             for k in range(channels):
                 render_colors[base + k] = zero
             final_ts[pix] = one
-            ends[pix] = wp.int32(start)
+            if has_ends:
+                ends[pix] = wp.int32(start)
     if not masked:
         done = int(0)
         for j in range(start, end):
-            x0, x1, y0, y1 = clipped_box(isect_boxes, j, tx0, x_end, ty0, y_end)
+            q = j
+            if by_row:
+                q = int(isect_rows[j])
+                if q < 0 or q >= n_data:
+                    continue
+            x0, x1, y0, y1 = clipped_box(isect_boxes, q, tx0, x_end, ty0, y_end)
             if x0 >= x1 or y0 >= y1:
                 continue
-            db = j * stride
+            db = q * stride
             mx, my, a, b, c, o, skip, c0, c1, c2 = packed_gaussian(isect_data, db, channels)
-            for y in range(y0, y1):
+            # while loops: cheaper on the CPU than range() iterators, the same pixels in the same order
+            y = y0
+            while y < y1:
                 py = render_alphas.dtype(y) + render_alphas.dtype(0.5)
                 row = (image * image_height + y) * image_width
-                for x in range(x0, x1):
+                y = y + 1
+                x = x0 - 1
+                while x < x1 - 1:
+                    x = x + 1
                     pix = row + x
                     t = final_ts[pix]
                     if t < zero:
@@ -406,7 +452,8 @@ def rasterize_to_pixels_fwd_kernel(
                         for k in range(channels):
                             render_colors[base + k] = render_colors[base + k] + w * isect_data[db + 7 + k]
                     final_ts[pix] = next_t
-                    ends[pix] = wp.int32(j + 1)
+                    if has_ends:
+                        ends[pix] = wp.int32(j + 1)
             if done >= n_pix:
                 break
     for y in range(ty0, y_end):
@@ -576,8 +623,9 @@ for _T in FLOAT_TYPES:
     _a = wp.array(dtype=_T)
     wp.overload(isect_tiles_count_kernel, {"means2d": _a})
     wp.overload(isect_tiles_write_kernel, {"means2d": _a})
-    wp.overload(rasterize_to_pixels_pack_kernel,
-                {"means2d": _a, "conics": _a, "colors": _a, "opacities": _a, "isect_data": _a})
+    wp.overload(rasterize_to_pixels_prepare_kernel,
+                {"means2d": _a, "conics": _a, "colors": _a, "opacities": _a, "gauss_data": _a})
+    wp.overload(rasterize_to_pixels_pack_kernel, {"gauss_data": _a, "isect_data": _a})
     wp.overload(rasterize_to_pixels_fwd_kernel,
                 {"isect_data": _a, "backgrounds": _a, "render_colors": _a, "render_alphas": _a, "final_ts": _a})
     wp.overload(rasterize_to_pixels_bwd_kernel,

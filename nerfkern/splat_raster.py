@@ -43,18 +43,56 @@ def _raster_forward(means2d: Tensor, conics: Tensor, colors: Tensor, opacities: 
     render_alphas = empty_output((n_images, image_height, image_width, 1), colors.dtype, device)
     final_ts = empty_output((n_images, image_height, image_width), colors.dtype, device)
     ends = torch.empty((n_images, image_height, image_width), dtype=torch.int32, device=device)
-    # each intersection's Gaussian, copied in list order, and its pixel box
+    # each Gaussian's row and pixel box, copied per intersection in list order
+    gauss_data, gauss_boxes = _prepare(means2d, conics, colors, opacities, image_width, image_height)
     isect_data = torch.empty((n, 7 + channels), dtype=colors.dtype, device=device)
     isect_boxes = torch.empty((n, 4), dtype=torch.int32, device=device)
     launch(K.rasterize_to_pixels_pack_kernel, n,
-           [means2d.view(-1), conics.view(-1), colors.view(-1), opacities, flatten_ids, channels, image_width,
-            image_height, isect_data.view(-1), isect_boxes.view(-1)], device, 4 * n)
+           [gauss_data.view(-1), gauss_boxes.view(-1), flatten_ids, channels, isect_data.view(-1),
+            isect_boxes.view(-1)], device, 2 * n)
     n_rays = isect_offsets.shape[0]
     launch(K.rasterize_to_pixels_fwd_kernel, n_rays,
-           [isect_data.view(-1), isect_boxes.view(-1), backgrounds.view(-1), masks, isect_offsets, channels,
-            image_width, image_height, tile_size, tile_width, n_rays // max(n_images, 1), render_colors.view(-1),
-            render_alphas.view(-1), final_ts.view(-1), ends.view(-1)], device, max(n_pix, n * tile_size))
+           [isect_data.view(-1), isect_boxes.view(-1), flatten_ids.new_empty((0,)), backgrounds.view(-1), masks,
+            isect_offsets, channels, image_width, image_height, tile_size, tile_width, n_rays // max(n_images, 1),
+            render_colors.view(-1), render_alphas.view(-1), final_ts.view(-1), ends.view(-1)], device,
+           max(n_pix, n * tile_size))
     return render_colors, render_alphas, final_ts, ends, isect_data, isect_boxes
+
+
+def _prepare(means2d: Tensor, conics: Tensor, colors: Tensor, opacities: Tensor, image_width: int,
+             image_height: int) -> Tuple[Tensor, Tensor]:
+    """Each Gaussian's row ``[M, 7 + C]`` and pixel box ``[M, 4]`` (kernels' module docstring)."""
+    m, channels = colors.shape
+    gauss_data = torch.empty((m, 7 + channels), dtype=colors.dtype, device=colors.device)
+    gauss_boxes = torch.empty((m, 4), dtype=torch.int32, device=colors.device)
+    launch(K.rasterize_to_pixels_prepare_kernel, m,
+           [means2d.view(-1), conics.view(-1), colors.view(-1), opacities, channels, image_width, image_height,
+            gauss_data.view(-1), gauss_boxes.view(-1)], colors.device, 4 * m)
+    return gauss_data, gauss_boxes
+
+
+def _render_forward(means2d: Tensor, conics: Tensor, colors: Tensor, opacities: Tensor, backgrounds: Tensor,
+                    masks: Tensor, isect_offsets: Tensor, flatten_ids: Tensor, image_width: int, image_height: int,
+                    tile_size: int, tile_width: int, n_images: int) -> Tuple[Tensor, Tensor]:
+    """The forward alone (no backward to feed): the walk reads each Gaussian's prepared row
+    through the flatten ids, and no per-intersection copy, ``ends`` or ``final_ts`` is kept.
+    The same values in the same order as :func:`_raster_forward`, so the same bits."""
+    channels = colors.shape[1]
+    device = means2d.device
+    n_pix = n_images * image_height * image_width
+    render_colors = empty_output((n_images, image_height, image_width, channels), colors.dtype, device)
+    render_alphas = empty_output((n_images, image_height, image_width, 1), colors.dtype, device)
+    final_ts = empty_output((n_pix,), colors.dtype, device)
+    gauss_data, gauss_boxes = _prepare(means2d, conics, colors, opacities, image_width, image_height)
+    n_rays = isect_offsets.shape[0]
+    if flatten_ids.shape[0] == 0:  # no list: an empty row index would mean "packed rows"
+        flatten_ids = flatten_ids.new_full((1,), -1)
+    launch(K.rasterize_to_pixels_fwd_kernel, n_rays,
+           [gauss_data.view(-1), gauss_boxes.view(-1), flatten_ids, backgrounds.view(-1), masks, isect_offsets,
+            channels, image_width, image_height, tile_size, tile_width, n_rays // max(n_images, 1),
+            render_colors.view(-1), render_alphas.view(-1), final_ts, flatten_ids.new_empty((0,))], device,
+           max(n_pix, flatten_ids.shape[0] * tile_size))
+    return render_colors, render_alphas
 
 
 def _raster_backward(saved, grads, needs) -> dict:
@@ -97,6 +135,9 @@ _raster_op = KernelOp("rasterize_to_pixels", _raster_forward,
                       differentiable_outputs=("render_colors", "render_alphas"),
                       save=("means2d", "conics", "colors", "opacities", "backgrounds", "absgrad_sink", "masks",
                             "isect_offsets", "flatten_ids", "final_ts", "ends", "isect_data", "isect_boxes"))
+
+
+_render_op = KernelOp("rasterize_to_pixels_render", _render_forward, outputs=("render_colors", "render_alphas"))
 
 
 def rasterize_to_pixels(means2d: Tensor, conics: Tensor, colors: Tensor, opacities: Tensor, image_width: int,
@@ -222,17 +263,32 @@ def rasterize_to_pixels(means2d: Tensor, conics: Tensor, colors: Tensor, opaciti
     if offs.numel() > 1:
         checks.require((offs[1:] >= offs[:-1]).all(), "isect_offsets must be non-decreasing")
     checks.run()
-    empty = means2d.new_zeros((0,))
-    sink = empty
-    if absgrad and means2d.requires_grad and torch.is_grad_enabled():
-        sink = torch.zeros((m, 2), dtype=dtype, device=device, requires_grad=True)
-        sink.register_hook(lambda g: setattr(means2d, "absgrad", g.reshape(means2d.shape)))
-    render_colors, render_alphas, *_ = _raster_op(
-        means2d.reshape(m, 2).contiguous(), conics.reshape(m, 3).contiguous(),
-        colors.reshape(m, channels).contiguous(), opacities.reshape(m).contiguous(),
-        empty if backgrounds is None else backgrounds.reshape(n_images, channels).contiguous(), sink,
-        means2d.new_zeros((0,), dtype=torch.int32) if masks is None else masks.reshape(-1).to(torch.int32),
-        isect_offsets.reshape(-1).to(torch.int32).contiguous(), flatten_ids.to(torch.int32).contiguous(),
-        image_width, image_height, tile_size, tile_width, n_images)
+    return _rasterize(means2d, conics, colors, opacities, image_width, image_height, tile_size, isect_offsets,
+                      flatten_ids, backgrounds, masks, absgrad, m, channels, n_images, image_dims, tile_width)
+
+
+def _rasterize(means2d, conics, colors, opacities, image_width, image_height, tile_size, isect_offsets, flatten_ids,
+               backgrounds, masks, absgrad, m, channels, n_images, image_dims, tile_width) -> Tuple[Tensor, Tensor]:
+    """:func:`rasterize_to_pixels` past its checks (``m`` Gaussians, ``n_images`` images of
+    dims ``image_dims``): the custom op with its backward where a gradient can flow, else the
+    forward alone (the same bits)."""
+    dtype, device = means2d.dtype, means2d.device
+    flat_masks = means2d.new_zeros((0,), dtype=torch.int32) if masks is None else masks.reshape(-1).to(torch.int32)
+    flat_bgs = means2d.new_zeros((0,)) if backgrounds is None else backgrounds.reshape(n_images, channels).contiguous()
+    args = (means2d.reshape(m, 2).contiguous(), conics.reshape(m, 3).contiguous(),
+            colors.reshape(m, channels).contiguous(), opacities.reshape(m).contiguous())
+    offsets = isect_offsets.reshape(-1).to(torch.int32).contiguous()
+    flat_ids = flatten_ids.to(torch.int32).contiguous()
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (means2d, conics, colors, opacities, backgrounds)
+                                       if t is not None):
+        sink = means2d.new_zeros((0,))
+        if absgrad and means2d.requires_grad:
+            sink = torch.zeros((m, 2), dtype=dtype, device=device, requires_grad=True)
+            sink.register_hook(lambda g: setattr(means2d, "absgrad", g.reshape(means2d.shape)))
+        render_colors, render_alphas, *_ = _raster_op(*args, flat_bgs, sink, flat_masks, offsets, flat_ids,
+                                                      image_width, image_height, tile_size, tile_width, n_images)
+    else:
+        render_colors, render_alphas = _render_op(*args, flat_bgs, flat_masks, offsets, flat_ids, image_width,
+                                                  image_height, tile_size, tile_width, n_images)
     return (render_colors.reshape(image_dims + (image_height, image_width, channels)),
             render_alphas.reshape(image_dims + (image_height, image_width, 1)))
