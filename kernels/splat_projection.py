@@ -536,6 +536,53 @@ _SH4K = wp.constant(wp.float64(1.984313483298443))
 _SH4M = wp.constant(wp.float64(-1.006230589874905))
 
 
+@wp.func
+def sh_color(d: Any, first: wp.array2d(dtype=Any), rest: wp.array2d(dtype=Any), i: int, k0: int, degree: int):
+    """``sum_{k < (degree+1)^2} Y_k(d / |d|) coeff_k`` (3-vectors; the basis of
+    ``spherical_harmonics_fwd_kernel``) with ``coeff_0 = first[i, 0]`` and ``coeff_k =
+    rest[i, k - k0]`` for ``k >= 1``."""
+    u = d[0]  # names the scalar type: type(u)
+    r = first[i, 0] * type(u)(_SH0)
+    if degree > 0:
+        inv = type(u)(1.0) / wp.sqrt(wp.dot(d, d))
+        x = d[0] * inv
+        y = d[1] * inv
+        z = d[2] * inv
+        a1 = type(u)(_SH1)
+        r += rest[i, 1 - k0] * (-a1 * y) + rest[i, 2 - k0] * (a1 * z) + rest[i, 3 - k0] * (-a1 * x)
+        if degree > 1:
+            z2 = z * z
+            c1 = x * x - y * y
+            s1 = type(u)(2.0) * x * y
+            a2 = type(u)(_SH2A)
+            tb = type(u)(_SH2B) * z
+            q = type(u)(_SH2Q1) * z2 + type(u)(_SH2Q0)
+            r += (rest[i, 4 - k0] * (a2 * s1) + rest[i, 5 - k0] * (tb * y) + rest[i, 6 - k0] * q
+                  + rest[i, 7 - k0] * (tb * x) + rest[i, 8 - k0] * (a2 * c1))
+            if degree > 2:
+                c2 = x * c1 - y * s1
+                s2 = x * s1 + y * c1
+                a3 = type(u)(_SH3A)
+                tb3 = type(u)(_SH3B) * z
+                t3 = type(u)(_SH3C1) * z2 + type(u)(_SH3C0)
+                pz = z * (type(u)(_SH3P1) * z2 + type(u)(_SH3P0))
+                r += (rest[i, 9 - k0] * (a3 * s2) + rest[i, 10 - k0] * (tb3 * s1) + rest[i, 11 - k0] * (t3 * y)
+                      + rest[i, 12 - k0] * pz + rest[i, 13 - k0] * (t3 * x) + rest[i, 14 - k0] * (tb3 * c1)
+                      + rest[i, 15 - k0] * (a3 * c2))
+                if degree > 3:
+                    c3 = x * c2 - y * s2
+                    s3 = x * s2 + y * c2
+                    a4 = type(u)(_SH4A)
+                    tb4 = type(u)(_SH4B) * z
+                    t4 = type(u)(_SH4C1) * z2 + type(u)(_SH4C0)
+                    td = z * (type(u)(_SH4D1) * z2 + type(u)(_SH4D0))
+                    r += (rest[i, 16 - k0] * (a4 * s3) + rest[i, 17 - k0] * (tb4 * s2) + rest[i, 18 - k0] * (t4 * s1)
+                          + rest[i, 19 - k0] * (td * y) + rest[i, 20 - k0] * (type(u)(_SH4K) * z * pz + type(u)(_SH4M) * q)
+                          + rest[i, 21 - k0] * (td * x) + rest[i, 22 - k0] * (t4 * c1) + rest[i, 23 - k0] * (tb4 * c2)
+                          + rest[i, 24 - k0] * (a4 * c3))
+    return r
+
+
 @wp.kernel(enable_backward=False)
 def spherical_harmonics_fwd_kernel(
     dirs: wp.array(dtype=Any),
@@ -562,45 +609,43 @@ def spherical_harmonics_fwd_kernel(
     if not masks[i]:
         colors[i] = wp.vector(type(u)(0.0), type(u)(0.0), type(u)(0.0))
         return
-    r = coeffs[i, 0] * type(u)(_SH0)
-    if degree > 0:
-        inv = type(u)(1.0) / wp.sqrt(wp.dot(d, d))
-        x = d[0] * inv
-        y = d[1] * inv
-        z = d[2] * inv
-        a1 = type(u)(_SH1)
-        r += coeffs[i, 1] * (-a1 * y) + coeffs[i, 2] * (a1 * z) + coeffs[i, 3] * (-a1 * x)
-        if degree > 1:
-            z2 = z * z
-            c1 = x * x - y * y
-            s1 = type(u)(2.0) * x * y
-            a2 = type(u)(_SH2A)
-            tb = type(u)(_SH2B) * z
-            q = type(u)(_SH2Q1) * z2 + type(u)(_SH2Q0)
-            r += (coeffs[i, 4] * (a2 * s1) + coeffs[i, 5] * (tb * y) + coeffs[i, 6] * q
-                  + coeffs[i, 7] * (tb * x) + coeffs[i, 8] * (a2 * c1))
-            if degree > 2:
-                c2 = x * c1 - y * s1
-                s2 = x * s1 + y * c1
-                a3 = type(u)(_SH3A)
-                tb3 = type(u)(_SH3B) * z
-                t3 = type(u)(_SH3C1) * z2 + type(u)(_SH3C0)
-                pz = z * (type(u)(_SH3P1) * z2 + type(u)(_SH3P0))
-                r += (coeffs[i, 9] * (a3 * s2) + coeffs[i, 10] * (tb3 * s1) + coeffs[i, 11] * (t3 * y)
-                      + coeffs[i, 12] * pz + coeffs[i, 13] * (t3 * x) + coeffs[i, 14] * (tb3 * c1)
-                      + coeffs[i, 15] * (a3 * c2))
-                if degree > 3:
-                    c3 = x * c2 - y * s2
-                    s3 = x * s2 + y * c2
-                    a4 = type(u)(_SH4A)
-                    tb4 = type(u)(_SH4B) * z
-                    t4 = type(u)(_SH4C1) * z2 + type(u)(_SH4C0)
-                    td = z * (type(u)(_SH4D1) * z2 + type(u)(_SH4D0))
-                    r += (coeffs[i, 16] * (a4 * s3) + coeffs[i, 17] * (tb4 * s2) + coeffs[i, 18] * (t4 * s1)
-                          + coeffs[i, 19] * (td * y) + coeffs[i, 20] * (type(u)(_SH4K) * z * pz + type(u)(_SH4M) * q)
-                          + coeffs[i, 21] * (td * x) + coeffs[i, 22] * (t4 * c1) + coeffs[i, 23] * (tb4 * c2)
-                          + coeffs[i, 24] * (a4 * c3))
+    r = sh_color(d, coeffs, coeffs, i, 0, degree)
     colors[i] = r
+
+
+@wp.kernel(enable_backward=False)
+def spherical_harmonics_render_kernel(
+    means: wp.array(dtype=Any),
+    cam_x: Any,
+    cam_y: Any,
+    cam_z: Any,
+    sh0: wp.array2d(dtype=Any),
+    shn: wp.array2d(dtype=Any),
+    radii: wp.array2d(dtype=wp.int32),
+    depths: wp.array(dtype=Any),
+    degree: int,
+    with_depth: int,
+    # outputs
+    colors: wp.array2d(dtype=Any),
+):
+    """Gaussian ``i`` seen from the camera centre ``cam``: ``colors[i, :3] = max(sh + 0.5, 0)``
+    (NaN stays NaN), ``sh`` the colour of ``spherical_harmonics_fwd_kernel`` for the direction
+    ``means[i] - cam`` and the coefficients ``sh0[i, 0]``, ``shn[i, k - 1]``, or 0 where a radius
+    ``radii[i]`` is ``<= 0``; with ``with_depth``, ``colors[i, 3] = depths[i]``."""
+    i = wp.tid()
+    m = means[i]
+    u = m[0]  # names the scalar type: type(u)
+    zero = type(u)(0.0)
+    r = wp.vector(zero, zero, zero)
+    if radii[i, 0] > 0 and radii[i, 1] > 0:
+        d = m - wp.vector(cam_x, cam_y, cam_z)
+        r = sh_color(d, sh0, shn, i, 1, degree)
+    half = type(u)(0.5)
+    for k in range(3):
+        v = r[k] + half
+        colors[i, k] = wp.where(v < zero, zero, v)
+    if with_depth != 0:
+        colors[i, 3] = depths[i]
 
 
 @wp.kernel(enable_backward=False)
@@ -914,6 +959,8 @@ for _T in FLOAT_TYPES:
     _v = wp.array(dtype=wp.types.vector(3, _T))
     _v2 = wp.array2d(dtype=wp.types.vector(3, _T))
     wp.overload(spherical_harmonics_fwd_kernel, {"dirs": _v, "coeffs": _v2, "colors": _v})
+    wp.overload(spherical_harmonics_render_kernel, {"means": _v, "cam_x": _T, "cam_y": _T, "cam_z": _T, "sh0": _v2,
+                                                    "shn": _v2, "depths": _a, "colors": wp.array2d(dtype=_T)})
     wp.overload(spherical_harmonics_bwd_kernel, {"dirs": _v, "coeffs": _v2, "grad_colors": _v,
                                                  "grad_coeffs": _v2, "grad_dirs": _v})
     wp.overload(isect_tiles_box_kernel, {"means2d": _a})

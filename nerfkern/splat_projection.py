@@ -123,6 +123,11 @@ def quat_scale_to_covar_preci(quats: Tensor, scales: Tensor, compute_covar: bool
 # ------------------------------------------------------------------ fully_fused_projection
 
 
+#: the projection's work per (camera, Gaussian) pair in samples, for splitting a CPU launch
+#: over threads (a pair costs about as much as 16 samples of the per-sample kernels)
+_PROJ_WORK = 16
+
+
 def _proj_forward(means: Tensor, covars: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, viewmats: Tensor,
                   Ks: Tensor, width: int, height: int, eps2d: float, near_plane: float, far_plane: float,
                   radius_clip: float, calc_compensations: int) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
@@ -139,7 +144,7 @@ def _proj_forward(means: Tensor, covars: Tensor, quats: Tensor, scales: Tensor, 
            [_flat(means), _flat(covars), _flat(quats), _flat(scales), _flat(opacities), _flat(viewmats), _flat(Ks),
             c, n, width, height, scalar(eps2d, dt), scalar(near_plane, dt), scalar(far_plane, dt),
             scalar(radius_clip, dt), int(covars.dim() > 1), int(opacities.dim() > 1), calc_compensations,
-            _flat(radii), _flat(means2d), _flat(depths), _flat(conics), _flat(comps)], dev, b * c * n)
+            _flat(radii), _flat(means2d), _flat(depths), _flat(conics), _flat(comps)], dev, b * c * n * _PROJ_WORK)
     return means2d, depths, conics, comps, radii
 
 
@@ -342,6 +347,65 @@ def _sh_backward(saved, grads, needs) -> dict:
                         int(want_dirs), arr(g_coeffs, vec=3), arr(g_dirs, vec=3)],
                        dev, n * (saved.degree + 1) ** 2)
     return {"coeffs": g_coeffs, "dirs": g_dirs if want_dirs else None}
+
+
+def _sh_render(means: Tensor, cam_x: float, cam_y: float, cam_z: float, sh0: Tensor, shN: Tensor, radii: Tensor,
+               depths: Tensor, degree: int, with_depth: int) -> Tensor:
+    n = means.shape[0]
+    colors = empty_output((n, 4 if with_depth else 3), means.dtype, means.device)
+    cam = [scalar(v, means.dtype) for v in (cam_x, cam_y, cam_z)]
+    launch_elementwise(K.spherical_harmonics_render_kernel, n,
+                       [arr(means, vec=3), *cam, arr(sh0, vec=3), arr(shN, vec=3), radii, depths, degree,
+                        with_depth, colors], means.device, n * (degree + 1) ** 2)
+    return colors
+
+
+#: the model's colours for one camera, forward only, from trusted inputs: ``means [M, 3]``,
+#: the camera centre ``campos`` as three floats, ``sh0 [M, 1, 3]``, ``shN [M, K - 1, 3]``, ``radii [M, 2]`` int32,
+#: ``depths [M]``; ``clamp_min(spherical_harmonics(degree, means - campos, cat([sh0, shN], 1),
+#: masks=(radii > 0).all(-1)) + 0.5, 0)`` bit for bit, with ``depths`` as a fourth channel
+#: when ``with_depth``
+_sh_render_op = KernelOp("spherical_harmonics_render", _sh_render, outputs=("colors",))
+
+
+def project_trusted(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, viewmats: Tensor, Ks: Tensor,
+                    width: int, height: int, eps2d: float, near_plane: float, far_plane: float,
+                    radius_clip: float) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+    """:func:`fully_fused_projection` (dense, no compensations) of ``means [N, 3]`` etc. into
+    the cameras ``viewmats [C, 4, 4]``, ``Ks [C, 3, 3]``, without its checks (the caller's
+    inputs are known good): ``(radii [C, N, 2], means2d [C, N, 2], depths [C, N], conics
+    [C, N, 3])``, the same bits."""
+    n, c = means.shape[0], viewmats.shape[0]
+    none = means.new_empty((0,))
+    means2d, depths, conics, _, radii = _fully_fused_projection(
+        means.reshape(1, n, 3).contiguous(), none, quats.reshape(1, n, 4).contiguous(),
+        scales.reshape(1, n, 3).contiguous(), opacities.detach().reshape(1, n).contiguous(),
+        viewmats.reshape(1, c, 4, 4).contiguous(), Ks.detach().reshape(1, c, 3, 3).contiguous(), width, height, eps2d,
+        near_plane, far_plane, radius_clip, 0)
+    return radii.reshape(c, n, 2), means2d.reshape(c, n, 2), depths.reshape(c, n), conics.reshape(c, n, 3)
+
+
+def sh_colors_trusted(degree: int, means: Tensor, campos: Tensor, sh0: Tensor, shN: Tensor, radii: Tensor,
+                      depths: Optional[Tensor] = None) -> Tensor:
+    """The colours the gsplat front gives the rasterizer from spherical harmonics, for one
+    camera at ``campos [3]``, without checks: ``clamp_min(spherical_harmonics(degree, means -
+    campos, cat([sh0, shN], 1), masks=(radii > 0).all(-1)) + 0.5, 0)`` (``[N, 3]``; with
+    ``depths [N]`` appended as a fourth channel, ``[N, 4]``), bit for bit, without forming the
+    concatenated coefficients or the directions. Forward only."""
+    degree = C.check_int("degree", degree, ge=0, le=4)
+    n = means.shape[0]
+    if means.shape != (n, 3) or sh0.shape != (n, 1, 3) or shN.dim() != 3 or shN.shape[0] != n or \
+            shN.shape[2] != 3 or 1 + shN.shape[1] < (degree + 1) ** 2 or radii.shape != (n, 2) or \
+            (depths is not None and depths.shape != (n,)) or campos.numel() != 3:
+        raise ValueError(f"sh_colors_trusted: means [N, 3], campos [3], sh0 [N, 1, 3], shN [N, K - 1, 3] with "
+                         f"K >= {(degree + 1) ** 2}, radii [N, 2], depths [N]; got {C.shape_str(means)}, "
+                         f"{C.shape_str(campos)}, {C.shape_str(sh0)}, {C.shape_str(shN)}, {C.shape_str(radii)}, "
+                         f"{None if depths is None else C.shape_str(depths)}")
+    with_depth = depths is not None
+    cam_x, cam_y, cam_z = campos.detach().reshape(3).tolist()  # exact: a float32 or float64 value is a Python float
+    return _sh_render_op(means.contiguous(), cam_x, cam_y, cam_z, sh0.contiguous(), shN.contiguous(),
+                         radii.to(torch.int32).contiguous(), (depths if with_depth else means[:, 0]).contiguous(),
+                         degree, int(with_depth))
 
 
 #: the fused colour op on flat rows: ``dirs [M, 3]``, ``coeffs [M, K, 3]``, ``masks [M]`` (bool)

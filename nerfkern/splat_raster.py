@@ -140,6 +140,23 @@ _raster_op = KernelOp("rasterize_to_pixels", _raster_forward,
 _render_op = KernelOp("rasterize_to_pixels_render", _render_forward, outputs=("render_colors", "render_alphas"))
 
 
+def rasterize_trusted(means2d: Tensor, conics: Tensor, colors: Tensor, opacities: Tensor, image_width: int,
+                      image_height: int, tile_size: int, isect_offsets: Tensor, flatten_ids: Tensor) -> Tuple[Tensor, Tensor]:
+    """:func:`rasterize_to_pixels` of one image, forward only and without its checks (the
+    caller's lists come from :func:`isect_tiles` and :func:`isect_offset_encode` of these
+    Gaussians): ``means2d [M, 2]``, ``conics [M, 3]``, ``colors [M, C]``, ``opacities [M]``,
+    ``isect_offsets [tile_height, tile_width]``, ``flatten_ids [n_isects]``; no backgrounds or
+    masks. Returns ``render_colors [H, W, C]``, ``render_alphas [H, W, 1]``, the same bits."""
+    m, channels = colors.shape
+    tile_height, tile_width = isect_offsets.shape[-2:]
+    rc, ra = _render_op(means2d.reshape(m, 2).contiguous(), conics.reshape(m, 3).contiguous(), colors.contiguous(),
+                        opacities.reshape(m).contiguous(), means2d.new_zeros((0,)),
+                        means2d.new_zeros((0,), dtype=torch.int32), isect_offsets.reshape(-1).to(torch.int32)
+                        .contiguous(), flatten_ids.to(torch.int32).contiguous(), image_width, image_height, tile_size,
+                        tile_width, 1)
+    return rc.reshape(image_height, image_width, channels), ra.reshape(image_height, image_width, 1)
+
+
 def rasterize_to_pixels(means2d: Tensor, conics: Tensor, colors: Tensor, opacities: Tensor, image_width: int,
                         image_height: int, tile_size: int, isect_offsets: Tensor, flatten_ids: Tensor,
                         backgrounds: Optional[Tensor] = None, masks: Optional[Tensor] = None, packed: bool = False,

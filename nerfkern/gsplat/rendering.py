@@ -234,6 +234,47 @@ def rasterize_with(ops, means: Tensor, quats: Optional[Tensor], scales: Optional
     return render_colors, render_alphas, meta
 
 
+def render_trusted(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, sh0: Tensor, shN: Tensor,
+                   viewmat: Tensor, K: Tensor, width: int, height: int, *, sh_degree: int, tile_size: int = 16,
+                   render_mode: str = "RGB") -> Tuple[Tensor, Tensor, Dict]:
+    """:func:`rasterization` of ``N`` Gaussians with spherical-harmonics colours ``cat([sh0,
+    shN], 1)`` into one camera (``viewmat [4, 4]``, ``K [3, 3]``), dense, classic, no
+    backgrounds, ``render_mode`` ``"RGB"`` or ``"RGB+ED"``, the other options at their
+    defaults; forward only, for inputs known good (no value checks: the caller is nerfkern's
+    own model). The same images and ``meta`` bit for bit, in less time: the checks are skipped,
+    the colours come from one kernel reading ``sh0`` and ``shN`` in place, and the rasterizer
+    keeps no state for a backward. Call it with gradients disabled."""
+    from nerfkern import splat_projection as sp
+    from nerfkern import splat_raster as sr
+
+    if render_mode not in ("RGB", "RGB+ED"):
+        raise ValueError(f"render_trusted renders 'RGB' or 'RGB+ED', got {render_mode!r}")
+    viewmats, Ks = viewmat[None], K[None]
+    radii, means2d, depths, conics = sp.project_trusted(means, quats, scales, opacities, viewmats, Ks, width, height,
+                                                        0.3, 0.01, 1e10, 0.0)
+    campos = torch.inverse(viewmats)[..., :3, 3]
+    colors = sp.sh_colors_trusted(sh_degree, means, campos, sh0, shN, radii[0],
+                                  depths[0] if render_mode == "RGB+ED" else None)
+    tile_width = math.ceil(width / float(tile_size))
+    tile_height = math.ceil(height / float(tile_size))
+    tiles_per_gauss, isect_ids, flatten_ids = sp.isect_tiles(means2d, radii, depths, tile_size, tile_width,
+                                                             tile_height, n_images=1)
+    _, tile_bits = sp.key_bits(1, tile_width * tile_height)
+    isect_offsets = sp._offset_encode_op(isect_ids.contiguous(), 1, tile_width, tile_height, tile_bits)
+    opacities = opacities[None]
+    render_colors, render_alphas = sr.rasterize_trusted(means2d[0], conics[0], colors, opacities[0], width, height,
+                                                        tile_size, isect_offsets, flatten_ids)
+    render_colors, render_alphas = render_colors[None], render_alphas[None]
+    if render_mode == "RGB+ED":
+        render_colors = torch.cat([render_colors[..., :-1],
+                                   render_colors[..., -1:] / render_alphas.clamp(min=1e-10)], dim=-1)
+    meta = dict(batch_ids=None, camera_ids=None, gaussian_ids=None, radii=radii, means2d=means2d, depths=depths,
+                conics=conics, opacities=opacities, tile_width=tile_width, tile_height=tile_height,
+                tiles_per_gauss=tiles_per_gauss, isect_ids=isect_ids, flatten_ids=flatten_ids,
+                isect_offsets=isect_offsets, width=width, height=height, tile_size=tile_size, n_batches=1, n_cameras=1)
+    return render_colors, render_alphas, meta
+
+
 def rasterization(
     means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, colors: Tensor, viewmats: Tensor, Ks: Tensor,
     width: int, height: int, near_plane: float = 0.01, far_plane: float = 1e10, radius_clip: float = 0.0,

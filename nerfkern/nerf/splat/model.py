@@ -158,14 +158,21 @@ class GaussianModel(nn.Module):
         """Rasterize into one camera: ``(rgb [H, W, 3], alpha [H, W, 1], depth [H, W, 1] or None,
         meta)`` on the model's background; ``meta`` as gsplat's (``means2d`` keeps its gradient)."""
         from nerfkern.gsplat import rasterization
+        from nerfkern.gsplat.rendering import render_trusted
 
         p = self.params
-        colors = torch.cat([p["sh0"], p["shN"]], dim=1)
-        img, alpha, meta = rasterization(
-            p["means"], p["quats"], torch.exp(p["scales"]), torch.sigmoid(p["opacities"]), colors,
-            viewmat[None], K[None], width, height, sh_degree=self.active_sh_degree if sh_degree is None else sh_degree,
-            packed=False, absgrad=absgrad, tile_size=self.tile_size, backgrounds=None,
-            render_mode="RGB+ED" if depth else "RGB")
+        degree = self.active_sh_degree if sh_degree is None else sh_degree
+        mode = "RGB+ED" if depth else "RGB"
+        if not torch.is_grad_enabled():  # the same images, without the checks and the backward's state
+            img, alpha, meta = render_trusted(p["means"], p["quats"], torch.exp(p["scales"]),
+                                              torch.sigmoid(p["opacities"]), p["sh0"], p["shN"], viewmat, K, width,
+                                              height, sh_degree=degree, tile_size=self.tile_size, render_mode=mode)
+        else:
+            colors = torch.cat([p["sh0"], p["shN"]], dim=1)
+            img, alpha, meta = rasterization(
+                p["means"], p["quats"], torch.exp(p["scales"]), torch.sigmoid(p["opacities"]), colors,
+                viewmat[None], K[None], width, height, sh_degree=degree, packed=False, absgrad=absgrad,
+                tile_size=self.tile_size, backgrounds=None, render_mode=mode)
         img, alpha = img[0], alpha[0]
         d = img[..., 3:4] if depth else None
         rgb = img[..., :3] + (1.0 - alpha) * self.background
