@@ -18,7 +18,7 @@ BOUNDS_FILES = frozenset({
     "test_rendering.py", "test_scan.py", "test_sampling.py", "test_losses.py", "test_encoding.py",
     "test_hashgrid.py", "test_harmonics.py", "test_validation.py", "test_threads.py", "test_grid.py",
     "test_occ_grid.py", "test_pdf.py", "test_contraction.py", "test_splat_projection.py", "test_splat_raster.py",
-    "test_splat_binning.py",
+    "test_splat_binning.py", "test_splat_render.py",
 })
 
 HAS_CUDA = torch.cuda.is_available()

@@ -272,6 +272,14 @@ def _splat_cases():
             means, conics, colors, opac, bg, sink, masks, offsets, flat, out[2], out[3], out[4], out[5], 8, 7, 4, 2,
             1,
             g(1, 7, 8, 2), g(1, 7, 8, 1), [True, True, True, True, bool(bg.numel()), bool(sink.numel())])
+        yield f"rasterize_to_pixels_render/bg={bg.numel()}", sr._render_op.forward_op, (
+            means, conics, colors, opac, bg, masks, offsets, flat, 8, 7, 4, 2, 1)
+    coeffs = torch.rand(n, 9, 3, generator=gen, dtype=torch.float64)
+    radii = torch.tensor([[1, 1], [0, 2], [3, 3], [1, 0], [2, 2], [1, 1]], dtype=torch.int32)
+    for with_depth in (0, 1):
+        yield f"spherical_harmonics_render/depth={with_depth}", sp._sh_render_op.forward_op, (
+            torch.rand(n, 3, generator=gen, dtype=torch.float64), 0.5, -1.0, 2.0, coeffs[:, :1], coeffs[:, 1:], radii,
+            opac, 2, with_depth)
 
 
 CASES = list(_cases())
