@@ -9,7 +9,11 @@ uniform, a background colour.
 * ``rasterize_to_pixels`` forward, and forward+backward (fixed random cotangents on colours
   and alphas; gradients to means, conics, colours, opacities, backgrounds);
 * the same two at the ``splat`` preset's size: 20k Gaussians on a 100 x 100 image (the built-in
-  scene's), ``s`` from 0.5 to 4 pixels (radii 2 to 12), opacities ``sigmoid(N(1, 1))``.
+  scene's), ``s`` from 0.5 to 4 pixels (radii 2 to 12), opacities ``sigmoid(N(1, 1))``;
+* the ``splat`` preset's test-view render: ``GaussianModel.render`` without gradients (the
+  trusted path) of 17,750 3D Gaussians with degree-3 spherical harmonics into a 100 x 100
+  camera, against ``rasterization`` (the checked front with the model's arguments) and the same
+  composition over the pure-torch twins (``rasterize_with(reference_ops(), ...)``).
 
 ``torch.compile`` of the twins is not timed: the intersection twin has data-dependent shapes
 and the rasterization twin loops over groups of tiles in Python (one graph per group shape).
@@ -72,6 +76,42 @@ def _raster_cases(sc, size: int, tile_size: int, label: str, suffix: str = "") -
             {"name": f"rasterize_to_pixels forward+backward{suffix}", "size": label, "fns": fb}]
 
 
+def _render_case(quick: bool) -> dict:
+    """The model's test-view render (module docstring); CPU only, as the preset."""
+    from nerfkern.gsplat.rendering import rasterization, rasterize_with, reference_ops
+    from nerfkern.nerf.splat import GaussianModel
+
+    n, size = (300, 24) if quick else (17_750, 100)
+    torch.manual_seed(0)
+    m = GaussianModel.random_in_box(n, (-1, -1, -1, 1, 1, 1), sh_degree=3)
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        m.params["shN"].copy_(torch.randn(m.params["shN"].shape, generator=g) * 0.2)
+        m.params["opacities"].copy_(torch.randn(n, generator=g) + 1.0)
+        m.params["scales"].copy_(torch.log(torch.rand(n, 3, generator=g) * 0.03 + 0.005))
+    m.active_sh_degree = 3
+    angle = 0.4
+    c2w = torch.eye(4)
+    c2w[:3, :3] = torch.tensor([[math.cos(angle), 0.0, math.sin(angle)], [0.0, 1.0, 0.0],
+                                [-math.sin(angle), 0.0, math.cos(angle)]])
+    c2w[:3, 3] = c2w[:3, 2] * 3.5  # 3.5 from the origin, looking at it (OpenGL: -z forward)
+    from nerfkern.nerf.splat.model import camera_matrices
+
+    viewmat, K = camera_matrices(c2w, 1.1 * size, size, size)
+    p = {k: v.detach() for k, v in m.params.items()}
+
+    def front(ops=None):
+        args = (p["means"], p["quats"], torch.exp(p["scales"]), torch.sigmoid(p["opacities"]),
+                torch.cat([p["sh0"], p["shN"]], 1), viewmat[None], K[None], size, size)
+        kw = dict(sh_degree=3, packed=False, tile_size=16)
+        return rasterization(*args, **kw) if ops is None else rasterize_with(ops, *args, **kw)
+
+    fns = {"warp": no_grad(m.render, viewmat, K, size, size), "warp, checked front": no_grad(front),
+           "torch eager": no_grad(front, reference_ops())}
+    return {"name": "GaussianModel.render test view (no grad)", "size": f"{n} Gaussians, SH degree 3, {size}x{size}",
+            "fns": fns}
+
+
 def cases(quick: bool = False, device: str = "cpu") -> list:
     """The splatting cases (see the module docstring)."""
     n, size, tile_size = (300, 32, 16) if quick else (100_000, 256, 16)
@@ -86,6 +126,8 @@ def cases(quick: bool = False, device: str = "cpu") -> list:
     n_p, size_p = (200, 24) if quick else (20_000, 100)
     sc_p = scene(n_p, size_p, size_p, seed=1, device=device, s_range=(0.5, 4.0), opacity_mean=1.0)
     out += _raster_cases(sc_p, size_p, 16, f"{n_p} Gaussians, {size_p}x{size_p}, tile 16", " (preset size)")
+    if device == "cpu":
+        out.append(_render_case(quick))
     if not quick:  # the targets hold at the real size only
         for case in out:
             case["targets"] = {"time vs torch eager": 0.1}
