@@ -38,6 +38,7 @@ CASES = {
     "contract forward+backward (order=inf)", "contract forward+backward (order=2)",
     "isect_tiles + isect_offset_encode", "rasterize_to_pixels forward", "rasterize_to_pixels forward+backward",
     "rasterize_to_pixels forward (preset size)", "rasterize_to_pixels forward+backward (preset size)",
+    "GaussianModel.render test view (no grad)",
     "fully_fused_projection forward", "fully_fused_projection forward+backward",
     "quat_scale_to_covar_preci forward+backward", "spherical_harmonics forward+backward (degree 3)",
 }
