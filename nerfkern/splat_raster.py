@@ -141,7 +141,8 @@ _render_op = KernelOp("rasterize_to_pixels_render", _render_forward, outputs=("r
 
 
 def rasterize_trusted(means2d: Tensor, conics: Tensor, colors: Tensor, opacities: Tensor, image_width: int,
-                      image_height: int, tile_size: int, isect_offsets: Tensor, flatten_ids: Tensor) -> Tuple[Tensor, Tensor]:
+                      image_height: int, tile_size: int, isect_offsets: Tensor,
+                      flatten_ids: Tensor) -> Tuple[Tensor, Tensor]:
     """:func:`rasterize_to_pixels` of one image, forward only and without its checks (the
     caller's lists come from :func:`isect_tiles` and :func:`isect_offset_encode` of these
     Gaussians): ``means2d [M, 2]``, ``conics [M, 3]``, ``colors [M, C]``, ``opacities [M]``,
@@ -178,6 +179,9 @@ def rasterize_to_pixels(means2d: Tensor, conics: Tensor, colors: Tensor, opaciti
     ``opacities`` and ``backgrounds``; nothing flows where the 0.999 cap is active.
     ``absgrad=True`` also sets ``means2d.absgrad`` during backward: the per-Gaussian sum over
     pixels of ``|dL/dmean|`` (per pixel, per axis), as gsplat does.
+
+    Without a gradient to compute (``torch.no_grad()``, or no input requiring one) a
+    forward-only op runs: it keeps no state for a backward and gives the same bits.
 
     float64 is exact to rounding. In float32 a pixel where a decision lies within rounding of
     its threshold may take the other branch than the float64 twin: at the 1/255 skip that
