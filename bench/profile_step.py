@@ -42,6 +42,8 @@ GROUPS = (
     ("losses", ("distortion_loss", "pdf_loss", "mse_loss")),
     ("MLP matmuls", ("aten::mm", "aten::addmm", "aten::bmm", "aten::linear", "aten::matmul")),
     ("optimiser", ("Optimizer.step", "_fused_adam", "adam")),
+    ("splat rasterizer", ("rasterize_to_pixels",)),
+    ("splat projection and binning", ("fully_fused_projection", "isect_")),
 )
 
 
@@ -80,6 +82,7 @@ def profile(preset: str = "ngp", warmup: int = 300, steps: int = 50, threads: in
     from nerfkern.nerf.runtime import tune_allocator
     from nerfkern.nerf.scene import ensure_scene
     from nerfkern.nerf.train import Trainer
+    from nerfkern.nerf.splat import SplatTrainer
 
     tune_allocator()
     data = Path(data) if data else DEFAULT_DEMO_DATA
@@ -88,7 +91,10 @@ def profile(preset: str = "ngp", warmup: int = 300, steps: int = 50, threads: in
                       steps=warmup + steps, **(overrides or {}))
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device == "cuda" else [])
     with tempfile.TemporaryDirectory() as tmp:
-        trainer = Trainer(data, cfg, out_dir=tmp, name="profile", log=lambda s: None)
+        splat = cfg.field.kind == "gaussians"
+        trainer = (SplatTrainer if splat else Trainer)(data, cfg, out_dir=tmp, name="profile", log=lambda s: None)
+        if device != "cpu" and splat:
+            raise ValueError("profile_step --device cuda: the splat preset profiles on the CPU only")
         if device != "cpu":
             trainer.model.to(device)
             trainer.rays_o, trainer.rays_d, trainer.rgb = (t.to(device) for t in

@@ -446,17 +446,16 @@ def rasterize_to_pixels_bwd_kernel(
     absgrad: int,
     # outputs
     scratch: wp.array(dtype=Any),
-    isect_means2d: wp.array(dtype=Any),
-    isect_conics: wp.array(dtype=Any),
-    isect_colors: wp.array(dtype=Any),
-    isect_opacities: wp.array(dtype=Any),
+    isect_grads: wp.array(dtype=Any),
     isect_absgrad: wp.array(dtype=Any),
 ):
-    """Tile ray ``r``: the gradients of its list's intersections (zero-filled outputs,
-    ``[2 n]``, ``[3 n]``, ``[C n]``, ``[n]``, ``[2 n]`` or empty), Gaussian by Gaussian from
-    the back of the list, each summed over the pixels of its box in the tile in row-major
-    order; a pixel takes part from its ``end - 1`` down (module docstring). ``scratch [3 P]``
-    (``P`` the pixel count) carries each pixel's ``P``, ``r`` and ``background . g``."""
+    """Tile ray ``r``: the gradients of its list's intersections (zero-filled outputs:
+    ``isect_grads [n (6 + C)]``, per intersection ``d/d (mx, my, a, b, c, o)`` then the ``C``
+    colours, as ``isect_data`` without ``skip``; ``isect_absgrad [2 n]`` or empty), Gaussian
+    by Gaussian from the back of the list, each summed over the pixels of its box in the tile
+    in row-major order; a pixel takes part from its ``end - 1`` down (module docstring).
+    ``scratch [8 P]`` (``P`` the pixel count) holds each pixel's record: its ``P`` and ``r``
+    (carried), ``g_a - background . g``, the final ``T`` and, for three channels, ``g``."""
     r = wp.tid() + ray_offset
     n_rays = offsets.shape[0]
     image = r / n_tiles
@@ -488,9 +487,15 @@ def rasterize_to_pixels_bwd_kernel(
                     bb = image * channels
                     for k in range(channels):
                         bgg = bgg + backgrounds[bb + k] * grad_colors[base + k]
-                scratch[3 * pix] = one
-                scratch[3 * pix + 1] = zero
-                scratch[3 * pix + 2] = bgg
+                sb = 8 * pix
+                scratch[sb] = one
+                scratch[sb + 1] = zero
+                scratch[sb + 2] = grad_alphas[pix] - bgg
+                scratch[sb + 3] = final_ts[pix]
+                if channels == 3:
+                    scratch[sb + 4] = grad_colors[base]
+                    scratch[sb + 5] = grad_colors[base + 1]
+                    scratch[sb + 6] = grad_colors[base + 2]
                 last_max = wp.max(last_max, wp.clamp(int(ends[pix]), start, end))
         for jj in range(last_max - start):
             j = last_max - 1 - jj
@@ -498,6 +503,7 @@ def rasterize_to_pixels_bwd_kernel(
             if x0 >= x1 or y0 >= y1:
                 continue
             db = j * stride
+            gb = j * (6 + channels)
             mx, my, a, b, c, o, skip, c0, c1, c2 = packed_gaussian(isect_data, db, channels)
             g_mx = zero
             g_my = zero
@@ -521,28 +527,29 @@ def rasterize_to_pixels_bwd_kernel(
                     sigma, alpha, vis, dx, dy = gaussian_alpha(mx, my, a, b, c, o, skip, px, py)
                     if alpha == zero:
                         continue
-                    base = pix * channels
-                    p = scratch[3 * pix]
-                    s = scratch[3 * pix + 1]
+                    sb = 8 * pix
+                    p = scratch[sb]
+                    s = scratch[sb + 1]
                     om = one - alpha
                     p_front = p * om
-                    t_k = final_ts[pix] / p_front
+                    t_k = scratch[sb + 3] / p_front
                     cdot = zero
                     w = alpha * t_k
                     if channels == 3:
-                        g0 = grad_colors[base]
-                        g1 = grad_colors[base + 1]
-                        g2 = grad_colors[base + 2]
+                        g0 = scratch[sb + 4]
+                        g1 = scratch[sb + 5]
+                        g2 = scratch[sb + 6]
                         cdot = ((cdot + c0 * g0) + c1 * g1) + c2 * g2
                         gc0 = gc0 + w * g0
                         gc1 = gc1 + w * g1
                         gc2 = gc2 + w * g2
                     else:
+                        base = pix * channels
                         for k in range(channels):
                             gk = grad_colors[base + k]
                             cdot = cdot + isect_data[db + 7 + k] * gk
-                            isect_colors[j * channels + k] = isect_colors[j * channels + k] + w * gk
-                    v_alpha = t_k * (cdot - s + p * (grad_alphas[pix] - scratch[3 * pix + 2]))
+                            isect_grads[gb + 6 + k] = isect_grads[gb + 6 + k] + w * gk
+                    v_alpha = t_k * (cdot - s + p * scratch[sb + 2])
                     if o * vis <= cap:
                         v_sigma = -o * vis * v_alpha
                         g_o = g_o + vis * v_alpha
@@ -555,18 +562,18 @@ def rasterize_to_pixels_bwd_kernel(
                         g_my = g_my + gy
                         abs_x = abs_x + wp.abs(gx)
                         abs_y = abs_y + wp.abs(gy)
-                    scratch[3 * pix + 1] = alpha * cdot + om * s
-                    scratch[3 * pix] = p_front
+                    scratch[sb + 1] = alpha * cdot + om * s
+                    scratch[sb] = p_front
             if channels == 3:
-                isect_colors[3 * j] = isect_colors[3 * j] + gc0
-                isect_colors[3 * j + 1] = isect_colors[3 * j + 1] + gc1
-                isect_colors[3 * j + 2] = isect_colors[3 * j + 2] + gc2
-            isect_opacities[j] = isect_opacities[j] + g_o
-            isect_conics[3 * j] = isect_conics[3 * j] + g_a
-            isect_conics[3 * j + 1] = isect_conics[3 * j + 1] + g_b
-            isect_conics[3 * j + 2] = isect_conics[3 * j + 2] + g_c
-            isect_means2d[2 * j] = isect_means2d[2 * j] + g_mx
-            isect_means2d[2 * j + 1] = isect_means2d[2 * j + 1] + g_my
+                isect_grads[gb + 6] = isect_grads[gb + 6] + gc0
+                isect_grads[gb + 7] = isect_grads[gb + 7] + gc1
+                isect_grads[gb + 8] = isect_grads[gb + 8] + gc2
+            isect_grads[gb] = isect_grads[gb] + g_mx
+            isect_grads[gb + 1] = isect_grads[gb + 1] + g_my
+            isect_grads[gb + 2] = isect_grads[gb + 2] + g_a
+            isect_grads[gb + 3] = isect_grads[gb + 3] + g_b
+            isect_grads[gb + 4] = isect_grads[gb + 4] + g_c
+            isect_grads[gb + 5] = isect_grads[gb + 5] + g_o
             if absgrad != 0:
                 isect_absgrad[2 * j] = isect_absgrad[2 * j] + abs_x
                 isect_absgrad[2 * j + 1] = isect_absgrad[2 * j + 1] + abs_y
@@ -582,5 +589,4 @@ for _T in FLOAT_TYPES:
                 {"isect_data": _a, "backgrounds": _a, "render_colors": _a, "render_alphas": _a, "final_ts": _a})
     wp.overload(rasterize_to_pixels_bwd_kernel,
                 {"isect_data": _a, "backgrounds": _a, "final_ts": _a, "grad_colors": _a, "grad_alphas": _a,
-                 "scratch": _a, "isect_means2d": _a, "isect_conics": _a, "isect_colors": _a, "isect_opacities": _a,
-                 "isect_absgrad": _a})
+                 "scratch": _a, "isect_grads": _a, "isect_absgrad": _a})

@@ -57,32 +57,42 @@ def _raster_forward(means2d: Tensor, conics: Tensor, colors: Tensor, opacities: 
     return render_colors, render_alphas, final_ts, ends, isect_data, isect_boxes
 
 
+def _per_gaussian(flatten_ids: Tensor, values: Tensor, m: int, width: int) -> Tensor:
+    """``[m, width]``: the rows of ``values [n, width]`` summed per Gaussian ``flatten_ids``, in
+    intersection order (one ``index_add_``; an id outside ``[0, m)``, whose rows are zeros,
+    adds them to row 0)."""
+    ids = flatten_ids.to(torch.int64)
+    ids = torch.where((ids >= 0) & (ids < m), ids, torch.zeros_like(ids))
+    return torch.zeros((m, width), dtype=values.dtype, device=values.device).index_add_(0, ids, values.view(-1, width))
+
+
 def _raster_backward(saved, grads, needs) -> dict:
     means2d, colors, flatten_ids = saved.means2d, saved.colors, saved.flatten_ids
     m, channels, n = means2d.shape[0], colors.shape[1], flatten_ids.shape[0]
     dtype, device = means2d.dtype, means2d.device
     n_images, n_rays = saved.n_images, saved.isect_offsets.shape[0]
     absgrad = saved.absgrad_sink.numel() > 0
-    isect = [torch.zeros((n * k,), dtype=dtype, device=device) for k in (2, 3, channels, 1)]
+    # per intersection: d/d (mx, my, a, b, c, o), then the colours
+    width = 6 + channels
+    isect = torch.zeros((n * width,), dtype=dtype, device=device)
     isect_abs = torch.zeros((2 * n if absgrad else 0,), dtype=dtype, device=device)
-    scratch = torch.empty((3 * saved.final_ts.numel(),), dtype=dtype, device=device)
+    scratch = torch.empty((8 * saved.final_ts.numel(),), dtype=dtype, device=device)
     launch(K.rasterize_to_pixels_bwd_kernel, n_rays,
            [saved.isect_data.view(-1), saved.isect_boxes.view(-1), saved.backgrounds.view(-1), saved.masks,
             saved.isect_offsets, saved.final_ts.view(-1), saved.ends.view(-1), grads.render_colors.view(-1),
             grads.render_alphas.view(-1), channels, saved.image_width, saved.image_height, saved.tile_size,
-            saved.tile_width, n_rays // max(n_images, 1), int(absgrad), scratch, *isect, isect_abs], device,
+            saved.tile_width, n_rays // max(n_images, 1), int(absgrad), scratch, isect, isect_abs], device,
            n * saved.tile_size * saved.tile_size)
-    ids = flatten_ids.to(torch.int64)
-    ids = torch.where((ids >= 0) & (ids < m), ids, torch.zeros_like(ids))
+    sums = _per_gaussian(flatten_ids, isect, m, width)
 
-    def scatter(values: Tensor, k: int) -> Tensor:
-        return torch.zeros((m, k), dtype=dtype, device=device).index_add_(0, ids, values.view(n, k))
+    def part(cols) -> Tensor:  # the op's outputs may not alias one another: each its own copy
+        return sums[:, cols].clone(memory_format=torch.contiguous_format)
 
-    out = {"means2d": scatter(isect[0], 2) if needs.means2d else None,
-           "conics": scatter(isect[1], 3) if needs.conics else None,
-           "colors": scatter(isect[2], channels) if needs.colors else None,
-           "opacities": scatter(isect[3], 1).view(m) if needs.opacities else None,
-           "absgrad_sink": scatter(isect_abs, 2) if absgrad and needs.absgrad_sink else None}
+    out = {"means2d": part(slice(0, 2)) if needs.means2d else None,
+           "conics": part(slice(2, 5)) if needs.conics else None,
+           "colors": part(slice(6, None)) if needs.colors else None,
+           "opacities": part(5) if needs.opacities else None,
+           "absgrad_sink": _per_gaussian(flatten_ids, isect_abs, m, 2) if absgrad and needs.absgrad_sink else None}
     if needs.backgrounds and saved.backgrounds.numel() > 0:
         hw = saved.image_height * saved.image_width
         out["backgrounds"] = (grads.render_colors.view(n_images, hw, channels)
