@@ -9,6 +9,7 @@ from nerfkern.nerf.config import DefaultStrategyConfig, GaussianFieldConfig, mak
 from nerfkern.nerf.metrics import ssim, ssim_tensor
 from nerfkern.nerf.scene import make_scene
 from nerfkern.nerf.splat import DefaultStrategy, GaussianModel, export_ply, read_ply, splat_loss
+from nerfkern.nerf.splat.loss import SSIMTarget
 from nerfkern.nerf.splat.trainer import SplatTrainer
 
 
@@ -153,6 +154,64 @@ def test_ssim_tensor_band_products_match_the_convolution(shape):
     assert float(ga.abs().max()) > 0 and torch.allclose(ga, gr, rtol=0, atol=1e-12 * float(gr.abs().max()))
     loss, mse = splat_loss(a, b, 0.2)
     assert not mse.requires_grad and float(mse) == float(((a.detach() - b) ** 2).mean())
+
+
+def _loss_through_ssim_tensor(pred, gt, lam=0.2):
+    # the loss as it was: L1 and the five-map SSIM of ssim_tensor
+    l1 = (pred - gt).abs().mean()
+    return (1.0 - lam) * l1 + lam * (1.0 - ssim_tensor(pred, gt))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("shape", [(100, 100, 3), (64, 80, 3)])
+def test_loss_with_a_target_is_bitwise_ssim_tensors(dtype, shape):
+    # the ground truth's blurred maps made once (SSIMTarget) and the prediction's three: the same
+    # loss value and gradient, bit for bit, as the five stacked maps of ssim_tensor
+    g = torch.Generator().manual_seed(3)
+    gt = torch.rand(*shape, generator=g, dtype=dtype)
+    pred = (gt + 0.1 * torch.randn(*shape, generator=g, dtype=dtype)).requires_grad_(True)
+    want = _loss_through_ssim_tensor(pred, gt)
+    (g_want,) = torch.autograd.grad(want, pred)
+    target = SSIMTarget(gt)
+    assert not target.mu_y.requires_grad and target.mu_y.shape == (shape[2], 1, shape[0] - 10, shape[1] - 10)
+    for t in (target, target, None):  # reused, and made inside
+        loss, mse = splat_loss(pred, gt, 0.2, t)
+        (g_got,) = torch.autograd.grad(loss, pred)
+        assert torch.equal(loss, want) and torch.equal(g_got, g_want)
+        assert torch.equal(mse, ((pred.detach() - gt) ** 2).mean())
+    l1, _ = splat_loss(pred, gt, 0.0, target)
+    assert torch.equal(l1, (pred - gt).abs().mean())
+
+
+def test_loss_target_validation():
+    with pytest.raises(ValueError, match="gt must have shape"):
+        SSIMTarget(torch.rand(20, 20))
+    with pytest.raises(ValueError, match="smaller than win_size"):
+        SSIMTarget(torch.rand(10, 30, 3))
+    with pytest.raises(ValueError, match="target is an SSIMTarget of a"):
+        splat_loss(torch.rand(20, 20, 3), torch.rand(20, 20, 3), 0.2, SSIMTarget(torch.rand(20, 21, 3)))
+    with pytest.raises(ValueError, match="pred and gt must both have shape"):
+        splat_loss(torch.rand(20, 20, 3), torch.rand(20, 21, 3))
+
+
+def test_trainer_keeps_one_target_per_image(scene, tmp_path, monkeypatch):
+    cfg = make_config("splat", steps=4, init_points=50, max_train_seconds=None)
+    tr = SplatTrainer(scene, cfg, out_dir=tmp_path, name="run", log=lambda s: None)
+    batches = [tr.next_batch() for _ in range(len(tr.train_ds) + 1)]  # one image drawn twice
+    targets = [tr._ssim_target(b) for b in batches]
+    assert len(tr._targets) == len(tr.train_ds) and targets[-1] is tr._targets[batches[-1].index]
+    assert all(torch.equal(t.gt, b.rgb) for t, b in zip(targets, batches))
+    # a batch of another image under a cached index gets its own target
+    odd = type(batches[0])(batches[0].index, batches[0].viewmat, batches[0].K, 1.0 - batches[0].rgb)
+    assert torch.equal(tr._ssim_target(odd).gt, odd.rgb)
+    monkeypatch.setattr(SplatTrainer, "SSIM_TARGET_CACHE_ELEMENTS", 1)
+    tr2 = SplatTrainer(scene, make_config("splat", steps=4, init_points=50, max_train_seconds=None),
+                       out_dir=tmp_path, name="run2", log=lambda s: None)
+    tr2._ssim_target(tr2.next_batch())
+    assert tr2._targets == {}
+    tr3 = SplatTrainer(scene, make_config("splat", steps=4, init_points=50, ssim_lambda=0.0, max_train_seconds=None),
+                       out_dir=tmp_path, name="run3", log=lambda s: None)
+    assert tr3._ssim_target(tr3.next_batch()) is None
 
 
 def test_preset_trains_and_writes_outputs(scene, tmp_path):

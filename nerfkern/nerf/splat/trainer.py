@@ -7,9 +7,9 @@ per Gaussian parameter (the original's learning rates; ``means`` times the scene
 the largest camera distance from the cameras' centroid times 1.1, as gsplat - decayed
 exponentially to 1% over ``steps``; torch's fused kernel with ``adam_fused``); the
 :class:`DefaultStrategy`. A step: the next view of a shuffled pass over the training views,
-the SH degree of the step, render, L1 + D-SSIM,
-backward, the strategy's statistics and refinement, Adam. The loop, the time limit, the
-history, the curve, the evaluation and ``metrics.json`` are the :class:`Trainer`'s; the
+the SH degree of the step, render, L1 + D-SSIM (each image's two blurred SSIM maps made once,
+:class:`~nerfkern.nerf.splat.loss.SSIMTarget`), backward, the strategy's statistics and
+refinement, Adam. The loop, the time limit, the history, the curve, the evaluation and ``metrics.json`` are the :class:`Trainer`'s; the
 run folder also gets ``point_cloud.ply`` (:func:`~nerfkern.nerf.splat.export_ply`) and
 ``metrics.json`` the strategy's refinements and the Gaussian count.
 """
@@ -27,7 +27,7 @@ import torch
 from ..config import GaussianFieldConfig, TrainConfig, validate_config
 from ..io import save_torch, write_json
 from ..train import CHECKPOINT_FORMAT, Trainer, TrainResult, _rng_state, load_split, open_run
-from .loss import splat_loss
+from .loss import SSIMTarget, splat_loss
 from .model import GaussianModel, view_camera
 from .ply import export_ply
 from .strategy import DefaultStrategy
@@ -45,6 +45,11 @@ class ViewBatch:
 class SplatTrainer(Trainer):
     """A 3DGS run (see the module docstring); arguments as :class:`Trainer`, plus ``points``
     ``[N, 3]`` (and ``colors`` ``[N, 3]`` in [0, 1]) to start from."""
+
+    #: The most float32 elements the training images' SSIM targets
+    #: (:class:`~nerfkern.nerf.splat.loss.SSIMTarget`, two blurred maps per channel) may hold
+    #: together to be kept between steps (64 Mi elements, 256 MiB).
+    SSIM_TARGET_CACHE_ELEMENTS = 1 << 26
 
     def __init__(self, data, cfg: TrainConfig, *, out_dir="runs", name: Optional[str] = None, resume: bool = False,
                  log: Callable[[str], None] = print, points=None, colors=None) -> None:
@@ -101,6 +106,11 @@ class SplatTrainer(Trainer):
         self.strategy.generator = self.gen
         self.cameras = [view_camera(ds, k) for k in range(len(ds))]
         self._order: List[int] = []
+        # each training image's SSIM target (its two blurred maps), made the first time it is drawn;
+        # kept while they fit in SSIM_TARGET_CACHE_ELEMENTS, made afresh every step beyond that
+        h, w = max(ds.height - 10, 0), max(ds.width - 10, 0)
+        self._cache_targets = len(ds) * 6 * h * w <= self.SSIM_TARGET_CACHE_ELEMENTS
+        self._targets: dict = {}
         self.history: List[dict] = []
         self.global_step, self.train_time = 0, 0.0
         self.counts = {"rays": 0, "samples": 0, "marched": 0, "proposal": 0}
@@ -188,6 +198,19 @@ class SplatTrainer(Trainer):
         viewmat, K = self.cameras[k]
         return ViewBatch(k, viewmat, K, self.train_ds.images[k].to(torch.float32))
 
+    def _ssim_target(self, batch: ViewBatch) -> Optional[SSIMTarget]:
+        """``batch``'s SSIM target: the cached one of its image, else made (and cached while the
+        targets fit); None without an SSIM term."""
+        if self.cfg.field.ssim_lambda == 0:
+            return None
+        target = self._targets.get(batch.index)
+        if target is None or not (target.gt is batch.rgb or (target.gt.shape == batch.rgb.shape
+                                                              and torch.equal(target.gt, batch.rgb))):
+            target = SSIMTarget(batch.rgb)
+            if self._cache_targets:
+                self._targets[batch.index] = target
+        return target
+
     def step(self, batch: ViewBatch):
         """Render ``batch``'s view, L1 + D-SSIM, backward, densification, Adam. Returns the
         detached ``(loss, mse)``."""
@@ -195,7 +218,7 @@ class SplatTrainer(Trainer):
         step = self.global_step
         m.set_sh_degree_for_step(step, f.sh_degree_interval)
         rgb, _, _, info = m.render(batch.viewmat, batch.K, ds.width, ds.height, absgrad=self.cfg.sampler.absgrad)
-        loss, mse = splat_loss(rgb, batch.rgb, f.ssim_lambda)
+        loss, mse = splat_loss(rgb, batch.rgb, f.ssim_lambda, self._ssim_target(batch))
         self.strategy.step_pre_backward(info)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
