@@ -3,8 +3,9 @@
     python -m nerfkern.bench.profile_step [--preset ngp] [--warmup 300] [--steps 50] [--threads 1]
                                           [--set autocast_bf16=false ...]
 
-One :class:`~nerfkern.nerf.train.Trainer` on the built-in scene trains ``--warmup`` untimed
-steps (so the occupancy grid and the densities are those of a run in progress), then
+One :class:`~nerfkern.nerf.train.Trainer` (a :class:`~nerfkern.nerf.splat.SplatTrainer` for
+the ``splat`` preset, CPU only) on the built-in scene trains ``--warmup`` untimed steps (so the
+occupancy grid and the densities, or the densified Gaussians, are those of a run in progress), then
 ``--steps`` steps under ``torch.profiler`` (CPU activities; CUDA too with ``--device cuda``).
 Prints the wall-clock time per step, then one row per profiled op, sorted by self time:
 its calls per step, self time and total time (self + children) per step in ms, and its share

@@ -135,6 +135,24 @@ def test_profile_step_reports_the_ops_of_a_training_step(tmp_path):
         profile_step.main(["--set", "autocast_bf16"])
 
 
+def test_profile_step_runs_the_splat_preset(tmp_path):
+    """The step profiler on a few steps of the splat preset: its trainer, the rasterizer's rows
+    and their family."""
+    from nerfkern.bench import profile_step
+    from nerfkern.nerf.scene import make_scene
+
+    scene = make_scene(tmp_path / "scene", n_train=3, n_val=1, n_test=1, size=16, supersample=1)
+    step_ms, rows = profile_step.profile("splat", warmup=1, steps=2, threads=1, data=scene,
+                                         overrides={"init_points": 200})
+    names = {r["name"] for r in rows}
+    assert step_ms > 0 and {"nerfkern::rasterize_to_pixels [forward, autograd]",
+                            "nerfkern::rasterize_to_pixels_backward"} <= names
+    groups = {g["name"] for g in profile_step.grouped(rows)}
+    assert {"splat rasterizer", "splat projection and binning", "optimiser"} <= groups
+    with pytest.raises(ValueError, match="CPU only"):
+        profile_step.profile("splat", warmup=0, steps=1, data=scene, device="cuda")
+
+
 def test_compare_step_alternates_two_variants(tmp_path, capsys):
     """The A/B step timer on a tiny run: both variants timed, B defaulting to the attributes'
     values after the warm-up; a setting that is not PATH=VALUE, or names no attribute, fails."""
