@@ -444,6 +444,8 @@ def rasterize_to_pixels_bwd_kernel(
     tile_width: int,
     n_tiles: int,
     absgrad: int,
+    flatten_ids: wp.array(dtype=wp.int32),
+    per_gaussian: int,
     # outputs
     scratch: wp.array(dtype=Any),
     isect_grads: wp.array(dtype=Any),
@@ -455,7 +457,14 @@ def rasterize_to_pixels_bwd_kernel(
     by Gaussian from the back of the list, each summed over the pixels of its box in the tile
     in row-major order; a pixel takes part from its ``end - 1`` down (module docstring).
     ``scratch [8 P]`` (``P`` the pixel count) holds each pixel's record: its ``P`` and ``r``
-    (carried), ``g_a - background . g``, the final ``T`` and, for three channels, ``g``."""
+    (carried), ``g_a - background . g``, the final ``T`` and, for three channels, ``g``.
+
+    ``per_gaussian != 0``, for one launch over every tile ray on one thread only: the rows
+    are ``isect_grads [M (6 + C)]`` and ``isect_absgrad [2 M]`` (or empty) of the Gaussians
+    ``flatten_ids[j]`` instead, each intersection's gradient added to its Gaussian's row as
+    it is found (ids outside ``[0, M)`` skipped): tile rays in order, and a Gaussian at most
+    once per tile, add them in intersection order, the sums ``index_add_`` forms from the
+    per-intersection rows, bit for bit."""
     r = wp.tid() + ray_offset
     n_rays = offsets.shape[0]
     image = r / n_tiles
@@ -504,6 +513,13 @@ def rasterize_to_pixels_bwd_kernel(
                 continue
             db = j * stride
             gb = j * (6 + channels)
+            ab = 2 * j
+            if per_gaussian != 0:
+                g = int(flatten_ids[j])
+                if g < 0 or g >= isect_grads.shape[0] / (6 + channels):
+                    continue
+                gb = g * (6 + channels)
+                ab = 2 * g
             mx, my, a, b, c, o, skip, c0, c1, c2 = packed_gaussian(isect_data, db, channels)
             g_mx = zero
             g_my = zero
@@ -575,8 +591,8 @@ def rasterize_to_pixels_bwd_kernel(
             isect_grads[gb + 4] = isect_grads[gb + 4] + g_c
             isect_grads[gb + 5] = isect_grads[gb + 5] + g_o
             if absgrad != 0:
-                isect_absgrad[2 * j] = isect_absgrad[2 * j] + abs_x
-                isect_absgrad[2 * j + 1] = isect_absgrad[2 * j + 1] + abs_y
+                isect_absgrad[ab] = isect_absgrad[ab] + abs_x
+                isect_absgrad[ab + 1] = isect_absgrad[ab + 1] + abs_y
 
 
 for _T in FLOAT_TYPES:

@@ -20,7 +20,7 @@ import torch
 from torch import Tensor
 
 from nerfkern import _checks as C
-from nerfkern._launch import empty_output, launch
+from nerfkern._launch import empty_output, launch, launch_plan
 from nerfkern._op import KernelOp
 from nerfkern.kernels import splat_raster as K
 from nerfkern.splat_projection import _check_index, isect_offset_encode, isect_tiles
@@ -72,18 +72,27 @@ def _raster_backward(saved, grads, needs) -> dict:
     dtype, device = means2d.dtype, means2d.device
     n_images, n_rays = saved.n_images, saved.isect_offsets.shape[0]
     absgrad = saved.absgrad_sink.numel() > 0
-    # per intersection: d/d (mx, my, a, b, c, o), then the colours
+    # d/d (mx, my, a, b, c, o), then the colours: summed per Gaussian in the kernel when one
+    # launch walks every tile on one thread, else per intersection and summed here
     width = 6 + channels
-    isect = torch.zeros((n * width,), dtype=dtype, device=device)
-    isect_abs = torch.zeros((2 * n if absgrad else 0,), dtype=dtype, device=device)
+    work = n * saved.tile_size * saved.tile_size
+    threads = 1 if device.type == "cuda" else torch.get_num_threads()
+    per_gaussian = launch_plan(device.type, device.index, n_rays, work, num_threads=threads).path == "cpu"
+    rows = m if per_gaussian else n
+    isect = torch.zeros((rows * width,), dtype=dtype, device=device)
+    isect_abs = torch.zeros((2 * rows if absgrad else 0,), dtype=dtype, device=device)
     scratch = torch.empty((8 * saved.final_ts.numel(),), dtype=dtype, device=device)
     launch(K.rasterize_to_pixels_bwd_kernel, n_rays,
            [saved.isect_data.view(-1), saved.isect_boxes.view(-1), saved.backgrounds.view(-1), saved.masks,
             saved.isect_offsets, saved.final_ts.view(-1), saved.ends.view(-1), grads.render_colors.view(-1),
             grads.render_alphas.view(-1), channels, saved.image_width, saved.image_height, saved.tile_size,
-            saved.tile_width, n_rays // max(n_images, 1), int(absgrad), scratch, isect, isect_abs], device,
-           n * saved.tile_size * saved.tile_size)
-    sums = _per_gaussian(flatten_ids, isect, m, width)
+            saved.tile_width, n_rays // max(n_images, 1), int(absgrad), flatten_ids, int(per_gaussian), scratch,
+            isect, isect_abs], device, work)
+    if per_gaussian:
+        sums, abs_sums = isect.view(m, width), isect_abs.view(-1, 2)
+    else:
+        sums = _per_gaussian(flatten_ids, isect, m, width)
+        abs_sums = _per_gaussian(flatten_ids, isect_abs, m, 2) if absgrad and needs.absgrad_sink else None
 
     def part(cols) -> Tensor:  # the op's outputs may not alias one another: each its own copy
         return sums[:, cols].clone(memory_format=torch.contiguous_format)
@@ -92,7 +101,7 @@ def _raster_backward(saved, grads, needs) -> dict:
            "conics": part(slice(2, 5)) if needs.conics else None,
            "colors": part(slice(6, None)) if needs.colors else None,
            "opacities": part(5) if needs.opacities else None,
-           "absgrad_sink": _per_gaussian(flatten_ids, isect_abs, m, 2) if absgrad and needs.absgrad_sink else None}
+           "absgrad_sink": abs_sums if absgrad and needs.absgrad_sink else None}
     if needs.backgrounds and saved.backgrounds.numel() > 0:
         hw = saved.image_height * saved.image_width
         out["backgrounds"] = (grads.render_colors.view(n_images, hw, channels)
