@@ -462,7 +462,8 @@ def rasterize_to_pixels_bwd_kernel(
     ``per_gaussian != 0``, for one launch over every tile ray on one thread only: the rows
     are ``isect_grads [M (6 + C)]`` and ``isect_absgrad [2 M]`` (or empty) of the Gaussians
     ``flatten_ids[j]`` instead, each intersection's gradient added to its Gaussian's row as
-    it is found (ids outside ``[0, M)`` skipped): tile rays in order, and a Gaussian at most
+    it is found (an id outside ``[0, M)`` writes nothing; its walk still carries the pixels'
+    state): tile rays in order, and a Gaussian at most
     once per tile, add them in intersection order, the sums ``index_add_`` forms from the
     per-intersection rows, bit for bit."""
     r = wp.tid() + ray_offset
@@ -514,10 +515,10 @@ def rasterize_to_pixels_bwd_kernel(
             db = j * stride
             gb = j * (6 + channels)
             ab = 2 * j
+            write = True
             if per_gaussian != 0:
                 g = int(flatten_ids[j])
-                if g < 0 or g >= isect_grads.shape[0] / (6 + channels):
-                    continue
+                write = g >= 0 and g < isect_grads.shape[0] / (6 + channels)
                 gb = g * (6 + channels)
                 ab = 2 * g
             mx, my, a, b, c, o, skip, c0, c1, c2 = packed_gaussian(isect_data, db, channels)
@@ -564,7 +565,8 @@ def rasterize_to_pixels_bwd_kernel(
                         for k in range(channels):
                             gk = grad_colors[base + k]
                             cdot = cdot + isect_data[db + 7 + k] * gk
-                            isect_grads[gb + 6 + k] = isect_grads[gb + 6 + k] + w * gk
+                            if write:
+                                isect_grads[gb + 6 + k] = isect_grads[gb + 6 + k] + w * gk
                     v_alpha = t_k * (cdot - s + p * scratch[sb + 2])
                     if o * vis <= cap:
                         v_sigma = -o * vis * v_alpha
@@ -580,6 +582,8 @@ def rasterize_to_pixels_bwd_kernel(
                         abs_y = abs_y + wp.abs(gy)
                     scratch[sb + 1] = alpha * cdot + om * s
                     scratch[sb] = p_front
+            if not write:
+                continue
             if channels == 3:
                 isect_grads[gb + 6] = isect_grads[gb + 6] + gc0
                 isect_grads[gb + 7] = isect_grads[gb + 7] + gc1

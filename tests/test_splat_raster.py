@@ -660,6 +660,55 @@ def test_malformed_lists_stay_in_bounds():
         set_value_checks(previous)
 
 
+def test_per_gaussian_backward_skips_ids_outside_the_gaussians():
+    """The one-thread backward that sums into the Gaussians' rows, handed flatten ids that
+    disagree with the packed boxes (ids past the last Gaussian on intersections that do
+    cover pixels): those intersections are dropped, nothing is written out of bounds (run with
+    --warp-debug), and every Gaussian none of whose intersections was renamed keeps its
+    gradient bit for bit (the walk still carries the pixels' state)."""
+    for channels in (3, 2):
+        _per_gaussian_bad_ids(channels)
+
+
+def _per_gaussian_bad_ids(channels):
+    from types import SimpleNamespace
+
+    sc = _random_scene(1, 30, 16, 12, channels=channels, seed=21, dtype=torch.float32)
+    means2d, conics, colors, opac, w, h, ts, offsets, flat = _raster_args(sc, 16, 12, 4, 1)
+    m = means2d.shape[-2]
+    md, cd, cc = (t.reshape(m, -1).contiguous() for t in (means2d, conics, colors))
+    od = opac.reshape(m).contiguous()
+    offs, flat = offsets.reshape(-1).to(torch.int32).contiguous(), flat.to(torch.int32).contiguous()
+    e0, no_masks = md.new_zeros(0), torch.zeros(0, dtype=torch.int32)
+    rc, ra, ft, ends, data, boxes = S._raster_forward(md, cd, cc, od, e0, e0, no_masks, offs, flat, w, h, ts,
+                                                      offsets.shape[-1], 1)
+    bad = flat.clone()
+    bad[::3] += m  # past the last Gaussian, up to 2 m
+    grads = SimpleNamespace(render_colors=torch.rand_like(rc), render_alphas=torch.rand_like(ra))
+    needs = SimpleNamespace(means2d=True, conics=True, colors=True, opacities=True, backgrounds=False,
+                            absgrad_sink=False)
+    old = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        for ids in (flat, bad):
+            saved = SimpleNamespace(means2d=md, conics=cd, colors=cc, opacities=od, backgrounds=e0, absgrad_sink=e0,
+                                    masks=no_masks, isect_offsets=offs, flatten_ids=ids, final_ts=ft, ends=ends,
+                                    isect_data=data, isect_boxes=boxes, image_width=w, image_height=h, tile_size=ts,
+                                    tile_width=offsets.shape[-1], n_images=1)
+            out = S._raster_backward(saved, grads, needs)
+            assert out["means2d"].shape == (m, 2) and all(torch.isfinite(out[k]).all() for k in
+                                                          ("means2d", "conics", "colors", "opacities"))
+            if ids is flat:
+                full = out
+        kept = torch.ones(m, dtype=torch.bool)
+        kept[flat[::3].long()] = False
+        assert kept.any() and all(torch.equal(out[k][kept], full[k][kept])
+                                  for k in ("means2d", "conics", "colors", "opacities"))
+        assert not torch.equal(out["conics"], full["conics"])
+    finally:
+        torch.set_num_threads(old)
+
+
 def test_docstring_examples_run():
     import doctest
 
