@@ -90,12 +90,12 @@ def profile(preset: str = "ngp", warmup: int = 300, steps: int = 50, threads: in
     ensure_scene(data)
     cfg = make_config(preset, threads=threads, adaptive_threads=False, max_train_seconds=None, seed=seed,
                       steps=warmup + steps, **(overrides or {}))
+    splat = cfg.field.kind == "gaussians"
+    if device != "cpu" and splat:
+        raise ValueError("profile_step --device cuda: the splat preset profiles on the CPU only")
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device == "cuda" else [])
     with tempfile.TemporaryDirectory() as tmp:
-        splat = cfg.field.kind == "gaussians"
         trainer = (SplatTrainer if splat else Trainer)(data, cfg, out_dir=tmp, name="profile", log=lambda s: None)
-        if device != "cpu" and splat:
-            raise ValueError("profile_step --device cuda: the splat preset profiles on the CPU only")
         if device != "cpu":
             trainer.model.to(device)
             trainer.rays_o, trainer.rays_d, trainer.rgb = (t.to(device) for t in
