@@ -46,8 +46,10 @@ then ``r <- alpha_k (c_k . g) + (1 - alpha_k) r``, ``P <- P (1 - alpha_k)``. No 
 ``1 - alpha`` (``P >= T_final``). Through ``alpha = o exp(-sigma)`` (zero where the 0.999
 cap is active): ``dL/do = exp(-sigma) dL/dalpha``, ``v = dL/dsigma = -alpha dL/dalpha``,
 ``dL/dconic = v (dx^2 / 2, dx dy, dy^2 / 2)``, ``dL/dmean = v (a dx + b dy, b dx + c dy)``.
-The gradients are written per intersection (one tile thread owns its list), and summed per
-Gaussian outside the kernels, so no atomics and a fixed summation order.
+The gradients are written per intersection (one tile thread owns its list) and summed per
+Gaussian outside the kernels, so no atomics and a fixed summation order; a launch that walks
+every tile on one thread instead adds each intersection's gradient to its Gaussian's row as
+it goes, in the same (intersection) order, so the same sums bit for bit.
 
 Malformed input never reads or writes out of bounds: list ranges are clamped into
 ``[0, n_isects]``, a flatten id outside ``[0, M)`` is skipped, intersection writes outside
