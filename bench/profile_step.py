@@ -3,8 +3,9 @@
     python -m nerfkern.bench.profile_step [--preset ngp] [--warmup 300] [--steps 50] [--threads 1]
                                           [--set autocast_bf16=false ...]
 
-One :class:`~nerfkern.nerf.train.Trainer` on the built-in scene trains ``--warmup`` untimed
-steps (so the occupancy grid and the densities are those of a run in progress), then
+One :class:`~nerfkern.nerf.train.Trainer` (a :class:`~nerfkern.nerf.splat.SplatTrainer` for
+the ``splat`` preset, CPU only) on the built-in scene trains ``--warmup`` untimed steps (so the
+occupancy grid and the densities, or the densified Gaussians, are those of a run in progress), then
 ``--steps`` steps under ``torch.profiler`` (CPU activities; CUDA too with ``--device cuda``).
 Prints the wall-clock time per step, then one row per profiled op, sorted by self time:
 its calls per step, self time and total time (self + children) per step in ms, and its share
@@ -42,6 +43,8 @@ GROUPS = (
     ("losses", ("distortion_loss", "pdf_loss", "mse_loss")),
     ("MLP matmuls", ("aten::mm", "aten::addmm", "aten::bmm", "aten::linear", "aten::matmul")),
     ("optimiser", ("Optimizer.step", "_fused_adam", "adam")),
+    ("splat rasterizer", ("rasterize_to_pixels",)),
+    ("splat projection and binning", ("fully_fused_projection", "isect_")),
 )
 
 
@@ -80,15 +83,19 @@ def profile(preset: str = "ngp", warmup: int = 300, steps: int = 50, threads: in
     from nerfkern.nerf.runtime import tune_allocator
     from nerfkern.nerf.scene import ensure_scene
     from nerfkern.nerf.train import Trainer
+    from nerfkern.nerf.splat import SplatTrainer
 
     tune_allocator()
     data = Path(data) if data else DEFAULT_DEMO_DATA
     ensure_scene(data)
     cfg = make_config(preset, threads=threads, adaptive_threads=False, max_train_seconds=None, seed=seed,
                       steps=warmup + steps, **(overrides or {}))
+    splat = cfg.field.kind == "gaussians"
+    if device != "cpu" and splat:
+        raise ValueError("profile_step --device cuda: the splat preset profiles on the CPU only")
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device == "cuda" else [])
     with tempfile.TemporaryDirectory() as tmp:
-        trainer = Trainer(data, cfg, out_dir=tmp, name="profile", log=lambda s: None)
+        trainer = (SplatTrainer if splat else Trainer)(data, cfg, out_dir=tmp, name="profile", log=lambda s: None)
         if device != "cpu":
             trainer.model.to(device)
             trainer.rays_o, trainer.rays_d, trainer.rgb = (t.to(device) for t in
