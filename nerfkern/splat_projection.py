@@ -728,6 +728,14 @@ def _offset_encode(isect_ids: Tensor, n_images: int, tile_width: int, tile_heigh
 _offset_encode_op = KernelOp("isect_tile_offsets", _offset_encode, outputs=("offsets", "unsorted"))
 
 
+def offsets_and_order(isect_ids: Tensor, n_images: int, tile_width: int, tile_height: int,
+                      tile_bits: int) -> Tuple[Tensor, Tensor]:
+    """The op of :func:`isect_offset_encode` without its checks: ``(offsets, unsorted)``, the
+    CPU scan split over torch's threads (``unsorted`` flags an id below its predecessor)."""
+    n_parts = max(1, min(torch.get_num_threads(), isect_ids.shape[0])) if isect_ids.device.type == "cpu" else 1
+    return _offset_encode_op(isect_ids.contiguous(), n_images, tile_width, tile_height, tile_bits, n_parts)
+
+
 def isect_offset_encode(isect_ids: Tensor, n_images: int, tile_width: int, tile_height: int) -> Tensor:
     """Per-tile start offsets of sorted intersection ids (gsplat's ``isect_offset_encode``).
 
@@ -762,9 +770,7 @@ def isect_offset_encode(isect_ids: Tensor, n_images: int, tile_width: int, tile_
         d = isect_ids.detach()
         checks.require((d[1:] >= d[:-1]).all(), message)
     checks.run()
-    n_parts = max(1, min(torch.get_num_threads(), isect_ids.shape[0])) if cpu else 1
-    offsets, unsorted = _offset_encode_op(isect_ids.contiguous(), n_images, tile_width, tile_height, tile_bits,
-                                          n_parts)
+    offsets, unsorted = offsets_and_order(isect_ids, n_images, tile_width, tile_height, tile_bits)
     if isect_ids.numel() > 1 and cpu:  # the scan flagged any unsorted pair
         checks.require(unsorted.max() == 0, message)
         checks.run()

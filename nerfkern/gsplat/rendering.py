@@ -260,7 +260,7 @@ def render_trusted(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tens
     tiles_per_gauss, isect_ids, flatten_ids = sp.isect_tiles(means2d, radii, depths, tile_size, tile_width,
                                                              tile_height, n_images=1)
     _, tile_bits = sp.key_bits(1, tile_width * tile_height)
-    isect_offsets = sp._offset_encode_op(isect_ids.contiguous(), 1, tile_width, tile_height, tile_bits)
+    isect_offsets, _ = sp.offsets_and_order(isect_ids, 1, tile_width, tile_height, tile_bits)  # sorted ids
     opacities = opacities[None]
     render_colors, render_alphas = sr.rasterize_trusted(means2d[0], conics[0], colors, opacities[0], width, height,
                                                         tile_size, isect_offsets, flatten_ids)
