@@ -45,7 +45,7 @@ from typing import Any
 import warp as wp
 
 from .common import FLOAT_TYPES
-from .splat_raster import tile_box
+from .splat_raster import tile_box, tile_start
 
 _ALPHA_THRESHOLD = wp.constant(wp.float64(1.0 / 255.0))
 _EXTEND = wp.constant(wp.float64(3.33))
@@ -988,18 +988,7 @@ def isect_offset_encode_scan_kernel(
         unsorted[j] = bad
     r0, r1 = part_range(j, n_parts, offsets.shape[0])
     for r in range(r0, r1):
-        image = r / n_tiles
-        tile = r - image * n_tiles
-        key = (wp.int64(image) << wp.int64(tile_n_bits)) | wp.int64(tile)
-        lo = int(0)
-        hi = n
-        while lo < hi:
-            mid = lo + (hi - lo) / 2
-            if (isect_ids[mid] >> wp.int64(32)) < key:
-                lo = mid + 1
-            else:
-                hi = mid
-        offsets[r] = wp.int32(lo)
+        offsets[r] = wp.int32(tile_start(isect_ids, n, r, n_tiles, tile_n_bits))
 
 
 for _T in FLOAT_TYPES:

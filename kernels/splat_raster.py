@@ -156,6 +156,24 @@ def isect_tiles_write_kernel(
             pos = pos + wp.int64(1)
 
 
+@wp.func
+def tile_start(isect_ids: wp.array(dtype=wp.int64), n: int, r: int, n_tiles: int, tile_n_bits: int):
+    """The number of the first ``n`` sorted ``isect_ids`` whose ``(image, tile)`` part (``id >>
+    32``) is below tile ray ``r = image T + tile``'s (a binary search; ``n <= len(isect_ids)``)."""
+    image = r / n_tiles
+    tile = r - image * n_tiles
+    key = (wp.int64(image) << wp.int64(tile_n_bits)) | wp.int64(tile)
+    lo = int(0)
+    hi = n
+    while lo < hi:
+        mid = lo + (hi - lo) / 2
+        if (isect_ids[mid] >> wp.int64(32)) < key:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
 @wp.kernel(enable_backward=False)
 def isect_offset_encode_fwd_kernel(
     ray_offset: int,
@@ -168,18 +186,7 @@ def isect_offset_encode_fwd_kernel(
     """Tile ray ``r = image T + tile``: the number of sorted ``isect_ids`` whose
     ``(image, tile)`` part (``id >> 32``) is below ``r``'s (a binary search)."""
     r = wp.tid() + ray_offset
-    image = r / n_tiles
-    tile = r - image * n_tiles
-    key = (wp.int64(image) << wp.int64(tile_n_bits)) | wp.int64(tile)
-    lo = int(0)
-    hi = isect_ids.shape[0]
-    while lo < hi:
-        mid = lo + (hi - lo) / 2
-        if (isect_ids[mid] >> wp.int64(32)) < key:
-            lo = mid + 1
-        else:
-            hi = mid
-    offsets[r] = wp.int32(lo)
+    offsets[r] = wp.int32(tile_start(isect_ids, isect_ids.shape[0], r, n_tiles, tile_n_bits))
 
 
 @wp.func
