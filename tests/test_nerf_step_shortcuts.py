@@ -12,6 +12,7 @@ import torch
 import nerfkern
 from nerfkern import _checks as C
 from nerfkern.nerf.fields.ngp import NGPField
+from tests.test_nerf_encoding_reuse import _rays
 
 BOX = (-1.0, -0.5, -1.5, 1.0, 1.5, 0.5)
 
@@ -118,13 +119,6 @@ def _model(per_ray=True):
     model.sampler.estimator.binaries.fill_(True)
     model.sampler.estimator.occs.fill_(1.0)
     return model
-
-
-def _rays(n=64, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    o = torch.tensor([0.0, 0.5, 3.0]) + 0.3 * torch.randn(n, 3, generator=g)
-    d = torch.tensor([0.0, 0.0, -1.0]) + 0.3 * torch.randn(n, 3, generator=g)
-    return o, d
 
 
 def test_sampler_hands_on_the_rays_directions():

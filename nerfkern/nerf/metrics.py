@@ -200,6 +200,13 @@ def _ssim_valid(p: torch.Tensor, g: torch.Tensor, window: Optional[torch.Tensor]
     else:
         filt = blur(stack)
     mu_x, mu_y, e_xx, e_yy, e_xy = filt.split(c, dim=0)
+    return _ssim_from_moments(mu_x, mu_y, e_xx, e_yy, e_xy, r, k1, k2)
+
+
+def _ssim_from_moments(mu_x: torch.Tensor, mu_y: torch.Tensor, e_xx: torch.Tensor, e_yy: torch.Tensor,
+                       e_xy: torch.Tensor, r: float, k1: float, k2: float) -> torch.Tensor:
+    """Mean SSIM from the blurred maps ``[C, 1, H', W']`` (local means, second moments), the
+    channels' means averaged."""
     var_x = e_xx - mu_x * mu_x
     var_y = e_yy - mu_y * mu_y
     cov = e_xy - mu_x * mu_y

@@ -18,7 +18,7 @@ from typing import Optional, Tuple
 import torch
 from torch import Tensor
 
-from ..metrics import _band_matrix
+from ..metrics import _band_matrix, _ssim_from_moments
 
 __all__ = ["SSIMTarget", "splat_loss"]
 
@@ -58,14 +58,7 @@ def _ssim(pred: Tensor, target: SSIMTarget) -> Tensor:
     x = pred.permute(2, 0, 1)
     y = target.gt.permute(2, 0, 1)
     mu_x, e_xx, e_xy = _blur(torch.cat([x, x * x, x * y], dim=0)).unsqueeze(1).split(c, dim=0)
-    mu_y, e_yy = target.mu_y, target.e_yy
-    var_x = e_xx - mu_x * mu_x
-    var_y = e_yy - mu_y * mu_y
-    cov = e_xy - mu_x * mu_y
-    c1 = (_K1 * _RANGE) ** 2
-    c2 = (_K2 * _RANGE) ** 2
-    s_map = ((2 * mu_x * mu_y + c1) * (2 * cov + c2)) / ((mu_x**2 + mu_y**2 + c1) * (var_x + var_y + c2))
-    return s_map.mean(dim=(1, 2, 3)).mean()
+    return _ssim_from_moments(mu_x, target.mu_y, e_xx, target.e_yy, e_xy, _RANGE, _K1, _K2)
 
 
 def splat_loss(pred: Tensor, gt: Tensor, ssim_lambda: float = 0.2,
